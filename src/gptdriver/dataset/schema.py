@@ -1,0 +1,204 @@
+"""Frames <-> an Arrow table, one row per frame.
+
+Nested arrays are stored flattened in list columns (row-major), with their shapes fixed by the
+Frame: e.g. ``object_boxes`` holds N x 7 numbers for a frame with N objects. Loading slices one
+flat numpy buffer per column, so a 10,000-frame dataset loads in a few seconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from gptdriver.errors import DatasetError, GptDriverError
+from gptdriver.frames.types import (
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    Command,
+    EgoState,
+    Frame,
+    GroundTruth,
+    Observation,
+    PerceivedObjects,
+)
+
+SCHEMA_VERSION = 1
+
+# Per-object list columns and the shape of one object's values.
+_OBJECT_COLUMNS: dict[str, tuple[int, ...]] = {
+    "object_boxes": (7,),
+    "object_velocities": (2,),
+    "object_predicted_future": (FUTURE_STEPS, 2),
+    "object_predicted_mask": (FUTURE_STEPS,),
+    "object_future": (FUTURE_STEPS, 2),
+    "object_future_mask": (FUTURE_STEPS,),
+    "object_future_yaw": (FUTURE_STEPS,),
+}
+_BOOL_OBJECT_COLUMNS = {"object_predicted_mask", "object_future_mask"}
+
+SCHEMA = pa.schema(
+    [
+        ("token", pa.string()),
+        ("scene_id", pa.string()),
+        ("source", pa.string()),
+        ("timestamp", pa.float64()),
+        ("command", pa.string()),
+        ("ego_history", pa.list_(pa.float64())),
+        ("ego_velocity", pa.list_(pa.float64())),
+        ("ego_acceleration", pa.list_(pa.float64())),
+        ("ego_yaw_rate", pa.float64()),
+        ("ego_length", pa.float64()),
+        ("ego_width", pa.float64()),
+        ("ego_can_speed", pa.float64()),
+        ("ego_steering_curvature", pa.float64()),
+        ("future", pa.list_(pa.float64())),
+        ("future_mask", pa.list_(pa.bool_())),
+        ("ego_crashed", pa.bool_()),
+        ("object_categories", pa.list_(pa.string())),
+    ]
+    + [(name, pa.list_(pa.bool_() if name in _BOOL_OBJECT_COLUMNS else pa.float64())) for name in _OBJECT_COLUMNS]
+)
+
+
+def frames_to_table(frames: Sequence[Frame]) -> pa.Table:
+    columns: dict[str, list] = {name: [] for name in SCHEMA.names}
+    for frame in frames:
+        obs, ego, objects, truth = frame.observation, frame.ego, frame.objects, frame.truth
+        row = {
+            "token": obs.token,
+            "scene_id": obs.scene_id,
+            "source": obs.source,
+            "timestamp": obs.timestamp,
+            "command": obs.command.value,
+            "ego_history": ego.history.ravel(),
+            "ego_velocity": ego.velocity,
+            "ego_acceleration": ego.acceleration,
+            "ego_yaw_rate": ego.yaw_rate,
+            "ego_length": ego.length,
+            "ego_width": ego.width,
+            "ego_can_speed": ego.can_speed,
+            "ego_steering_curvature": ego.steering_curvature,
+            "future": truth.future.ravel(),
+            "future_mask": truth.future_mask,
+            "ego_crashed": truth.ego_crashed,
+            "object_categories": list(objects.categories),
+            "object_boxes": objects.boxes.ravel(),
+            "object_velocities": objects.velocities.ravel(),
+            "object_predicted_future": objects.predicted_future.ravel(),
+            "object_predicted_mask": objects.predicted_mask.ravel(),
+            "object_future": truth.object_future.ravel(),
+            "object_future_mask": truth.object_future_mask.ravel(),
+            "object_future_yaw": truth.object_future_yaw.ravel(),
+        }
+        for name, value in row.items():
+            columns[name].append(value)
+    arrays = [pa.array(columns[f.name], type=f.type) for f in SCHEMA]
+    return pa.Table.from_arrays(arrays, schema=SCHEMA)
+
+
+def _flat(table: pa.Table, name: str, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """A list column as (flat values, offsets)."""
+    column = table.column(name).combine_chunks()
+    if column.null_count:
+        raise DatasetError(f"column {name!r} has missing rows")
+    values = column.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    offsets = column.offsets.to_numpy()
+    return values, offsets
+
+
+def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
+    """Rebuild validated Frames from a table written by :func:`frames_to_table`.
+
+    ``where`` names the file in error messages.
+    """
+    missing = [name for name in SCHEMA.names if name not in table.column_names]
+    if missing:
+        raise DatasetError(f"{where}: missing columns {missing}; not a gptdriver dataset of schema {SCHEMA_VERSION}")
+    n = table.num_rows
+    scalars = {
+        name: table.column(name).to_pylist()
+        for name in (
+            "token",
+            "scene_id",
+            "source",
+            "timestamp",
+            "command",
+            "ego_yaw_rate",
+            "ego_length",
+            "ego_width",
+            "ego_can_speed",
+            "ego_steering_curvature",
+            "ego_crashed",
+            "object_categories",
+        )
+    }
+    fixed = {
+        "ego_history": (HISTORY_STEPS + 1, 2),
+        "ego_velocity": (2,),
+        "ego_acceleration": (2,),
+        "future": (FUTURE_STEPS, 2),
+        "future_mask": (FUTURE_STEPS,),
+    }
+    fixed_arrays = {}
+    for name, shape in fixed.items():
+        values, _ = _flat(table, name, bool if name == "future_mask" else np.float64)
+        if values.size != n * int(np.prod(shape)):
+            raise DatasetError(f"{where}: column {name!r} has the wrong number of values")
+        fixed_arrays[name] = values.reshape((n, *shape))
+    object_arrays = {name: _flat(table, name, bool if name in _BOOL_OBJECT_COLUMNS else np.float64) for name in _OBJECT_COLUMNS}
+
+    frames = []
+    for i in range(n):
+        token = scalars["token"][i]
+        categories = tuple(scalars["object_categories"][i] or ())
+        k = len(categories)
+        per_object = {}
+        for name, shape in _OBJECT_COLUMNS.items():
+            values, offsets = object_arrays[name]
+            chunk = values[offsets[i] : offsets[i + 1]]
+            if chunk.size != k * int(np.prod(shape)):
+                raise DatasetError(f"{where}: frame {token!r}, column {name!r}: {chunk.size} values for {k} objects")
+            per_object[name] = chunk.reshape((k, *shape))
+        try:
+            command = Command(scalars["command"][i])
+        except ValueError:
+            raise DatasetError(f"{where}: frame {token!r}, field 'command': unknown {scalars['command'][i]!r}") from None
+        observation = Observation(
+            token=token,
+            scene_id=scalars["scene_id"][i],
+            source=scalars["source"][i],
+            timestamp=scalars["timestamp"][i],
+            ego=EgoState(
+                history=fixed_arrays["ego_history"][i],
+                velocity=fixed_arrays["ego_velocity"][i],
+                acceleration=fixed_arrays["ego_acceleration"][i],
+                yaw_rate=scalars["ego_yaw_rate"][i],
+                length=scalars["ego_length"][i],
+                width=scalars["ego_width"][i],
+                can_speed=scalars["ego_can_speed"][i],
+                steering_curvature=scalars["ego_steering_curvature"][i],
+            ),
+            objects=PerceivedObjects(
+                categories=categories,
+                boxes=per_object["object_boxes"],
+                velocities=per_object["object_velocities"],
+                predicted_future=per_object["object_predicted_future"],
+                predicted_mask=per_object["object_predicted_mask"],
+            ),
+            command=command,
+        )
+        truth = GroundTruth(
+            future=fixed_arrays["future"][i],
+            future_mask=fixed_arrays["future_mask"][i],
+            object_future=per_object["object_future"],
+            object_future_mask=per_object["object_future_mask"],
+            object_future_yaw=per_object["object_future_yaw"],
+            ego_crashed=scalars["ego_crashed"][i],
+        )
+        try:
+            frames.append(Frame.build(observation, truth))
+        except GptDriverError as exc:
+            raise DatasetError(f"{where}: {exc}") from None
+    return frames

@@ -1,0 +1,169 @@
+"""The dataset store: a directory of frames in Parquet, a manifest and named splits.
+
+Layout::
+
+    DIR/
+      frames.parquet   one row per frame (see gptdriver.dataset.schema)
+      manifest.json    source, config, seed, counts, schema version, the command that made it
+      splits.json      {"train": [scene ids], "val": [scene ids]}
+
+Writes go to a temporary sibling directory that is renamed into place at the end, so an
+interrupted write never leaves a directory that looks like a complete dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gptdriver import __version__
+from gptdriver.dataset.schema import SCHEMA_VERSION, frames_to_table, table_to_frames
+from gptdriver.dataset.splits import assign_splits
+from gptdriver.errors import DatasetError
+from gptdriver.frames.types import Frame
+
+FRAMES_FILE = "frames.parquet"
+MANIFEST_FILE = "manifest.json"
+SPLITS_FILE = "splits.json"
+
+
+@dataclass
+class Dataset:
+    """A loaded dataset: all frames in file order, the manifest, and the scene ids of each split."""
+
+    path: Path
+    frames: list[Frame]
+    manifest: dict
+    splits: dict[str, list[str]] = field(default_factory=dict)
+
+    def split(self, name: str | None) -> list[Frame]:
+        """The frames of one split (all frames for None or ``all``)."""
+        if name in (None, "all"):
+            return list(self.frames)
+        if name not in self.splits:
+            raise DatasetError(f"{self.path}: no split {name!r}; it has {sorted(self.splits)} (or 'all')")
+        scenes = set(self.splits[name])
+        return [f for f in self.frames if f.scene_id in scenes]
+
+    def split_of_scene(self) -> dict[str, str]:
+        return {scene: name for name, scenes in self.splits.items() for scene in scenes}
+
+
+def describe(frames: Sequence[Frame], splits: dict[str, list[str]]) -> dict:
+    """Counts for the manifest and ``gptdriver info``."""
+    split_of = {scene: name for name, scenes in splits.items() for scene in scenes}
+    return {
+        "frames": len(frames),
+        "scenes": len({f.scene_id for f in frames}),
+        "splits": {name: sum(1 for f in frames if split_of.get(f.scene_id) == name) for name in splits},
+        "commands": {c: n for c, n in sorted(Counter(f.command.value for f in frames).items())},
+        "sources": dict(sorted(Counter(f.source for f in frames).items())),
+        "categories": dict(sorted(Counter(c for f in frames for c in f.objects.categories).items())),
+        "ego_crashes": sum(1 for f in frames if f.truth.ego_crashed),
+    }
+
+
+def write_dataset(
+    path: str | Path,
+    frames: Sequence[Frame],
+    *,
+    source: str,
+    config: dict | None = None,
+    seed: int | None = None,
+    splits: dict[str, list[str]] | None = None,
+    val_fraction: float = 0.2,
+    overwrite: bool = False,
+    extra: dict | None = None,
+) -> Path:
+    """Write frames as a dataset directory, atomically. Returns the path.
+
+    Without ``splits``, scenes are split deterministically (by ``seed``) with ``val_fraction`` in val.
+    Tokens must be unique.
+    """
+    path = Path(path)
+    tokens = Counter(f.token for f in frames)
+    repeated = [t for t, n in tokens.items() if n > 1]
+    if repeated:
+        raise DatasetError(f"{path}: frame tokens must be unique; repeated: {repeated[:5]}")
+    if path.exists() and not overwrite:
+        raise DatasetError(f"{path} already exists; pass --overwrite to replace it")
+    if splits is None:
+        splits = assign_splits((f.scene_id for f in frames), val_fraction=val_fraction, seed=seed or 0)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "gptdriver_version": __version__,
+        "source": source,
+        "config": config or {},
+        "seed": seed,
+        "counts": describe(frames, splits),
+        "command": " ".join(["gptdriver", *sys.argv[1:]]) if Path(sys.argv[0]).name == "gptdriver" else None,
+        **(extra or {}),
+    }
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    except OSError as exc:
+        raise DatasetError(f"cannot write to {path.parent}: {exc.strerror or exc}") from None
+    try:
+        pq.write_table(frames_to_table(frames), staging / FRAMES_FILE, compression="zstd")
+        (staging / SPLITS_FILE).write_text(json.dumps(splits, indent=1) + "\n")
+        # The manifest goes last: a directory without one is never taken for a dataset.
+        (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+        if path.exists():
+            retired = path.with_name(f".{path.name}.old-{os.getpid()}")
+            path.rename(retired)
+            staging.rename(path)
+            shutil.rmtree(retired)
+        else:
+            staging.rename(path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return path
+
+
+def read_manifest(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such dataset directory")
+    manifest_path = path / MANIFEST_FILE
+    if not manifest_path.exists():
+        raise DatasetError(f"{path}: no {MANIFEST_FILE}; not a dataset, or its write did not finish")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{manifest_path}: corrupt JSON ({exc})") from None
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(f"{manifest_path}: schema version {version!r}, this gptdriver reads {SCHEMA_VERSION}")
+    return manifest
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Load a dataset directory written by :func:`write_dataset`."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    frames_path = path / FRAMES_FILE
+    try:
+        table = pq.read_table(frames_path)
+    except (OSError, pa.ArrowException) as exc:
+        raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
+    frames = table_to_frames(table, where=str(frames_path))
+    try:
+        splits = json.loads((path / SPLITS_FILE).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path / SPLITS_FILE}: unreadable ({exc})") from None
+    expected = manifest.get("counts", {}).get("frames")
+    if expected is not None and expected != len(frames):
+        raise DatasetError(f"{frames_path}: {len(frames)} frames, the manifest says {expected}")
+    return Dataset(path=path, frames=frames, manifest=manifest, splits=splits)

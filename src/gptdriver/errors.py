@@ -1,0 +1,23 @@
+"""Errors that are the user's to fix.
+
+Every exception derived from :class:`GptDriverError` is shown by the CLI as one line, without a
+traceback. Anything else is a bug in gptdriver and keeps its traceback.
+"""
+
+
+class GptDriverError(Exception):
+    """A problem with the user's input, files or arguments, explained in the message."""
+
+
+class FrameError(GptDriverError, ValueError):
+    """A Frame failed validation. The message names the frame token and the field."""
+
+    def __init__(self, token: str, field: str, problem: str):
+        self.token = token
+        self.field = field
+        self.problem = problem
+        super().__init__(f"frame {token!r}, field {field!r}: {problem}")
+
+
+class DatasetError(GptDriverError):
+    """A dataset directory is missing, corrupt or incomplete."""

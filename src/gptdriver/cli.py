@@ -24,6 +24,10 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+import_app = typer.Typer(help="Import recorded driving data into a gptdriver dataset.", no_args_is_help=True)
+app.add_typer(import_app, name="import")
+experiment_app = typer.Typer(help="The paper's experiments: few-shot study, in-context learning.", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
 console = Console()
 err_console = Console(stderr=True)
 

@@ -1,0 +1,1 @@
+"""The language-model planner: prompt encoder + text backend + parser + fallback."""

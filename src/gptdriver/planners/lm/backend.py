@@ -1,0 +1,41 @@
+"""Text backends: anything that turns chat prompts into completions.
+
+The language-model planner only needs this: the embedded model, a Hugging Face model, the OpenAI
+API and any OpenAI-compatible server all implement :class:`TextBackend`. Our own server wraps a
+local backend behind the OpenAI protocol.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+
+@dataclass(frozen=True)
+class ChatPrompt:
+    """One request: a system message and a user message (GPT-Driver's two-part prompt)."""
+
+    system: str
+    user: str
+
+    def messages(self) -> list[dict[str, str]]:
+        return [{"role": "system", "content": self.system}, {"role": "user", "content": self.user}]
+
+
+@dataclass(frozen=True)
+class Completion:
+    """The model's answer to one prompt, with what it cost."""
+
+    text: str
+    prompt_tokens: int
+    completion_tokens: int
+    latency_s: float
+    error: str | None = None  # set when the backend gave up on this prompt (after its retries)
+
+
+class TextBackend(Protocol):
+    name: str
+
+    def complete(self, prompts: Sequence[ChatPrompt], *, reasoning: bool = True) -> list[Completion]:
+        """One Completion per prompt, in order. ``reasoning`` False asks for the trajectory only."""

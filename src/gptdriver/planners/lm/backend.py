@@ -14,13 +14,22 @@ from typing import Protocol
 
 @dataclass(frozen=True)
 class ChatPrompt:
-    """One request: a system message and a user message (GPT-Driver's two-part prompt)."""
+    """One request: a system message and a user message (GPT-Driver's two-part prompt).
+
+    ``exemplars`` are solved (user, assistant) pairs shown before the question, for in-context
+    learning; fine-tuned use leaves them empty. Backends render :meth:`messages`, so exemplars reach
+    every backend the same way.
+    """
 
     system: str
     user: str
+    exemplars: tuple[tuple[str, str], ...] = ()
 
     def messages(self) -> list[dict[str, str]]:
-        return [{"role": "system", "content": self.system}, {"role": "user", "content": self.user}]
+        messages = [{"role": "system", "content": self.system}]
+        for user, assistant in self.exemplars:
+            messages += [{"role": "user", "content": user}, {"role": "assistant", "content": assistant}]
+        return messages + [{"role": "user", "content": self.user}]
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,77 @@
+"""Analytic ego-status baselines: nothing to learn, and hard to beat in open loop.
+
+AD-MLP and "Is Ego Status All You Need?" showed that the ego's own motion predicts most of its
+next 3 s, so every comparison in gptdriver includes these. All waypoints are (6, 2) in the ego
+frame at t (x right, y forward, metres) at 0.5 s .. 3 s.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Observation
+from gptdriver.planners.base import Plan, Planner
+
+FUTURE_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds ahead
+
+# Below this speed (m/s) the direction of travel is unreliable; "backwards" then means against
+# the ego's heading (-y).
+_MIN_DIRECTION_SPEED = 0.1
+
+
+def timed_plans(observations: Sequence[Observation], trajectories: np.ndarray, started: float) -> list[Plan]:
+    """Plans from (N, 6, 2) trajectories, sharing the batch's wall time since ``started`` equally."""
+    latency = (time.perf_counter() - started) / max(len(observations), 1)
+    return [
+        Plan(token=observation.token, trajectory=trajectory, latency_s=latency)
+        for observation, trajectory in zip(observations, trajectories)
+    ]
+
+
+class ConstantVelocityPlanner(Planner):
+    """Waypoints at the ego's current velocity vector: v * t for t = 0.5 .. 3 s."""
+
+    name = "constant-velocity"
+
+    def plan(self, observations: Sequence[Observation]) -> list[Plan]:
+        started = time.perf_counter()
+        velocities = np.array([o.ego.velocity for o in observations]).reshape(-1, 2)  # (N, 2) m/s
+        return timed_plans(observations, velocities[:, None, :] * FUTURE_TIMES[None, :, None], started)
+
+
+class ConstantAccelerationPlanner(Planner):
+    """Velocity and acceleration from the ego's history, extrapolated; a braking ego stops.
+
+    Both come from second-order backward differences of the last three history positions (t-1 s,
+    t-0.5 s, t), exact for a constant acceleration, so the planner does not depend on how a source
+    fills ``ego.velocity`` / ``ego.acceleration``. Once the velocity would turn against the current
+    direction of travel the ego holds its position instead of driving backwards.
+    """
+
+    name = "constant-acceleration"
+
+    def plan(self, observations: Sequence[Observation]) -> list[Plan]:
+        started = time.perf_counter()
+        histories = np.array([o.ego.history for o in observations]).reshape(-1, 5, 2)
+        return timed_plans(observations, constant_acceleration_futures(histories), started)
+
+
+def constant_acceleration_futures(histories: np.ndarray) -> np.ndarray:
+    """(N, 6, 2) extrapolated futures from (N, 5, 2) ego histories (ego frame, last row (0, 0))."""
+    p0, p1, p2 = histories[:, -3], histories[:, -2], histories[:, -1]
+    velocity = (3 * p2 - 4 * p1 + p0) / (2 * STEP_SECONDS)  # (N, 2) m/s at t
+    acceleration = (p2 - 2 * p1 + p0) / STEP_SECONDS**2  # (N, 2) m/s^2
+    speed = np.linalg.norm(velocity, axis=1, keepdims=True)
+    forward = np.array([0.0, 1.0])
+    direction = np.where(speed > _MIN_DIRECTION_SPEED, velocity / np.maximum(speed, 1e-12), forward)
+    along_velocity = np.sum(velocity * direction, axis=1)  # (N,)
+    along_acceleration = np.sum(acceleration * direction, axis=1)
+    # The along-track speed v + a t reaches 0 at t = -v / a when decelerating; freeze time there.
+    decelerating = along_acceleration < 0
+    stop_time = np.full(len(histories), np.inf)
+    stop_time[decelerating] = np.maximum(along_velocity[decelerating], 0.0) / -along_acceleration[decelerating]
+    times = np.minimum(FUTURE_TIMES[None, :], stop_time[:, None])[:, :, None]  # (N, 6, 1)
+    return p2[:, None, :] + velocity[:, None, :] * times + 0.5 * acceleration[:, None, :] * times**2

@@ -1,0 +1,83 @@
+"""Fixed-size feature vectors from Observations, for the learned baselines.
+
+Two blocks, both in the ego frame at time t (x right, y forward, metres, seconds):
+
+* :func:`ego_features` (N, EGO_FEATURES): AD-MLP's ego status. The past positions, velocity,
+  acceleration, yaw rate, CAN speed and steering curvature (0 plus a presence flag where the source
+  has no CAN bus) and the one-hot mission command.
+* :func:`object_features` (N, K, OBJECT_FEATURES): the K perceived objects nearest the ego, nearest
+  first, each with its position, velocity, size, heading, occupancy class and *predicted* future
+  (zeroed where the prediction mask is False, with the mask alongside); rows beyond the number of
+  objects are all zero, their presence flag included.
+
+Only Observations come in, so no ground truth can leak into a feature.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gptdriver.frames.categories import OccupancyClass, occupancy_class
+from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, Command, Observation
+
+_COMMANDS = len(Command)
+_CLASSES = list(OccupancyClass)
+
+# history (past rows only; the last row is always the origin), velocity, acceleration, yaw rate,
+# CAN speed + flag, steering curvature + flag, command one-hot.
+EGO_FEATURES = 2 * HISTORY_STEPS + 2 + 2 + 1 + 2 + 2 + _COMMANDS
+# position, velocity, length + width, cos/sin yaw, class one-hot, predicted future, its mask, present.
+OBJECT_FEATURES = 2 + 2 + 2 + 2 + len(_CLASSES) + 2 * FUTURE_STEPS + FUTURE_STEPS + 1
+
+
+def ego_features(observations: Sequence[Observation]) -> np.ndarray:
+    """(N, EGO_FEATURES) float32 ego-status features, one row per observation."""
+    rows = np.zeros((len(observations), EGO_FEATURES), dtype=np.float32)
+    for row, observation in zip(rows, observations):
+        ego = observation.ego
+        can_speed, curvature = ego.can_speed, ego.steering_curvature
+        row[:] = np.concatenate(
+            [
+                ego.history[:HISTORY_STEPS].ravel(),
+                ego.velocity,
+                ego.acceleration,
+                [ego.yaw_rate],
+                [0.0 if can_speed is None else can_speed, can_speed is not None],
+                [0.0 if curvature is None else curvature, curvature is not None],
+                np.eye(_COMMANDS)[observation.command.one_hot_index],
+            ]
+        )
+    return rows
+
+
+def object_features(observations: Sequence[Observation], k: int) -> np.ndarray:
+    """(N, k, OBJECT_FEATURES) float32 features of the k nearest objects, nearest first, zero-padded."""
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    features = np.zeros((len(observations), k, OBJECT_FEATURES), dtype=np.float32)
+    for frame_features, observation in zip(features, observations):
+        objects = observation.objects
+        if len(objects) == 0 or k == 0:
+            continue
+        boxes = objects.boxes
+        nearest = np.argsort(np.hypot(boxes[:, 0], boxes[:, 1]), kind="stable")[:k]
+        mask = objects.predicted_mask[nearest]  # (n, 6)
+        predicted = np.where(mask[:, :, None], objects.predicted_future[nearest], 0.0)  # (n, 6, 2)
+        yaw = boxes[nearest, 6]
+        classes = np.array([_CLASSES.index(occupancy_class(objects.categories[i])) for i in nearest])
+        frame_features[: len(nearest)] = np.concatenate(
+            [
+                boxes[nearest, 0:2],
+                objects.velocities[nearest],
+                boxes[nearest, 3:5],
+                np.stack([np.cos(yaw), np.sin(yaw)], axis=1),
+                np.eye(len(_CLASSES))[classes],
+                predicted.reshape(len(nearest), -1),
+                mask,
+                np.ones((len(nearest), 1)),
+            ],
+            axis=1,
+        )
+    return features

@@ -75,3 +75,412 @@ def info(
         typer.echo(json.dumps(summary, indent=2))
     else:
         render_info(summary, console)
+
+
+# ---------------------------------------------------------------------------------------------
+# Language: prompts, reasoning targets, fine-tuning files, tokens
+# ---------------------------------------------------------------------------------------------
+
+# Prompt options shared by export, prompt and tokens.
+_SYSTEM_PROMPT = typer.Option(None, "--system-prompt", help="A text file that replaces the system message.")
+_SYSTEM_VARIANT = typer.Option(
+    "full", "--system-variant", help="full: role, coordinates, inputs, task and output; short: role and output."
+)
+_PERCEPTION_RANGE = typer.Option(
+    20.0, "--perception-range", help="Leave out objects with any coordinate beyond this many metres (now or predicted)."
+)
+_FULL_PREDICTION = typer.Option(
+    False, "--full-prediction", help="List all 6 predicted positions of each object, not only where it ends up."
+)
+_NO_REASONING = typer.Option(
+    False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
+)
+_INDEX = typer.Option(None, "--index", help="Position of the frame in the split (0-based).")
+_TOKEN = typer.Option(None, "--token", help="Token of the frame (instead of --index).")
+_SPLIT_ALL = typer.Option(None, "--split", help="Look in this split only (default: all frames).")
+
+
+def _prompt_encoder(system_prompt: Path | None, system_variant: str, perception_range: float, full_prediction: bool):
+    from gptdriver.language.prompts import PromptConfig, PromptEncoder
+
+    return PromptEncoder(
+        PromptConfig(
+            perception_range_m=perception_range,
+            full_prediction=full_prediction,
+            system_variant=system_variant,
+            system_prompt_path=system_prompt,
+        )
+    )
+
+
+@app.command()
+def export(
+    data: Path = typer.Argument(..., help="A dataset directory."),
+    fmt: str = typer.Option(
+        "openai",
+        "--format",
+        help="openai: OpenAI chat fine-tuning JSONL (messages only); hf: the same chat JSONL plus each "
+        "frame's token and scene_id, for Hugging Face datasets.",
+    ),
+    out: Path = typer.Option(..., "--out", help="The JSONL file to write."),
+    split: str = typer.Option("train", "--split", help="Which split to export (train, val or all)."),
+    fraction: float = typer.Option(1.0, "--fraction", help="Export this share of the split's scenes (few-shot runs)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene sample for --fraction."),
+    no_reasoning: bool = _NO_REASONING,
+    system_prompt: Path | None = _SYSTEM_PROMPT,
+    system_variant: str = _SYSTEM_VARIANT,
+    perception_range: float = _PERCEPTION_RANGE,
+    full_prediction: bool = _FULL_PREDICTION,
+    price_per_million: float = typer.Option(
+        8.0, "--price-per-million", help="USD per million training tokens, for the cost estimate (gpt-3.5-turbo: 8)."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
+) -> None:
+    """Write fine-tuning examples (system, user, assistant) of a dataset split, one JSON per line.
+
+    Prints the token counts (GPT-3.5's cl100k tokenizer) and the estimated cost of one training epoch.
+    Example: gptdriver export data/nuscenes --format openai --split train --fraction 0.1 --out train10.jsonl
+    """
+    from gptdriver.dataset import load_dataset
+    from gptdriver.language.export import check_format, export_chat_jsonl, training_frames
+    from gptdriver.language.tokens import load_tokenizer
+
+    check_format(fmt)
+    if price_per_million < 0:
+        raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
+    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    frames = training_frames(load_dataset(data), split, fraction, seed)
+    if not frames:
+        raise GptDriverError(f"{data}: split {split!r} has no frames to export")
+    tokenizer = load_tokenizer("cl100k")
+    summary = export_chat_jsonl(
+        frames, out, fmt, encoder, reasoning=not no_reasoning, tokenizer=tokenizer, overwrite=overwrite, progress=True
+    )
+    kind = "trajectory-only" if no_reasoning else "reasoning"
+    console.print(
+        f"wrote {summary.examples} {fmt} {kind} examples from {summary.scenes} scenes of split {split!r} to {out}",
+        highlight=False,
+    )
+    if summary.skipped_incomplete:
+        console.print(f"skipped {len(summary.skipped_incomplete)} frames whose human future is incomplete", highlight=False)
+    t = summary.tokens
+    console.print(
+        f"tokens ({tokenizer.name}): system {t.system:,}, user {t.user:,}, assistant {t.assistant:,}, "
+        f"message framing {t.framing:,}; total {t.total:,} ({summary.mean_tokens():.0f} per example)",
+        highlight=False,
+    )
+    console.print(
+        f"estimated training cost: ${summary.cost_per_epoch(price_per_million):,.2f} per epoch "
+        f"at ${price_per_million:.2f} per million tokens",
+        highlight=False,
+    )
+
+
+@app.command()
+def prompt(
+    data: Path = typer.Argument(..., help="A dataset directory."),
+    index: int | None = _INDEX,
+    token: str | None = _TOKEN,
+    split: str | None = _SPLIT_ALL,
+    no_reasoning: bool = _NO_REASONING,
+    system_prompt: Path | None = _SYSTEM_PROMPT,
+    system_variant: str = _SYSTEM_VARIANT,
+    perception_range: float = _PERCEPTION_RANGE,
+    full_prediction: bool = _FULL_PREDICTION,
+) -> None:
+    """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
+    from gptdriver.dataset import load_dataset
+    from gptdriver.errors import FrameError
+    from gptdriver.language.chat import build_chat, chat_prompt
+    from gptdriver.language.lookup import pick_frame
+
+    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
+    try:
+        assistant = build_chat(frame, encoder, reasoning=not no_reasoning).assistant
+    except FrameError as exc:
+        assistant = f"(no target: {exc.problem})"
+    for role, text in (("system", request.system), ("user", request.user), ("assistant", assistant)):
+        typer.echo(f"===== {role} ({frame.token}) =====")
+        typer.echo(text)
+
+
+@app.command()
+def tokens(
+    data: Path = typer.Argument(..., help="A dataset directory."),
+    index: int | None = _INDEX,
+    token: str | None = _TOKEN,
+    split: str | None = _SPLIT_ALL,
+    tokenizer: str = typer.Option(
+        "cl100k", "--tokenizer", help="cl100k (GPT-3.5's tokenizer, offline) or a directory holding tokenizer.json."
+    ),
+    show_pieces: bool = typer.Option(False, "--pieces", help="Also print each message cut into tokens, with | between."),
+    no_reasoning: bool = _NO_REASONING,
+    system_prompt: Path | None = _SYSTEM_PROMPT,
+    system_variant: str = _SYSTEM_VARIANT,
+    perception_range: float = _PERCEPTION_RANGE,
+    full_prediction: bool = _FULL_PREDICTION,
+) -> None:
+    """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
+
+    GPT-Driver's insight: "23.17" becomes "23" "." "17", so the model writes metres, then centimetres.
+    """
+    from rich.table import Table
+
+    from gptdriver.dataset import load_dataset
+    from gptdriver.language.chat import build_chat
+    from gptdriver.language.lookup import pick_frame
+    from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
+
+    text_tokenizer = load_tokenizer(tokenizer)
+    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    example = build_chat(frame, encoder, reasoning=not no_reasoning)
+    table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
+    for column in ("role", "section", "tokens", "characters"):
+        table.add_column(column, justify="right" if column in ("tokens", "characters") else "left")
+    counts = section_token_counts(text_tokenizer, example)
+    for count in counts:
+        table.add_row(count.role, count.section, str(count.tokens), str(count.characters))
+    table.add_row("all", "", str(sum(c.tokens for c in counts)), str(sum(c.characters for c in counts)), style="bold")
+    console.print(table)
+    typer.echo("target trajectory coordinates, as tokens:")
+    trajectory_start = max(example.assistant.rfind("["), 0)
+    for number, pieces in coordinate_pieces(text_tokenizer, example.assistant, start=trajectory_start):
+        typer.echo(f"  {number:>7} -> " + " ".join(json.dumps(p) for p in pieces))
+    if show_pieces:
+        for role, text in (("system", example.system), ("user", example.user), ("assistant", example.assistant)):
+            typer.echo(f"===== {role}, cut into tokens =====")
+            typer.echo("|".join(p.text for p in text_tokenizer.pieces(text)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Baselines: ego-status planners every comparison includes
+# ---------------------------------------------------------------------------------------------
+
+
+@app.command()
+def baseline(
+    name: str = typer.Argument(
+        ...,
+        help="constant-velocity (v*t), constant-acceleration (from the ego history, never reversing), "
+        "ego-mlp (AD-MLP: ego history, state and command) or object-mlp (ego-mlp plus the 8 nearest "
+        "objects and their predicted futures).",
+    ),
+    data: Path = typer.Option(..., "--data", help="Dataset directory (made by simulate or import)."),
+    out: Path = typer.Option(..., "--out", help="Predictions file to write (JSON lines, one plan per frame)."),
+    split: str = typer.Option("val", "--split", help="Split to predict ('all' for every frame)."),
+    train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on."),
+    save: Path | None = typer.Option(None, "--save", help="Save the trained MLP here (config.json + model.safetensors)."),
+    load: Path | None = typer.Option(None, "--load", help="Plan with an MLP saved by --save instead of training one."),
+    seed: int = typer.Option(0, "--seed", help="Seed for weights, batches and the held-out scenes."),
+    epochs: int | None = typer.Option(
+        None, "--epochs", min=1, help="Most training epochs (default 200); early stopping may end sooner."
+    ),
+) -> None:
+    """Plan a split with an ego-status baseline, training it on another split first where it learns.
+
+    Example: gptdriver baseline ego-mlp --data runs/highway --out runs/ego-mlp.jsonl --save runs/ego-mlp
+    """
+    from gptdriver.dataset import load_dataset
+    from gptdriver.evaluation.predictions import write_predictions
+    from gptdriver.planners.registry import baseline_names, fit_baseline, load_planner, planner_spec
+
+    if name not in baseline_names():
+        raise GptDriverError(f"unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
+    trainable = planner_spec(name).trainable
+    if save and load:
+        raise GptDriverError("--save and --load exclude each other: --load plans with a model that is already trained")
+    if (save or load) and not trainable:
+        raise GptDriverError(f"{name} has nothing to train, save or load; drop --save/--load")
+    dataset = load_dataset(data)
+    frames = dataset.split(split)
+    if not frames:
+        raise GptDriverError(f"{data}: split {split!r} has no frames to predict")
+    if load:
+        planner = load_planner(load)
+        if planner.name != name:
+            raise GptDriverError(f"{load} holds a {planner.name!r} model, not {name!r}")
+    else:
+        train_frames = dataset.split(train_split) if trainable else []
+        if trainable and not train_frames:
+            raise GptDriverError(f"{data}: training split {train_split!r} is empty; {name} has nothing to learn from")
+        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True)
+    summary = getattr(planner, "training", None)
+    if summary is not None and not load:
+        console.print(
+            f"{name}: {summary.epochs} epochs (best {summary.best_epoch}) in {summary.seconds:.1f} s on "
+            f"{summary.train_frames} frames; train loss {summary.train_loss:.4f}, val loss {summary.held_out_loss:.4f} "
+            f"(on {summary.held_out_frames} held-out training frames: L2 {summary.held_out_l2_m:.3f} m)",
+            highlight=False,
+            soft_wrap=True,
+        )
+    if save:
+        planner.save_pretrained(save)
+        console.print(f"saved {name} to {save}", highlight=False)
+    plans = planner.plan(planner.observations(frames))
+    write_predictions(out, plans)
+    console.print(f"wrote {len(plans)} {name} plans for split {split!r} to {out}", highlight=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Remote models: OpenAI fine-tuning, and serving our own models over an OpenAI-compatible API
+# ---------------------------------------------------------------------------------------------
+
+
+@app.command("finetune-openai")
+def finetune_openai_command(
+    data: Path = typer.Option(..., "--data", help="Dataset directory to fine-tune on."),
+    model: str = typer.Option(
+        "gpt-4o-mini-2024-07-18", "--model", help="Base model to tune (one OpenAI allows fine-tuning of)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Run directory: train.jsonl and openai_job.json (the job's record)."),
+    split: str = typer.Option("train", "--split", help="Split to fine-tune on."),
+    fraction: float = typer.Option(1.0, "--fraction", help="Tune on this share of the split's scenes (few-shot)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene sample and of the fine-tuning job."),
+    suffix: str | None = typer.Option(None, "--suffix", help="Up to 64 characters added to the tuned model's name."),
+    n_epochs: int | None = typer.Option(None, "--n-epochs", help="Training epochs (default: OpenAI chooses)."),
+    base_url: str | None = typer.Option(None, "--base-url", help="An OpenAI-compatible API instead of OpenAI's."),
+    poll_seconds: float = typer.Option(30.0, "--poll-seconds", min=0.0, help="Seconds between status checks."),
+    no_wait: bool = typer.Option(False, "--no-wait", help="Start the job and return; rerun the command to poll it."),
+    no_reasoning: bool = _NO_REASONING,
+    system_prompt: Path | None = _SYSTEM_PROMPT,
+    system_variant: str = _SYSTEM_VARIANT,
+    perception_range: float = _PERCEPTION_RANGE,
+    full_prediction: bool = _FULL_PREDICTION,
+) -> None:
+    """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
+
+    Exports the split as chat JSONL, uploads it, creates the job and polls it until it ends. Every
+    step is recorded in OUT/openai_job.json, so rerunning the same command resumes (it polls the
+    recorded job rather than starting another). The key is read from OPENAI_API_KEY only.
+
+    Example: gptdriver finetune-openai --data runs/highway --out runs/ft-10pct --fraction 0.1 --suffix gptdriver
+    """
+    from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
+
+    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)  # checks them
+    prompt = {
+        "perception_range_m": encoder.config.perception_range_m,
+        "full_prediction": encoder.config.full_prediction,
+        "system_variant": encoder.config.system_variant,
+        "system_prompt_path": str(system_prompt.resolve()) if system_prompt else None,
+    }
+    settings = FinetuneSettings(
+        data=str(data.resolve()),
+        model=model,
+        split=split,
+        fraction=fraction,
+        seed=seed,
+        suffix=suffix,
+        n_epochs=n_epochs,
+        reasoning=not no_reasoning,
+        prompt=prompt,
+    )
+    finetune_openai(
+        settings,
+        out,
+        base_url=base_url,
+        wait=not no_wait,
+        poll_seconds=poll_seconds,
+        echo=lambda line: console.print(line, highlight=False, soft_wrap=True),
+    )
+
+
+@app.command()
+def serve(
+    model: Path = typer.Option(..., "--model", help="A language-planner run directory (embedded or Hugging Face model)."),
+    port: int = typer.Option(8000, "--port", min=0, max=65535, help="TCP port to listen on."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on; the default serves this machine only."),
+    max_batch: int = typer.Option(8, "--max-batch", min=1, help="Most prompts the model answers in one batch."),
+    batch_wait_ms: float = typer.Option(
+        5.0, "--batch-wait-ms", min=0.0, help="How long a request waits for others to join its batch."
+    ),
+    faults: str | None = typer.Option(
+        None, "--faults", envvar="GPTDRIVER_SERVE_FAULTS", hidden=True,
+        help="Testing only: faults for the next requests, e.g. status:429:1,status:500,slow:5,malformed.",
+    ),
+) -> None:
+    """Serve a language planner over HTTP: OpenAI-compatible /v1/chat/completions, /v1/plan, /health.
+
+    Any OpenAI client can use the model: point it at http://HOST:PORT/v1 (e.g. gptdriver plan --model
+    openai:NAME --base-url http://127.0.0.1:8000/v1). /v1/plan takes an observation as JSON and answers
+    the planned trajectory; the API is described at http://HOST:PORT/docs. Stop with Ctrl+C.
+
+    Example: gptdriver serve --model runs/embedded-sft --port 8000
+    """
+    from gptdriver.serving.faults import FaultInjector
+    from gptdriver.serving.runs import app_for_run
+    from gptdriver.serving.server import serve as serve_app
+
+    injector = FaultInjector.parse(faults) if faults else None
+    app_ = app_for_run(model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000)
+    if injector is not None:
+        err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")
+    console.print(f"serving {model} on http://{host}:{port}/v1 (Ctrl+C stops)", highlight=False)
+    serve_app(app_, host=host, port=port)
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed loop: a planner drives in highway-env, replanning every 0.5 s
+# ---------------------------------------------------------------------------------------------
+
+
+@app.command("closed-loop")
+def closed_loop(
+    planner: str = typer.Option(
+        ...,
+        "--planner",
+        help="embedded (the shipped checkpoint), a run or saved-model directory (e.g. a trained ego-mlp), "
+        "baseline:NAME (baseline:constant-velocity, baseline:constant-acceleration) or idm (the IDM/MOBIL "
+        "driver the data was made of, driving itself: the reference).",
+    ),
+    out: Path = typer.Option(..., "--out", help="Output directory; rerunning into it resumes the run."),
+    env: str | None = typer.Option(None, "--env", help="highway, merge, roundabout or intersection."),
+    episodes: int = typer.Option(10, "--episodes", help="Episodes to drive (episode i has the same scene in every run)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scenes; the same seed gives the same episodes."),
+    duration: float | None = typer.Option(None, "--duration", help="Seconds the planner drives per episode (default 30)."),
+    lanes: int | None = typer.Option(None, "--lanes", help="Lanes of the main road (default: the data source's)."),
+    density: float | None = typer.Option(None, "--density", help="highway-env vehicles_density (highway, intersection)."),
+    vehicles: int | None = typer.Option(None, "--vehicles", help="Traffic vehicles at the start."),
+    preset: str | None = typer.Option(
+        None, "--preset", help="dilu: DiLu's setting, highway-v0 with 4 lanes, density 2.0, 15 vehicles, 30 s."
+    ),
+    workers: int = typer.Option(1, "--workers", help="Episodes in parallel processes."),
+    simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Hz the controller runs at (even)."),
+    render_gif: bool = typer.Option(False, "--render-gif", help="Write a GIF per episode, with the plan drawn in."),
+) -> None:
+    """Drive episodes in closed loop and score them: collisions (DiLu's success rate), progress,
+    speed, time to collision, comfort and off-road time.
+
+    Every 0.5 s the scene becomes an Observation (the same converter as simulate, after a 2 s
+    warm-up driven by the IDM driver), the planner plans 6 waypoints (a failed plan falls back to
+    constant velocity and is counted), and pure pursuit + PID track them through highway-env's
+    ContinuousAction. Writes DIR/metrics.json, DIR/summary.md and per-episode plans (JSON lines).
+
+    Example: gptdriver closed-loop --planner idm --preset dilu --episodes 20 --out runs/cl-idm
+    """
+    from gptdriver.closedloop.runner import RunSettings, episode_settings, run_closed_loop
+
+    settings = RunSettings(
+        planner=planner,
+        seed=seed,
+        episode=episode_settings(
+            env,
+            preset=preset,
+            duration_s=duration,
+            lanes=lanes,
+            density=density,
+            vehicles=vehicles,
+            simulation_frequency=simulation_frequency,
+        ),
+    )
+    report = run_closed_loop(settings, episodes, out, workers=workers, render_gif=render_gif)
+    console.print(
+        f"{planner} on {settings.episode.env}: success {report['success_rate']:.0%} over {report['episodes']} episodes "
+        f"({report['collisions']} collisions), progress {report['mean_progress_m']:.0f} m, "
+        f"speed {report['mean_speed']:.1f} m/s, plan failures {report['planner_failures']}; wrote {out / 'summary.md'}",
+        highlight=False,
+        soft_wrap=True,
+    )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,19 @@ def neighbour_counts(frames) -> np.ndarray:
     )
 
 
+INCOMPLETE_FUTURE = "(incomplete future)"
+
+
+def meta_action_counts(frames) -> dict[str, int]:
+    """Frames per meta action of the human future (GPT-Driver's rules), most common first; frames
+    whose future is incomplete count under INCOMPLETE_FUTURE."""
+    # Imported here: the language layer builds on the dataset layer, not the other way round.
+    from gptdriver.language.meta_action import meta_action
+
+    labels = Counter(meta_action(f) if np.all(f.truth.future_mask) else INCOMPLETE_FUTURE for f in frames)
+    return dict(sorted(labels.items(), key=lambda item: (-item[1], item[0])))
+
+
 def dataset_info(path: str | Path) -> dict:
     dataset = load_dataset(path)
     frames = dataset.frames
@@ -30,6 +44,7 @@ def dataset_info(path: str | Path) -> dict:
         "median": float(np.median(counts)) if len(counts) else 0.0,
         "max": int(counts.max()) if len(counts) else 0,
     }
+    summary["meta_actions"] = meta_action_counts(frames)
     summary["path"] = str(dataset.path)
     summary["source_manifest"] = dataset.manifest.get("source")
     return summary

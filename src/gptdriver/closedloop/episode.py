@@ -1,0 +1,326 @@
+"""One closed-loop episode: a planner drives the ego in highway-env, replanning every 0.5 s.
+
+The loop, at highway-env's simulation frequency (10 Hz by default):
+
+1. Every 0.5 s the road is recorded (:class:`~gptdriver.sources.highway.recorder.VehicleRecorder`)
+   and the current moment becomes an Observation with the same converter and prediction model as
+   ``gptdriver simulate`` (:func:`~gptdriver.sources.highway.convert.observation_at`,
+   constant-velocity predictions: nothing live knows the future).
+2. The planner plans 6 waypoints. A failed or malformed plan is replaced by the constant-velocity
+   baseline's plan and counted.
+3. Every simulation step, :class:`~gptdriver.closedloop.controller.PlanTracker` turns the current
+   plan into acceleration and steering, sent through highway-env's ``ContinuousAction``.
+
+**History padding.** A planner needs 2 s of history. The scene is built by the data source
+(:func:`~gptdriver.sources.highway.ego.build_scene`, the same traffic as ``simulate``) and its
+IDM/MOBIL "human" ego drives the first 2 s (the warm-up) before the planner takes over; the
+metrics count from the take-over on. ``--planner idm`` lets that human driver keep driving: the
+reference the data was made of.
+
+**Control interface.** highway-env applies an agent's action only at the policy frequency, so the
+env is switched to ``ContinuousAction`` with the policy frequency equal to the simulation
+frequency: one ``env.step`` per simulation step. The intersection spawns traffic once per
+``env.step``; its spawn probability is divided by the steps per 0.5 s to keep the same traffic.
+
+An episode ends after its duration, at the ego's first collision (as in DiLu), when the ego
+arrives (the env terminates) or when it is about to leave the map.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, plan_to_world
+from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
+from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
+from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
+from gptdriver.planners.base import Plan, Planner
+from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
+
+WARMUP_SECONDS = HISTORY_STEPS * STEP_SECONDS  # 2 s of history before the first plan
+GIF_FPS = 5
+
+
+@dataclass(frozen=True)
+class EpisodeSettings:
+    """What one episode simulates; the same settings and seed give the same episode.
+
+    env: highway, merge, roundabout or intersection.
+    duration_s: seconds driven by the planner after the 2 s warm-up.
+    lanes, density, vehicles: traffic settings; None takes the data source's defaults.
+    simulation_frequency: Hz, a multiple of 2; the controller runs at this rate.
+    """
+
+    env: str
+    duration_s: float = 30.0
+    lanes: int | None = None
+    density: float | None = None
+    vehicles: int | None = None
+    simulation_frequency: int = 10
+
+    def simulation_config(self, seed: int) -> SimulationConfig:
+        """The data source's config for this episode (validated, defaults filled in)."""
+        return SimulationConfig(
+            env=self.env,
+            scenes=1,
+            seed=seed,
+            lanes=self.lanes,
+            vehicles_count=self.vehicles,
+            vehicles_density=self.density,
+            # Leave room past the end so highway-env never truncates the episode itself.
+            duration=WARMUP_SECONDS + self.duration_s + 1.0,
+            simulation_frequency=self.simulation_frequency,
+            prediction="constant-velocity",
+        ).resolved()
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class EpisodeResult:
+    """An episode's metrics, its per-plan records (JSON-ready) and its film (if rendered)."""
+
+    metrics: EpisodeMetrics
+    ended: str
+    steps: list[dict]
+    film: EpisodeFilm | None = None
+
+
+class _PlannerControl:
+    """Mixed into the source's human-driver class: drives itself until ``autopilot`` is switched off.
+
+    With the autopilot off, the actions ContinuousAction sends (dicts of acceleration and steering)
+    are applied, and ``road.act()``'s per-step call without an action keeps them. The lane the ego
+    is in is published as its target lane, which is what the traffic's MOBIL reads of its intent.
+    """
+
+    autopilot = True
+
+    def act(self, action=None):
+        if self.autopilot:
+            super().act(action)
+        elif isinstance(action, dict):
+            from highway_env.vehicle.kinematics import Vehicle
+
+            Vehicle.act(self, action)
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if not self.autopilot:
+            self.target_lane_index = self.lane_index
+
+
+@functools.cache
+def _planner_controlled(driver_class: type) -> type:
+    return type(f"PlannerControlled{driver_class.__name__}", (_PlannerControl, driver_class), {})
+
+
+def _take_control_of(env, ego):
+    """Put a planner-controllable copy of the source's ego in its place on the road."""
+    controlled = _planner_controlled(type(ego)).create_from(ego)
+    road = env.road
+    road.vehicles[road.vehicles.index(ego)] = controlled
+    env.controlled_vehicles = [controlled]
+    return controlled
+
+
+def _use_continuous_actions(env, tracker: PlanTracker, simulation_frequency: int) -> None:
+    steps_per_sample = simulation_frequency // SAMPLE_HZ
+    settings = {
+        "action": {
+            "type": "ContinuousAction",
+            "acceleration_range": tracker.acceleration_range,
+            "steering_range": tracker.steering_range,
+        },
+        "policy_frequency": simulation_frequency,
+    }
+    if "spawn_probability" in env.config:
+        settings["spawn_probability"] = env.config["spawn_probability"] / steps_per_sample
+    env.configure(settings)
+    env.define_spaces()
+
+
+def _lane_heading(vehicle) -> float:
+    longitudinal, _ = vehicle.lane.local_coordinates(vehicle.position)
+    return float(vehicle.lane.heading_at(longitudinal))
+
+
+def _ttc_ahead(road, ego) -> float:
+    """Time to collision with the vehicle ahead in the ego's lane (inf if none or opening)."""
+    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+    if front is None:
+        return math.inf
+    lane = ego.lane
+    gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
+    return ttc_to_leader(gap - (front.LENGTH + ego.LENGTH) / 2, ego.speed, front.speed)
+
+
+def _checked_trajectory(plan: Plan | None) -> tuple[np.ndarray | None, str | None]:
+    """The plan's (6, 2) trajectory if usable, else None and why."""
+    if plan is None:
+        return None, "the planner returned no plan"
+    if plan.trajectory is None:
+        return None, plan.failure or "the planner failed"
+    trajectory = np.asarray(plan.trajectory, dtype=np.float64)
+    if trajectory.shape != (FUTURE_STEPS, 2) or not np.all(np.isfinite(trajectory)):
+        return None, f"unusable trajectory of shape {trajectory.shape}"
+    return trajectory, None
+
+
+class _Planning:
+    """Asks the planner, falls back to constant velocity, and keeps the per-plan records."""
+
+    def __init__(self, planner: Planner):
+        from gptdriver.planners.baselines import ConstantVelocityPlanner
+
+        self.planner = planner
+        self.fallback = ConstantVelocityPlanner()
+        self.records: list[dict] = []
+        self.failures = 0
+        self.latencies: list[float] = []
+
+    def plan(self, observation: Observation, elapsed_s: float, ego_world: dict) -> np.ndarray:
+        started = time.perf_counter()
+        plans = self.planner.plan([observation])
+        latency = time.perf_counter() - started
+        plan = plans[0] if plans else None
+        trajectory, failure = _checked_trajectory(plan)
+        if failure is not None:
+            self.failures += 1
+            trajectory = self.fallback.plan([observation])[0].trajectory
+        self.latencies.append(latency)
+        self.records.append(
+            {
+                "token": observation.token,
+                "time_s": round(elapsed_s, 6),
+                "command": observation.command.value,
+                "ego": ego_world,
+                "objects": len(observation.objects),
+                "plan": np.round(trajectory, 4).tolist(),
+                "fallback": failure is not None,
+                "failure": failure,
+                "text": getattr(plan, "text", None),
+                "meta_action": getattr(plan, "meta_action", None),
+                "notable_objects": list(getattr(plan, "notable_objects", None) or []),
+                "latency_s": round(latency, 6),
+            }
+        )
+        return trajectory
+
+
+def run_episode(
+    settings: EpisodeSettings, planner: Planner | None, seed: int, *, render: bool = False
+) -> EpisodeResult:
+    """Drive one episode. ``planner`` None lets the IDM/MOBIL human driver drive (``--planner idm``)."""
+    from gptdriver.sources.highway.convert import observation_at
+    from gptdriver.sources.highway.ego import build_scene, leaving_map, route_command
+    from gptdriver.sources.highway.recorder import VehicleRecorder
+
+    config = settings.simulation_config(seed)
+    tracker = PlanTracker()
+    env, source_ego, _route = build_scene(config, seed)
+    ego = _take_control_of(env, source_ego)
+    tracker.vehicle_length = float(ego.LENGTH)
+    _use_continuous_actions(env, tracker, settings.simulation_frequency)
+    if render:
+        prepare_headless(env, ego)
+    film = EpisodeFilm(every_n_steps=max(1, settings.simulation_frequency // GIF_FPS)) if render else None
+
+    scene_id = f"closed-loop-{settings.env}-{seed}"
+    recorder = VehicleRecorder(scene_id, ego)
+    recorder.record(env.road, env.time)
+    prediction = config.prediction_model()
+    planning = _Planning(planner) if planner is not None else None
+    dt = 1.0 / settings.simulation_frequency
+    steps_per_sample = settings.simulation_frequency // SAMPLE_HZ
+    warmup_steps = HISTORY_STEPS * steps_per_sample
+    total_steps = warmup_steps + int(round(settings.duration_s * settings.simulation_frequency))
+    idle_records: list[dict] = []
+
+    trace: dict[str, list] = {name: [] for name in ("positions", "speeds", "headings", "lane_headings", "crashed", "on_road", "ttc")}
+
+    def record_ego() -> None:
+        trace["positions"].append(ego.position.copy())
+        trace["speeds"].append(float(ego.speed))
+        trace["headings"].append(float(ego.heading))
+        trace["lane_headings"].append(_lane_heading(ego))
+        trace["crashed"].append(bool(ego.crashed))
+        trace["on_road"].append(bool(ego.on_road))
+        trace["ttc"].append(_ttc_ahead(env.road, ego))
+
+    tracked: TrackedPlan | None = None
+    plan_step = warmup_steps
+    ended = "duration"
+    for step in range(total_steps + 1):
+        if step % steps_per_sample == 0 and step > 0:
+            recorder.record(env.road, env.time)
+        if step >= warmup_steps:
+            record_ego()
+            elapsed_s = (step - warmup_steps) * dt
+            if step % steps_per_sample == 0 and step < total_steps:
+                ego_world = {
+                    "x": round(float(ego.position[0]), 4),
+                    "y": round(float(ego.position[1]), 4),
+                    "heading": round(float(ego.heading), 6),
+                    "speed": round(float(ego.speed), 4),
+                }
+                if planning is None:
+                    idle_records.append({"time_s": round(elapsed_s, 6), "ego": ego_world, "plan": None})
+                else:
+                    if step == warmup_steps:  # hand over from the human driver
+                        ego.autopilot = False
+                        tracker.reset(steering=float(ego.action.get("steering", 0.0)))
+                    observation = observation_at(
+                        recorder.log,
+                        len(recorder.log) - 1,
+                        command=route_command(ego),
+                        prediction=prediction,
+                        rng=np.random.default_rng([seed, step]),
+                        source=config.source,
+                        object_range_m=config.object_range_m,
+                    )
+                    trajectory = planning.plan(observation, elapsed_s, ego_world)
+                    tracked = plan_to_world(trajectory, ego.position.copy(), float(ego.heading))
+                    plan_step = step
+            if ego.crashed:
+                ended = "collision"
+                break
+            if step == total_steps:
+                break
+            if leaving_map(ego):
+                ended = "left the map"
+                break
+        if film is not None:
+            film.maybe_capture(env, step, None if tracked is None else tracked.points[1:])
+        if tracked is not None and not ego.autopilot:
+            acceleration, steering = tracker.control(
+                tracked, (step - plan_step) * dt, ego.position, float(ego.heading), float(ego.speed), dt
+            )
+            action = tracker.normalised(acceleration, steering)
+        else:
+            action = np.zeros(2)
+        # A tuple, not an array: merge's and roundabout's rewards test ``action in [0, 2]``, which an
+        # array cannot answer. ContinuousAction clips and maps it all the same.
+        _, _, terminated, _, _ = env.step(tuple(float(value) for value in action))
+        if terminated and not ego.crashed and step + 1 >= warmup_steps:
+            # The env ends the episode for the ego's arrival; record the final state and stop.
+            record_ego()
+            ended = "arrived"
+            break
+    env.close()
+
+    ego_trace = EgoTrace(dt=dt, **{name: np.array(values) for name, values in trace.items()})
+    metrics = episode_metrics(
+        ego_trace,
+        seed=seed,
+        plans=len(planning.records) if planning else 0,
+        planner_failures=planning.failures if planning else 0,
+        plan_latencies=planning.latencies if planning else (),
+    )
+    return EpisodeResult(metrics=metrics, ended=ended, steps=planning.records if planning else idle_records, film=film)

@@ -1,0 +1,292 @@
+"""Prediction files: one planner's answers for a split, as JSON lines or GPT-Driver's pickle.
+
+JSON lines (``.jsonl``), one record per frame token::
+
+    {"token": "...", "trajectory": [[x, y], ... 6 rows] | null, "failure": "why" | null,
+     "text": ..., "meta_action": ..., "notable_objects": [...],
+     "prompt_tokens": ..., "completion_tokens": ..., "latency_s": ...}
+
+Trajectories are in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. The fields after
+``failure`` are optional. A failed frame keeps its record with ``"trajectory": null`` and the reason,
+so evaluation counts it instead of losing it.
+
+Writers append one line at a time and flush, so a killed writer leaves at most one torn final line.
+Reading reports such a line (a :class:`TornLineWarning`) and ignores it; appending first cuts it off,
+so a resumed run re-plans that frame. Any other malformed line is an error naming file and line.
+
+GPT-Driver's own output is a pickle of ``{token: np.array((6, 2))}``; see
+:func:`read_gptdriver_pickle` and :func:`write_gptdriver_pickle`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import FUTURE_STEPS
+from gptdriver.planners.base import Plan
+from gptdriver.sources.gptdriver_cache import load_pickle
+
+
+class PredictionFileError(GptDriverError):
+    """A predictions file is missing, malformed or holds a token twice."""
+
+
+class TornLineWarning(UserWarning):
+    """The last line of a predictions file is incomplete: its writer was interrupted."""
+
+
+_OPTIONAL_STRINGS = ("text", "meta_action")
+_OPTIONAL_INTS = ("prompt_tokens", "completion_tokens")
+
+
+def _trajectory_problem(trajectory) -> str | None:
+    """Why ``trajectory`` is not a (6, 2) array of finite numbers, or None when it is."""
+    try:
+        array = np.asarray(trajectory, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "trajectory is not numeric"
+    if array.shape != (FUTURE_STEPS, 2):
+        return f"trajectory has shape {array.shape}, expected ({FUTURE_STEPS}, 2)"
+    if not np.all(np.isfinite(array)):
+        return "trajectory contains NaN or inf"
+    return None
+
+
+def plan_to_record(plan: Plan) -> dict:
+    """The JSON record of a plan. Raises :class:`PredictionFileError` for a plan that breaks the format."""
+    if not isinstance(plan.token, str) or not plan.token:
+        raise PredictionFileError(f"plan token must be a non-empty string, got {plan.token!r}")
+    trajectory = None
+    if plan.trajectory is not None:
+        problem = _trajectory_problem(plan.trajectory)
+        if problem:
+            raise PredictionFileError(f"plan for frame {plan.token!r}: {problem}; store a failure instead")
+        trajectory = np.asarray(plan.trajectory, dtype=np.float64).tolist()
+    record = {"token": plan.token, "trajectory": trajectory, "failure": plan.failure}
+    optional = {
+        "text": plan.text,
+        "meta_action": plan.meta_action,
+        "notable_objects": list(plan.notable_objects) or None,
+        "prompt_tokens": plan.prompt_tokens,
+        "completion_tokens": plan.completion_tokens,
+        "latency_s": plan.latency_s,
+    }
+    record.update({key: value for key, value in optional.items() if value is not None})
+    return record
+
+
+def _cut_torn_tail(path: Path) -> None:
+    """Cut an incomplete last line (no newline: its writer died) off a file before appending."""
+    with open(path, "rb+") as handle:
+        size = handle.seek(0, os.SEEK_END)
+        if size == 0:
+            return
+        handle.seek(size - 1)
+        if handle.read(1) == b"\n":
+            return
+        # Walk back chunk by chunk to the last newline; everything after it is the torn record.
+        end = size
+        keep = 0
+        while end > 0:
+            start = max(0, end - (1 << 16))
+            handle.seek(start)
+            cut = handle.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                keep = start + cut + 1
+                break
+            end = start
+        handle.truncate(keep)
+    warnings.warn(
+        TornLineWarning(f"{path}: removed an incomplete last line before appending (its writer was interrupted?)"),
+        stacklevel=3,
+    )
+
+
+def write_predictions(path: str | Path, plans: Iterable[Plan], append: bool = False) -> int:
+    """Write plans as JSON lines, one per frame; returns how many were written.
+
+    ``append=True`` adds to an existing file (for resumable runs), first removing a torn last line.
+    Each line is flushed as it is written, so an interrupted run loses at most the frame in flight.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if append and path.exists():
+            _cut_torn_tail(path)
+        handle = open(path, "a" if append else "w", encoding="utf-8")
+    except OSError as exc:
+        raise PredictionFileError(f"cannot write predictions to {path}: {exc.strerror or exc}") from None
+    count = 0
+    with handle:
+        for plan in plans:
+            handle.write(json.dumps(plan_to_record(plan), allow_nan=False) + "\n")
+            handle.flush()
+            count += 1
+    return count
+
+
+def _record_to_plan(record, where: str) -> Plan:
+    if not isinstance(record, dict):
+        raise PredictionFileError(f"{where}: expected a JSON object, got {type(record).__name__}")
+    token = record.get("token")
+    if not isinstance(token, str) or not token:
+        raise PredictionFileError(f"{where}: 'token' must be a non-empty string, got {token!r}")
+    where = f"{where} (frame {token!r})"
+    if "trajectory" not in record:
+        raise PredictionFileError(f"{where}: no 'trajectory' (use null for a failed frame)")
+    trajectory = record["trajectory"]
+    failure = record.get("failure")
+    if failure is not None and not isinstance(failure, str):
+        raise PredictionFileError(f"{where}: 'failure' must be a string or null, got {failure!r}")
+    if trajectory is not None:
+        problem = _trajectory_problem(trajectory)
+        if problem:
+            raise PredictionFileError(f"{where}: {problem}")
+        trajectory = np.asarray(trajectory, dtype=np.float64)
+    elif failure is None:
+        failure = "no trajectory (no reason given)"
+    fields = {}
+    for key in _OPTIONAL_STRINGS:
+        value = record.get(key)
+        if value is not None and not isinstance(value, str):
+            raise PredictionFileError(f"{where}: {key!r} must be a string, got {type(value).__name__}")
+        fields[key] = value
+    for key in _OPTIONAL_INTS:
+        value = record.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise PredictionFileError(f"{where}: {key!r} must be a non-negative integer, got {value!r}")
+        fields[key] = value
+    latency = record.get("latency_s")
+    if latency is not None and (
+        isinstance(latency, bool) or not isinstance(latency, (int, float)) or not math.isfinite(latency) or latency < 0
+    ):
+        raise PredictionFileError(f"{where}: 'latency_s' must be a non-negative number, got {latency!r}")
+    notable = record.get("notable_objects") or []
+    if not isinstance(notable, list) or not all(isinstance(n, str) for n in notable):
+        raise PredictionFileError(f"{where}: 'notable_objects' must be a list of strings")
+    return Plan(
+        token=token,
+        trajectory=trajectory,
+        failure=failure,
+        notable_objects=list(notable),
+        latency_s=None if latency is None else float(latency),
+        **fields,
+    )
+
+
+def read_predictions(path: str | Path) -> dict[str, Plan]:
+    """Read a JSON-lines predictions file into ``{token: Plan}``.
+
+    Blank lines are skipped. A malformed line, or a token seen twice, raises
+    :class:`PredictionFileError` naming the file and line. An unparseable last line without a
+    final newline is what an interrupted writer leaves: it is ignored with a :class:`TornLineWarning`.
+    """
+    path = Path(path)
+    try:
+        content = path.read_bytes()
+    except FileNotFoundError:
+        raise PredictionFileError(f"{path}: no such predictions file") from None
+    except IsADirectoryError:
+        raise PredictionFileError(f"{path}: is a directory, expected a predictions file") from None
+    except OSError as exc:
+        raise PredictionFileError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    lines = content.split(b"\n")
+    torn_candidate = not content.endswith(b"\n")
+    plans: dict[str, Plan] = {}
+    first_line: dict[str, int] = {}
+    for number, raw in enumerate(lines, start=1):
+        if not raw.strip():
+            continue
+        is_last = number == len(lines)
+        try:
+            record = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            if is_last and torn_candidate:
+                warnings.warn(
+                    TornLineWarning(
+                        f"{path}, line {number}: incomplete last line ignored (its writer was interrupted?)"
+                    ),
+                    stacklevel=2,
+                )
+                break
+            raise PredictionFileError(f"{path}, line {number}: not valid JSON ({exc})") from None
+        plan = _record_to_plan(record, f"{path}, line {number}")
+        if plan.token in plans:
+            raise PredictionFileError(
+                f"{path}, line {number}: frame {plan.token!r} already predicted on line {first_line[plan.token]}"
+            )
+        plans[plan.token] = plan
+        first_line[plan.token] = number
+    return plans
+
+
+# ---------------------------------------------------------------------------------------------
+# GPT-Driver's output pickle: {token: np.array((6, 2))}
+# ---------------------------------------------------------------------------------------------
+
+
+def read_gptdriver_pickle(path: str | Path) -> dict[str, Plan]:
+    """Read GPT-Driver's output pickle (``{token: (6, 2) array}``) into ``{token: Plan}``.
+
+    A value that is not a (6, 2) array of finite numbers becomes a failed Plan saying why, so it is
+    counted as invalid rather than lost (GPT-Driver's own evaluation substitutes zeros for those).
+    """
+    path = Path(path)
+    data = load_pickle(path, "GPT-Driver predictions pickle")
+    if not isinstance(data, Mapping):
+        raise PredictionFileError(f"{path}: expected a dict of token -> (6, 2) array, got {type(data).__name__}")
+    plans = {}
+    for token, value in data.items():
+        if not isinstance(token, str) or not token:
+            raise PredictionFileError(f"{path}: keys must be non-empty token strings, got {token!r}")
+        problem = _trajectory_problem(value)
+        if problem:
+            plans[token] = Plan(token=token, trajectory=None, failure=f"unusable prediction: {problem}")
+        else:
+            plans[token] = Plan(token=token, trajectory=np.asarray(value, dtype=np.float64))
+    return plans
+
+
+def write_gptdriver_pickle(path: str | Path, plans: Iterable[Plan]) -> int:
+    """Write valid plans as GPT-Driver's output pickle (float32 arrays, as its pipeline writes them).
+
+    Failed plans have no place in that format and are left out: GPT-Driver's evaluation then counts
+    them as missing. Returns how many plans were written.
+    """
+    path = Path(path)
+    data = {}
+    for plan in plans:
+        if plan.trajectory is None:
+            continue
+        problem = _trajectory_problem(plan.trajectory)
+        if problem:
+            raise PredictionFileError(f"plan for frame {plan.token!r}: {problem}")
+        if plan.token in data:
+            raise PredictionFileError(f"frame {plan.token!r} appears twice in the plans")
+        data[plan.token] = np.asarray(plan.trajectory, dtype=np.float32)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        with open(partial, "wb") as handle:
+            pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL)
+        partial.replace(path)
+    except OSError as exc:
+        raise PredictionFileError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return len(data)
+
+
+def read_any_predictions(path: str | Path) -> dict[str, Plan]:
+    """Read a predictions file by its suffix: ``.pkl``/``.pickle`` as GPT-Driver's pickle, else JSON lines."""
+    path = Path(path)
+    if path.suffix.lower() in (".pkl", ".pickle"):
+        return read_gptdriver_pickle(path)
+    return read_predictions(path)

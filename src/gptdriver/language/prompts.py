@@ -1,0 +1,217 @@
+"""The prompt encoder: an Observation as GPT-Driver's system and user messages.
+
+The system message is the same for every frame: the planner's role, the coordinate system, the
+inputs and the output format (in a ``full`` and a ``short`` variant, or a file of your own). The
+user message describes one frame, in exactly the layout of GPT-Driver's data-generation code::
+
+    (an empty first line)
+    Perception and Prediction:
+     - car at (1.20,8.50), moving to (1.25,20.10).
+     - pedestrian at (-6.00,3.10), moving to unknown location.
+    Ego-States:
+     - Velocity (vx,vy): (0.00,4.20)
+     - Heading Angular Velocity (v_yaw): (0.01)
+     - Acceleration (ax,ay): (0.00,0.00)
+     - Can Bus: (0.10,0.35)
+     - Heading Speed: (4.18)
+     - Steering: (0.00)
+    Historical Trajectory (last 2 seconds): [(0.00,-16.80), (0.00,-12.60), (0.00,-8.40), (0.00,-4.20)]
+    Mission Goal: FORWARD
+
+Velocities are metres per 0.5 s (m/s x 0.5), acceleration the change of the step displacement over
+the last two history steps, the heading angular velocity rad/s, steering the curvature (1/m). Sources
+without a CAN bus show 0.00 for the CAN-bus fields, as the cache does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.categories import short_name
+from gptdriver.frames.types import STEP_SECONDS, Observation
+from gptdriver.language import formatting
+from gptdriver.language.kinematics import step_acceleration, step_velocity
+from gptdriver.language.visibility import prompt_object_mask
+
+SystemVariant = Literal["full", "short"]
+SYSTEM_VARIANTS: tuple[str, ...] = ("full", "short")
+
+# Section headers of the user message, in order (the token inspector splits on them).
+USER_SECTIONS: tuple[str, ...] = (
+    "Perception and Prediction:",
+    "Ego-States:",
+    "Historical Trajectory (last 2 seconds):",
+    "Mission Goal:",
+)
+
+_ROLE = (
+    "**Autonomous Driving Planner**\n"
+    "Role: You are the decision-making brain of a self-driving car. Plan where the car drives over the "
+    "next 3 seconds, safely and without touching any other road user.\n"
+)
+
+_CONTEXT = (
+    "\nContext\n"
+    "- Coordinates: you are at (0,0). The y-axis points forward along your heading; the x-axis is "
+    "perpendicular to it, pointing to your right. Distances are in metres.\n"
+    "- Objective: a 3-second plan of 6 waypoints, one for every 0.5 seconds.\n"
+)
+
+_INPUTS = (
+    "\nInputs\n"
+    "1. Perception and Prediction: the objects around you, where each is now and where it is "
+    "predicted to be.{unknown_note}\n"
+    "2. Ego-States: your velocity, heading angular velocity, acceleration, CAN-bus readings, heading "
+    "speed and steering; velocities are metres per 0.5 seconds.\n"
+    "3. Historical Trajectory: your path over the last 2 seconds, as 4 waypoints.\n"
+    "4. Mission Goal: the direction of your route for the next 3 seconds (LEFT, RIGHT or FORWARD).\n"
+)
+
+_TASK_REASONING = (
+    "\nTask\n"
+    "- Thoughts: pick out the objects that matter and how their predicted motion could affect you.\n"
+    "- Meta Action: decide how you will drive, from your analysis.\n"
+    "- Trajectory: plan 6 new waypoints for a safe and feasible 3-second route.\n"
+)
+
+_TASK_TRAJECTORY = (
+    "\nTask\n"
+    "- Trajectory: plan 6 new waypoints for a safe and feasible 3-second route.\n"
+)
+
+_OUTPUT_REASONING_FULL = (
+    "\nOutput\n"
+    "- Thoughts:\n"
+    "  - Notable Objects\n"
+    "    Potential Effects\n"
+    "- Meta Action\n"
+    "- Trajectory (the most important part):\n"
+    "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
+)
+
+_OUTPUT_REASONING_SHORT = (
+    "\nOutput\n"
+    "- Thoughts: the notable objects and their potential effects, from perception and prediction.\n"
+    "- Meta Action\n"
+    "- Trajectory (the most important part): 6 waypoints, one every 0.5 seconds\n"
+    "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
+)
+
+_OUTPUT_TRAJECTORY = (
+    "\nOutput\n"
+    "- Trajectory only: 6 waypoints, one every 0.5 seconds\n"
+    "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
+)
+
+_UNKNOWN_NOTE = " (UN,UN) marks a predicted position that is unknown."
+
+
+@dataclass(frozen=True)
+class PromptConfig:
+    """How frames become prompts.
+
+    perception_range_m: objects with any coordinate beyond this (now or predicted) are left out.
+    full_prediction: list all 6 predicted positions of each object instead of the last one.
+    system_variant: ``full`` (role, context, inputs, task, output) or ``short`` (role and output).
+    system_prompt_path: a text file that replaces the system message entirely.
+    """
+
+    perception_range_m: float = 20.0
+    full_prediction: bool = False
+    system_variant: SystemVariant = "full"
+    system_prompt_path: Path | None = None
+
+    def __post_init__(self):
+        if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
+            raise GptDriverError(f"perception range must be a positive number of metres, got {self.perception_range_m}")
+        if self.system_variant not in SYSTEM_VARIANTS:
+            raise GptDriverError(f"unknown system prompt variant {self.system_variant!r}; choose full or short")
+        if self.system_prompt_path is not None:
+            object.__setattr__(self, "system_prompt_path", Path(self.system_prompt_path))
+
+
+class PromptEncoder:
+    """Writes the system message and per-frame user messages for one :class:`PromptConfig`."""
+
+    def __init__(self, config: PromptConfig | None = None):
+        self.config = config or PromptConfig()
+        self._custom_system = _read_system_prompt(self.config.system_prompt_path)
+
+    def system_message(self, reasoning: bool = True) -> str:
+        """The fixed context. ``reasoning`` False describes the trajectory-only output."""
+        if self._custom_system is not None:
+            return self._custom_system
+        if self.config.system_variant == "short":
+            output = _OUTPUT_REASONING_SHORT if reasoning else _OUTPUT_TRAJECTORY
+            return _ROLE + output
+        unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
+        task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
+        output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
+        return _ROLE + _CONTEXT + _INPUTS.format(unknown_note=unknown_note) + task + output
+
+    def user_message(self, observation: Observation) -> str:
+        """The description of one frame (perception and prediction, ego states, history, goal)."""
+        return "\n" + "".join(
+            [
+                self._perception_section(observation),
+                _ego_section(observation),
+                _history_section(observation),
+                f"{USER_SECTIONS[3]} {observation.command.value}\n",
+            ]
+        )
+
+    def _perception_section(self, observation: Observation) -> str:
+        objects = observation.objects
+        lines = [USER_SECTIONS[0] + "\n"]
+        for i in np.flatnonzero(prompt_object_mask(objects, self.config.perception_range_m)):
+            name = short_name(objects.categories[i])
+            here = formatting.point(objects.boxes[i, :2])
+            future, known = objects.predicted_future[i], objects.predicted_mask[i]
+            if self.config.full_prediction:
+                steps = ", ".join(formatting.point(p) if k else "(UN,UN)" for p, k in zip(future, known))
+                lines.append(f" - {name} at {here}. Future trajectory: [{steps}]\n")
+            elif known[-1]:
+                lines.append(f" - {name} at {here}, moving to {formatting.point(future[-1])}.\n")
+            else:
+                lines.append(f" - {name} at {here}, moving to unknown location.\n")
+        return "".join(lines)
+
+
+def _ego_section(observation: Observation) -> str:
+    ego = observation.ego
+    n = formatting.number
+    can_bus = ego.acceleration
+    heading_speed = (ego.can_speed or 0.0) * STEP_SECONDS
+    return (
+        f"{USER_SECTIONS[1]}\n"
+        f" - Velocity (vx,vy): {formatting.point(step_velocity(ego))}\n"
+        f" - Heading Angular Velocity (v_yaw): ({n(ego.yaw_rate)})\n"
+        f" - Acceleration (ax,ay): {formatting.point(step_acceleration(ego))}\n"
+        f" - Can Bus: {formatting.point(can_bus)}\n"
+        f" - Heading Speed: ({n(heading_speed)})\n"
+        f" - Steering: ({n(ego.steering_curvature or 0.0)})\n"
+    )
+
+
+def _history_section(observation: Observation) -> str:
+    # The 4 past waypoints (t-2 s .. t-0.5 s); the current position (0, 0) is left out.
+    return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1])}\n"
+
+
+def _read_system_prompt(path: Path | None) -> str | None:
+    if path is None:
+        return None
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise GptDriverError(f"{path}: system prompt file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GptDriverError(f"{path}: cannot read the system prompt ({exc})") from None
+    if not text.strip():
+        raise GptDriverError(f"{path}: the system prompt file is empty")
+    return text

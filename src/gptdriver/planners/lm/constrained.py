@@ -1,0 +1,148 @@
+"""Constrained decoding of the trajectory: a token-level automaton for ``[(x1,y1), ..., (x6,y6)]``.
+
+The trajectory is written exactly as :mod:`gptdriver.language.formatting` writes targets: fixed
+pieces (``[(``, ``,``, ``), (``, ``)]``) around 12 numbers with two decimals. The automaton walks
+that format one token at a time:
+
+* a fixed piece is tokenized once; its tokens are **forced**: the decoder appends them without a
+  model call of its own (they are fed together with the next chosen token);
+* a number is a path in a trie of the tokenizations of every number from -99.99 to 99.99 (the
+  parser rejects beyond 100 m). Trie nodes with one child are forced too, so with the ``paper``
+  tokenizer ("23" "." "17") the model chooses only the sign-or-integer and the decimals, and with
+  one token per digit it also chooses where the integer part ends.
+
+At a choice, :meth:`TrajectoryGrammar.allowed` gives the token ids the format permits; the decoder
+takes the best of them, so whatever the model's weights, the text parses.
+
+The pieces are tokenized one by one. With the embedded tokenizer, which never merges across them,
+that is exactly how the training text is tokenized; with another tokenizer the text is still the
+valid format, in possibly unusual tokens.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import FUTURE_STEPS
+from gptdriver.language import formatting
+from gptdriver.language.reasoning import TRAJECTORY_HEADER
+
+MAX_INTEGER = 99  # |coordinate| < 100 m: the parser's limit
+
+
+@dataclass(frozen=True)
+class GrammarState:
+    """Where the decoder is: ``slot`` indexes the pieces and numbers in order; ``node`` is the
+    position in a fixed piece's tokens or the trie node of a number."""
+
+    slot: int
+    node: int
+
+
+class TrajectoryGrammar:
+    """The token automaton of one tokenizer (build once per tokenizer; it is reused)."""
+
+    def __init__(self, tokenizer, steps: int = FUTURE_STEPS):
+        import torch
+
+        self._tokenizer = tokenizer
+        probe = formatting.point_list(np.zeros((steps, 2)))
+        pieces = re.split(r"-?\d+\.\d+", probe)  # 2 * steps numbers between 2 * steps + 1 pieces
+        self._fixed = [self.tokenize(piece) for piece in pieces]
+        self._n_slots = len(pieces) + 2 * steps
+        self._children: list[dict[int, int]] = [{}]
+        self._leaf: list[bool] = [False]
+        self._build_number_trie()
+        self._allowed: dict[int, torch.Tensor] = {}
+        self.header_ids = self.tokenize(TRAJECTORY_HEADER + "\n")  # written after the reasoning
+        self.newline_ids = self.tokenize("\n")
+        self._check_round_trip(steps)
+
+    def tokenize(self, text: str) -> list[int]:
+        return list(self._tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def _build_number_trie(self) -> None:
+        decimals = 10**formatting.DECIMALS
+        numbers = [
+            f"{sign}{integer}.{fraction:0{formatting.DECIMALS}d}"
+            for sign in ("", "-")
+            for integer in range(MAX_INTEGER + 1)
+            for fraction in range(decimals)
+        ]
+        for ids in self._tokenizer(numbers, add_special_tokens=False)["input_ids"]:
+            node = 0
+            for token in ids:
+                child = self._children[node].get(token)
+                if child is None:
+                    child = len(self._children)
+                    self._children[node][token] = child
+                    self._children.append({})
+                    self._leaf.append(False)
+                node = child
+            self._leaf[node] = True
+        if any(leaf and children for leaf, children in zip(self._leaf, self._children)):
+            raise GptDriverError("the tokenizer writes one number as the start of another; cannot constrain decoding")
+
+    def _check_round_trip(self, steps: int) -> None:
+        """The pieces' tokens, decoded together, must spell the format: some tokenizers add a space
+        to text tokenized alone (constrained decoding cannot be used with them)."""
+        values = np.tile([[-12.34, 56.78]], (steps, 1)).ravel()
+        ids = list(self._fixed[0])
+        for index, value in enumerate(values):
+            ids += self.tokenize(formatting.number(value)) + self._fixed[index + 1]
+        expected = formatting.point_list(values.reshape(steps, 2))
+        text = self._tokenizer.decode(ids)
+        if text != expected:
+            raise GptDriverError(
+                f"this tokenizer cannot spell the trajectory format piece by piece (got {text[:60]!r}, "
+                f"expected {expected[:60]!r}); plan with --no-constrained"
+            )
+
+    # -- walking the automaton ---------------------------------------------------------------
+
+    def start(self) -> GrammarState:
+        return GrammarState(0, 0)
+
+    def done(self, state: GrammarState) -> bool:
+        return state.slot >= self._n_slots
+
+    def _is_number(self, slot: int) -> bool:
+        return slot % 2 == 1
+
+    def is_choice(self, state: GrammarState) -> bool:
+        return not self.done(state) and self._is_number(state.slot) and len(self._children[state.node]) > 1
+
+    def forced(self, state: GrammarState) -> tuple[list[int], GrammarState]:
+        """The tokens the format fixes from ``state`` up to the next choice (or the end)."""
+        tokens: list[int] = []
+        slot, node = state.slot, state.node
+        while slot < self._n_slots:
+            if not self._is_number(slot):
+                tokens += self._fixed[slot // 2][node:]
+                slot, node = slot + 1, 0
+            elif self._leaf[node]:
+                slot, node = slot + 1, 0
+            elif len(self._children[node]) == 1:
+                (token, node), = self._children[node].items()
+                tokens.append(token)
+            else:
+                break
+        return tokens, GrammarState(slot, node)
+
+    def allowed(self, state: GrammarState):
+        """(K,) int64 tensor of the token ids the format permits at a choice."""
+        import torch
+
+        ids = self._allowed.get(state.node)
+        if ids is None:
+            ids = torch.tensor(sorted(self._children[state.node]), dtype=torch.long)
+            self._allowed[state.node] = ids
+        return ids
+
+    def advance(self, state: GrammarState, token: int) -> GrammarState:
+        """The state after choosing ``token`` (one of :meth:`allowed`); KeyError otherwise."""
+        return GrammarState(state.slot, self._children[state.node][token])

@@ -1,0 +1,69 @@
+"""The embedded model: a small Llama-style decoder built from a ``transformers`` config.
+
+Llama-style blocks (RMSNorm, rotary positions, SwiGLU, no biases, tied embeddings) measured fastest
+per parameter on CPU here. The default, 4 layers x 256 hidden, is about 3.7 M parameters with the
+``paper`` tokenizer and trains at thousands of tokens per second on two cores. The model is a
+normal Hugging Face model: ``save_pretrained`` / ``AutoModelForCausalLM.from_pretrained``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from gptdriver.errors import GptDriverError
+
+
+@dataclass(frozen=True)
+class EmbeddedModelConfig:
+    """hidden_size, num_layers, num_heads: the transformer's width, depth and attention heads.
+    intermediate_size: the SwiGLU width (about 8/3 x hidden, as in Llama).
+    max_positions: the longest prompt + answer in tokens.
+    """
+
+    hidden_size: int = 256
+    num_layers: int = 4
+    num_heads: int = 4
+    intermediate_size: int = 688
+    max_positions: int = 2048
+
+    def __post_init__(self):
+        for name in ("hidden_size", "num_layers", "num_heads", "intermediate_size", "max_positions"):
+            if getattr(self, name) <= 0:
+                raise GptDriverError(f"embedded model {name} must be positive, got {getattr(self, name)}")
+        if self.hidden_size % self.num_heads:
+            raise GptDriverError(
+                f"embedded model hidden size {self.hidden_size} must be a multiple of its {self.num_heads} heads"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def build_embedded_model(config: EmbeddedModelConfig, tokenizer, seed: int = 0):
+    """A freshly initialised ``LlamaForCausalLM`` sized for ``tokenizer`` (seeded)."""
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    model_config = LlamaConfig(
+        vocab_size=len(tokenizer),
+        hidden_size=config.hidden_size,
+        intermediate_size=config.intermediate_size,
+        num_hidden_layers=config.num_layers,
+        num_attention_heads=config.num_heads,
+        num_key_value_heads=config.num_heads,
+        max_position_embeddings=config.max_positions,
+        tie_word_embeddings=True,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        bos_token_id=None,
+    )
+    torch.manual_seed(seed)
+    model = LlamaForCausalLM(model_config)
+    model.generation_config.pad_token_id = tokenizer.pad_token_id
+    model.generation_config.eos_token_id = tokenizer.eos_token_id
+    return model
+
+
+def parameter_count(model) -> int:
+    """Distinct parameters (tied weights counted once)."""
+    return sum(p.numel() for p in {id(p): p for p in model.parameters()}.values())

@@ -1,0 +1,221 @@
+"""Batched greedy decoding with a KV cache, free text first, then (optionally) the constrained
+trajectory.
+
+One loop serves every case. Each row of the batch is in one of three modes:
+
+* free: the model writes whatever it likes (the reasoning), greedy, until it writes the
+  ``Trajectory:`` header; then the row turns constrained. Without a grammar, free rows stop at the
+  end-of-sequence token.
+* constrained: the :class:`~gptdriver.planners.lm.constrained.TrajectoryGrammar` decides. The
+  model is called only at the format's choices (signs, digits); the tokens the format fixes are
+  appended to the row's next input, so one model call consumes "chosen token + forced tokens".
+  A free row that stops, or runs out of budget, before writing the header gets the header forced.
+* done: the row leaves the batch (its cache rows are dropped), so long answers do not slow the
+  others down.
+
+Rows at different places of the format feed different numbers of tokens per call. Each call's
+input is left-padded to the longest row's chunk; padding positions are masked out of the attention
+and every row keeps its own position ids, so holes in the cache change nothing.
+
+Prompts that share a prefix (the system message and the chat template's opening) reuse its KV
+cache: it is computed once (:class:`PrefixCache`) and copied into each batch.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+from gptdriver.language.reasoning import TRAJECTORY_HEADER
+from gptdriver.planners.lm.constrained import GrammarState, TrajectoryGrammar
+
+_FREE, _CONSTRAINED, _DONE = range(3)
+_HEADER_TAIL_TOKENS = 8  # enough tokens to hold "Trajectory:" however it was cut
+
+
+@dataclass
+class DecodeStats:
+    """What a decode cost: model calls (forward passes, prefill included), tokens fed through the
+    model, tokens chosen by a model call and tokens the format forced without one."""
+
+    model_calls: int = 0
+    fed_tokens: int = 0
+    chosen_tokens: int = 0
+    forced_tokens: int = 0
+
+    def add(self, other: "DecodeStats") -> None:
+        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
+
+@dataclass
+class _Row:
+    generated: list[int] = field(default_factory=list)
+    pending: list[int] = field(default_factory=list)  # tokens to feed at the next call
+    length: int = 0  # real tokens in the cache: the next position id
+    mode: int = _FREE
+    state: GrammarState | None = None
+    free_tokens: int = 0
+
+
+class PrefixCache:
+    """The KV cache of one shared prompt prefix (batch of one), kept between calls."""
+
+    def __init__(self):
+        self._ids: tuple[int, ...] | None = None
+        self._cache = None
+
+    def get(self, model, ids: list[int]):
+        """A fresh copy of the cache for ``ids``, computed on first use."""
+        import torch
+        from transformers import DynamicCache
+
+        if self._ids != tuple(ids):
+            cache = DynamicCache(config=model.config)
+            model(input_ids=torch.tensor([ids]), cache=cache, use_cache=True, logits_to_keep=1)
+            self._ids, self._cache = tuple(ids), cache
+        return copy.deepcopy(self._cache)
+
+
+def decode(
+    model,
+    tokenizer,
+    prompts: list[list[int]],
+    *,
+    grammar: TrajectoryGrammar | None,
+    reasoning: bool,
+    max_new_tokens: int,
+    prefix: list[int] | None = None,
+    prefix_cache: PrefixCache | None = None,
+) -> tuple[list[list[int]], DecodeStats]:
+    """Greedy answers (token ids, the end-of-sequence token left out) for a batch of prompts.
+
+    grammar: constrain the trajectory (None: free text until end-of-sequence).
+    reasoning: let the model write free text before the trajectory (only matters with a grammar;
+        without reasoning the answer starts with the trajectory list).
+    max_new_tokens: the budget of free tokens per row.
+    prefix: token ids every prompt starts with, whose cache ``prefix_cache`` holds.
+    """
+    import torch
+
+    stats = DecodeStats()
+    stop_ids = _stop_ids(model, tokenizer)
+    rows = [_Row() for _ in prompts]
+    if grammar is not None and not reasoning:
+        for row in rows:
+            forced, row.state = grammar.forced(grammar.start())
+            row.mode, row.generated = _CONSTRAINED, list(forced)
+            stats.forced_tokens += len(forced)
+    start = len(prefix) if prefix else 0
+    for row, ids in zip(rows, prompts):
+        row.pending = list(ids[start:]) + row.generated
+        row.length = start
+    cache = prefix_cache.get(model, prefix) if prefix else None
+    if cache is None:
+        from transformers import DynamicCache
+
+        cache = DynamicCache(config=model.config)
+    elif len(rows) > 1:
+        cache.batch_repeat_interleave(len(rows))
+    mask = torch.ones((len(rows), start), dtype=torch.long)
+    active = list(range(len(rows)))
+    pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+
+    while True:
+        chunk_ids, chunk_mask, positions = _chunk([rows[r] for r in active], pad_id)
+        mask = torch.cat([mask, chunk_mask], dim=1)
+        logits = model(
+            input_ids=chunk_ids,
+            attention_mask=mask,
+            position_ids=positions,
+            cache=cache,
+            use_cache=True,
+            logits_to_keep=1,
+        ).logits[:, -1, :]
+        stats.model_calls += 1
+        stats.fed_tokens += int(chunk_mask.sum())
+        greedy = logits.argmax(dim=-1).tolist()
+        keep = []
+        for j, r in enumerate(active):
+            row = rows[r]
+            row.length += len(row.pending)
+            if row.mode == _FREE:
+                _free_step(row, greedy[j], grammar, tokenizer, stop_ids, max_new_tokens, stats)
+            else:
+                _constrained_step(row, logits[j], grammar, stats)
+            if row.mode != _DONE:
+                keep.append(j)
+        if not keep:
+            break
+        if len(keep) < len(active):
+            index = torch.tensor(keep, dtype=torch.long)
+            cache.batch_select_indices(index)
+            mask = mask[index]
+            active = [active[j] for j in keep]
+    return [row.generated for row in rows], stats
+
+
+def _stop_ids(model, tokenizer) -> set[int]:
+    ids = {tokenizer.eos_token_id}
+    configured = getattr(getattr(model, "generation_config", None), "eos_token_id", None)
+    if isinstance(configured, int):
+        ids.add(configured)
+    elif configured:
+        ids.update(configured)
+    return {i for i in ids if i is not None}
+
+
+def _chunk(rows: list[_Row], pad_id: int):
+    """Left-padded input ids, their attention mask and per-row position ids for one call."""
+    import torch
+
+    width = max(len(row.pending) for row in rows)
+    ids = torch.full((len(rows), width), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(rows), width), dtype=torch.long)
+    positions = torch.zeros((len(rows), width), dtype=torch.long)
+    for i, row in enumerate(rows):
+        n = len(row.pending)
+        ids[i, width - n :] = torch.tensor(row.pending, dtype=torch.long)
+        mask[i, width - n :] = 1
+        positions[i, :] = row.length
+        positions[i, width - n :] = torch.arange(row.length, row.length + n)
+    return ids, mask, positions
+
+
+def _free_step(row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats) -> None:
+    stats.chosen_tokens += 1
+    if token in stop_ids or row.free_tokens >= max_new_tokens:
+        if grammar is None:
+            row.mode = _DONE
+            return
+        # The model stopped (or ran out of budget) before the trajectory: write the header for it.
+        text = tokenizer.decode(row.generated[-_HEADER_TAIL_TOKENS:])
+        header = ([] if not row.generated or text.endswith("\n") else grammar.newline_ids) + grammar.header_ids
+        _enter_grammar(row, header, grammar, stats)
+        return
+    row.generated.append(token)
+    row.free_tokens += 1
+    row.pending = [token]
+    if grammar is not None and tokenizer.decode(row.generated[-_HEADER_TAIL_TOKENS:]).endswith(TRAJECTORY_HEADER):
+        row.pending = []
+        _enter_grammar(row, grammar.newline_ids, grammar, stats, first=[token])
+
+
+def _enter_grammar(row: _Row, header: list[int], grammar: TrajectoryGrammar, stats, first: list[int] = ()) -> None:
+    forced, row.state = grammar.forced(grammar.start())
+    row.generated += header + forced
+    row.pending = list(first) + header + forced
+    row.mode = _CONSTRAINED
+    stats.forced_tokens += len(header) + len(forced)
+
+
+def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats) -> None:
+    allowed = grammar.allowed(row.state)
+    token = int(allowed[int(logits[allowed].argmax())])
+    stats.chosen_tokens += 1
+    forced, row.state = grammar.forced(grammar.advance(row.state, token))
+    row.generated += [token, *forced]
+    row.pending = [token, *forced]
+    stats.forced_tokens += len(forced)
+    if grammar.done(row.state):
+        row.mode = _DONE

@@ -1,0 +1,387 @@
+"""Learned ego-status baselines: small MLPs from features to 6 waypoints, after AD-MLP.
+
+* ``ego-mlp``: ego history, ego state and the one-hot command (:func:`~.features.ego_features`).
+* ``object-mlp``: the same plus the K nearest objects with their predicted futures
+  (:func:`~.features.object_features`).
+
+Both output (6, 2) waypoints in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. They
+train in seconds on a CPU: Adam on an L1 (default) or L2 loss in metres over the logged waypoints,
+with early stopping on the planner's L2 error over a held-out share of the training scenes.
+Training is deterministic for a seed. Feature and target normalisation live in the network as
+buffers, so a saved model (``config.json`` + ``model.safetensors``, as in Hugging Face's
+``save_pretrained``) needs nothing else to plan.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError
+from torch import nn
+
+from gptdriver import __version__
+from gptdriver.dataset.splits import assign_splits
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
+from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.baselines import timed_plans
+from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES, ego_features, object_features
+from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
+
+WEIGHTS_FILE = "model.safetensors"
+FORMAT_VERSION = 1
+
+
+class MLPConfig(BaseModel):
+    """Architecture and training settings of an MLP baseline (saved in ``config.json``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    num_objects: int = Field(0, ge=0, description="K nearest objects in the input; 0 for ego-mlp")
+    hidden_sizes: tuple[PositiveInt, ...] = (256, 256)
+    loss: Literal["l1", "l2"] = Field("l1", description="l1: mean |error| per coordinate; l2: mean squared error")
+    learning_rate: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    batch_size: PositiveInt = 128
+    max_epochs: PositiveInt = 200
+    patience: PositiveInt = Field(20, description="stop after this many epochs without a better held-out L2")
+    held_out_fraction: float = Field(0.1, gt=0, lt=1, description="share of training scenes held out")
+    seed: int = 0
+
+    @property
+    def input_dim(self) -> int:
+        return EGO_FEATURES + self.num_objects * OBJECT_FEATURES
+
+
+class TrainingSummary(BaseModel):
+    """How a fit went. Losses are those of ``MLPConfig.loss`` in metres (squared for l2)."""
+
+    train_frames: int
+    held_out_frames: int
+    epochs: int
+    best_epoch: int
+    train_loss: float
+    held_out_loss: float
+    held_out_l2_m: float = Field(description="mean waypoint displacement on the held-out frames, metres")
+    seconds: float
+
+
+class WaypointMLP(nn.Module):
+    """Raw features (B, input_dim) -> waypoints (B, 6, 2) in metres, normalisation included."""
+
+    def __init__(self, input_dim: int, hidden_sizes: Sequence[int]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = input_dim
+        for hidden in hidden_sizes:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        layers.append(nn.Linear(width, 2 * FUTURE_STEPS))
+        self.layers = nn.Sequential(*layers)
+        self.register_buffer("feature_mean", torch.zeros(input_dim))
+        self.register_buffer("feature_std", torch.ones(input_dim))
+        self.register_buffer("target_mean", torch.zeros(2 * FUTURE_STEPS))
+        self.register_buffer("target_std", torch.ones(2 * FUTURE_STEPS))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        normalised = (features - self.feature_mean) / self.feature_std
+        return (self.layers(normalised) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
+
+
+class MLPPlanner(Planner):
+    """Shared machinery of the MLP baselines; use :class:`EgoMLPPlanner` or :class:`ObjectMLPPlanner`."""
+
+    default_objects = 0
+
+    def __init__(self, **settings):
+        try:
+            self.config = MLPConfig(**{"num_objects": self.default_objects, **settings})
+        except ValidationError as exc:
+            problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+            raise GptDriverError(f"{self.name}: bad settings ({problems})") from None
+        self._check_objects(self.config.num_objects)
+        self.network: WaypointMLP | None = None
+        self.training: TrainingSummary | None = None
+
+    def _check_objects(self, num_objects: int) -> None:
+        raise NotImplementedError
+
+    # -- features ----------------------------------------------------------------------------
+
+    def features(self, observations: Sequence[Observation]) -> np.ndarray:
+        """(N, input_dim) float32 network input."""
+        blocks = [ego_features(observations)]
+        if self.config.num_objects:
+            blocks.append(object_features(observations, self.config.num_objects).reshape(len(observations), -1))
+        return np.concatenate(blocks, axis=1)
+
+    # -- planning ----------------------------------------------------------------------------
+
+    def plan(self, observations: Sequence[Observation]) -> list[Plan]:
+        network = self._trained_network()
+        started = time.perf_counter()
+        with torch.inference_mode():
+            waypoints = network(torch.from_numpy(self.features(observations))).double().numpy()
+        return timed_plans(observations, waypoints, started)
+
+    def _trained_network(self) -> WaypointMLP:
+        if self.network is None:
+            raise GptDriverError(f"{self.name} is not trained: call fit(frames) or load it with from_pretrained(dir)")
+        return self.network
+
+    # -- training ----------------------------------------------------------------------------
+
+    def fit(self, frames: Sequence[Frame], progress: bool = False) -> "MLPPlanner":
+        """Train on frames with a logged future; ``progress`` shows a rich progress bar."""
+        started = time.perf_counter()
+        config = self.config
+        frames = [f for f in frames if f.truth.future_mask.any()]
+        if len(frames) < 2:
+            raise GptDriverError(f"{self.name}: need at least 2 training frames with a logged future, got {len(frames)}")
+        held_out = held_out_mask(frames, config.held_out_fraction, config.seed)
+        features = torch.from_numpy(self.features(self.observations(frames)))
+        targets = torch.from_numpy(np.array([f.truth.future for f in frames], dtype=np.float32))  # (N, 6, 2)
+        masks = torch.from_numpy(np.array([f.truth.future_mask for f in frames], dtype=np.float32))  # (N, 6)
+        train, held = torch.from_numpy(~held_out), torch.from_numpy(held_out)
+
+        with seeded_torch(config.seed):
+            network = WaypointMLP(config.input_dim, config.hidden_sizes)
+            fit_normalisation(network, features[train], targets[train], masks[train])
+            optimizer = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+            order = torch.Generator().manual_seed(config.seed)
+            train_idx = torch.nonzero(train).squeeze(1)
+            best_l2, best_epoch, best_state, best_losses = float("inf"), 0, None, (0.0, 0.0)
+            with _progress_bar(progress, self.name, config.max_epochs) as advance:
+                for epoch in range(1, config.max_epochs + 1):
+                    network.train()
+                    train_loss = 0.0
+                    for batch in train_idx[torch.randperm(len(train_idx), generator=order)].split(config.batch_size):
+                        loss = waypoint_loss(network(features[batch]), targets[batch], masks[batch], config.loss)
+                        optimizer.zero_grad()
+                        loss.backward()
+                        optimizer.step()
+                        train_loss += loss.item() * len(batch)
+                    train_loss /= len(train_idx)
+                    network.eval()
+                    with torch.no_grad():
+                        predicted = network(features[held])
+                        held_loss = waypoint_loss(predicted, targets[held], masks[held], config.loss).item()
+                        held_l2 = mean_displacement(predicted, targets[held], masks[held]).item()
+                    if held_l2 < best_l2:
+                        best_l2, best_epoch, best_losses = held_l2, epoch, (train_loss, held_loss)
+                        best_state = copy.deepcopy(network.state_dict())
+                    advance(epoch, train_loss, held_loss, held_l2)
+                    if epoch - best_epoch >= config.patience:
+                        break
+            network.load_state_dict(best_state)
+        network.eval()
+        self.network = network
+        self.training = TrainingSummary(
+            train_frames=int(train.sum()),
+            held_out_frames=int(held.sum()),
+            epochs=epoch,
+            best_epoch=best_epoch,
+            train_loss=best_losses[0],
+            held_out_loss=best_losses[1],
+            held_out_l2_m=best_l2,
+            seconds=time.perf_counter() - started,
+        )
+        return self
+
+    # -- saving and loading ------------------------------------------------------------------
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` into ``directory`` (created if needed)."""
+        from safetensors.torch import save_file
+
+        network = self._trained_network()
+        directory = Path(directory)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            weights = directory / WEIGHTS_FILE
+            save_file({k: v.detach().contiguous() for k, v in network.state_dict().items()}, f"{weights}.partial")
+            os.replace(f"{weights}.partial", weights)
+            saved = {
+                "planner": self.name,
+                "format_version": FORMAT_VERSION,
+                "gptdriver_version": __version__,
+                "input_dim": self.config.input_dim,
+                "config": self.config.model_dump(mode="json"),
+                "training": self.training.model_dump() if self.training else None,
+            }
+            # The config goes last: a directory whose save was interrupted has none, or an old one
+            # next to weights of the same shape.
+            config_path = directory / CONFIG_FILE
+            Path(f"{config_path}.partial").write_text(json.dumps(saved, indent=2) + "\n")
+            os.replace(f"{config_path}.partial", config_path)
+        except OSError as exc:
+            raise GptDriverError(f"cannot save {self.name} to {directory}: {exc.strerror or exc}") from None
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> "MLPPlanner":
+        """Load a planner saved with :meth:`save_pretrained`; a bad directory is a GptDriverError."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        saved = read_saved_config(directory)
+        if saved["planner"] != cls.name:
+            raise GptDriverError(f"{directory} holds a {saved['planner']!r} planner, not {cls.name!r}")
+        if saved.get("format_version") != FORMAT_VERSION:
+            raise GptDriverError(
+                f"{directory / CONFIG_FILE}: format version {saved.get('format_version')!r}, this gptdriver reads {FORMAT_VERSION}"
+            )
+        settings = saved.get("config")
+        if not isinstance(settings, dict):
+            raise GptDriverError(f"{directory / CONFIG_FILE}: no 'config' settings")
+        try:
+            planner = cls(**settings)
+        except GptDriverError as exc:
+            raise GptDriverError(f"{directory / CONFIG_FILE}: {exc}") from None
+        if saved.get("input_dim") != planner.config.input_dim:
+            raise GptDriverError(
+                f"{directory / CONFIG_FILE}: input_dim {saved.get('input_dim')!r} does not match this gptdriver's "
+                f"features ({planner.config.input_dim}); retrain the model"
+            )
+        try:
+            planner.training = TrainingSummary(**saved["training"]) if saved.get("training") else None
+        except (TypeError, ValidationError):
+            raise GptDriverError(f"{directory / CONFIG_FILE}: corrupt 'training' summary") from None
+        weights = directory / WEIGHTS_FILE
+        if not weights.is_file():
+            raise GptDriverError(f"{directory}: no {WEIGHTS_FILE}")
+        try:
+            tensors = load_file(weights)
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise GptDriverError(f"{weights}: unreadable or corrupt safetensors ({exc})") from None
+        network = WaypointMLP(planner.config.input_dim, planner.config.hidden_sizes)
+        try:
+            network.load_state_dict(tensors, strict=True)
+        except RuntimeError as exc:
+            first_line = str(exc).strip().splitlines()[-1].strip()
+            raise GptDriverError(f"{weights}: weights do not match {CONFIG_FILE} ({first_line})") from None
+        network.eval()
+        planner.network = network
+        return planner
+
+
+class EgoMLPPlanner(MLPPlanner):
+    """AD-MLP style: ego history, ego state and command in, 6 waypoints out."""
+
+    name = "ego-mlp"
+    default_objects = 0
+
+    def _check_objects(self, num_objects: int) -> None:
+        if num_objects != 0:
+            raise GptDriverError(f"{self.name} sees no objects (num_objects must be 0); use object-mlp")
+
+
+class ObjectMLPPlanner(MLPPlanner):
+    """Ego status plus the K nearest objects (default 8) and their predicted futures."""
+
+    name = "object-mlp"
+    default_objects = 8
+
+    def _check_objects(self, num_objects: int) -> None:
+        if num_objects < 1:
+            raise GptDriverError(f"{self.name} needs num_objects >= 1 (for none, use ego-mlp)")
+
+
+# -- training helpers --------------------------------------------------------------------------
+
+
+def held_out_mask(frames: Sequence[Frame], fraction: float, seed: int) -> np.ndarray:
+    """(N,) bool, True for frames held out for early stopping: whole scenes where there are two
+    or more (so neighbouring frames of one scene never sit on both sides), else single frames."""
+    scenes = [f.scene_id for f in frames]
+    if len(set(scenes)) >= 2:
+        held_scenes = set(assign_splits(scenes, val_fraction=fraction, seed=seed)["val"])
+        return np.array([scene in held_scenes for scene in scenes])
+    count = min(max(1, round(fraction * len(frames))), len(frames) - 1)
+    mask = np.zeros(len(frames), dtype=bool)
+    mask[np.random.default_rng(seed).permutation(len(frames))[:count]] = True
+    return mask
+
+
+def fit_normalisation(network: WaypointMLP, features: torch.Tensor, targets: torch.Tensor, masks: torch.Tensor) -> None:
+    """Standardise inputs and outputs with training statistics; constant inputs keep scale 1."""
+    std = features.std(dim=0, unbiased=False)
+    network.feature_mean.copy_(features.mean(dim=0))
+    network.feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+    weights = masks[:, :, None].expand_as(targets).reshape(len(targets), -1)  # (N, 12)
+    flat = targets.reshape(len(targets), -1)
+    count = weights.sum(dim=0).clamp(min=1.0)
+    mean = (flat * weights).sum(dim=0) / count
+    target_std = (((flat - mean) ** 2 * weights).sum(dim=0) / count).sqrt()
+    network.target_mean.copy_(mean)
+    network.target_std.copy_(torch.where(target_std > 1e-6, target_std, torch.ones_like(target_std)))
+
+
+def waypoint_loss(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tensor:
+    """Mean over logged waypoints of the summed per-coordinate |error| (l1) or squared error (l2)."""
+    error = predicted - target
+    per_waypoint = error.abs().sum(-1) if kind == "l1" else error.pow(2).sum(-1)  # (N, 6)
+    return (per_waypoint * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def mean_displacement(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean distance over logged waypoints, metres."""
+    return ((predicted - target).norm(dim=-1) * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+@contextmanager
+def seeded_torch(seed: int) -> Iterator[None]:
+    """Seed torch, require deterministic kernels and use one CPU thread inside, leaving the
+    caller's RNG, flags and thread count as they were.
+
+    One thread because these networks are too small to gain from more, while several threads on a
+    busy machine (parallel experiments, shared CI cores) slowed a fit down ten-fold in measurements.
+    """
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    threads = torch.get_num_threads()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        torch.use_deterministic_algorithms(True)
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(threads)
+            torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
+
+
+@contextmanager
+def _progress_bar(enabled: bool, name: str, epochs: int):
+    """A rich progress bar over epochs, or a no-op; yields ``advance(epoch, train, held, l2)``."""
+    if not enabled:
+        yield lambda *_: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[losses]}"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        task = bar.add_task(f"training {name}", total=epochs, losses="")
+
+        def advance(epoch: int, train_loss: float, held_loss: float, held_l2: float) -> None:
+            losses = f"train {train_loss:.3f}  held-out {held_loss:.3f}  L2 {held_l2:.2f} m"
+            bar.update(task, completed=epoch, losses=losses)
+
+        yield advance

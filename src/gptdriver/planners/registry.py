@@ -1,0 +1,118 @@
+"""Planners by name, as highway-env registers environments: ``make_planner("ego-mlp", seed=1)``.
+
+Each name maps to an entry point ``"module:attribute"`` that is imported only when the planner is
+made, so listing names never imports torch. A saved planner is a directory whose ``config.json``
+names its planner; :func:`load_planner` reads that name and hands the directory to the planner
+class's ``from_pretrained``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import Frame
+from gptdriver.planners.base import Planner
+
+CONFIG_FILE = "config.json"
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """A registered planner: where its class lives, whether it learns, whether it is a baseline."""
+
+    name: str
+    entry_point: str
+    trainable: bool = False
+    baseline: bool = False
+
+    def load_class(self) -> type[Planner]:
+        module_name, _, attribute = self.entry_point.partition(":")
+        return getattr(importlib.import_module(module_name), attribute)
+
+
+_REGISTRY: dict[str, PlannerSpec] = {}
+
+
+def register_planner(name: str, entry_point: str, *, trainable: bool = False, baseline: bool = False) -> None:
+    """Register a planner class under ``name``; registering a name twice is a bug."""
+    if name in _REGISTRY and _REGISTRY[name].entry_point != entry_point:
+        raise ValueError(f"planner {name!r} is already registered as {_REGISTRY[name].entry_point}")
+    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline)
+
+
+def planner_spec(name: str) -> PlannerSpec:
+    """The registration of ``name``; an unknown name is the user's error and lists the known ones."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise GptDriverError(f"unknown planner {name!r}; known: {', '.join(planner_names())}") from None
+
+
+def planner_names() -> list[str]:
+    """Every registered planner, in registration order."""
+    return list(_REGISTRY)
+
+
+def baseline_names() -> list[str]:
+    """The ego-status baselines every comparison includes, analytic ones first."""
+    return [name for name, spec in _REGISTRY.items() if spec.baseline]
+
+
+def make_planner(name: str, **kwargs) -> Planner:
+    """A new planner of the registered ``name``; ``kwargs`` go to its constructor."""
+    return planner_spec(name).load_class()(**kwargs)
+
+
+def fit_baseline(
+    name: str, frames: Sequence[Frame], *, seed: int = 0, max_epochs: int | None = None, progress: bool = False
+) -> Planner:
+    """A baseline ready to plan: analytic ones as they are, learned ones trained on ``frames``.
+
+    Every caller (CLI, demo, experiments) trains the baselines this one way, so they compare alike.
+    """
+    spec = planner_spec(name)
+    if not spec.baseline:
+        raise GptDriverError(f"{name!r} is not a baseline; baselines: {', '.join(baseline_names())}")
+    if not spec.trainable:
+        return make_planner(name)
+    if not frames:
+        raise GptDriverError(f"{name} needs training frames, and the training split is empty")
+    settings = {"seed": seed} if max_epochs is None else {"seed": seed, "max_epochs": max_epochs}
+    return make_planner(name, **settings).fit(frames, progress=progress)
+
+
+def read_saved_config(directory: str | Path) -> dict:
+    """The ``config.json`` of a saved planner directory, checked to name a planner."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise GptDriverError(f"{directory}: no such model directory")
+    path = directory / CONFIG_FILE
+    try:
+        config = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise GptDriverError(f"{directory}: no {CONFIG_FILE}; not a saved planner, or its save did not finish") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc})") from None
+    if not isinstance(config, dict) or not isinstance(config.get("planner"), str):
+        raise GptDriverError(f"{path}: no 'planner' name; not a saved gptdriver planner")
+    return config
+
+
+def load_planner(directory: str | Path) -> Planner:
+    """Load a planner saved with ``save_pretrained``, whichever registered kind it is."""
+    name = read_saved_config(directory)["planner"]
+    planner_class = planner_spec(name).load_class()
+    if not hasattr(planner_class, "from_pretrained"):
+        raise GptDriverError(f"{directory}: planner {name!r} cannot be loaded from a directory")
+    return planner_class.from_pretrained(directory)
+
+
+register_planner("constant-velocity", "gptdriver.planners.baselines:ConstantVelocityPlanner", baseline=True)
+register_planner("constant-acceleration", "gptdriver.planners.baselines:ConstantAccelerationPlanner", baseline=True)
+register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=True, baseline=True)
+register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)

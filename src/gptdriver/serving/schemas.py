@@ -1,0 +1,250 @@
+"""The server's request and response bodies (pydantic), at the HTTP boundary.
+
+Two APIs: the OpenAI chat-completions subset any OpenAI client speaks, and ``/v1/plan``, which
+takes an :class:`~gptdriver.frames.types.Observation` as JSON. Shapes and values of an observation
+are checked by ``Observation.validated`` (one source of truth), whose error names the field.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from gptdriver.frames.types import FUTURE_STEPS, Command, EgoState, Observation, PerceivedObjects
+from gptdriver.planners.base import Plan
+from gptdriver.planners.lm.backend import ChatPrompt
+
+# --- OpenAI chat completions ------------------------------------------------------------------
+
+
+class TextPart(BaseModel):
+    type: Literal["text"]
+    text: str
+
+
+class ChatMessage(BaseModel):
+    role: str
+    content: str | list[TextPart]
+
+    def text(self) -> str:
+        if isinstance(self.content, str):
+            return self.content
+        return "".join(part.text for part in self.content)
+
+
+class ChatCompletionRequest(BaseModel):
+    """What OpenAI clients send. The model decodes with its own settings: temperature and
+    max_tokens are accepted for compatibility. ``reasoning`` (an extension; send it with the SDK's
+    ``extra_body``) False asks the backend for the trajectory only."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    model: str
+    messages: list[ChatMessage] = Field(min_length=1)
+    max_tokens: int | None = Field(default=None, ge=1)
+    max_completion_tokens: int | None = Field(default=None, ge=1)
+    temperature: float | None = Field(default=None, ge=0, le=2)
+    n: int = 1
+    stream: bool = False
+    reasoning: bool = True
+
+    def chat_prompt(self) -> ChatPrompt:
+        """System and user messages joined into GPT-Driver's two-part prompt.
+
+        Raises ValueError for what the planner cannot take (other roles, no user message)."""
+        system, user = [], []
+        for index, message in enumerate(self.messages):
+            if message.role in ("system", "developer"):
+                system.append(message.text())
+            elif message.role == "user":
+                user.append(message.text())
+            else:
+                raise ValueError(f"messages[{index}]: role {message.role!r}; this server takes system and user messages")
+        if not user:
+            raise ValueError("messages: no user message")
+        return ChatPrompt(system="\n\n".join(system), user="\n\n".join(user))
+
+
+class AssistantMessage(BaseModel):
+    role: Literal["assistant"] = "assistant"
+    content: str
+
+
+class Choice(BaseModel):
+    index: int
+    message: AssistantMessage
+    finish_reason: Literal["stop", "length"] = "stop"
+
+
+class Usage(BaseModel):
+    prompt_tokens: int
+    completion_tokens: int
+    total_tokens: int
+
+
+class ChatCompletionResponse(BaseModel):
+    id: str
+    object: Literal["chat.completion"] = "chat.completion"
+    created: int
+    model: str
+    choices: list[Choice]
+    usage: Usage
+
+
+class ModelCard(BaseModel):
+    id: str
+    object: Literal["model"] = "model"
+    created: int
+    owned_by: str = "gptdriver"
+
+
+class ModelList(BaseModel):
+    object: Literal["list"] = "list"
+    data: list[ModelCard]
+
+
+# --- /v1/plan ---------------------------------------------------------------------------------
+
+
+class EgoStateModel(BaseModel):
+    """The ego at time t, ego frame (x right, y forward, metres)."""
+
+    history: list[list[float]] = Field(description="(5, 2) positions at t-2 s .. t; the last row is (0, 0)")
+    velocity: list[float] = Field(description="(2,) vx, vy in m/s")
+    acceleration: list[float] = Field(description="(2,) ax, ay in m/s^2")
+    yaw_rate: float = Field(description="rad/s, counter-clockwise positive")
+    length: float
+    width: float
+    can_speed: float | None = None
+    steering_curvature: float | None = None
+
+
+class PerceivedObjectsModel(BaseModel):
+    """N perceived objects, ego frame; empty lists for none."""
+
+    categories: list[str] = Field(default_factory=list, description="N category names (car, pedestrian, ...)")
+    boxes: list[list[float]] = Field(default_factory=list, description="(N, 7) x, y, z, length, width, height, yaw")
+    velocities: list[list[float]] = Field(default_factory=list, description="(N, 2) m/s")
+    predicted_future: list[list[list[float]]] = Field(
+        default_factory=list, description="(N, 6, 2) predicted positions at 0.5 s .. 3 s"
+    )
+    predicted_mask: list[list[bool]] = Field(default_factory=list, description="(N, 6) True where known")
+
+
+class ObservationModel(BaseModel):
+    """An :class:`~gptdriver.frames.types.Observation` as JSON."""
+
+    token: str
+    scene_id: str
+    source: str = "api"
+    timestamp: float = 0.0
+    ego: EgoStateModel
+    objects: PerceivedObjectsModel = Field(default_factory=PerceivedObjectsModel)
+    command: Command
+
+    def to_observation(self) -> Observation:
+        """The validated Observation; raises FrameError naming the field."""
+        n = len(self.objects.categories)
+        objects = self.objects
+
+        def rows(values: list, tail: tuple[int, ...], dtype=np.float64):
+            # No objects may come as empty lists; give them their (0, ...) shape. Anything else
+            # goes to validation as sent, which names the field of a wrong shape or value.
+            return np.zeros((0, *tail), dtype=dtype) if not values and not n else values
+
+        return Observation(
+            token=self.token,
+            scene_id=self.scene_id,
+            source=self.source,
+            timestamp=self.timestamp,
+            ego=EgoState(
+                history=self.ego.history,
+                velocity=self.ego.velocity,
+                acceleration=self.ego.acceleration,
+                yaw_rate=self.ego.yaw_rate,
+                length=self.ego.length,
+                width=self.ego.width,
+                can_speed=self.ego.can_speed,
+                steering_curvature=self.ego.steering_curvature,
+            ),
+            objects=PerceivedObjects(
+                categories=tuple(objects.categories),
+                boxes=rows(objects.boxes, (7,)),
+                velocities=rows(objects.velocities, (2,)),
+                predicted_future=rows(objects.predicted_future, (FUTURE_STEPS, 2)),
+                predicted_mask=rows(objects.predicted_mask, (FUTURE_STEPS,), dtype=bool),
+            ),
+            command=self.command,
+        ).validated()
+
+    @staticmethod
+    def from_observation(observation: Observation) -> "ObservationModel":
+        ego, objects = observation.ego, observation.objects
+        return ObservationModel(
+            token=observation.token,
+            scene_id=observation.scene_id,
+            source=observation.source,
+            timestamp=observation.timestamp,
+            ego=EgoStateModel(
+                history=ego.history.tolist(),
+                velocity=ego.velocity.tolist(),
+                acceleration=ego.acceleration.tolist(),
+                yaw_rate=ego.yaw_rate,
+                length=ego.length,
+                width=ego.width,
+                can_speed=ego.can_speed,
+                steering_curvature=ego.steering_curvature,
+            ),
+            objects=PerceivedObjectsModel(
+                categories=list(objects.categories),
+                boxes=objects.boxes.tolist(),
+                velocities=objects.velocities.tolist(),
+                predicted_future=objects.predicted_future.tolist(),
+                predicted_mask=objects.predicted_mask.tolist(),
+            ),
+            command=observation.command,
+        )
+
+
+class PlanRequest(BaseModel):
+    observation: ObservationModel
+
+
+class PlanResponse(BaseModel):
+    """The planner's answer. trajectory: (6, 2) ego frame, metres, at 0.5 s .. 3 s; None when the
+    planner failed on this frame (then ``failure`` says why)."""
+
+    token: str
+    valid: bool
+    trajectory: list[list[float]] | None
+    failure: str | None = None
+    meta_action: str | None = None
+    notable_objects: list[str] = Field(default_factory=list)
+    text: str | None = None
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    latency_s: float | None = None
+
+    @staticmethod
+    def from_plan(plan: Plan) -> "PlanResponse":
+        return PlanResponse(
+            token=plan.token,
+            valid=plan.valid,
+            trajectory=None if plan.trajectory is None else np.asarray(plan.trajectory, dtype=float).tolist(),
+            failure=plan.failure,
+            meta_action=plan.meta_action,
+            notable_objects=list(plan.notable_objects),
+            text=plan.text,
+            prompt_tokens=plan.prompt_tokens,
+            completion_tokens=plan.completion_tokens,
+            latency_s=plan.latency_s,
+        )
+
+
+class HealthResponse(BaseModel):
+    status: Literal["ok"] = "ok"
+    model: str
+    backend: str
+    planner: bool

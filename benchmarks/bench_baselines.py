@@ -16,14 +16,9 @@ import time
 import numpy as np
 
 from gptdriver.dataset import load_dataset
+from gptdriver.evaluation.metrics import l2_by_horizon, l2_per_step
 from gptdriver.planners.base import Planner
 from gptdriver.planners.registry import baseline_names, fit_baseline, make_planner, planner_spec
-
-
-def l2_table(planned: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3,) UniAD and (3,) ST-P3 L2 at 1/2/3 s from (N, 6, 2) plans and logged futures."""
-    errors = np.linalg.norm(planned - truth, axis=-1).mean(axis=0)  # (6,) per step
-    return errors[[1, 3, 5]], np.array([errors[: 2 * k].mean() for k in (1, 2, 3)])
 
 
 def main() -> None:
@@ -49,13 +44,14 @@ def main() -> None:
                 planner = make_planner(name, seed=args.seed, loss=loss).fit(train)
             seconds = time.perf_counter() - started
             planned = np.array([p.trajectory for p in planner.plan(Planner.observations(val))])
-            uniad, stp3 = l2_table(planned, truth)
-            reference = stp3.mean() if reference is None else reference
+            errors = l2_per_step(planned, truth)
+            uniad, stp3 = (list(l2_by_horizon(errors, convention).values()) for convention in ("uniad", "stp3"))
+            reference = stp3[-1] if reference is None else reference
             epochs = str(planner.training.epochs) if loss else "-"
             label = name if loss is None else f"{name} ({loss})"
             print(
-                f"{label:<24}{seconds:>8.2f}{epochs:>8}  {'/'.join(f'{v:.2f}' for v in uniad):<20}"
-                f"{'/'.join(f'{v:.2f}' for v in stp3)}/{stp3.mean():.2f}{'':<6}{stp3.mean() / reference:>6.2f}"
+                f"{label:<24}{seconds:>8.2f}{epochs:>8}  {'/'.join(f'{v:.2f}' for v in uniad[:3]):<20}"
+                f"{'/'.join(f'{v:.2f}' for v in stp3):<26}{stp3[-1] / reference:>6.2f}"
             )
 
 

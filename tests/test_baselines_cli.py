@@ -9,7 +9,7 @@ from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
 from gptdriver.testing import make_frame
 
-predictions = pytest.importorskip("gptdriver.evaluation.predictions")
+from gptdriver.evaluation import predictions
 
 
 @pytest.fixture(scope="module")

@@ -155,11 +155,13 @@ def test_training_leaves_the_callers_torch_state_alone():
     torch.manual_seed(123)
     expected = torch.rand(3)
     torch.manual_seed(123)
+    threads = torch.get_num_threads()
     with seeded_torch(0):
         torch.rand(10)
-        assert torch.are_deterministic_algorithms_enabled()
+        assert torch.are_deterministic_algorithms_enabled() and torch.get_num_threads() == 1
     assert torch.equal(torch.rand(3), expected)
     assert not torch.are_deterministic_algorithms_enabled()
+    assert torch.get_num_threads() == threads
 
 
 def test_held_out_frames_are_whole_scenes_or_single_frames_of_one_scene():
@@ -187,11 +189,13 @@ def test_save_and_load_round_trip_gives_identical_plans(tmp_path, turning, ego_m
         assert loaded.training == ego_mlp.training and loaded.config == ego_mlp.config
 
 
-def test_object_mlp_round_trip(tmp_path):
+def test_object_mlp_with_dropout_round_trip(tmp_path):
     frames = lead_vehicle_frames(24, seed=9)
-    planner = ObjectMLPPlanner(seed=0, num_objects=3, hidden_sizes=(16,), max_epochs=3).fit(frames)
+    planner = ObjectMLPPlanner(seed=0, num_objects=3, hidden_sizes=(16,), dropout=0.5, max_epochs=3).fit(frames)
+    # Dropout is for training only: planning twice gives the same answer.
+    np.testing.assert_array_equal(trajectories(planner, frames), trajectories(planner, frames))
     loaded = load_planner(planner.save_pretrained(tmp_path / "obj"))
-    assert isinstance(loaded, ObjectMLPPlanner) and loaded.config.num_objects == 3
+    assert isinstance(loaded, ObjectMLPPlanner) and loaded.config == planner.config
     np.testing.assert_array_equal(trajectories(loaded, frames), trajectories(planner, frames))
 
 

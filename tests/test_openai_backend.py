@@ -75,11 +75,32 @@ def test_rate_limits_server_errors_and_malformed_bodies_are_retried(served):
 
 def test_a_slow_server_times_out_and_the_retry_succeeds(served):
     server, _, faults = served
-    faults.add(slow(2.0))
-    client = backend(server, timeout=0.4)
+    faults.add(slow(1.0))
+    client = backend(server, timeout=0.3)
     (completion,) = client.complete(prompts(1))
     assert completion.error is None
     assert client.ledger.session_entries()[0].attempts == 2
+
+
+@pytest.mark.parametrize(
+    "body, reason",
+    [({"object": "chat.completion"}, "no choices"),
+     ({"choices": [{"index": 0, "message": {"role": "assistant"}}]}, "choice without message content"),
+     ({"choices": [{"index": 0, "message": {"role": "assistant", "content": "x"}}], "usage": {"prompt_tokens": "many"}},
+      "usage without integer token counts")],
+)
+def test_well_formed_json_of_the_wrong_shape_is_a_malformed_body(body, reason):
+    odd = FastAPI()
+    calls = []
+
+    @odd.post("/v1/chat/completions")
+    async def complete() -> JSONResponse:
+        calls.append(1)
+        return JSONResponse(body)
+
+    with ServerThread(odd) as server:
+        (completion,) = backend(server, retry_policy=RetryPolicy(max_retries=1, base_delay_s=0.01)).complete(prompts(1))
+    assert completion.error.startswith(f"malformed response: {reason}") and len(calls) == 2
 
 
 def test_a_prompt_that_exhausts_its_retries_fails_alone(served):

@@ -35,7 +35,8 @@ def test_entries_survive_a_new_process_and_sum_up(tmp_path):
     assert total.cost_usd == pytest.approx(Prices(1.0, 4.0).cost(150, 40))
     assert total.models == ("m", "n")
     assert "3 requests (1 failed" in total.line() and "$" in total.line()
-    assert set(second.answered()) == {"a", "b"}  # the failed request is not an answer
+    assert second.answer("a").text == "answer" and second.answer("b") is not None
+    assert second.answer("c") is None  # the failed request is not an answer
 
 
 def test_a_torn_line_from_a_killed_run_is_skipped(tmp_path):

@@ -78,6 +78,192 @@ def info(
 
 
 # ---------------------------------------------------------------------------------------------
+# Simulate: highway-env scenes with a human-like (IDM/MOBIL) ego -> the offline default dataset
+# ---------------------------------------------------------------------------------------------
+
+
+@app.command()
+def simulate(
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write (atomically)."),
+    env: str = typer.Option("highway", "--env", help="highway, merge, roundabout or intersection."),
+    scenes: int = typer.Option(10, "--scenes", help="Scenes to simulate; each gives up to 2 x duration - 9 frames."),
+    seed: int = typer.Option(0, "--seed", help="Run seed; scene i is seeded from (seed, i) alone."),
+    lanes: int | None = typer.Option(None, "--lanes", help="Main-road lanes (highway 4, merge 3, roundabout 2)."),
+    vehicles: int | None = typer.Option(
+        None, "--vehicles", help="Traffic vehicles at the start (highway 50, merge 30, roundabout 20, intersection 15)."
+    ),
+    density: float | None = typer.Option(
+        None, "--density", help="highway-env vehicles_density (highway, default 1.5) or spawn-rate multiplier (intersection, 1.0)."
+    ),
+    duration: float | None = typer.Option(
+        None, "--duration", help="Seconds per scene (highway 40, others 20); scenes end early when the ego leaves the map."
+    ),
+    simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Physics rate in Hz, a multiple of 2."),
+    prediction: str = typer.Option(
+        "constant-velocity", "--prediction", help="Objects' predicted futures: constant-velocity or noisy-gt."
+    ),
+    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt: position error, m per s of horizon."),
+    miss_rate: float = typer.Option(0.05, "--miss-rate", help="noisy-gt: share of objects with no prediction."),
+    val_fraction: float = typer.Option(0.2, "--val-fraction", help="Share of scenes in the val split."),
+    workers: int | None = typer.Option(None, "--workers", help="Parallel processes (default min(2, CPUs))."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
+) -> None:
+    """Simulate highway-env traffic, headless, and write every 0.5 s sample as a Frame.
+
+    An IDM/MOBIL driver replaces the controlled vehicle, so the ego drives like a person: it keeps
+    its distance, changes lanes, yields, and turns left, right or goes straight at the intersection
+    (roundabout: takes the first, second or third exit), as chosen per scene. Each sample with 2 s
+    of history and 3 s of future becomes a Frame; frames where the ego crashed are kept and marked.
+
+    Example: gptdriver simulate --env intersection --scenes 50 --seed 1 --out data/intersection
+    """
+    from gptdriver.sources.highway.config import SimulationConfig
+    from gptdriver.sources.highway.simulate import simulate_dataset
+
+    config = SimulationConfig(
+        env=env,
+        scenes=scenes,
+        seed=seed,
+        lanes=lanes,
+        vehicles_count=vehicles,
+        vehicles_density=density,
+        duration=duration,
+        simulation_frequency=simulation_frequency,
+        prediction=prediction,
+        prediction_noise=prediction_noise,
+        prediction_miss_rate=miss_rate,
+    )
+    summary = simulate_dataset(config, out, workers=workers, val_fraction=val_fraction, overwrite=overwrite)
+    routes = ", ".join(f"{name} {count}" for name, count in summary["routes"].items())
+    console.print(
+        f"wrote {summary['frames']} frames from {summary['scenes']} {env} scenes to {out}; "
+        f"ego crashed in {summary['scenes_with_ego_crash']} scenes, {summary['ego_lane_changes']} ego lane changes"
+        + (f"; routes: {routes}" if routes else ""),
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Import: recorded driving (NGSIM through CommonRoad)
+# ---------------------------------------------------------------------------------------------
+
+
+@import_app.command("commonroad")
+def import_commonroad_command(
+    paths: list[Path] = typer.Argument(
+        ..., help="CommonRoad scenario files (.xml or .xml.gz) or directories holding them, e.g. shared/data/ngsim/us101."
+    ),
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
+    radius: float = typer.Option(50.0, "--radius", help="Other vehicles within this many metres become the ego's objects."),
+    min_speed: float = typer.Option(0.0, "--min-speed", help="Skip egos slower than this (m/s), e.g. 1 to drop standstills."),
+    prediction: str = typer.Option(
+        "noisy-gt", "--prediction", help="Objects' predicted futures: noisy-gt (recorded future plus error) or constant-velocity."
+    ),
+    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."),
+    prediction_miss_rate: float = typer.Option(0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the predictions and the split."),
+    val_fraction: float = typer.Option(0.2, "--val-fraction", help="Most share of frames in val (whole recording groups go there)."),
+    workers: int = typer.Option(2, "--workers", help="Processes reading files (1: read in this process)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
+) -> None:
+    """Recorded traffic as frames: every recorded vehicle with 2 s of history and 3 s of future is an ego.
+
+    Frames are taken every 0.5 s; the other vehicles within --radius are its objects, their recorded
+    futures the ground truth. Files of one map number (USA_US101-10_1, -10_3, ...) hold the same traffic and
+    crops of different maps share vehicles: each vehicle's moments are kept once. Maps that share
+    vehicles go to the same split. *_S-1.xml files hold no trajectories and give no frames.
+
+    Example: gptdriver import commonroad ../shared/data/ngsim/us101 --out runs/ngsim
+    """
+    from gptdriver.sources.commonroad import CommonRoadImportConfig, import_commonroad
+
+    config = CommonRoadImportConfig(
+        radius_m=radius,
+        min_speed=min_speed,
+        prediction=prediction,
+        prediction_noise=prediction_noise,
+        prediction_miss_rate=prediction_miss_rate,
+        seed=seed,
+        val_fraction=val_fraction,
+        workers=workers,
+    )
+    stats = import_commonroad(paths, out, config, overwrite=overwrite, progress=True).stats
+    if stats["files_without_trajectories"]:
+        names = ", ".join(stats["files_without_trajectories"])
+        console.print(f"no trajectories (no frames) in {len(stats['files_without_trajectories'])} files: {names}", highlight=False)
+    objects = stats["objects_per_frame"]
+    console.print(
+        f"{stats['files']} files, {stats['tracks']} tracks of {stats['distinct_vehicles']} distinct vehicles; "
+        f"{stats['candidate_frames']} candidate frames, {stats['duplicate_frames_removed']} repeated traffic removed, "
+        f"{stats['slower_than_min_speed']} slower than --min-speed",
+        highlight=False,
+    )
+    console.print(
+        f"wrote {stats['frames']} frames to {out} (val {stats['val_frames']}, {len(stats['val_groups'])} of "
+        f"{stats['recording_groups']} recording groups); objects per frame: mean {objects['mean']}, "
+        f"max {objects['max']}; {stats['seconds']} s",
+        highlight=False,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Import: nuScenes through nuscenes-devkit (the optional [nuscenes] extra)
+# ---------------------------------------------------------------------------------------------
+
+
+@import_app.command("nuscenes")
+def import_nuscenes_command(
+    dataroot: Path = typer.Option(..., "--dataroot", help="The nuScenes folder: holds VERSION/ (the tables) and maps/."),
+    version: str = typer.Option("v1.0-mini", "--version", help="v1.0-mini, v1.0-trainval or v1.0-test."),
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
+    cache_out: Path | None = typer.Option(
+        None, "--cache-out", help="Also write GPT-Driver's cached_nuscenes_info.pkl and split.json here."
+    ),
+    can_bus: Path | None = typer.Option(
+        None, "--can-bus", help="Folder holding the CAN bus expansion's can_bus/ (default: --dataroot); optional."
+    ),
+    prediction: str = typer.Option(
+        "noisy-gt", "--prediction", help="Objects' predicted futures: noisy-gt (annotated future plus error) or constant-velocity."
+    ),
+    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."),
+    prediction_miss_rate: float = typer.Option(0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the predictions."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
+) -> None:
+    """nuScenes key frames as frames, in the current LIDAR_TOP frame (x right, y forward), as VAD converts them.
+
+    Every sample of the official split scenes becomes a frame (train/val; mini_train/mini_val for
+    v1.0-mini); frames near a scene's end have a partly masked future. Needs the [nuscenes] extra:
+    pip install 'gptdriver[nuscenes]' (nuscenes-devkit pins numpy<2).
+
+    Example: gptdriver import nuscenes --dataroot data/nuscenes --version v1.0-mini --out runs/nuscenes-mini
+    """
+    from gptdriver.sources.nuscenes import NuScenesImportConfig, import_nuscenes
+
+    config = NuScenesImportConfig(
+        dataroot=dataroot,
+        version=version,
+        can_bus_root=can_bus,
+        prediction=prediction,
+        prediction_noise=prediction_noise,
+        prediction_miss_rate=prediction_miss_rate,
+        seed=seed,
+    )
+    stats = import_nuscenes(config, out, cache_out=cache_out, overwrite=overwrite, progress=True).stats
+    if stats["scenes_outside_splits"]:
+        console.print(f"skipped {len(stats['scenes_outside_splits'])} scenes outside the official splits", highlight=False)
+    console.print(
+        f"wrote {stats['frames']} frames of {stats['scenes']} scenes to {out} "
+        f"({stats['frames_with_full_future']} with all 6 future steps, {stats['frames_with_can_bus']} with CAN bus data); "
+        f"objects per frame: mean {stats['objects_per_frame']['mean']}; {stats['seconds']} s",
+        highlight=False,
+    )
+    if cache_out is not None:
+        console.print(f"wrote GPT-Driver's cache to {cache_out}", highlight=False)
+
+
+# ---------------------------------------------------------------------------------------------
 # Language: prompts, reasoning targets, fine-tuning files, tokens
 # ---------------------------------------------------------------------------------------------
 
@@ -352,11 +538,12 @@ def finetune_openai_command(
 ) -> None:
     """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
 
-    Exports the split as chat JSONL, uploads it, creates the job and polls it until it ends. Every
-    step is recorded in OUT/openai_job.json, so rerunning the same command resumes (it polls the
-    recorded job rather than starting another). The key is read from OPENAI_API_KEY only.
+    Exports the split as chat JSONL, uploads it, creates the job and polls it until it ends.
 
-    Example: gptdriver finetune-openai --data runs/highway --out runs/ft-10pct --fraction 0.1 --suffix gptdriver
+    Every step is recorded in OUT/openai_job.json: rerunning the same command resumes, polling the
+    recorded job rather than starting another. The key is read from OPENAI_API_KEY only.
+
+    Example: gptdriver finetune-openai --data runs/highway --out runs/ft-10pct --fraction 0.1
     """
     from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
 
@@ -404,9 +591,11 @@ def serve(
 ) -> None:
     """Serve a language planner over HTTP: OpenAI-compatible /v1/chat/completions, /v1/plan, /health.
 
-    Any OpenAI client can use the model: point it at http://HOST:PORT/v1 (e.g. gptdriver plan --model
-    openai:NAME --base-url http://127.0.0.1:8000/v1). /v1/plan takes an observation as JSON and answers
-    the planned trajectory; the API is described at http://HOST:PORT/docs. Stop with Ctrl+C.
+    Any OpenAI client can use the model through http://HOST:PORT/v1, gptdriver itself included:
+    gptdriver plan --model openai:RUN-NAME --base-url http://127.0.0.1:8000/v1
+
+    /v1/plan takes an observation as JSON and answers the planned trajectory; the API is described
+    at http://HOST:PORT/docs. Stop with Ctrl+C.
 
     Example: gptdriver serve --model runs/embedded-sft --port 8000
     """

@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -38,7 +39,7 @@ import numpy as np
 from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
-from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
+from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Command, Observation
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
@@ -72,8 +73,9 @@ class EpisodeSettings:
             lanes=self.lanes,
             vehicles_count=self.vehicles,
             vehicles_density=self.density,
-            # Leave room past the end so highway-env never truncates the episode itself.
-            duration=WARMUP_SECONDS + self.duration_s + 1.0,
+            # 3 s past the end: highway-env never truncates the episode itself, and the source's
+            # check that a scene has room for a 3 s future holds.
+            duration=WARMUP_SECONDS + self.duration_s + FUTURE_STEPS * STEP_SECONDS,
             simulation_frequency=self.simulation_frequency,
             prediction="constant-velocity",
         ).resolved()
@@ -114,6 +116,14 @@ class _PlannerControl:
         super().step(dt)
         if not self.autopilot:
             self.target_lane_index = self.lane_index
+            self._advance_route()
+
+    def _advance_route(self) -> None:
+        """Drop the route's roads already driven, as the autopilot's ``follow_road`` would."""
+        roads = [tuple(index[:2]) for index in self.route or []]
+        here = tuple(self.lane_index[:2])
+        if here in roads:
+            self.route = self.route[roads.index(here) :]
 
 
 @functools.cache
@@ -152,13 +162,38 @@ def _lane_heading(vehicle) -> float:
 
 
 def _ttc_ahead(road, ego) -> float:
-    """Time to collision with the vehicle ahead in the ego's lane (inf if none or opening)."""
-    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-    if front is None:
-        return math.inf
+    """Time to collision with the vehicle ahead in the ego's lane (inf if none or opening).
+
+    The leader is the nearest vehicle ahead whose centre lies within the ego's current lane
+    (``road.neighbour_vehicles`` also returns vehicles of the next lane over on curved roads).
+    """
     lane = ego.lane
-    gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
-    return ttc_to_leader(gap - (front.LENGTH + ego.LENGTH) / 2, ego.speed, front.speed)
+    ego_s, _ = lane.local_coordinates(ego.position)
+    leader, leader_s = None, math.inf
+    for other in road.vehicles:
+        if other is ego:
+            continue
+        s, lateral = lane.local_coordinates(other.position)
+        if ego_s < s < leader_s and abs(lateral) <= lane.width_at(s) / 2:
+            leader, leader_s = other, s
+    if leader is None:
+        return math.inf
+    return ttc_to_leader(leader_s - ego_s - (leader.LENGTH + ego.LENGTH) / 2, ego.speed, leader.speed)
+
+
+def _mission_command(ego, previous: Command) -> Command:
+    """The route's command now; the previous one where highway-env cannot follow the route.
+
+    highway-env guesses the lane of the route's next road from the current road's lane count, so
+    an ego in an inner lane before a road with fewer lanes (a roundabout exit) makes
+    ``position_heading_along_route`` index a lane that does not exist.
+    """
+    from gptdriver.sources.highway.ego import route_command
+
+    try:
+        return route_command(ego)
+    except (IndexError, KeyError):
+        return previous
 
 
 def _checked_trajectory(plan: Plan | None) -> tuple[np.ndarray | None, str | None]:
@@ -215,11 +250,20 @@ class _Planning:
 
 
 def run_episode(
-    settings: EpisodeSettings, planner: Planner | None, seed: int, *, render: bool = False
+    settings: EpisodeSettings,
+    planner: Planner | None,
+    seed: int,
+    *,
+    render: bool = False,
+    edit_scene: Callable[[object, object], None] | None = None,
 ) -> EpisodeResult:
-    """Drive one episode. ``planner`` None lets the IDM/MOBIL human driver drive (``--planner idm``)."""
+    """Drive one episode. ``planner`` None lets the IDM/MOBIL human driver drive (``--planner idm``).
+
+    edit_scene: called as ``edit_scene(env, ego)`` once the scene is built, before anything is
+    recorded, to stage a situation (clear the road, park a car ahead).
+    """
     from gptdriver.sources.highway.convert import observation_at
-    from gptdriver.sources.highway.ego import build_scene, leaving_map, route_command
+    from gptdriver.sources.highway.ego import build_scene, leaving_map
     from gptdriver.sources.highway.recorder import VehicleRecorder
 
     config = settings.simulation_config(seed)
@@ -228,6 +272,8 @@ def run_episode(
     ego = _take_control_of(env, source_ego)
     tracker.vehicle_length = float(ego.LENGTH)
     _use_continuous_actions(env, tracker, settings.simulation_frequency)
+    if edit_scene is not None:
+        edit_scene(env, ego)
     if render:
         prepare_headless(env, ego)
     film = EpisodeFilm(every_n_steps=max(1, settings.simulation_frequency // GIF_FPS)) if render else None
@@ -255,6 +301,7 @@ def run_episode(
         trace["ttc"].append(_ttc_ahead(env.road, ego))
 
     tracked: TrackedPlan | None = None
+    command = Command.FORWARD
     plan_step = warmup_steps
     ended = "duration"
     for step in range(total_steps + 1):
@@ -276,10 +323,11 @@ def run_episode(
                     if step == warmup_steps:  # hand over from the human driver
                         ego.autopilot = False
                         tracker.reset(steering=float(ego.action.get("steering", 0.0)))
+                    command = _mission_command(ego, command)
                     observation = observation_at(
                         recorder.log,
                         len(recorder.log) - 1,
-                        command=route_command(ego),
+                        command=command,
                         prediction=prediction,
                         rng=np.random.default_rng([seed, step]),
                         source=config.source,

@@ -234,14 +234,21 @@ def _check_run_file(out: Path, settings: RunSettings) -> None:
 
 
 _worker_planner: Planner | None = None
+_worker_error: GptDriverError | None = None
 
 
 def _init_worker(planner_spec: str) -> None:
-    global _worker_planner
-    _worker_planner = resolve_planner(planner_spec)
+    # A user's mistake here must reach the parent as that error, not as a broken process pool.
+    global _worker_planner, _worker_error
+    try:
+        _worker_planner = resolve_planner(planner_spec)
+    except GptDriverError as exc:
+        _worker_error = exc
 
 
 def _worker_episode(settings: RunSettings, seed: int, out: Path, render: bool) -> tuple[EpisodeMetrics, str]:
+    if _worker_error is not None:
+        raise _worker_error
     result = run_episode(settings.episode, _worker_planner, seed, render=render)
     _store_episode(out, result, settings.episode.simulation_frequency)
     return result.metrics, result.ended

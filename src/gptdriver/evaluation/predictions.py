@@ -48,7 +48,7 @@ _OPTIONAL_STRINGS = ("text", "meta_action")
 _OPTIONAL_INTS = ("prompt_tokens", "completion_tokens")
 
 
-def _trajectory_problem(trajectory) -> str | None:
+def trajectory_problem(trajectory) -> str | None:
     """Why ``trajectory`` is not a (6, 2) array of finite numbers, or None when it is."""
     try:
         array = np.asarray(trajectory, dtype=np.float64)
@@ -67,7 +67,7 @@ def plan_to_record(plan: Plan) -> dict:
         raise PredictionFileError(f"plan token must be a non-empty string, got {plan.token!r}")
     trajectory = None
     if plan.trajectory is not None:
-        problem = _trajectory_problem(plan.trajectory)
+        problem = trajectory_problem(plan.trajectory)
         if problem:
             raise PredictionFileError(f"plan for frame {plan.token!r}: {problem}; store a failure instead")
         trajectory = np.asarray(plan.trajectory, dtype=np.float64).tolist()
@@ -148,7 +148,7 @@ def _record_to_plan(record, where: str) -> Plan:
     if failure is not None and not isinstance(failure, str):
         raise PredictionFileError(f"{where}: 'failure' must be a string or null, got {failure!r}")
     if trajectory is not None:
-        problem = _trajectory_problem(trajectory)
+        problem = trajectory_problem(trajectory)
         if problem:
             raise PredictionFileError(f"{where}: {problem}")
         trajectory = np.asarray(trajectory, dtype=np.float64)
@@ -248,7 +248,7 @@ def read_gptdriver_pickle(path: str | Path) -> dict[str, Plan]:
     for token, value in data.items():
         if not isinstance(token, str) or not token:
             raise PredictionFileError(f"{path}: keys must be non-empty token strings, got {token!r}")
-        problem = _trajectory_problem(value)
+        problem = trajectory_problem(value)
         if problem:
             plans[token] = Plan(token=token, trajectory=None, failure=f"unusable prediction: {problem}")
         else:
@@ -267,7 +267,7 @@ def write_gptdriver_pickle(path: str | Path, plans: Iterable[Plan]) -> int:
     for plan in plans:
         if plan.trajectory is None:
             continue
-        problem = _trajectory_problem(plan.trajectory)
+        problem = trajectory_problem(plan.trajectory)
         if problem:
             raise PredictionFileError(f"plan for frame {plan.token!r}: {problem}")
         if plan.token in data:

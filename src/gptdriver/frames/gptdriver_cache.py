@@ -146,9 +146,15 @@ def frame_to_cache_entry(frame: Frame) -> dict[str, np.ndarray]:
     ego, objects, truth = frame.ego, frame.objects, frame.truth
     boxes = objects.boxes
     vad_boxes = np.column_stack([boxes[:, :3], boxes[:, 4], boxes[:, 3], boxes[:, 5], heading_to_vad_yaw(boxes[:, 6])])
-    positions = np.where(truth.object_future_mask[..., None], truth.object_future, np.nan)
-    previous = np.concatenate([boxes[:, None, :2], truth.object_future[:, :-1]], axis=1)
-    offsets = np.nan_to_num(positions - previous) * truth.object_future_mask[..., None]
+    # Offsets run from the last *known* position, so that the cumulative sum the reader takes lands
+    # on every known waypoint even after a gap in the mask.
+    mask = truth.object_future_mask
+    known = np.concatenate([boxes[:, None, :2], truth.object_future], axis=1)  # (N, 7, 2)
+    last_known = np.maximum.accumulate(
+        np.where(np.concatenate([np.ones((len(mask), 1), bool), mask], axis=1), np.arange(FUTURE_STEPS + 1), 0), axis=1
+    )
+    previous = np.take_along_axis(known, last_known[:, :-1, None], axis=1)
+    offsets = (truth.object_future - previous) * mask[..., None]
     ego_future = np.vstack([np.zeros((1, 2)), truth.future])
     one_hot = np.zeros(3)
     one_hot[_CACHE_COMMANDS.index(frame.command)] = 1.0

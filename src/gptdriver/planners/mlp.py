@@ -48,6 +48,7 @@ class MLPConfig(BaseModel):
 
     num_objects: int = Field(0, ge=0, description="K nearest objects in the input; 0 for ego-mlp")
     hidden_sizes: tuple[PositiveInt, ...] = (256, 256)
+    dropout: float = Field(0.0, ge=0, lt=1, description="dropout after each hidden layer while training")
     loss: Literal["l1", "l2"] = Field("l1", description="l1: mean |error| per coordinate; l2: mean squared error")
     learning_rate: float = Field(1e-3, gt=0)
     weight_decay: float = Field(1e-4, ge=0)
@@ -78,12 +79,13 @@ class TrainingSummary(BaseModel):
 class WaypointMLP(nn.Module):
     """Raw features (B, input_dim) -> waypoints (B, 6, 2) in metres, normalisation included."""
 
-    def __init__(self, input_dim: int, hidden_sizes: Sequence[int]):
+    def __init__(self, input_dim: int, hidden_sizes: Sequence[int], dropout: float = 0.0):
         super().__init__()
         layers: list[nn.Module] = []
         width = input_dim
         for hidden in hidden_sizes:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            # Dropout always sits in the stack (p = 0 is the identity) so weight names never depend on it.
+            layers += [nn.Linear(width, hidden), nn.ReLU(), nn.Dropout(dropout)]
             width = hidden
         layers.append(nn.Linear(width, 2 * FUTURE_STEPS))
         self.layers = nn.Sequential(*layers)
@@ -154,7 +156,7 @@ class MLPPlanner(Planner):
         train, held = torch.from_numpy(~held_out), torch.from_numpy(held_out)
 
         with seeded_torch(config.seed):
-            network = WaypointMLP(config.input_dim, config.hidden_sizes)
+            network = WaypointMLP(config.input_dim, config.hidden_sizes, config.dropout)
             fit_normalisation(network, features[train], targets[train], masks[train])
             optimizer = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
             order = torch.Generator().manual_seed(config.seed)
@@ -264,7 +266,7 @@ class MLPPlanner(Planner):
             tensors = load_file(weights)
         except (SafetensorError, OSError, ValueError) as exc:
             raise GptDriverError(f"{weights}: unreadable or corrupt safetensors ({exc})") from None
-        network = WaypointMLP(planner.config.input_dim, planner.config.hidden_sizes)
+        network = WaypointMLP(planner.config.input_dim, planner.config.hidden_sizes, planner.config.dropout)
         try:
             network.load_state_dict(tensors, strict=True)
         except RuntimeError as exc:

@@ -136,7 +136,7 @@ def import_gptdriver_cache(
         )
     scenes = _scene_of(scene_map, split_of) if scene_map is not None else {token: token for token in split_of}
 
-    tokens = [token for token in split_of]  # split.json's order
+    tokens = list(split_of)  # split.json's order
     frames = []
     iterator = tokens
     if progress:

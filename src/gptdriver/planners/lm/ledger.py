@@ -103,27 +103,34 @@ class Ledger:
     def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path is not None else None
         self._session: list[LedgerEntry] = []
+        self._answers: dict[str, LedgerEntry] = {}
         self._lock = threading.Lock()
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            for entry in read_ledger(self.path):
+                self._remember(entry)
             # A run killed mid-write leaves a torn last line; start ours on a fresh line.
             if self.path.exists() and self.path.stat().st_size and not self.path.read_bytes().endswith(b"\n"):
                 with self.path.open("a", encoding="utf-8") as handle:
                     handle.write("\n")
 
+    def _remember(self, entry: LedgerEntry) -> None:
+        if entry.error is None and entry.prompt_key is not None and entry.text is not None:
+            self._answers[entry.prompt_key] = entry
+
     def record(self, entry: LedgerEntry) -> None:
         with self._lock:
             self._session.append(entry)
+            self._remember(entry)
             if self.path is not None:
                 with self.path.open("a", encoding="utf-8") as handle:
                     handle.write(json.dumps(asdict(entry)) + "\n")
 
-    def answered(self) -> dict[str, LedgerEntry]:
-        """The successful entries of the file (and this session) by prompt key: what a resumed run
-        need not request again."""
+    def answer(self, prompt_key: str) -> LedgerEntry | None:
+        """The successful entry for a request, from the file (earlier runs) or this session: what a
+        resumed run need not request again."""
         with self._lock:
-            entries = read_ledger(self.path) if self.path is not None else list(self._session)
-        return {e.prompt_key: e for e in entries if e.error is None and e.prompt_key is not None and e.text is not None}
+            return self._answers.get(prompt_key)
 
     def session_entries(self) -> list[LedgerEntry]:
         """What this process recorded."""

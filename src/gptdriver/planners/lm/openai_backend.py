@@ -149,12 +149,14 @@ class OpenAIBackend:
         the server at ``base_url`` serves).
     base_url: an OpenAI-compatible server, e.g. ``http://127.0.0.1:8000/v1``; None for OpenAI.
     max_concurrency: requests in flight at once.
-    max_retries: further attempts after the first; the backoff follows ``retry_policy``.
+    max_retries: further attempts after the first (a ``retry_policy`` given replaces it and the
+        default backoff).
     timeout: seconds for one attempt.
     max_tokens: the completion budget per request, None to leave it to the server.
     price_in, price_out: US dollars per million prompt / completion tokens, for the ledger.
     ledger: a Ledger, or a JSONL path for one; answers already in the file are reused.
     seed: seeds the retry jitter.
+    progress: show a progress bar while a batch is answered.
     """
 
     def __init__(
@@ -172,6 +174,7 @@ class OpenAIBackend:
         ledger: Ledger | str | Path | None = None,
         retry_policy: RetryPolicy | None = None,
         seed: int = 0,
+        progress: bool = False,
     ):
         if not model:
             raise GptDriverError("the OpenAI backend needs a model name, e.g. openai:gpt-4o-mini")
@@ -193,6 +196,7 @@ class OpenAIBackend:
         self.ledger = ledger if isinstance(ledger, Ledger) else Ledger(ledger)
         self.retry_policy = retry_policy or RetryPolicy(max_retries=max_retries)
         self._rng = random.Random(seed)
+        self.progress = progress
         self.reused = 0  # prompts answered from the ledger instead of the API, this process
 
     def __repr__(self) -> str:  # never shows the key
@@ -214,20 +218,28 @@ class OpenAIBackend:
     async def _complete_all(self, prompts: list[ChatPrompt], reasoning: bool) -> list[Completion]:
         from openai import AsyncOpenAI
 
+        from rich.progress import Progress
+
         keys = [prompt_key(self.model, p, reasoning) for p in prompts]
-        answered = self.ledger.answered() if self.ledger.path is not None else {}
         semaphore = asyncio.Semaphore(self.max_concurrency)
-        async with AsyncOpenAI(api_key=self._key, base_url=self.base_url, timeout=self.timeout, max_retries=0) as client:
+        with Progress(disable=not self.progress, transient=True) as bar:
+            task = bar.add_task(f"{self.name}: requests", total=len(prompts))
+            async with AsyncOpenAI(
+                api_key=self._key, base_url=self.base_url, timeout=self.timeout, max_retries=0
+            ) as client:
 
-            async def one(prompt: ChatPrompt, key: str) -> Completion:
-                if key in answered:
-                    entry = answered[key]
-                    self.reused += 1
-                    return Completion(entry.text, entry.prompt_tokens, entry.completion_tokens, 0.0)
-                async with semaphore:
-                    return await self._complete_one(client, prompt, key)
+                async def one(prompt: ChatPrompt, key: str) -> Completion:
+                    entry = self.ledger.answer(key) if self.ledger.path is not None else None
+                    if entry is not None:
+                        self.reused += 1
+                        completion = Completion(entry.text, entry.prompt_tokens, entry.completion_tokens, 0.0)
+                    else:
+                        async with semaphore:
+                            completion = await self._complete_one(client, prompt, key)
+                    bar.advance(task)
+                    return completion
 
-            return list(await asyncio.gather(*(one(p, k) for p, k in zip(prompts, keys))))
+                return list(await asyncio.gather(*(one(p, k) for p, k in zip(prompts, keys))))
 
     async def _complete_one(self, client: Any, prompt: ChatPrompt, key: str) -> Completion:
         started = time.perf_counter()
@@ -279,9 +291,7 @@ class OpenAIBackend:
         except openai.APIStatusError as exc:
             status = exc.status_code
             retryable = status in (408, 409, 429) or status >= 500
-            return _Failure(
-                exc.message, retryable, _retry_after_seconds(exc.response.headers)
-            )
+            return _Failure(exc.message, retryable, _retry_after_seconds(exc.response.headers))
         except openai.APIResponseValidationError as exc:
             return _Failure(f"malformed response: {exc.message}", retryable=True)
         except (json.JSONDecodeError, pydantic.ValidationError, UnicodeDecodeError) as exc:

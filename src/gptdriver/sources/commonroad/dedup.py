@@ -121,7 +121,7 @@ def match_vehicles(scenarios: Sequence[RecordedScenario]) -> VehicleMatches:
             buckets[(size, features.tobytes())].append(((s, r), int(start)))
     votes: Counter = Counter()
     for entries in buckets.values():
-        if len(entries) > _MAX_BUCKET:
+        if len({track for track, _ in entries}) > _MAX_BUCKET:
             continue
         for (a, ca), (b, cb) in combinations(entries, 2):
             if a == b:

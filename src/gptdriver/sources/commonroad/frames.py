@@ -123,16 +123,13 @@ def build_frame(
             yaws,
         ]
     )
-    future_mask = scenario.present[others][:, future_columns]  # (N, 6)
+    future_cells = np.ix_(others, future_columns)
+    future_mask = scenario.present[future_cells]  # (N, 6)
     object_future = np.where(
-        future_mask[..., None],
-        world_to_ego(np.nan_to_num(scenario.positions[others][:, future_columns]), position, heading),
-        0.0,
+        future_mask[..., None], world_to_ego(np.nan_to_num(scenario.positions[future_cells]), position, heading), 0.0
     )
     object_future_yaw = np.where(
-        future_mask,
-        world_heading_to_ego(np.nan_to_num(scenario.headings[others][:, future_columns]), heading),
-        yaws[:, None],
+        future_mask, world_heading_to_ego(np.nan_to_num(scenario.headings[future_cells]), heading), yaws[:, None]
     )
     predicted, predicted_mask = prediction.predict(centres, velocities, object_future, future_mask, rng)
 

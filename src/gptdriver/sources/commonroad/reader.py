@@ -117,10 +117,10 @@ def _xml_bytes(path: Path) -> bytes:
         data = path.read_bytes()
         if path.name.endswith(".gz"):
             data = gzip.decompress(data)
+    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:  # BadGzipFile is an OSError: test it first
+        raise GptDriverError(f"{path}: not a valid gzip file ({exc})") from None
     except OSError as exc:
         raise GptDriverError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
-        raise GptDriverError(f"{path}: not a valid gzip file ({exc})") from None
     return data
 
 

@@ -39,7 +39,7 @@ class EnvDefaults:
 
 
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
-    "highway": EnvDefaults("highway-v0", lanes=4, vehicles_count=50, vehicles_density=2.0, duration=40.0),
+    "highway": EnvDefaults("highway-v0", lanes=4, vehicles_count=50, vehicles_density=1.5, duration=40.0),
     "merge": EnvDefaults("merge-generic-v1", lanes=3, vehicles_count=30, vehicles_density=None, duration=20.0),
     "roundabout": EnvDefaults(
         "roundabout-generic-v1", lanes=2, vehicles_count=20, vehicles_density=None, duration=20.0, max_lanes=3

@@ -22,6 +22,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from gptdriver.errors import GptDriverError
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
 
@@ -35,6 +36,9 @@ class HumanDriver(IDMVehicle):
     DISTANCE_WANTED = 5.0 + ControlledVehicle.LENGTH
     COMFORT_ACC_MAX = 3.0
     COMFORT_ACC_MIN = -5.0
+    # Accept a tighter gap than highway-env's 2 m/s^2 for the new follower, as people do in dense
+    # traffic; with the default, lane changes all but stop once the road is busy.
+    LANE_CHANGE_MAX_BRAKING_IMPOSED = 3.0
 
 
 class Truck(HumanDriver):
@@ -55,11 +59,11 @@ INTERSECTION_EXITS = {"o3": "right", "o2": "straight", "o1": "left"}
 ROUNDABOUT_EXITS = {"exr": "first exit (right)", "nxr": "straight", "wxr": "third exit (left)"}
 
 TRUCK_SHARE = 0.15  # of the highway traffic
+# The highway ego is keener to overtake than the traffic (highway-env's MOBIL threshold is 0.2).
+EGO_LANE_CHANGE_MIN_ACC_GAIN = 0.05  # m/s^2
 
 _TRAFFIC_CLASS_PATH = {"intersection": f"{__name__}.IntersectionDriver"}
-_DEFAULTTRUCK_SHARE = 0.15  # of the highway traffic
-
-_TRAFFIC_CLASS_PATH = f"{__name__}.HumanDriver"
+_DEFAULT_TRAFFIC_CLASS_PATH = f"{__name__}.HumanDriver"
 
 
 def env_config(config: SimulationConfig, destination: str | None = None) -> dict:
@@ -127,18 +131,20 @@ def _add_ramp_vehicles(env, rng: np.random.Generator, count: int) -> None:
             placed.append(longitudinal)
 
 
-def build_scene(config: SimulationConfig, scene_seed: int):
+def build_scene(config: SimulationConfig, scene_seed: int, destination: str | None = None):
     """Reset a headless env for one scene and put a human driver in control.
 
-    Returns ``(env, ego, route)``: the unwrapped env, the ego vehicle, and a description of the
-    chosen route (``None`` where the environment has no choice of route).
+    ``destination`` is the exit node the ego drives to (intersection: a key of
+    :data:`INTERSECTION_EXITS`, roundabout: of :data:`ROUNDABOUT_EXITS`); None draws one from the
+    scene seed. Returns ``(env, ego, route)``: the unwrapped env, the ego vehicle, and the chosen
+    route's name (``None`` where the environment has no choice of route).
     """
     rng = np.random.default_rng(scene_seed)
-    destination = None
-    if config.env == "intersection":
-        destination = str(rng.choice(list(INTERSECTION_EXITS)))
-    elif config.env == "roundabout":
-        destination = str(rng.choice(list(ROUNDABOUT_EXITS)))
+    exits = {"intersection": INTERSECTION_EXITS, "roundabout": ROUNDABOUT_EXITS}.get(config.env)
+    drawn = str(rng.choice(list(exits))) if exits else None  # drawn even when overridden: same traffic
+    if destination is not None and (exits is None or destination not in exits):
+        raise GptDriverError(f"{config.env} has no exit {destination!r}; choose from {sorted(exits or [])}")
+    destination = destination or drawn
     env = gym.make(config.gym_id, config=env_config(config, destination), render_mode=None).unwrapped
     env.reset(seed=int(scene_seed % 2**31))
     road = env.road
@@ -155,7 +161,12 @@ def build_scene(config: SimulationConfig, scene_seed: int):
         _replace_vehicle(road, chosen, ego)
         _spread_target_speeds([v for v in road.vehicles if v is not ego], rng, 20.0, 30.0)
         _make_trucks(road, ego, rng)
-        ego.target_speed = float(rng.uniform(24.0, 30.0))
+        ego.target_speed = float(rng.uniform(26.0, 30.0))
+        ego.LANE_CHANGE_MIN_ACC_GAIN = EGO_LANE_CHANGE_MIN_ACC_GAIN
+        # As in highway-env's fast highway: only collisions that involve the ego are checked, which
+        # saves a third of the time; IDM traffic on a straight road hardly ever collides.
+        for vehicle in road.vehicles:
+            vehicle.check_collisions = vehicle is ego
     else:
         ego = traffic_class.create_from(controlled)
         _replace_vehicle(road, controlled, ego)
@@ -166,10 +177,7 @@ def build_scene(config: SimulationConfig, scene_seed: int):
         elif config.env == "roundabout":
             ego.plan_route_to(destination)
     env.controlled_vehicles = [ego]
-    route = None
-    if destination is not None:
-        route = (INTERSECTION_EXITS if config.env == "intersection" else ROUNDABOUT_EXITS)[destination]
-    return env, ego, route
+    return env, ego, exits[destination] if exits else None
 
 
 def leaving_map(vehicle: Vehicle, margin_s: float = 1.0) -> bool:

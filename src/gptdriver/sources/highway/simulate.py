@@ -20,7 +20,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Frame
-
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
 HARD_BRAKE_MPS2 = -2.0
@@ -59,13 +58,16 @@ def _lane_changes(lanes: list[str]) -> int:
     return sum(1 for (a, i), (b, j) in zip(roads, roads[1:]) if a == b and i != j)
 
 
-def simulate_scene(config: SimulationConfig, scene: int) -> SceneResult:
-    """Drive one scene and convert every sample with 2 s of history and 3 s of future to a Frame."""
+def simulate_scene(config: SimulationConfig, scene: int, destination: str | None = None) -> SceneResult:
+    """Drive one scene and convert every sample with 2 s of history and 3 s of future to a Frame.
+
+    ``config`` must be resolved; ``destination`` overrides the ego's exit (see ``build_scene``).
+    """
     from gptdriver.sources.highway.convert import frame_at, frame_steps
     from gptdriver.sources.highway.ego import build_scene, leaving_map
     from gptdriver.sources.highway.recorder import VehicleRecorder
 
-    env, ego, route = build_scene(config, scene_seed(config.seed, scene))
+    env, ego, route = build_scene(config, scene_seed(config.seed, scene), destination)
     recorder = VehicleRecorder(scene_name(config.env, config.seed, scene), ego)
     recorder.record(env.road, env.time)
     idle = env.action_type.actions_indexes["IDLE"]  # ignored: the IDM ego decides for itself

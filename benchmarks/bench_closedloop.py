@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from gptdriver.closedloop.runner import DILU_REFERENCE, RunSettings, comparison_table, episode_settings, run_closed_loop
@@ -76,22 +75,23 @@ def main() -> None:
     for name, wall in seconds.items():
         print(f"  {name:24s} {wall:7.1f} s")
 
-    # Parallel speed-up on fresh episodes of one cheap planner: 1 process vs --workers, same episodes.
+    # Parallel speed-up on fresh episodes of one cheap planner: 1 process vs --workers, same
+    # episodes. Each worker is a fresh interpreter (a few seconds of imports), counted here.
     if args.workers > 1:
-        probe = replace(settings, duration_s=min(settings.duration_s, 10.0))
-        run = RunSettings(planner="baseline:constant-velocity", episode=probe, seed=args.seed + 7)
+        count = 4 * args.workers
+        run = RunSettings(planner="baseline:constant-velocity", episode=settings, seed=args.seed + 7)
         timings = {}
         for workers in (1, args.workers):
             target = args.out / f"speed-{workers}-workers-{time.time_ns()}"
             started = time.perf_counter()
-            run_closed_loop(run, 2 * args.workers, target, workers=workers, show_progress=False)
+            run_closed_loop(run, count, target, workers=workers, show_progress=False)
             timings[workers] = time.perf_counter() - started
-        episode_steps = (2 + probe.duration_s) * probe.simulation_frequency
-        per_episode = timings[1] / (2 * args.workers)
+        episode_steps = (2 + settings.duration_s) * settings.simulation_frequency
+        per_episode = timings[1] / count
         print(
-            f"\nspeed: {per_episode:.2f} s per {probe.duration_s:g} s episode in one process "
-            f"({episode_steps / per_episode:.0f} simulation steps/s); {args.workers} workers: "
-            f"{timings[1] / timings[args.workers]:.2f}x faster on {2 * args.workers} episodes"
+            f"\nspeed: {per_episode:.2f} s per {settings.duration_s:g} s episode in one process "
+            f"(up to {episode_steps / per_episode:.0f} simulation steps/s; episodes end early at collisions); "
+            f"{args.workers} workers: {timings[1] / timings[args.workers]:.2f}x the speed of one on {count} episodes"
         )
 
 

@@ -94,3 +94,77 @@ def stp3_metrics(frames, trajectories, classes) -> dict:
         "l2": {f"{k}s": float(np.mean(v)) for k, v in l2.items()},
         "collision": {f"{k}s": 100 * float(np.mean(v)) for k, v in collision.items()},
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Random nuScenes-like frames and plans that often collide, for the comparisons
+# ---------------------------------------------------------------------------------------------
+
+_CATEGORIES = {  # name: (length, width) typical size
+    "vehicle.car": (4.6, 1.9),
+    "vehicle.truck": (8.0, 2.5),
+    "vehicle.bus.rigid": (11.0, 2.9),
+    "vehicle.bicycle": (1.7, 0.6),
+    "human.pedestrian.adult": (0.7, 0.7),
+    "movable_object.barrier": (0.5, 2.0),
+    "movable_object.trafficcone": (0.4, 0.4),
+}
+
+
+def random_frames(count: int, objects_per_frame: int, seed: int = 0):
+    """Frames with objects all around (some beyond the 50 m grid), turning, with tracks that end."""
+    import dataclasses
+
+    from gptdriver.frames.types import Frame
+    from gptdriver.testing import make_frame
+
+    rng = np.random.default_rng(seed)
+    names = list(_CATEGORIES)
+    frames = []
+    times = 0.5 * np.arange(1, 7)
+    for index in range(count):
+        speed = rng.uniform(0.0, 15.0)
+        drift = rng.normal(0.0, 0.3)
+        future = np.column_stack([drift * times**2, speed * times])
+        specs, yaw_rates = [], []
+        for _ in range(objects_per_frame):
+            name = names[rng.integers(len(names))]
+            length, width = np.array(_CATEGORIES[name]) * rng.uniform(0.8, 1.2, 2)
+            reach = 30.0 if rng.random() < 0.7 else 60.0
+            specs.append(
+                {
+                    "category": name,
+                    "xy": rng.uniform(-reach, reach, 2),
+                    "velocity": rng.normal(0.0, 3.0, 2),
+                    "size": (length, width),
+                    "yaw": rng.uniform(-np.pi, np.pi),
+                }
+            )
+            yaw_rates.append(rng.normal(0.0, 0.3))
+        frame = make_frame(token=f"r{seed}-{index}", scene_id=f"s{index}", speed=speed, future=future, objects=specs)
+        yaw = np.array([s["yaw"] for s in specs])[:, None] + np.array(yaw_rates)[:, None] * times
+        mask = np.ones((objects_per_frame, 6), dtype=bool)
+        ends = rng.random(objects_per_frame) < 0.1
+        mask[ends] = np.arange(6) < rng.integers(0, 6, ends.sum())[:, None]
+        truth = dataclasses.replace(frame.truth, object_future_yaw=yaw, object_future_mask=mask)
+        frames.append(Frame.build(frame.observation, truth))
+    return frames
+
+
+def random_plans(frames, seed: int = 0) -> np.ndarray:
+    """(F, 6, 2) plans: near the human future, driving at an object, far off the grid or near-stopped."""
+    rng = np.random.default_rng(seed)
+    plans = []
+    for frame in frames:
+        kind = rng.integers(4)
+        if kind == 0 or len(frame.objects) == 0:
+            plan = frame.truth.future + rng.normal(0.0, 1.0, (6, 2))
+        elif kind == 1:
+            target = rng.integers(len(frame.objects))
+            plan = frame.truth.object_future[target] + rng.normal(0.0, 1.5, (6, 2))
+        elif kind == 2:
+            plan = rng.uniform(-70.0, 70.0, 2) * np.linspace(1 / 6, 1.0, 6)[:, None]
+        else:
+            plan = rng.normal(0.0, 0.01, (6, 2))
+        plans.append(plan)
+    return np.array(plans)

@@ -139,3 +139,18 @@ def test_cli_errors_are_one_line(tmp_path, capsys, args, message):
     assert message in stderr
     assert len(stderr.strip().splitlines()) == 1
     assert "Traceback" not in stderr
+
+
+@pytest.mark.slow
+def test_a_saved_planner_directory_drives(tmp_path, capsys):
+    from gptdriver.planners.registry import make_planner
+    from gptdriver.testing.factory import make_frame
+
+    frames = [make_frame(token=f"f{i}", scene_id=f"s{i % 4}", speed=10.0 + i) for i in range(16)]
+    model = tmp_path / "ego-mlp"
+    make_planner("ego-mlp", seed=0, max_epochs=2).fit(frames).save_pretrained(model)
+    out = tmp_path / "run"
+    args = ["--planner", str(model), "--env", "highway", "--vehicles", "3", "--duration", "1", "--episodes", "1"]
+    code, stdout, stderr = run_cli(capsys, *args, "--out", str(out))
+    assert code == 0, stderr
+    assert json.loads((out / "metrics.json").read_text())["plans"] == 2

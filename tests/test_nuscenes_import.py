@@ -171,7 +171,7 @@ def test_straight_driving_in_the_lidar_frame(frames):
     np.testing.assert_allclose(frame.ego.velocity, [0, 10], atol=1e-9)
     assert frame.ego.yaw_rate == pytest.approx(0, abs=1e-9)
     assert (frame.ego.length, frame.ego.width) == (4.084, 1.85)
-    assert frame.scene_id == "scene-0061" and frame.timestamp == pytest.approx(1e-6 * (T0 + 1_500_000))
+    assert frame.scene_id == "scene-0061" and frame.observation.timestamp == pytest.approx(1e-6 * (T0 + 1_500_000))
 
     names = list(frame.objects.categories)
     assert sorted(names) == ["human.pedestrian.adult", "vehicle.car"]

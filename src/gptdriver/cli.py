@@ -13,6 +13,7 @@ from pathlib import Path
 import click
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from gptdriver.errors import GptDriverError
 
@@ -45,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         err_console.print("aborted")
         return 130
     except GptDriverError as exc:
-        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        # escape: messages may hold brackets (e.g. gptdriver[nuscenes]) that rich would take for markup.
+        err_console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 1
     except KeyboardInterrupt:
         err_console.print("interrupted")
@@ -191,19 +193,21 @@ def import_commonroad_command(
     stats = import_commonroad(paths, out, config, overwrite=overwrite, progress=True).stats
     if stats["files_without_trajectories"]:
         names = ", ".join(stats["files_without_trajectories"])
-        console.print(f"no trajectories (no frames) in {len(stats['files_without_trajectories'])} files: {names}", highlight=False)
+        console.print(f"no trajectories (no frames) in {len(stats['files_without_trajectories'])} files: {names}", highlight=False, markup=False)
     objects = stats["objects_per_frame"]
     console.print(
         f"{stats['files']} files, {stats['tracks']} tracks of {stats['distinct_vehicles']} distinct vehicles; "
         f"{stats['candidate_frames']} candidate frames, {stats['duplicate_frames_removed']} repeated traffic removed, "
         f"{stats['slower_than_min_speed']} slower than --min-speed",
         highlight=False,
+        markup=False,
     )
     console.print(
         f"wrote {stats['frames']} frames to {out} (val {stats['val_frames']}, {len(stats['val_groups'])} of "
         f"{stats['recording_groups']} recording groups); objects per frame: mean {objects['mean']}, "
         f"max {objects['max']}; {stats['seconds']} s",
         highlight=False,
+        markup=False,
     )
 
 
@@ -252,15 +256,161 @@ def import_nuscenes_command(
     )
     stats = import_nuscenes(config, out, cache_out=cache_out, overwrite=overwrite, progress=True).stats
     if stats["scenes_outside_splits"]:
-        console.print(f"skipped {len(stats['scenes_outside_splits'])} scenes outside the official splits", highlight=False)
+        console.print(f"skipped {len(stats['scenes_outside_splits'])} scenes outside the official splits", highlight=False, markup=False)
     console.print(
         f"wrote {stats['frames']} frames of {stats['scenes']} scenes to {out} "
         f"({stats['frames_with_full_future']} with all 6 future steps, {stats['frames_with_can_bus']} with CAN bus data); "
         f"objects per frame: mean {stats['objects_per_frame']['mean']}; {stats['seconds']} s",
         highlight=False,
+        markup=False,
     )
     if cache_out is not None:
-        console.print(f"wrote GPT-Driver's cache to {cache_out}", highlight=False)
+        console.print(f"wrote GPT-Driver's cache to {cache_out}", highlight=False, markup=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Import: GPT-Driver's cached nuScenes frames; evaluation and reports (open-loop metrics)
+# ---------------------------------------------------------------------------------------------
+
+
+@import_app.command("gptdriver-cache")
+def import_gptdriver_cache_command(
+    pkl: Path = typer.Option(..., "--pkl", help="GPT-Driver's cached_nuscenes_info.pkl: {sample token: dict of arrays}."),
+    split: Path = typer.Option(..., "--split", help='GPT-Driver\'s split.json: {"train": [tokens], "val": [tokens]}.'),
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
+    scene_map: Path | None = typer.Option(
+        None, "--scene-map", help="JSON {token: scene name} to group frames by scene (default: each token is its own scene)."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
+) -> None:
+    """GPT-Driver's cache as a dataset, keeping split.json's splits; only tokens split.json names are imported.
+
+    Box sizes and VAD's stored yaw are converted to gptdriver's frame; the cache has no future yaw, so
+    future boxes keep their heading. Category names (vehicle.car, human.pedestrian.adult, ...) decide
+    which objects the collision metrics count.
+
+    Example: gptdriver import gptdriver-cache --pkl data/cached_nuscenes_info.pkl --split data/split.json --out runs/nuscenes
+    """
+    from gptdriver.sources.gptdriver_cache import import_gptdriver_cache
+
+    summary = import_gptdriver_cache(pkl, split, out, scene_map=scene_map, overwrite=overwrite, progress=True)
+    splits = ", ".join(f"{name} {count}" for name, count in summary.split_frames.items())
+    console.print(f"wrote {summary.frames} frames ({splits}) in {summary.scenes} scenes to {summary.path}", highlight=False)
+    for note in summary.notes:
+        console.print(f"note: {note}", highlight=False)
+
+
+_CONVENTION_HELP = (
+    "uniad: the value at step 2k, vehicles only (GPT-Driver's main table); stp3: the mean over steps "
+    "1..2k, vehicles and pedestrians (ST-P3/VAD); any: as stp3, but a frame collides if any step up to 2k "
+    "does (BEV-Planner)."
+)
+_COLLISION_HELP = "grid: the 0.5 m BEV occupancy grid, cell-exact to VAD (what papers publish); exact: box-box overlap."
+_SNAP_HELP = (
+    "Zero planned coordinates below this many metres before scoring, as AD-MLP does (0.01) against "
+    "near-stopped egos flickering on the grid; 0 (default) is VAD's reference."
+)
+
+
+def _load_plans(pred: Path):
+    """Predictions by suffix; a torn last line (an interrupted writer) is reported, not fatal."""
+    import warnings
+
+    from gptdriver.evaluation.predictions import TornLineWarning, read_any_predictions
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TornLineWarning)
+        plans = read_any_predictions(pred)
+    for warning in caught:
+        if issubclass(warning.category, TornLineWarning):
+            err_console.print(f"[yellow]warning:[/yellow] {warning.message}", highlight=False, soft_wrap=True)
+    return plans
+
+
+def _split_frames(data: Path, split: str):
+    from gptdriver.dataset import load_dataset
+
+    frames = load_dataset(data).split(split)
+    if not frames:
+        raise GptDriverError(f"{data}: split {split!r} has no frames to evaluate")
+    return frames
+
+
+@app.command()
+def evaluate(
+    data: Path = typer.Option(..., "--data", help="Dataset directory with the ground truth."),
+    pred: Path = typer.Option(..., "--pred", help="Predictions: JSON lines (.jsonl, as planners write) or GPT-Driver's .pkl."),
+    split: str = typer.Option("val", "--split", help="Split to evaluate ('all' for every frame)."),
+    convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
+    collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
+    snap_small: float = typer.Option(0.0, "--snap-small", help=_SNAP_HELP),
+    out: Path | None = typer.Option(None, "--out", help="Write every number as JSON here (e.g. metrics.json)."),
+) -> None:
+    """L2 (m) and collision rate (%) at 1 s, 2 s, 3 s and avg, by mission command and meta action.
+
+    Every frame of the split counts: a frame without a plan, or with a failed one, is invalid and is
+    filled with the constant-velocity plan (v * t); numbers on valid frames only are shown beside.
+
+    Example: gptdriver evaluate --data runs/nuscenes --pred runs/gpt-driver.jsonl --convention stp3 --out runs/metrics.json
+    """
+    from gptdriver.evaluation.evaluate import evaluate_plans
+    from gptdriver.reports.report import write_json
+    from gptdriver.reports.tables import result_tables
+
+    frames = _split_frames(data, split)
+    result = evaluate_plans(frames, _load_plans(pred), convention=convention, collision=collision, snap_below_m=snap_small)
+    for table in result_tables(result):
+        console.print(table)
+    if result.unmatched_predictions:
+        console.print(f"note: {result.unmatched_predictions} predictions are for frames outside split {split!r}", highlight=False)
+    if result.excluded_incomplete_future:
+        console.print(
+            f"note: {result.excluded_incomplete_future} frames without a complete human future were excluded", highlight=False
+        )
+    if result.meta_action_note:
+        console.print(f"note: {result.meta_action_note}", highlight=False)
+    if out is not None:
+        write_json(out, {"split": split, "predictions": str(pred), **result.to_dict()})
+        console.print(f"wrote {out}", highlight=False)
+
+
+@app.command()
+def report(
+    data: Path = typer.Option(..., "--data", help="Dataset directory with the ground truth."),
+    pred: list[Path] = typer.Option(..., "--pred", help="A predictions file per planner (.jsonl or .pkl); repeat the option."),
+    name: list[str] = typer.Option([], "--name", help="Planner names, one per --pred in order (default: the file names)."),
+    split: str = typer.Option("val", "--split", help="Split to evaluate ('all' for every frame)."),
+    convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
+    collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
+    snap_small: float = typer.Option(0.0, "--snap-small", help=_SNAP_HELP),
+    out: Path = typer.Option(..., "--out", help="Directory for report.md, l2.png, collision.png and metrics.json."),
+) -> None:
+    """Compare planners: a Markdown table, PNG charts per horizon and every number as JSON.
+
+    Example: gptdriver report --data runs/nuscenes --pred runs/cv.jsonl --pred runs/gpt.jsonl --name CV --name GPT --out runs/report
+    """
+    from gptdriver.evaluation.evaluate import evaluate_plans
+    from gptdriver.reports.report import write_report
+
+    if name and len(name) != len(pred):
+        raise GptDriverError(f"{len(name)} --name for {len(pred)} --pred; give one name per predictions file or none")
+    names = list(name) or [path.stem for path in pred]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise GptDriverError(f"planner names must differ, {', '.join(repeated)} repeats; name them with --name")
+    frames = _split_frames(data, split)
+    results = {
+        planner: evaluate_plans(frames, _load_plans(path), convention=convention, collision=collision, snap_below_m=snap_small)
+        for planner, path in zip(names, pred)
+    }
+    files = write_report(out, results)
+    for planner, result in results.items():
+        console.print(
+            f"{planner}: L2 avg {result.l2['avg']:.2f} m, collision avg {result.collision['avg']:.2f} %, "
+            f"{result.invalid} invalid of {result.frames}",
+            highlight=False,
+        )
+    console.print(f"wrote {files.markdown}, {files.metrics} and {len(files.charts)} charts", highlight=False)
 
 
 # ---------------------------------------------------------------------------------------------

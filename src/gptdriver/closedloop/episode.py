@@ -249,6 +249,43 @@ class _Planning:
         return trajectory
 
 
+def _ego_record(ego) -> dict:
+    """The ego's world state for the per-plan records (highway-env frame, y down)."""
+    return {
+        "x": round(float(ego.position[0]), 4),
+        "y": round(float(ego.position[1]), 4),
+        "heading": round(float(ego.heading), 6),
+        "speed": round(float(ego.speed), 4),
+    }
+
+
+class _TraceRecorder:
+    """Collects the ego's state every simulation step into an :class:`EgoTrace`."""
+
+    FIELDS = ("positions", "speeds", "headings", "lane_headings", "crashed", "on_road", "ttc")
+
+    def __init__(self):
+        self.values: dict[str, list] = {name: [] for name in self.FIELDS}
+
+    def record(self, road, ego) -> None:
+        for name, value in zip(
+            self.FIELDS,
+            (
+                ego.position.copy(),
+                float(ego.speed),
+                float(ego.heading),
+                _lane_heading(ego),
+                bool(ego.crashed),
+                bool(ego.on_road),
+                _ttc_ahead(road, ego),
+            ),
+        ):
+            self.values[name].append(value)
+
+    def trace(self, dt: float) -> EgoTrace:
+        return EgoTrace(dt=dt, **{name: np.array(values) for name, values in self.values.items()})
+
+
 def run_episode(
     settings: EpisodeSettings,
     planner: Planner | None,
@@ -267,60 +304,52 @@ def run_episode(
     from gptdriver.sources.highway.recorder import VehicleRecorder
 
     config = settings.simulation_config(seed)
-    tracker = PlanTracker()
     env, source_ego, _route = build_scene(config, seed)
     ego = _take_control_of(env, source_ego)
-    tracker.vehicle_length = float(ego.LENGTH)
+    tracker = PlanTracker(vehicle_length=float(ego.LENGTH))
     _use_continuous_actions(env, tracker, settings.simulation_frequency)
     if edit_scene is not None:
         edit_scene(env, ego)
+    film = None
     if render:
         prepare_headless(env, ego)
-    film = EpisodeFilm(every_n_steps=max(1, settings.simulation_frequency // GIF_FPS)) if render else None
+        film = EpisodeFilm(every_n_steps=max(1, settings.simulation_frequency // GIF_FPS))
 
-    scene_id = f"closed-loop-{settings.env}-{seed}"
-    recorder = VehicleRecorder(scene_id, ego)
+    recorder = VehicleRecorder(f"closed-loop-{settings.env}-{seed}", ego)
     recorder.record(env.road, env.time)
     prediction = config.prediction_model()
     planning = _Planning(planner) if planner is not None else None
+    expert_records: list[dict] = []  # the IDM's states, where there are no plans to record
+    trace = _TraceRecorder()
     dt = 1.0 / settings.simulation_frequency
     steps_per_sample = settings.simulation_frequency // SAMPLE_HZ
     warmup_steps = HISTORY_STEPS * steps_per_sample
     total_steps = warmup_steps + int(round(settings.duration_s * settings.simulation_frequency))
-    idle_records: list[dict] = []
-
-    trace: dict[str, list] = {name: [] for name in ("positions", "speeds", "headings", "lane_headings", "crashed", "on_road", "ttc")}
-
-    def record_ego() -> None:
-        trace["positions"].append(ego.position.copy())
-        trace["speeds"].append(float(ego.speed))
-        trace["headings"].append(float(ego.heading))
-        trace["lane_headings"].append(_lane_heading(ego))
-        trace["crashed"].append(bool(ego.crashed))
-        trace["on_road"].append(bool(ego.on_road))
-        trace["ttc"].append(_ttc_ahead(env.road, ego))
 
     tracked: TrackedPlan | None = None
-    command = Command.FORWARD
     plan_step = warmup_steps
+    command = Command.FORWARD
     ended = "duration"
     for step in range(total_steps + 1):
-        if step % steps_per_sample == 0 and step > 0:
+        if step and step % steps_per_sample == 0:
             recorder.record(env.road, env.time)
-        if step >= warmup_steps:
-            record_ego()
-            elapsed_s = (step - warmup_steps) * dt
-            if step % steps_per_sample == 0 and step < total_steps:
-                ego_world = {
-                    "x": round(float(ego.position[0]), 4),
-                    "y": round(float(ego.position[1]), 4),
-                    "heading": round(float(ego.heading), 6),
-                    "speed": round(float(ego.speed), 4),
-                }
+        driving = step >= warmup_steps
+        if driving:
+            trace.record(env.road, ego)
+            if ego.crashed:
+                ended = "collision"
+                break
+            if step == total_steps:
+                break
+            if leaving_map(ego):
+                ended = "left the map"
+                break
+            if (step - warmup_steps) % steps_per_sample == 0:
+                elapsed_s = (step - warmup_steps) * dt
                 if planning is None:
-                    idle_records.append({"time_s": round(elapsed_s, 6), "ego": ego_world, "plan": None})
+                    expert_records.append({"time_s": round(elapsed_s, 6), "ego": _ego_record(ego), "plan": None})
                 else:
-                    if step == warmup_steps:  # hand over from the human driver
+                    if ego.autopilot:  # hand over from the human driver
                         ego.autopilot = False
                         tracker.reset(steering=float(ego.action.get("steering", 0.0)))
                     command = _mission_command(ego, command)
@@ -333,42 +362,32 @@ def run_episode(
                         source=config.source,
                         object_range_m=config.object_range_m,
                     )
-                    trajectory = planning.plan(observation, elapsed_s, ego_world)
+                    trajectory = planning.plan(observation, elapsed_s, _ego_record(ego))
                     tracked = plan_to_world(trajectory, ego.position.copy(), float(ego.heading))
                     plan_step = step
-            if ego.crashed:
-                ended = "collision"
-                break
-            if step == total_steps:
-                break
-            if leaving_map(ego):
-                ended = "left the map"
-                break
         if film is not None:
             film.maybe_capture(env, step, None if tracked is None else tracked.points[1:])
-        if tracked is not None and not ego.autopilot:
-            acceleration, steering = tracker.control(
-                tracked, (step - plan_step) * dt, ego.position, float(ego.heading), float(ego.speed), dt
+        action = np.zeros(2)
+        if tracked is not None:
+            elapsed_in_plan = (step - plan_step) * dt
+            action = tracker.normalised(
+                *tracker.control(tracked, elapsed_in_plan, ego.position, float(ego.heading), float(ego.speed), dt)
             )
-            action = tracker.normalised(acceleration, steering)
-        else:
-            action = np.zeros(2)
         # A tuple, not an array: merge's and roundabout's rewards test ``action in [0, 2]``, which an
         # array cannot answer. ContinuousAction clips and maps it all the same.
         _, _, terminated, _, _ = env.step(tuple(float(value) for value in action))
-        if terminated and not ego.crashed and step + 1 >= warmup_steps:
+        if terminated and driving and not ego.crashed:
             # The env ends the episode for the ego's arrival; record the final state and stop.
-            record_ego()
+            trace.record(env.road, ego)
             ended = "arrived"
             break
     env.close()
 
-    ego_trace = EgoTrace(dt=dt, **{name: np.array(values) for name, values in trace.items()})
     metrics = episode_metrics(
-        ego_trace,
+        trace.trace(dt),
         seed=seed,
         plans=len(planning.records) if planning else 0,
         planner_failures=planning.failures if planning else 0,
         plan_latencies=planning.latencies if planning else (),
     )
-    return EpisodeResult(metrics=metrics, ended=ended, steps=planning.records if planning else idle_records, film=film)
+    return EpisodeResult(metrics=metrics, ended=ended, steps=planning.records if planning else expert_records, film=film)

@@ -334,7 +334,9 @@ def run_closed_loop(
         **totals,
         "episode_ends": dict(sorted(ends.items())),
         "settings": settings.to_json(),
-        "per_episode": [{"ended": ended, **metrics.to_json()} for metrics, ended in ordered],
+        "per_episode": [
+            {"episode": index, "ended": ended, **metrics.to_json()} for index, (metrics, ended) in enumerate(ordered)
+        ],
     }
     _write_atomically(out / "metrics.json", json.dumps(report, indent=2) + "\n")
     _write_atomically(out / "summary.md", summary_markdown(report))
@@ -408,13 +410,13 @@ def summary_markdown(report: dict) -> str:
         "`--planner idm`, `--planner baseline:constant-velocity`, `--planner DIR` (a trained ego-mlp); "
         "`benchmarks/bench_closedloop.py` does this and prints one table.",
         "",
-        "| seed | ended | success | duration (s) | progress (m) | speed (m/s) | min TTC (s) | max |jerk| | "
+        "| episode | scene seed | ended | success | duration (s) | progress (m) | speed (m/s) | min TTC (s) | max |jerk| | "
         "max |lat. acc.| | off-road (s) | plans | failures |",
-        "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for episode in report["per_episode"]:
         lines.append(
-            f"| {episode['seed']} | {episode['ended']} | {'yes' if episode['success'] else 'no'} | "
+            f"| {episode['episode']} | {episode['seed']} | {episode['ended']} | {'yes' if episode['success'] else 'no'} | "
             f"{_fmt(episode['duration_s'], 1)} | {_fmt(episode['progress_m'], 1)} | {_fmt(episode['mean_speed'])} | "
             f"{_fmt(episode['min_ttc_s'])} | {_fmt(episode['max_abs_jerk'])} | "
             f"{_fmt(episode['max_abs_lateral_acceleration'])} | {_fmt(episode['off_road_s'], 1)} | "

@@ -108,6 +108,21 @@ def _flat(table: pa.Table, name: str, dtype) -> tuple[np.ndarray, np.ndarray]:
     return values, offsets
 
 
+def _conform(table: pa.Table, where: str) -> pa.Table:
+    """The table cast to :data:`SCHEMA`; a column that cannot be is named in the error."""
+    if table.schema.equals(SCHEMA):
+        return table
+    for target in SCHEMA:
+        column = table.column(target.name)
+        if column.type.equals(target.type):
+            continue
+        try:
+            column.cast(target.type)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
+            raise DatasetError(f"{where}: column {target.name!r} holds {column.type}, expected {target.type}") from None
+    return table.cast(SCHEMA)
+
+
 def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
     """Rebuild validated Frames from a table written by :func:`frames_to_table`.
 
@@ -116,6 +131,7 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
     missing = [name for name in SCHEMA.names if name not in table.column_names]
     if missing:
         raise DatasetError(f"{where}: missing columns {missing}; not a gptdriver dataset of schema {SCHEMA_VERSION}")
+    table = _conform(table.select(SCHEMA.names), where)
     n = table.num_rows
     scalars = {
         name: table.column(name).to_pylist()

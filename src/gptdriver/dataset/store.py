@@ -141,8 +141,12 @@ def read_manifest(path: str | Path) -> dict:
         raise DatasetError(f"{path}: no {MANIFEST_FILE}; not a dataset, or its write did not finish")
     try:
         manifest = json.loads(manifest_path.read_text())
+    except OSError as exc:
+        raise DatasetError(f"{manifest_path}: unreadable ({exc.strerror or exc})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{manifest_path}: corrupt JSON ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{manifest_path}: expected a JSON object, found {type(manifest).__name__}")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(f"{manifest_path}: schema version {version!r}, this gptdriver reads {SCHEMA_VERSION}")
@@ -161,8 +165,10 @@ def load_dataset(path: str | Path) -> Dataset:
     frames = table_to_frames(table, where=str(frames_path))
     try:
         splits = json.loads((path / SPLITS_FILE).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path / SPLITS_FILE}: unreadable ({exc})") from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise DatasetError(f"{path / SPLITS_FILE}: expected an object of scene-id lists")
     expected = manifest.get("counts", {}).get("frames")
     if expected is not None and expected != len(frames):
         raise DatasetError(f"{frames_path}: {len(frames)} frames, the manifest says {expected}")

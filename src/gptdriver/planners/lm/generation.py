@@ -72,7 +72,7 @@ class PrefixCache:
 
         if self._ids != tuple(ids):
             cache = DynamicCache(config=model.config)
-            model(input_ids=torch.tensor([ids]), cache=cache, use_cache=True, logits_to_keep=1)
+            model(input_ids=torch.tensor([ids], device=model.device), cache=cache, use_cache=True, logits_to_keep=1)
             self._ids, self._cache = tuple(ids), cache
         return copy.deepcopy(self._cache)
 
@@ -100,6 +100,8 @@ def decode(
 
     stats = DecodeStats()
     stop_ids = _stop_ids(model, tokenizer)
+    # Role and padding tokens never belong inside an answer.
+    banned = torch.tensor(sorted(set(tokenizer.all_special_ids) - stop_ids), dtype=torch.long)
     rows = [_Row() for _ in prompts]
     if grammar is not None and not reasoning:
         for row in rows:
@@ -117,12 +119,13 @@ def decode(
         cache = DynamicCache(config=model.config)
     elif len(rows) > 1:
         cache.batch_repeat_interleave(len(rows))
-    mask = torch.ones((len(rows), start), dtype=torch.long)
+    device = model.device
+    mask = torch.ones((len(rows), start), dtype=torch.long, device=device)
     active = list(range(len(rows)))
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
 
     while True:
-        chunk_ids, chunk_mask, positions = _chunk([rows[r] for r in active], pad_id)
+        chunk_ids, chunk_mask, positions = _chunk([rows[r] for r in active], pad_id, device)
         mask = torch.cat([mask, chunk_mask], dim=1)
         logits = model(
             input_ids=chunk_ids,
@@ -131,7 +134,8 @@ def decode(
             cache=cache,
             use_cache=True,
             logits_to_keep=1,
-        ).logits[:, -1, :]
+        ).logits[:, -1, :].float().cpu()
+        logits[:, banned] = -float("inf")
         stats.model_calls += 1
         stats.fed_tokens += int(chunk_mask.sum())
         greedy = logits.argmax(dim=-1).tolist()
@@ -148,7 +152,7 @@ def decode(
         if not keep:
             break
         if len(keep) < len(active):
-            index = torch.tensor(keep, dtype=torch.long)
+            index = torch.tensor(keep, dtype=torch.long, device=device)
             cache.batch_select_indices(index)
             mask = mask[index]
             active = [active[j] for j in keep]
@@ -165,7 +169,7 @@ def _stop_ids(model, tokenizer) -> set[int]:
     return {i for i in ids if i is not None}
 
 
-def _chunk(rows: list[_Row], pad_id: int):
+def _chunk(rows: list[_Row], pad_id: int, device):
     """Left-padded input ids, their attention mask and per-row position ids for one call."""
     import torch
 
@@ -179,7 +183,7 @@ def _chunk(rows: list[_Row], pad_id: int):
         mask[i, width - n :] = 1
         positions[i, :] = row.length
         positions[i, width - n :] = torch.arange(row.length, row.length + n)
-    return ids, mask, positions
+    return ids.to(device), mask.to(device), positions.to(device)
 
 
 def _free_step(row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats) -> None:

@@ -27,11 +27,11 @@ from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.prediction import make_prediction_model
 from gptdriver.frames.types import Frame
+from gptdriver.sources.seeding import frame_rng
 from gptdriver.sources.commonroad.dedup import match_vehicles, select_frames
 from gptdriver.sources.commonroad.frames import SOURCE, build_frame, frame_columns, frame_token, steps_per_sample
 from gptdriver.sources.commonroad.reader import RecordedScenario, find_scenario_files, natural_key, read_scenario
 
-PREDICTIONS = ("constant-velocity", "noisy-gt")
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,6 @@ class CommonRoadImportConfig:
             raise GptDriverError(f"--radius must be positive, got {self.radius_m}")
         if self.min_speed < 0:
             raise GptDriverError(f"--min-speed must be >= 0, got {self.min_speed}")
-        if self.prediction not in PREDICTIONS:
-            raise GptDriverError(f"unknown prediction model {self.prediction!r}; choose {' or '.join(PREDICTIONS)}")
         if self.seed < 0:
             raise GptDriverError(f"--seed must be >= 0, got {self.seed}")
         if self.workers < 1:
@@ -78,12 +76,6 @@ class CommonRoadImport:
     frames: list[Frame]
     splits: dict[str, list[str]]
     stats: dict = field(default_factory=dict)
-
-
-def _frame_rng(seed: int, token: str) -> np.random.Generator:
-    """A generator per frame, so predictions do not depend on the order or parallelism of the work."""
-    digest = hashlib.sha256(f"{seed}:{token}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "big"))
 
 
 def _read_all(files: list[Path], workers: int, progress: bool) -> list[RecordedScenario]:
@@ -195,7 +187,7 @@ def load_commonroad_frames(
     model = make_prediction_model(config.prediction, config.prediction_noise, config.prediction_miss_rate)
     frames = []
     for s, r, c in fast:
-        rng = _frame_rng(config.seed, frame_token(scenarios[s], r, c))
+        rng = frame_rng(config.seed, frame_token(scenarios[s], r, c))
         frames.append(build_frame(scenarios[s], r, c, radius_m=config.radius_m, prediction=model, rng=rng))
 
     group_of_map = _recording_groups(scenarios, matches.vehicle)

@@ -44,7 +44,7 @@ ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "roundabout": EnvDefaults(
         "roundabout-generic-v1", lanes=2, vehicles_count=20, vehicles_density=None, duration=20.0, max_lanes=3
     ),
-    "intersection": EnvDefaults("intersection-v2", lanes=None, vehicles_count=15, vehicles_density=1.0, duration=20.0),
+    "intersection": EnvDefaults("intersection-v0", lanes=None, vehicles_count=15, vehicles_density=1.0, duration=20.0),
 }
 ENVIRONMENTS = tuple(ENV_DEFAULTS)
 PREDICTIONS = ("constant-velocity", "noisy-gt")

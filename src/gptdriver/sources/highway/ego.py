@@ -14,6 +14,8 @@ behind it, and the merge has several vehicles on the ramp.
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the environments)
 import numpy as np
@@ -39,6 +41,13 @@ class HumanDriver(IDMVehicle):
     # Accept a tighter gap than highway-env's 2 m/s^2 for the new follower, as people do in dense
     # traffic; with the default, lane changes all but stop once the road is busy.
     LANE_CHANGE_MAX_BRAKING_IMPOSED = 3.0
+
+    def step(self, dt: float) -> None:
+        # IDM brakes through zero when a gap closes suddenly (a merge, a roundabout entry) and
+        # would then reverse; a driver stops instead.
+        if not self.crashed and self.speed + self.action["acceleration"] * dt < 0:
+            self.action["acceleration"] = -self.speed / dt
+        super().step(dt)
 
 
 class Truck(HumanDriver):
@@ -145,7 +154,11 @@ def build_scene(config: SimulationConfig, scene_seed: int, destination: str | No
     if destination is not None and (exits is None or destination not in exits):
         raise GptDriverError(f"{config.env} has no exit {destination!r}; choose from {sorted(exits or [])}")
     destination = destination or drawn
-    env = gym.make(config.gym_id, config=env_config(config, destination), render_mode=None).unwrapped
+    with warnings.catch_warnings():
+        # gymnasium flags the v0 ids as out of date; the newer ids' connected-lane neighbour search
+        # makes the intersection's IDM vehicles reverse out of their exit, so v0 it is.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(config.gym_id, config=env_config(config, destination), render_mode=None).unwrapped
     env.reset(seed=int(scene_seed % 2**31))
     road = env.road
     controlled = env.vehicle

@@ -8,7 +8,6 @@ GPT-Driver's ``cached_nuscenes_info.pkl`` and ``split.json`` for the same frames
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
@@ -26,6 +25,7 @@ from gptdriver.errors import GptDriverError
 from gptdriver.frames.gptdriver_cache import frame_to_cache_entry
 from gptdriver.frames.prediction import make_prediction_model
 from gptdriver.frames.types import Frame
+from gptdriver.sources.seeding import frame_rng
 from gptdriver.sources.nuscenes.can_bus import CanBus
 from gptdriver.sources.nuscenes.convert import LIDAR, SOURCE, sample_to_frame
 
@@ -35,7 +35,6 @@ VERSION_SPLITS = {
     "v1.0-trainval": (("train", "train"), ("val", "val")),
     "v1.0-test": (("test", "test"),),
 }
-PREDICTIONS = ("constant-velocity", "noisy-gt")
 CACHE_FILE = "cached_nuscenes_info.pkl"
 CACHE_SPLIT_FILE = "split.json"
 INSTALL_HINT = "pip install 'gptdriver[nuscenes]' (it pins numpy<2: best in its own virtual environment)"
@@ -60,8 +59,6 @@ class NuScenesImportConfig:
     def validated(self) -> "NuScenesImportConfig":
         if self.version not in VERSION_SPLITS:
             raise GptDriverError(f"unknown nuScenes version {self.version!r}; choose {', '.join(VERSION_SPLITS)}")
-        if self.prediction not in PREDICTIONS:
-            raise GptDriverError(f"unknown prediction model {self.prediction!r}; choose {' or '.join(PREDICTIONS)}")
         if self.seed < 0:
             raise GptDriverError(f"--seed must be >= 0, got {self.seed}")
         make_prediction_model(self.prediction, self.prediction_noise, self.prediction_miss_rate)
@@ -99,11 +96,6 @@ def open_nuscenes(dataroot: str | Path, version: str):
         raise GptDriverError(
             f"{Path(dataroot) / version}: cannot load the nuScenes tables ({type(exc).__name__}: {exc})"
         ) from None
-
-
-def _frame_rng(seed: int, token: str) -> np.random.Generator:
-    digest = hashlib.sha256(f"{seed}:{token}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "big"))
 
 
 def _scene_samples(nusc, scene: dict) -> list[str]:
@@ -151,10 +143,13 @@ def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -
                 if LIDAR not in sample["data"]:
                     raise GptDriverError(f"{config.dataroot}/{config.version}: sample {token} has no {LIDAR} data")
                 state = can.state(scene["name"], sample["timestamp"]) if can else None
-                frames.append(sample_to_frame(nusc, token, scene["name"], state, model, _frame_rng(config.seed, token)))
+                frames.append(sample_to_frame(nusc, token, scene["name"], state, model, frame_rng(config.seed, token)))
                 bar.update(task, advance=1)
 
-    splits = {ours: sorted(s["name"] for s in scenes if split_of_scene[s["name"]] == ours) for ours, _ in VERSION_SPLITS[config.version]}
+    splits = {
+        ours: sorted(s["name"] for s in scenes if split_of_scene[s["name"]] == ours)
+        for ours, _ in VERSION_SPLITS[config.version]
+    }
     objects = np.array([len(f.objects) for f in frames])
     stats = {
         "version": config.version,

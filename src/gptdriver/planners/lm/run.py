@@ -1,0 +1,240 @@
+"""A run directory: everything needed to plan with a trained language model.
+
+Layout::
+
+    RUN/
+      config.json    the planner ("language-model"), the model spec, prompt and reasoning settings,
+                     tokenizer and model configs, training settings, status
+      model/         a Hugging Face model directory (weights and tokenizer; for LoRA the adapter,
+                     over the base model that ``config.json`` names)
+      checkpoints/   training checkpoints (``checkpoint-STEP``), for resuming
+      logs/          TensorBoard logs
+      metrics.json   training metrics: losses, validation L2, tokens per second, parameters
+
+Model specs (``--model``): ``RUN`` (a run directory), ``hf:PATH`` (a local causal-LM directory or a
+hub id, untrained for planning; the base for training) and ``embedded`` (training: a new embedded
+model; planning: the packaged checkpoint ``gptdriver/checkpoints/embedded/`` when installed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from gptdriver import __version__
+from gptdriver.errors import GptDriverError
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+
+PLANNER_NAME = "language-model"
+RUN_FORMAT = 1
+CONFIG_FILE = "config.json"
+MODEL_DIR = "model"
+CHECKPOINTS_DIR = "checkpoints"
+LOGS_DIR = "logs"
+METRICS_FILE = "metrics.json"
+SYSTEM_PROMPT_FILE = "system_prompt.txt"
+EMBEDDED = "embedded"
+HF_PREFIX = "hf:"
+
+# Run statuses: training (in progress, or killed: resumable), stopped (the time limit: a usable
+# model, resumable), done.
+USABLE_STATUSES = ("stopped", "done")
+
+
+def packaged_embedded_dir() -> Path:
+    """Where the packaged embedded checkpoint (a run directory) lives once installed."""
+    return Path(__file__).resolve().parents[2] / "checkpoints" / EMBEDDED
+
+
+@dataclass
+class RunConfig:
+    """What ``config.json`` holds. model: ``embedded`` or ``hf:PATH``; adapter: ``model/`` holds a
+    LoRA adapter over that base."""
+
+    model: str
+    reasoning: bool
+    prompt: dict
+    adapter: bool = False
+    tokenizer: dict | None = None
+    embedded: dict | None = None
+    training: dict = field(default_factory=dict)
+    status: str = "training"
+
+    def to_json(self) -> dict:
+        return {"planner": PLANNER_NAME, "format": RUN_FORMAT, "gptdriver_version": __version__, **asdict(self)}
+
+    def prompt_config(self, run_dir: Path) -> PromptConfig:
+        values = dict(self.prompt)
+        if values.get("system_prompt_path"):
+            values["system_prompt_path"] = run_dir / values["system_prompt_path"]
+        return PromptConfig(**values)
+
+
+def prompt_to_dict(config: PromptConfig) -> dict:
+    values = asdict(config)
+    if config.system_prompt_path is not None:
+        values["system_prompt_path"] = SYSTEM_PROMPT_FILE  # copied into the run, relative to it
+    return values
+
+
+def write_run_config(run_dir: Path, config: RunConfig) -> None:
+    """Write ``config.json`` atomically (a temporary file renamed over it)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _write_json_atomically(run_dir / CONFIG_FILE, config.to_json())
+
+
+def _write_json_atomically(path: Path, data: dict) -> None:
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    partial.write_text(json.dumps(data, indent=2) + "\n")
+    partial.replace(path)
+
+
+def write_metrics(run_dir: Path, metrics: dict) -> None:
+    _write_json_atomically(run_dir / METRICS_FILE, metrics)
+
+
+def is_run_dir(path: Path) -> bool:
+    return (path / CONFIG_FILE).is_file()
+
+
+def read_run_config(run_dir: str | Path) -> RunConfig:
+    run_dir = Path(run_dir)
+    path = run_dir / CONFIG_FILE
+    if not run_dir.is_dir():
+        raise GptDriverError(f"{run_dir}: no such run directory")
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise GptDriverError(f"{run_dir}: no {CONFIG_FILE}; not a run directory made by 'gptdriver train'") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("planner") != PLANNER_NAME:
+        raise GptDriverError(f"{path}: not a language-model run (planner is {data.get('planner')!r})")
+    if data.get("format") != RUN_FORMAT:
+        raise GptDriverError(f"{path}: run format {data.get('format')!r}, this gptdriver reads {RUN_FORMAT}")
+    try:
+        return RunConfig(
+            model=data["model"],
+            reasoning=bool(data["reasoning"]),
+            prompt=dict(data["prompt"]),
+            adapter=bool(data.get("adapter", False)),
+            tokenizer=data.get("tokenizer"),
+            embedded=data.get("embedded"),
+            training=dict(data.get("training") or {}),
+            status=str(data.get("status", "training")),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise GptDriverError(f"{path}: incomplete run config ({exc})") from None
+
+
+def hf_path(spec: str) -> str:
+    """The PATH of ``hf:PATH``, checked to be non-empty."""
+    path = spec[len(HF_PREFIX) :]
+    if not path:
+        raise GptDriverError("--model hf:PATH needs a path or hub id after 'hf:'")
+    return path
+
+
+def resolve_run_spec(spec: str | Path) -> Path | str:
+    """A run directory for ``RUN`` or ``embedded``; the ``hf:`` PATH for a Hugging Face model."""
+    text = str(spec)
+    if text.startswith(HF_PREFIX):
+        return hf_path(text)
+    if text == EMBEDDED:
+        packaged = packaged_embedded_dir()
+        if not is_run_dir(packaged):
+            raise GptDriverError(
+                "no packaged embedded checkpoint is installed (gptdriver/checkpoints/embedded/); train one first: "
+                "'gptdriver train --data DIR --model embedded --out RUN', then plan with '--model RUN'"
+            )
+        return packaged
+    path = Path(text)
+    if not path.exists():
+        raise GptDriverError(f"{path}: no such run directory (or use 'hf:PATH' for a Hugging Face model)")
+    return path
+
+
+def default_device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def load_hf_model(path: str, device: str | None = None):
+    """A causal LM and its tokenizer (with a chat template, see ``ensure_chat_template``)."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from gptdriver.planners.lm.templates import ensure_chat_template
+
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(path)
+        model = AutoModelForCausalLM.from_pretrained(path)
+    except (OSError, ValueError) as exc:
+        raise GptDriverError(f"{path}: cannot load a causal language model ({exc})") from None
+    ensure_chat_template(tokenizer, path)
+    return model.to(device or default_device()).eval(), tokenizer
+
+
+def load_run_model(run_dir: Path, config: RunConfig, device: str | None = None):
+    """The run's model (LoRA merged into its base, for speed) and tokenizer."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    model_dir = run_dir / MODEL_DIR
+    if config.status not in USABLE_STATUSES or not model_dir.is_dir():
+        raise GptDriverError(
+            f"{run_dir}: its training has not finished (status {config.status!r}); rerun 'gptdriver train' "
+            "with the same --out to resume it"
+        )
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(model_dir)
+        if config.adapter:
+            from peft import PeftModel
+
+            base = AutoModelForCausalLM.from_pretrained(hf_path(config.model))
+            model = PeftModel.from_pretrained(base, model_dir).merge_and_unload()
+        else:
+            model = AutoModelForCausalLM.from_pretrained(model_dir)
+    except (OSError, ValueError) as exc:
+        raise GptDriverError(f"{model_dir}: cannot load the run's model ({exc})") from None
+    return model.to(device or default_device()).eval(), tokenizer
+
+
+def load_language_planner(
+    spec: str | Path,
+    *,
+    batch_size: int = 32,
+    constrained: bool = True,
+    reasoning: bool | None = None,
+    max_new_tokens: int | None = None,
+    device: str | None = None,
+):
+    """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
+    ``hf:PATH`` or ``embedded`` (see the module docstring).
+
+    reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
+    """
+    from gptdriver.planners.lm.local_backend import DEFAULT_MAX_NEW_TOKENS, LocalBackend
+    from gptdriver.planners.lm.planner import LanguageModelPlanner
+
+    target = resolve_run_spec(spec)
+    if isinstance(target, Path):
+        config = read_run_config(target)
+        model, tokenizer = load_run_model(target, config, device)
+        encoder = PromptEncoder(config.prompt_config(target))
+        trained_reasoning, name, run_dir = config.reasoning, f"local:{target.name}", target
+    else:
+        model, tokenizer = load_hf_model(target, device)
+        encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, f"hf:{target}", None
+    backend = LocalBackend(
+        model,
+        tokenizer,
+        name=name,
+        batch_size=batch_size,
+        constrained=constrained,
+        max_new_tokens=max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
+    )
+    return LanguageModelPlanner(
+        backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir
+    )

@@ -1,0 +1,84 @@
+"""A comparison report of several planners: ``report.md``, PNG charts and ``metrics.json``.
+
+:func:`write_report` is what ``gptdriver report``, the experiments and the demo call.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.evaluate import FALLBACK, EvaluationResult
+from gptdriver.reports.charts import horizon_chart
+from gptdriver.reports.tables import markdown_tables
+
+REPORT_FILE = "report.md"
+METRICS_FILE = "metrics.json"
+CHART_FILES = {"l2": "l2.png", "collision": "collision.png"}
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    markdown: Path
+    metrics: Path
+    charts: dict[str, Path]
+
+
+def write_json(path: Path, data) -> None:
+    """Write JSON atomically (a temporary sibling renamed into place); NaN is refused."""
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+        partial.replace(path)
+    except OSError as exc:
+        raise GptDriverError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def write_report(
+    out_dir: str | Path, results: Mapping[str, EvaluationResult], title: str = "Open-loop planning results"
+) -> ReportFiles:
+    """Write the report of ``results`` (planner name -> result) into ``out_dir``."""
+    if not results:
+        raise GptDriverError("a report needs at least one evaluated planner")
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GptDriverError(f"cannot create report directory {out_dir}: {exc.strerror or exc}") from None
+    charts = {metric: horizon_chart(results, metric, out_dir / name) for metric, name in CHART_FILES.items()}
+    first = next(iter(results.values()))
+    notes = [
+        f"- Convention: **{first.convention.value}**; collision method: **{first.collision_method.value}**."
+        if all(r.convention is first.convention and r.collision_method is first.collision_method for r in results.values())
+        else "- Planners were evaluated in different conventions or collision methods; see the table.",
+        "- L2 in metres, collision in percent of frames; avg is the mean of 1 s, 2 s and 3 s.",
+        f"- Frames without a plan, with a failed plan or a malformed trajectory are invalid; the first table "
+        f"fills them with the {FALLBACK} fallback (v * t along the ego velocity), the second leaves them out.",
+        "- Frames without a complete 6-step human future are excluded; steps where the human trajectory "
+        "itself collides never count as collisions.",
+    ]
+    snaps = {r.snap_below_m for r in results.values()}
+    if snaps != {0.0}:
+        notes.append(f"- Planned coordinates below {', '.join(f'{s:g}' for s in sorted(snaps))} m were zeroed (AD-MLP's snap).")
+    markdown = "\n\n".join(
+        [
+            f"# {title}",
+            "\n".join(notes),
+            markdown_tables(results),
+            "### Charts",
+            f"![L2 by horizon]({CHART_FILES['l2']})\n\n![Collision by horizon]({CHART_FILES['collision']})",
+        ]
+    )
+    markdown_path = out_dir / REPORT_FILE
+    try:
+        markdown_path.write_text(markdown + "\n")
+    except OSError as exc:
+        raise GptDriverError(f"cannot write {markdown_path}: {exc.strerror or exc}") from None
+    metrics_path = out_dir / METRICS_FILE
+    write_json(metrics_path, {name: result.to_dict() for name, result in results.items()})
+    return ReportFiles(markdown=markdown_path, metrics=metrics_path, charts=charts)

@@ -100,6 +100,8 @@ def test_ttc_to_leader():
 def test_aggregate_over_episodes():
     good = episode_metrics(straight_trace(np.full(11, 20.0)), seed=0, plans=2, plan_latencies=[0.1, 0.3])
     crashed = episode_metrics(straight_trace(np.full(11, 10.0), crashed_from=5), seed=1, plans=2, planner_failures=1)
+    close_call = episode_metrics(straight_trace(np.full(11, 10.0), ttc=np.r_[np.full(10, np.inf), 1.5]), seed=2)
+    assert aggregate_metrics([good, close_call])["episodes_ttc_below_2s"] == 1
     totals = aggregate_metrics([good, crashed])
     assert totals["episodes"] == 2
     assert totals["success_rate"] == pytest.approx(0.5)

@@ -96,8 +96,12 @@ def test_presets_and_explicit_settings():
         episode_settings("intersection", lanes=3)
 
 
-def test_planner_specs():
+def test_planner_specs(tmp_path):
     assert resolve_planner("idm") is None
+    # A language-model run directory goes to the language planner's loader, as for `plan`.
+    (tmp_path / "config.json").write_text(json.dumps({"planner": "language-model"}))
+    with pytest.raises(GptDriverError, match="run format"):
+        resolve_planner(str(tmp_path))
     assert isinstance(resolve_planner("baseline:constant-velocity"), ConstantVelocityPlanner)
     with pytest.raises(GptDriverError, match="must be trained first"):
         resolve_planner("baseline:ego-mlp")

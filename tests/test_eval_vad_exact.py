@@ -40,8 +40,8 @@ def random_polygons(rng, count):
 
 
 def test_fill_matches_cv2_fillpoly_on_every_cell():
-    polygons = random_polygons(np.random.default_rng(0), 96)
-    for batch in np.array_split(polygons, 3):
+    polygons = random_polygons(np.random.default_rng(0), 192)
+    for batch in np.array_split(polygons, 6):
         n = len(batch)
         mine = polygon_fill_contains(batch, np.repeat(ALL_ROWS, n, 0), np.repeat(ALL_COLS, n, 0))
         for polygon, filled in zip(batch, mine):

@@ -273,6 +273,11 @@ def import_nuscenes_command(
 # ---------------------------------------------------------------------------------------------
 
 
+def _say(text: str) -> None:
+    """Plain text out: paths and names may hold brackets that rich would take for markup."""
+    console.print(text, highlight=False, markup=False, soft_wrap=True)
+
+
 @import_app.command("gptdriver-cache")
 def import_gptdriver_cache_command(
     pkl: Path = typer.Option(..., "--pkl", help="GPT-Driver's cached_nuscenes_info.pkl: {sample token: dict of arrays}."),
@@ -295,9 +300,9 @@ def import_gptdriver_cache_command(
 
     summary = import_gptdriver_cache(pkl, split, out, scene_map=scene_map, overwrite=overwrite, progress=True)
     splits = ", ".join(f"{name} {count}" for name, count in summary.split_frames.items())
-    console.print(f"wrote {summary.frames} frames ({splits}) in {summary.scenes} scenes to {summary.path}", highlight=False)
+    _say(f"wrote {summary.frames} frames ({splits}) in {summary.scenes} scenes to {summary.path}")
     for note in summary.notes:
-        console.print(f"note: {note}", highlight=False)
+        _say(f"note: {note}")
 
 
 _CONVENTION_HELP = (
@@ -323,7 +328,7 @@ def _load_plans(pred: Path):
         plans = read_any_predictions(pred)
     for warning in caught:
         if issubclass(warning.category, TornLineWarning):
-            err_console.print(f"[yellow]warning:[/yellow] {warning.message}", highlight=False, soft_wrap=True)
+            err_console.print(f"[yellow]warning:[/yellow] {escape(str(warning.message))}", highlight=False, soft_wrap=True)
     return plans
 
 
@@ -334,6 +339,15 @@ def _split_frames(data: Path, split: str):
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to evaluate")
     return frames
+
+
+def _evaluated(frames, pred: Path, convention: str, collision: str, snap_small: float):
+    from gptdriver.evaluation.evaluate import evaluate_plans
+
+    result = evaluate_plans(frames, _load_plans(pred), convention=convention, collision=collision, snap_below_m=snap_small)
+    if result.frames == 0:
+        raise GptDriverError("no frame of the split has a complete 6-step human future; there is nothing to score")
+    return result
 
 
 @app.command()
@@ -353,25 +367,22 @@ def evaluate(
 
     Example: gptdriver evaluate --data runs/nuscenes --pred runs/gpt-driver.jsonl --convention stp3 --out runs/metrics.json
     """
-    from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.reports.report import write_json
     from gptdriver.reports.tables import result_tables
 
     frames = _split_frames(data, split)
-    result = evaluate_plans(frames, _load_plans(pred), convention=convention, collision=collision, snap_below_m=snap_small)
+    result = _evaluated(frames, pred, convention, collision, snap_small)
     for table in result_tables(result):
         console.print(table)
     if result.unmatched_predictions:
-        console.print(f"note: {result.unmatched_predictions} predictions are for frames outside split {split!r}", highlight=False)
+        _say(f"note: {result.unmatched_predictions} predictions are for frames outside split {split!r}")
     if result.excluded_incomplete_future:
-        console.print(
-            f"note: {result.excluded_incomplete_future} frames without a complete human future were excluded", highlight=False
-        )
+        _say(f"note: {result.excluded_incomplete_future} frames without a complete human future were excluded")
     if result.meta_action_note:
-        console.print(f"note: {result.meta_action_note}", highlight=False)
+        _say(f"note: {result.meta_action_note}")
     if out is not None:
         write_json(out, {"split": split, "predictions": str(pred), **result.to_dict()})
-        console.print(f"wrote {out}", highlight=False)
+        _say(f"wrote {out}")
 
 
 @app.command()
@@ -389,7 +400,6 @@ def report(
 
     Example: gptdriver report --data runs/nuscenes --pred runs/cv.jsonl --pred runs/gpt.jsonl --name CV --name GPT --out runs/report
     """
-    from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.reports.report import write_report
 
     if name and len(name) != len(pred):
@@ -399,18 +409,14 @@ def report(
     if repeated:
         raise GptDriverError(f"planner names must differ, {', '.join(repeated)} repeats; name them with --name")
     frames = _split_frames(data, split)
-    results = {
-        planner: evaluate_plans(frames, _load_plans(path), convention=convention, collision=collision, snap_below_m=snap_small)
-        for planner, path in zip(names, pred)
-    }
+    results = {planner: _evaluated(frames, path, convention, collision, snap_small) for planner, path in zip(names, pred)}
     files = write_report(out, results)
     for planner, result in results.items():
-        console.print(
+        _say(
             f"{planner}: L2 avg {result.l2['avg']:.2f} m, collision avg {result.collision['avg']:.2f} %, "
-            f"{result.invalid} invalid of {result.frames}",
-            highlight=False,
+            f"{result.invalid} invalid of {result.frames}"
         )
-    console.print(f"wrote {files.markdown}, {files.metrics} and {len(files.charts)} charts", highlight=False)
+    _say(f"wrote {files.markdown}, {files.metrics} and {len(files.charts)} charts")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -658,6 +664,146 @@ def baseline(
     plans = planner.plan(planner.observations(frames))
     write_predictions(out, plans)
     console.print(f"wrote {len(plans)} {name} plans for split {split!r} to {out}", highlight=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Language-model planner with local models: train (supervised fine-tuning) and plan
+# ---------------------------------------------------------------------------------------------
+
+
+def _torch_threads(threads: int | None) -> None:
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+@app.command()
+def train(
+    data: Path = typer.Option(..., "--data", help="Dataset directory; trains on its train split."),
+    model: str = typer.Option(
+        "embedded", "--model", help="'embedded' (a small model trained from scratch) or hf:PATH (a local causal-LM "
+        "directory or hub id, fine-tuned)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Run directory: model, tokenizer, config, checkpoints, logs, metrics."),
+    fraction: float = typer.Option(1.0, "--fraction", help="Share of train scenes to use (sampled by scene, seeded)."),
+    epochs: float = typer.Option(3.0, "--epochs", help="Passes over the training frames."),
+    max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop cleanly after this long, saving a usable model."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the scene sample, weights and batches."),
+    reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Targets with thoughts and meta action, or the trajectory alone."),
+    lora: bool = typer.Option(True, "--lora/--full", help="hf: models: LoRA adapters or full fine-tuning."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Examples per step (per device)."),
+    lr: float | None = typer.Option(None, "--lr", help="Learning rate (default 1e-3 embedded, 2e-4 LoRA, 5e-5 full)."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."),
+    number_split: str = typer.Option(
+        "paper", "--number-split", help="Embedded tokenizer: 'paper' (23.17 -> 23 . 17) or 'digits' (one token per digit)."
+    ),
+    system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+) -> None:
+    """Fine-tune a local language model to plan (LM loss on the answers, prompt tokens masked).
+
+    The targets are GPT-Driver's answers: reasoning and the human trajectory (or the trajectory
+    alone with --no-reasoning). Checkpoints go to RUN/checkpoints and TensorBoard logs to RUN/logs; rerunning the same command
+    resumes a killed or time-limited run. Runs under 'accelerate launch' for several GPUs.
+
+    Example: gptdriver train --data runs/highway --model embedded --out runs/lm --epochs 5 --max-minutes 30
+    """
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+
+    _torch_threads(threads)
+    hf_logging.disable_progress_bar()
+    config = TrainingConfig(
+        model=model,
+        fraction=fraction,
+        epochs=epochs,
+        max_minutes=max_minutes,
+        seed=seed,
+        reasoning=reasoning,
+        lora=lora,
+        batch_size=batch_size,
+        learning_rate=lr,
+        number_split=number_split,
+        system_variant=system,
+    )
+    result = train_language_model(data, out, config, resume=resume, console=err_console)
+    m = result.metrics
+    if result.resumed_from:
+        console.print(f"resumed from {result.resumed_from}", highlight=False)
+    evaluation = "".join(
+        f", {label} {m[key]:.3f}" for key, label in (("eval_loss", "val loss"), ("eval_l2", "val L2 m")) if key in m
+    )
+    console.print(
+        f"trained {m['parameters']:,} parameters ({m['trainable_parameters']:,} trainable) on {m['train_frames']} frames: "
+        f"step {m['steps']}/{m['max_steps']}, train loss {m['train_loss']:.3f}{evaluation}, "
+        f"{m['train_tokens_per_second']:.0f} tokens/s"
+        + ("; stopped at the time limit (rerun to continue)" if m["stopped_by_time_limit"] else "")
+        + f"; wrote {result.run_dir}",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+@app.command()
+def plan(
+    model: str = typer.Option(..., "--model", help="A run directory (gptdriver train), hf:PATH, or 'embedded' (the packaged checkpoint)."),
+    data: Path = typer.Option(..., "--data", help="Dataset directory."),
+    out: Path = typer.Option(..., "--out", help="Predictions file (JSON lines); a rerun skips the frames already in it."),
+    split: str = typer.Option("val", "--split", help="Split to plan ('all' for every frame)."),
+    reasoning: bool | None = typer.Option(None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as the run was trained)."),
+    batch_size: int = typer.Option(32, "--batch-size", min=1, help="Frames decoded together."),
+    constrained: bool = typer.Option(True, "--constrained/--no-constrained", help="Force the trajectory's format, so every answer parses."),
+    limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
+    max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+) -> None:
+    """Plan a split with a local language model, resumably (a rerun skips frames already done).
+
+    Batched greedy decoding with a KV cache, the trajectory constrained to its format. Each frame's
+    record holds the trajectory (null and the reason when the answer did not parse), the text,
+    token counts and latency.
+
+    Example: gptdriver plan --model runs/lm --data runs/highway --split val --out runs/lm-val.jsonl
+    """
+    import time
+
+    from rich.progress import Progress
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.dataset import load_dataset
+    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.planners.lm.run import load_language_planner
+
+    _torch_threads(threads)
+    hf_logging.disable_progress_bar()
+    frames = load_dataset(data).split(split)[:limit]
+    if not frames:
+        raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
+    planner = load_language_planner(
+        model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens
+    )
+    counts = {"valid": 0, "planned": 0}
+    started = time.perf_counter()
+    with Progress(console=err_console) as progress:
+        task = progress.add_task("planning", total=len(frames))
+
+        def on_batch(plans):
+            counts["planned"] += len(plans)
+            counts["valid"] += sum(p.valid for p in plans)
+            progress.advance(task, len(plans))
+
+        progress.advance(task, 0)
+        planned, skipped = plan_to_file(planner, frames, out, batch_size=batch_size, on_batch=on_batch)
+    seconds = time.perf_counter() - started
+    rate = f", {planned / seconds:.1f} plans/s" if planned else ""
+    console.print(
+        f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
+        f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained else 'off'}",
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,6 +17,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 
+NEAR_MISS_TTC_S = 2.0
+
+
 @dataclass(frozen=True)
 class EgoTrace:
     """The ego at every simulation step of an episode, T steps, ``dt`` seconds apart.
@@ -160,6 +163,8 @@ def aggregate_metrics(episodes: Sequence[EpisodeMetrics]) -> dict:
         "mean_duration_s": float(np.mean([e.duration_s for e in episodes])),
         "mean_min_ttc_s": _mean_of(ttcs),
         "min_ttc_s": min(ttcs) if ttcs else None,
+        # Near misses: a mean of minima is dominated by far, slowly closing leaders; this is not.
+        "episodes_ttc_below_2s": sum(ttc < NEAR_MISS_TTC_S for ttc in ttcs),
         "mean_abs_jerk": _mean_of([e.mean_abs_jerk for e in episodes]),
         "max_abs_jerk": max((e.max_abs_jerk for e in episodes if e.max_abs_jerk is not None), default=None),
         "mean_abs_lateral_acceleration": _mean_of([e.mean_abs_lateral_acceleration for e in episodes]),

@@ -51,76 +51,46 @@ DILU_REFERENCE = {"DiLu (40 memories)": 0.70, "RL baseline (DiLu paper)": 0.69}
 def resolve_planner(spec: str) -> Planner | None:
     """The planner named by a ``--planner`` value; None for ``idm`` (the human driver drives).
 
-    ``embedded`` is the shipped pretrained checkpoint; ``baseline:NAME`` an analytic baseline;
-    anything else a directory: a saved planner (``config.json`` naming it, e.g. a trained ego-mlp)
-    or a language-model run.
+    ``embedded`` (the packaged checkpoint), a language-model run directory and ``hf:PATH`` load as
+    the ``plan`` command loads them (:func:`~gptdriver.planners.lm.run.load_language_planner`);
+    ``baseline:NAME`` is an analytic baseline; another directory is a saved planner (a
+    ``config.json`` naming it, e.g. an ego-mlp saved by ``gptdriver baseline ... --save``).
     """
+    check_planner_spec(spec)
     if spec == IDM_PLANNER:
         return None
-    if spec == "embedded":
-        return _embedded_planner()
     if spec.startswith("baseline:"):
-        return _baseline(spec.removeprefix("baseline:"))
-    path = Path(spec)
-    if not path.is_dir():
-        raise GptDriverError(
-            f"unknown planner {spec!r}: use idm, embedded, baseline:NAME or a run/model directory (none at {spec})"
-        )
+        from gptdriver.planners.registry import make_planner
+
+        return make_planner(spec.removeprefix("baseline:"))
+    from gptdriver.planners.lm.run import PLANNER_NAME, load_language_planner
     from gptdriver.planners.registry import load_planner, read_saved_config
 
-    try:
-        read_saved_config(path)
-    except GptDriverError:
-        pass  # not a saved planner: a language-model run
-    else:
-        return load_planner(path)
-    try:
-        from gptdriver.planners.lm.run import load_language_planner
-    except ImportError:
-        raise GptDriverError(f"{path} is not a saved planner, and this install cannot load language-model runs") from None
-    return load_language_planner(path)
+    if spec == "embedded" or spec.startswith("hf:") or read_saved_config(spec)["planner"] == PLANNER_NAME:
+        return load_language_planner(spec, batch_size=1)
+    return load_planner(spec)
 
 
 def check_planner_spec(spec: str) -> None:
     """Fail fast, without loading any model, on a ``--planner`` value that cannot work."""
-    if spec in (IDM_PLANNER, "embedded"):
+    if spec in (IDM_PLANNER, "embedded") or spec.startswith("hf:"):
         return
     if spec.startswith("baseline:"):
-        _baseline_spec(spec.removeprefix("baseline:"))
+        from gptdriver.planners.registry import baseline_names, planner_spec
+
+        name = spec.removeprefix("baseline:")
+        if name not in baseline_names():
+            raise GptDriverError(f"unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
+        if planner_spec(name).trainable:
+            raise GptDriverError(
+                f"baseline {name} must be trained first (gptdriver baseline {name} --data DATA --out PLANS --save DIR); "
+                f"then pass --planner DIR"
+            )
     elif not Path(spec).is_dir():
         raise GptDriverError(
-            f"unknown planner {spec!r}: use idm, embedded, baseline:NAME or a run/model directory (none at {spec})"
+            f"unknown planner {spec!r}: use idm, embedded, baseline:NAME, hf:PATH or a run/model directory "
+            f"(there is none at {spec})"
         )
-
-
-def _baseline_spec(name: str):
-    from gptdriver.planners.registry import baseline_names, planner_spec
-
-    if name not in baseline_names():
-        raise GptDriverError(f"unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
-    spec = planner_spec(name)
-    if spec.trainable:
-        raise GptDriverError(
-            f"baseline {name} must be trained first (gptdriver baseline {name} --data DATA --out PLANS --save DIR); "
-            f"then pass --planner DIR"
-        )
-    return spec
-
-
-def _baseline(name: str) -> Planner:
-    from gptdriver.planners.registry import make_planner
-
-    _baseline_spec(name)
-    return make_planner(name)
-
-
-def _embedded_planner() -> Planner:
-    """The shipped pretrained checkpoint, found the way the ``plan`` command finds it."""
-    try:
-        from gptdriver.planners.lm.run import load_embedded_planner
-    except ImportError:
-        raise GptDriverError("--planner embedded: this install ships no pretrained checkpoint") from None
-    return load_embedded_planner()
 
 
 # --- settings -----------------------------------------------------------------------------------
@@ -359,7 +329,7 @@ COMPARISON_COLUMNS = (
     ("collisions", "collisions"),
     ("mean_progress_m", "progress (m)"),
     ("mean_speed", "speed (m/s)"),
-    ("mean_min_ttc_s", "min TTC (s)"),
+    ("episodes_ttc_below_2s", "TTC < 2 s"),
     ("mean_abs_jerk", "|jerk| (m/s³)"),
     ("mean_abs_lateral_acceleration", "|lat. acc.| (m/s²)"),
     ("total_off_road_s", "off-road (s)"),

@@ -19,7 +19,6 @@ from __future__ import annotations
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from enum import Enum
-from functools import cached_property
 
 import numpy as np
 import shapely
@@ -28,7 +27,6 @@ from gptdriver.evaluation.occupancy import (
     EGO_FORWARD_OFFSET_M,
     EGO_LENGTH_M,
     EGO_WIDTH_M,
-    box_vertices_px,
     grid_collisions,
 )
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
@@ -60,30 +58,26 @@ class ObjectSteps:
     def __len__(self) -> int:
         return len(self.waypoint)
 
-    @cached_property
-    def vertices_px(self) -> np.ndarray:
-        """(M, 4, 2) rounded grid-image vertices (col, row), computed once per table."""
-        return box_vertices_px(self.centre, self.yaw, self.length, self.width)
-
-    @cached_property
-    def corners(self) -> np.ndarray:
-        """(M, 4, 2) box corners in ego-frame metres."""
-        boxes = np.zeros((len(self), 7))
-        boxes[:, :2], boxes[:, 3], boxes[:, 4], boxes[:, 6] = self.centre, self.length, self.width, self.yaw
+    def corners(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 4, 2) box corners in ego-frame metres of the given rows."""
+        boxes = np.zeros((len(rows), 7))
+        boxes[:, :2], boxes[:, 6] = self.centre[rows], self.yaw[rows]
+        boxes[:, 3], boxes[:, 4] = self.length[rows], self.width[rows]
         return box_corners(boxes)
 
 
 def object_steps(frames: Sequence[Frame], classes: Collection[OccupancyClass]) -> ObjectSteps:
     """The object table of ``frames`` holding objects of the given occupancy classes."""
     waypoints, centres, yaws, lengths, widths = [], [], [], [], []
-    class_cache: dict[str, bool] = {}
+    counts: dict[str, bool] = {}  # category -> counted, looked up once per name
     for index, frame in enumerate(frames):
         categories = frame.objects.categories
         if not categories:
             continue
-        counted = np.array(
-            [class_cache.setdefault(c, occupancy_class(c) in classes) for c in categories], dtype=bool
-        )
+        for category in categories:
+            if category not in counts:
+                counts[category] = occupancy_class(category) in classes
+        counted = np.array([counts[c] for c in categories], dtype=bool)
         mask = frame.truth.object_future_mask & counted[:, None]  # (N, 6)
         obj, step = np.nonzero(mask)
         if obj.size == 0:
@@ -126,7 +120,7 @@ def exact_collisions(positions: np.ndarray, objects: ObjectSteps) -> np.ndarray:
     if close.size == 0:
         return hit
     ego = shapely.polygons(_ego_box_corners(positions[objects.waypoint[close]]))
-    others = shapely.polygons(objects.corners[close])
+    others = shapely.polygons(objects.corners(close))
     touched = shapely.intersects(ego, others)
     hit[objects.waypoint[close[touched]]] = True
     return hit
@@ -143,7 +137,7 @@ def trajectory_collisions(trajectories: np.ndarray, objects: ObjectSteps, method
         raise ValueError(f"{trajectories.shape[0]} trajectories for an object table of {objects.n_frames} frames")
     positions = trajectories.reshape(-1, 2)
     if method is CollisionMethod.GRID:
-        hit = grid_collisions(positions, objects.waypoint, objects.vertices_px)
+        hit = grid_collisions(positions, objects.waypoint, objects.centre, objects.yaw, objects.length, objects.width)
     else:
         hit = exact_collisions(positions, objects)
     return hit.reshape(trajectories.shape[0], FUTURE_STEPS)

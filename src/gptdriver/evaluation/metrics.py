@@ -16,6 +16,10 @@ counts vehicles only, ST-P3/VAD (and BEV-Planner, which builds on them) vehicles
 
 Steps where the human trajectory itself collides are excluded as the reference implementations
 do: such a step never counts as a collision of the plan, and stays in the denominator.
+
+All three use the same grid (VAD's rasterisation, :mod:`.occupancy`). UniAD's own code scores on
+occupancy labels from its occupancy head's ground truth, drawn in a mirrored frame; GPT-Driver's
+UniAD-convention numbers come from those labels, so they can differ from ours by single cells.
 """
 
 from __future__ import annotations

@@ -230,29 +230,42 @@ def ego_cells(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def grid_collisions(
     positions: np.ndarray,
     object_index: np.ndarray,
-    object_vertices: np.ndarray,
+    centre: np.ndarray,
+    yaw: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
 ) -> np.ndarray:
-    """Per waypoint: does the ego box hit an occupied cell?
+    """Per waypoint: does the ego box hit a cell occupied by one of its object boxes?
 
     positions: (W, 2) ego waypoints, metres (one per frame and step, flattened).
     object_index: (M,) which waypoint each object box belongs to (its frame and step).
-    object_vertices: (M, 4, 2) the boxes' rounded image vertices (:func:`box_vertices_px`).
+    centre (M, 2), yaw (M,), length (M,), width (M,): the object boxes, as in :func:`box_vertices_px`.
     Returns (W,) bool.
     """
     rows, cols = ego_cells(positions)  # (W, 32)
     hit = np.zeros(len(positions), dtype=bool)
     if len(object_index) == 0:
         return hit
-    # Cheap pre-filter: the fill never leaves its vertices' bounding box (clipped to the image).
-    low = np.clip(object_vertices.min(axis=1), 0, GRID_CELLS - 1)
-    high = np.clip(object_vertices.max(axis=1), 0, GRID_CELLS - 1)
+    # Pre-filters. The fill never leaves its vertices' bounding box clipped to the image (the tests
+    # check this against OpenCV), and the vertices lie within half a diagonal (+ rounding) of the
+    # centre: a circle test first, exact vertices only for what is left.
     ego_low = np.stack([cols.min(axis=1), rows.min(axis=1)], axis=-1)[object_index]
     ego_high = np.stack([cols.max(axis=1), rows.max(axis=1)], axis=-1)[object_index]
-    near = np.all((low <= ego_high) & (ego_low <= high), axis=1)
-    candidates = np.flatnonzero(near)
+    centre_px = np.column_stack([centre[:, 0] + GRID_HALF_EXTENT_M, GRID_HALF_EXTENT_M - centre[:, 1]]) / GRID_RESOLUTION_M
+    reach = (np.hypot(length, width) / 2 / GRID_RESOLUTION_M + 1.0)[:, None]
+    low = np.clip(np.floor(centre_px - reach), 0, GRID_CELLS - 1)
+    high = np.clip(np.ceil(centre_px + reach), 0, GRID_CELLS - 1)
+    near = np.flatnonzero(np.all((low <= ego_high) & (ego_low <= high), axis=1))
+    if near.size == 0:
+        return hit
+    vertices = box_vertices_px(centre[near], yaw[near], length[near], width[near])
+    low = np.clip(vertices.min(axis=1), 0, GRID_CELLS - 1)
+    high = np.clip(vertices.max(axis=1), 0, GRID_CELLS - 1)
+    overlapping = np.all((low <= ego_high[near]) & (ego_low[near] <= high), axis=1)
+    candidates, vertices = near[overlapping], vertices[overlapping]
     if candidates.size == 0:
         return hit
     waypoint = object_index[candidates]
-    touched = polygon_fill_contains(object_vertices[candidates], rows[waypoint], cols[waypoint]).any(axis=1)
+    touched = polygon_fill_contains(vertices, rows[waypoint], cols[waypoint]).any(axis=1)
     hit[waypoint[touched]] = True
     return hit

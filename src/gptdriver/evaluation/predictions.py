@@ -116,6 +116,8 @@ def write_predictions(path: str | Path, plans: Iterable[Plan], append: bool = Fa
 
     ``append=True`` adds to an existing file (for resumable runs), first removing a torn last line.
     Each line is flushed as it is written, so an interrupted run loses at most the frame in flight.
+    To resume, :func:`read_predictions` the file, plan only the tokens it lacks and append those:
+    a token written twice makes the file unreadable.
     """
     path = Path(path)
     try:

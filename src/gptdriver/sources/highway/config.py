@@ -38,6 +38,8 @@ class EnvDefaults:
     max_lanes: int = 6
 
 
+# The intersection stays on v0: the newer ids' connected-lane neighbour search sees vehicles on the
+# entry lane an exit links to as obstacles, and IDM drivers then reverse out of their exit.
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "highway": EnvDefaults("highway-v0", lanes=4, vehicles_count=50, vehicles_density=1.5, duration=40.0),
     "merge": EnvDefaults("merge-generic-v1", lanes=3, vehicles_count=30, vehicles_density=None, duration=20.0),

@@ -1,7 +1,7 @@
 """A human-like ego in highway-env: an IDM/MOBIL driver in the controlled vehicle's place.
 
 highway-env's controlled vehicle (an ``MDPVehicle``) waits for an agent's actions. To log a
-*human* driving, :func:`build_scene` swaps it for an :class:`HumanDriver` (highway-env's
+*human* driving, :func:`build_scene` swaps it for a :class:`HumanDriver` (highway-env's
 ``IDMVehicle``: IDM keeps the distance, MOBIL changes lanes, and the intersection's regulated road
 makes it yield), both in ``road.vehicles`` and as the env's controlled vehicle. ``IDMVehicle.act``
 ignores the action it is given, so stepping the env with any action lets the ego drive itself while
@@ -128,16 +128,20 @@ def _add_ramp_vehicles(env, rng: np.random.Generator, count: int) -> None:
     """Vehicles on the merge's access ramp, spaced at least 15 m apart, that must merge in."""
     road = env.road
     ramp = road.network.get_lane(("j", "k", 0))
-    placed: list[float] = []
+    # Keep clear of the merging vehicle highway-env already placed on the ramp.
+    placed = [ramp.local_coordinates(v.position)[0] for v in road.vehicles if v.lane_index[:2] == ("j", "k")]
+    added = 0
     for _ in range(10 * count):
-        if len(placed) == count:
+        if added == count:
             break
         longitudinal = float(rng.uniform(10.0, ramp.length - 10.0))
         if all(abs(longitudinal - other) > 15.0 for other in placed):
-            vehicle = HumanDriver(road, ramp.position(longitudinal, 0.0), ramp.heading_at(longitudinal), speed=float(rng.uniform(18, 24)))
-            vehicle.target_speed = float(rng.uniform(26, 30))
+            position, heading = ramp.position(longitudinal, 0.0), ramp.heading_at(longitudinal)
+            vehicle = HumanDriver(road, position, heading, speed=float(rng.uniform(18.0, 24.0)))
+            vehicle.target_speed = float(rng.uniform(26.0, 30.0))
             road.vehicles.append(vehicle)
             placed.append(longitudinal)
+            added += 1
 
 
 def build_scene(config: SimulationConfig, scene_seed: int, destination: str | None = None):
@@ -155,8 +159,7 @@ def build_scene(config: SimulationConfig, scene_seed: int, destination: str | No
         raise GptDriverError(f"{config.env} has no exit {destination!r}; choose from {sorted(exits or [])}")
     destination = destination or drawn
     with warnings.catch_warnings():
-        # gymnasium flags the v0 ids as out of date; the newer ids' connected-lane neighbour search
-        # makes the intersection's IDM vehicles reverse out of their exit, so v0 it is.
+        # gymnasium flags the v0 ids as out of date (see ENV_DEFAULTS for why the intersection keeps one).
         warnings.simplefilter("ignore", DeprecationWarning)
         env = gym.make(config.gym_id, config=env_config(config, destination), render_mode=None).unwrapped
     env.reset(seed=int(scene_seed % 2**31))

@@ -1,0 +1,536 @@
+"""Supervised fine-tuning of a local language model on a dataset's chat examples.
+
+Each train frame becomes GPT-Driver's prompt and its target answer (reasoning and the human
+trajectory, :func:`gptdriver.language.chat.build_chat`). The loss is the language-modelling loss on
+the answer's tokens only: prompt tokens are labelled -100. Training runs on the Hugging Face
+``Trainer``, so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
+
+The run directory (:mod:`gptdriver.planners.lm.run`) gets checkpoints as training goes; a rerun
+with the same ``--out`` resumes from the last complete one (a run killed at any moment loses at
+most the steps since it). ``max_minutes`` stops cleanly, saving a checkpoint and a usable model.
+Evaluations log the validation loss and the validation L2 of a few planned frames (constrained
+decoding, so every frame counts); TensorBoard logs go to ``RUN/logs``.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from gptdriver.dataset import load_dataset, sample_scenes
+from gptdriver.errors import FrameError, GptDriverError
+from gptdriver.frames.types import Frame
+from gptdriver.language.chat import ChatExample, build_chat
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm import run as runs
+from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
+from gptdriver.planners.lm.templates import answer_ids, ensure_chat_template, prompt_ids
+from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
+# Settings a resumed run must share with the run it continues.
+_RESUME_KEYS = ("model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """model: ``embedded`` (a new embedded model) or ``hf:PATH``.
+    fraction: the share of train scenes used (sampled by scene, seeded).
+    epochs, max_steps: how long (max_steps, when set, wins); max_minutes: a wall-clock limit.
+    reasoning: train on reasoning + trajectory, or the trajectory alone.
+    lora: LoRA adapters (``hf:`` models; False: full fine-tuning). lora_rank: their rank.
+    learning_rate: None picks 1e-3 (embedded, from scratch), 2e-4 (LoRA) or 5e-5 (full).
+    number_split, word_vocab_size: the embedded tokenizer; embedded: its model size.
+    system_variant: the system message; None: ``short`` for the embedded model (a constant prompt
+        teaches a model trained from scratch nothing), ``full`` for ``hf:`` models.
+    eval_frames: validation frames planned at each evaluation (the loss uses 4x as many).
+    evaluations: evaluations and checkpoints per run.
+    """
+
+    model: str = runs.EMBEDDED
+    fraction: float = 1.0
+    epochs: float = 3.0
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    seed: int = 0
+    reasoning: bool = True
+    lora: bool = True
+    lora_rank: int = 16
+    batch_size: int = 8
+    learning_rate: float | None = None
+    number_split: str = "paper"
+    word_vocab_size: int = 1536
+    embedded: EmbeddedModelConfig = field(default_factory=EmbeddedModelConfig)
+    system_variant: str | None = None
+    eval_frames: int = 16
+    evaluations: int = 10
+
+    def __post_init__(self):
+        if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
+            raise GptDriverError(f"--model must be 'embedded' or 'hf:PATH' to train, got {self.model!r}")
+        if not 0 < self.fraction <= 1:
+            raise GptDriverError(f"--fraction must be in (0, 1], got {self.fraction}")
+        if not self.epochs > 0:
+            raise GptDriverError(f"--epochs must be positive, got {self.epochs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise GptDriverError(f"max steps must be at least 1, got {self.max_steps}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise GptDriverError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if self.batch_size < 1:
+            raise GptDriverError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if self.learning_rate is not None and not self.learning_rate > 0:
+            raise GptDriverError(f"--lr must be positive, got {self.learning_rate}")
+        if self.eval_frames < 0 or self.evaluations < 1:
+            raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
+        TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
+
+    @property
+    def is_embedded(self) -> bool:
+        return self.model == runs.EMBEDDED
+
+    def resolved(self) -> "TrainingConfig":
+        """The config with its automatic choices filled in."""
+        rate = self.learning_rate or (1e-3 if self.is_embedded else 2e-4 if self.lora else 5e-5)
+        variant = self.system_variant or ("short" if self.is_embedded else "full")
+        return replace(self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Features:
+    """One tokenized example: prompt + answer ids, and labels masking the prompt."""
+
+    input_ids: list[int]
+    labels: list[int]
+
+
+def tokenize_example(tokenizer, example: ChatExample) -> Features:
+    prompt = prompt_ids(tokenizer, example.prompt())
+    answer = answer_ids(tokenizer, example.assistant)
+    return Features(input_ids=prompt + answer, labels=[IGNORE_INDEX] * len(prompt) + answer)
+
+
+class ExampleDataset:
+    """A torch-style dataset of :class:`Features` (dicts of lists, as the Trainer expects)."""
+
+    def __init__(self, features: Sequence[Features]):
+        self.features = list(features)
+
+    def __len__(self) -> int:
+        return len(self.features)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.features[index]
+        return {"input_ids": item.input_ids, "labels": item.labels}
+
+
+def collate(pad_id: int):
+    """Right-pad a batch; padding gets attention 0 and label -100."""
+
+    def collate_batch(items: list[dict]) -> dict:
+        import torch
+
+        width = max(len(item["input_ids"]) for item in items)
+        ids = torch.full((len(items), width), pad_id, dtype=torch.long)
+        labels = torch.full((len(items), width), IGNORE_INDEX, dtype=torch.long)
+        mask = torch.zeros((len(items), width), dtype=torch.long)
+        for row, item in enumerate(items):
+            n = len(item["input_ids"])
+            ids[row, :n] = torch.tensor(item["input_ids"])
+            labels[row, :n] = torch.tensor(item["labels"])
+            mask[row, :n] = 1
+        return {"input_ids": ids, "labels": labels, "attention_mask": mask}
+
+    return collate_batch
+
+
+def chat_examples(frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bool) -> tuple[list, list[ChatExample], int]:
+    """The frames that have a training target, their examples, and how many were skipped."""
+    kept, examples, skipped = [], [], 0
+    for frame in frames:
+        try:
+            examples.append(build_chat(frame, encoder, reasoning=reasoning))
+        except FrameError:  # an incomplete human future: no target
+            skipped += 1
+            continue
+        kept.append(frame)
+    return kept, examples, skipped
+
+
+def validation_l2(model, tokenizer, encoder: PromptEncoder, frames: Sequence[Frame], reasoning: bool, max_new_tokens: int) -> float:
+    """Mean L2 (metres, over frames and the 6 steps) of ``frames`` planned with the current weights.
+    Decoding is constrained, so every frame has a trajectory."""
+    from gptdriver.evaluation.metrics import l2_per_step
+    from gptdriver.planners.lm.local_backend import LocalBackend
+    from gptdriver.planners.lm.planner import LanguageModelPlanner
+
+    backend = LocalBackend(model, tokenizer, batch_size=max(1, len(frames)), max_new_tokens=max_new_tokens)
+    plans = LanguageModelPlanner(backend, encoder, reasoning=reasoning).plan([f.observation for f in frames])
+    planned = np.array([plan.trajectory for plan in plans], dtype=np.float64)
+    truth = np.array([frame.truth.future for frame in frames], dtype=np.float64)
+    return float(l2_per_step(planned, truth).mean())
+
+
+# ---------------------------------------------------------------------------------------------
+# The run: data, tokenizer, model, Trainer
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainingResult:
+    run_dir: Path
+    metrics: dict
+    resumed_from: str | None
+
+
+def train_language_model(data: str | Path, out: str | Path, config: TrainingConfig, *, resume: bool = True, console=None) -> TrainingResult:
+    """Fine-tune ``config.model`` on the train split of ``data`` into the run directory ``out``.
+
+    With ``resume`` an existing run continues from its last checkpoint (its settings must match);
+    without, an existing run is started over.
+    """
+    from accelerate import PartialState
+
+    config = config.resolved()
+    run_dir = Path(out)
+    dataset = load_dataset(data)
+    train_frames = dataset.split("train")
+    if not train_frames:
+        raise GptDriverError(f"{data}: the train split has no frames")
+    if config.fraction < 1:
+        scenes = set(sample_scenes([f.scene_id for f in train_frames], config.fraction, seed=config.seed))
+        train_frames = [f for f in train_frames if f.scene_id in scenes]
+    encoder = PromptEncoder(PromptConfig(system_variant=config.system_variant))
+    train_frames, train_examples, skipped = chat_examples(train_frames, encoder, config.reasoning)
+    if not train_examples:
+        raise GptDriverError(f"{data}: no train frame has a complete human future to learn from")
+    val_frames, val_examples, _ = chat_examples(dataset.split("val"), encoder, config.reasoning)
+
+    state = PartialState()
+    with state.main_process_first():
+        if state.is_main_process:
+            _prepare_run_dir(run_dir, config, resume)
+        tokenizer = _tokenizer(run_dir, config, train_examples, state.is_main_process)
+    if state.is_main_process:
+        runs.write_run_config(run_dir, _run_config(config, tokenizer, data, len(train_frames), skipped))
+
+    limit = config.embedded.max_positions if config.is_embedded else None
+    train_features = _features(tokenizer, train_examples, limit)
+    val_loss_features = _features(tokenizer, val_examples[: 4 * config.eval_frames], limit)
+    model = _model(config, tokenizer)
+    n_parameters = parameter_count(model)
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+    trainer, time_limit = _trainer(
+        model, tokenizer, encoder, config, run_dir, train_features, val_loss_features,
+        val_frames[: config.eval_frames], val_examples[: config.eval_frames], console,
+    )
+    checkpoint = _last_checkpoint(run_dir / runs.CHECKPOINTS_DIR) if resume else None
+    started = time.perf_counter()
+    output = trainer.train(resume_from_checkpoint=str(checkpoint) if checkpoint else None)
+    seconds = time.perf_counter() - started
+    stopped = time_limit is not None and time_limit.stopped
+
+    metrics = {
+        "parameters": n_parameters,
+        "trainable_parameters": trainable,
+        "train_frames": len(train_frames),
+        "skipped_frames": skipped,
+        "steps": trainer.state.global_step,
+        "max_steps": trainer.state.max_steps,
+        "epochs": trainer.state.epoch,
+        "train_loss": output.training_loss,
+        "train_seconds": seconds,
+        "train_tokens_per_second": trainer.state.num_input_tokens_seen / max(output.metrics.get("train_runtime", seconds), 1e-9),
+        "stopped_by_time_limit": stopped,
+        **_last_logged(trainer.state.log_history, ("loss", "eval_loss", "eval_l2")),
+    }
+    if trainer.is_world_process_zero():
+        _save_model(trainer, tokenizer, run_dir)
+        runs.write_metrics(run_dir, metrics)
+        done = runs.read_run_config(run_dir)
+        done.status = "stopped" if stopped else "done"
+        runs.write_run_config(run_dir, done)
+    return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint) if checkpoint else None)
+
+
+def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> None:
+    if run_dir.exists() and not run_dir.is_dir():
+        raise GptDriverError(f"{run_dir} is a file, not a run directory")
+    if not run_dir.exists() or not any(run_dir.iterdir()):
+        return
+    if not runs.is_run_dir(run_dir):
+        raise GptDriverError(f"{run_dir} exists and is not a gptdriver run; choose another --out")
+    previous = runs.read_run_config(run_dir)
+    if not resume:
+        for name in (runs.MODEL_DIR, runs.CHECKPOINTS_DIR, runs.LOGS_DIR):
+            shutil.rmtree(run_dir / name, ignore_errors=True)
+        (run_dir / runs.METRICS_FILE).unlink(missing_ok=True)
+        return
+    mine = config.to_dict()
+    different = [key for key in _RESUME_KEYS if previous.training.get(key) != mine[key]]
+    if different:
+        changes = ", ".join(f"{k}: {previous.training.get(k)!r} -> {mine[k]!r}" for k in different)
+        raise GptDriverError(
+            f"{run_dir} was trained with other settings ({changes}); use another --out, or --no-resume to start over"
+        )
+
+
+def _run_config(config: TrainingConfig, tokenizer, data, n_frames: int, skipped: int) -> runs.RunConfig:
+    prompt = PromptConfig(system_variant=config.system_variant)
+    return runs.RunConfig(
+        model=config.model,
+        reasoning=config.reasoning,
+        prompt=runs.prompt_to_dict(prompt),
+        adapter=config.lora,
+        tokenizer=(
+            TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size).to_dict()
+            if config.is_embedded
+            else None
+        ),
+        embedded=config.embedded.to_dict() if config.is_embedded else None,
+        training={**config.to_dict(), "data": str(Path(data).resolve()), "train_frames": n_frames, "skipped_frames": skipped},
+    )
+
+
+def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExample], is_main: bool):
+    """The embedded tokenizer (trained once, then reloaded on resume) or the base model's."""
+    from transformers import AutoTokenizer
+
+    saved = run_dir / runs.MODEL_DIR
+    if (saved / "tokenizer.json").exists() or (saved / "tokenizer_config.json").exists():
+        return AutoTokenizer.from_pretrained(saved)
+    if config.is_embedded:
+        texts = (text for example in examples for text in (example.system, example.user, example.assistant))
+        tokenizer = train_tokenizer(
+            texts, TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size)
+        )
+    else:
+        path = runs.hf_path(config.model)
+        try:
+            tokenizer = AutoTokenizer.from_pretrained(path)
+        except (OSError, ValueError) as exc:
+            raise GptDriverError(f"{path}: cannot load its tokenizer ({exc})") from None
+        ensure_chat_template(tokenizer, path)
+    if is_main:
+        tokenizer.save_pretrained(saved)
+    return tokenizer
+
+
+def _features(tokenizer, examples: Sequence[ChatExample], max_positions: int | None) -> list[Features]:
+    features = [tokenize_example(tokenizer, example) for example in examples]
+    if max_positions is not None:
+        too_long = [f for f in features if len(f.input_ids) > max_positions]
+        if too_long:
+            raise GptDriverError(
+                f"{len(too_long)} examples are longer than the model's {max_positions} positions "
+                f"(longest {max(len(f.input_ids) for f in too_long)} tokens); shorten the prompts (perception range)"
+            )
+    return features
+
+
+def _model(config: TrainingConfig, tokenizer):
+    if config.is_embedded:
+        return build_embedded_model(config.embedded, tokenizer, seed=config.seed)
+    from transformers import AutoModelForCausalLM
+
+    path = runs.hf_path(config.model)
+    try:
+        model = AutoModelForCausalLM.from_pretrained(path)
+    except (OSError, ValueError) as exc:
+        raise GptDriverError(f"{path}: cannot load a causal language model ({exc})") from None
+    if model.config.pad_token_id is None:
+        model.config.pad_token_id = tokenizer.pad_token_id
+    if not config.lora:
+        return model
+    from peft import LoraConfig, get_peft_model
+
+    lora = LoraConfig(
+        r=config.lora_rank,
+        lora_alpha=2 * config.lora_rank,
+        lora_dropout=0.05,
+        target_modules="all-linear",
+        task_type="CAUSAL_LM",
+    )
+    return get_peft_model(model, lora)
+
+
+def _last_checkpoint(directory: Path) -> Path | None:
+    """The newest complete checkpoint: one killed while being written lacks its trainer state."""
+    if not directory.is_dir():
+        return None
+    candidates = []
+    for path in directory.glob("checkpoint-*"):
+        suffix = path.name.rpartition("-")[2]
+        if suffix.isdigit() and (path / "trainer_state.json").is_file():
+            candidates.append((int(suffix), path))
+    return max(candidates)[1] if candidates else None
+
+
+def _last_logged(history: list[dict], keys: Sequence[str]) -> dict:
+    found = {}
+    for entry in reversed(history):
+        for key in keys:
+            if key in entry and key not in found:
+                found[key] = entry[key]
+    return found
+
+
+def _save_model(trainer, tokenizer, run_dir: Path) -> None:
+    """Write the final model next to the tokenizer, via a temporary directory renamed into place."""
+    target = run_dir / runs.MODEL_DIR
+    partial = run_dir / f".{runs.MODEL_DIR}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    trainer.save_model(str(partial))
+    tokenizer.save_pretrained(partial)
+    retired = run_dir / f".{runs.MODEL_DIR}.old"
+    shutil.rmtree(retired, ignore_errors=True)
+    if target.exists():
+        target.rename(retired)
+    partial.rename(target)
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_features, l2_frames, l2_examples, console):
+    import torch
+    from transformers import Trainer, TrainerCallback, TrainingArguments
+    from transformers.integrations import TensorBoardCallback
+
+    steps_per_epoch = math.ceil(len(train_features) / config.batch_size)
+    total_steps = config.max_steps or max(1, math.ceil(steps_per_epoch * config.epochs))
+    interval = max(1, total_steps // config.evaluations)
+    has_val = bool(val_features)
+    # The validation planner's free-text budget: the longest target answer, with some room.
+    budget = max((len(tokenizer(e.assistant)["input_ids"]) for e in l2_examples), default=32) + 16
+
+    class SFTTrainer(Trainer):
+        def evaluate(self, *args, **kwargs):
+            metrics = super().evaluate(*args, **kwargs)
+            if l2_frames and self.is_world_process_zero():
+                unwrapped = self.accelerator.unwrap_model(self.model)
+                extra = {"eval_l2": validation_l2(unwrapped, tokenizer, encoder, l2_frames, config.reasoning, budget)}
+                self.log(extra)
+                metrics.update(extra)
+            return metrics
+
+    arguments = TrainingArguments(
+        output_dir=str(run_dir / runs.CHECKPOINTS_DIR),
+        per_device_train_batch_size=config.batch_size,
+        per_device_eval_batch_size=config.batch_size,
+        num_train_epochs=config.epochs,
+        max_steps=config.max_steps or -1,
+        learning_rate=config.learning_rate,
+        lr_scheduler_type="cosine",
+        warmup_steps=max(1, total_steps // 30),
+        weight_decay=0.01,
+        logging_steps=max(1, min(interval, total_steps // 50 or 1)),
+        logging_first_step=True,
+        eval_strategy="steps" if has_val else "no",
+        eval_steps=interval,
+        save_strategy="steps",
+        save_steps=interval,
+        save_total_limit=2,
+        report_to="none",
+        disable_tqdm=True,
+        seed=config.seed,
+        data_seed=config.seed,
+        dataloader_num_workers=0,
+        remove_unused_columns=False,
+        include_num_input_tokens_seen="non_padding",
+        train_sampling_strategy="group_by_length",
+        use_cpu=not torch.cuda.is_available(),
+    )
+    progress = _RichProgress(console, TrainerCallback)
+    time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback) if config.max_minutes else None
+    tensorboard = TensorBoardCallback()
+    tensorboard.logging_dir = str(run_dir / runs.LOGS_DIR)
+    trainer = SFTTrainer(
+        model=model,
+        args=arguments,
+        data_collator=collate(tokenizer.pad_token_id),
+        train_dataset=ExampleDataset(train_features),
+        eval_dataset=ExampleDataset(val_features) if has_val else None,
+        processing_class=tokenizer,
+        callbacks=[tensorboard, progress.callback] + ([time_limit.callback] if time_limit else []),
+    )
+    from transformers.trainer_callback import PrinterCallback, ProgressCallback
+
+    for default in (PrinterCallback, ProgressCallback):
+        trainer.remove_callback(default)
+    return trainer, time_limit
+
+
+class _TimeLimit:
+    """Ask the Trainer to save and stop once ``seconds`` of this invocation have passed."""
+
+    def __init__(self, seconds: float, base):
+        self.seconds = seconds
+        self.stopped = False
+        outer = self
+
+        class Callback(base):
+            def on_train_begin(self, args, state, control, **kwargs):
+                outer.started = time.monotonic()
+
+            def on_step_end(self, args, state, control, **kwargs):
+                if time.monotonic() - outer.started > outer.seconds and state.global_step < state.max_steps:
+                    control.should_training_stop = True
+                    control.should_save = True
+                    outer.stopped = True
+
+        self.callback = Callback()
+
+
+class _RichProgress:
+    """A rich progress bar with the latest train loss, validation loss and validation L2."""
+
+    def __init__(self, console, base):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.progress = Progress(
+            TextColumn("training"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[metrics]}"),
+            console=console,
+            transient=False,
+        )
+        self.task = None
+        self.latest: dict[str, float] = {}
+        outer = self
+
+        class Callback(base):
+            def on_train_begin(self, args, state, control, **kwargs):
+                if state.is_world_process_zero:
+                    outer.progress.start()
+                    outer.task = outer.progress.add_task("train", total=state.max_steps, completed=state.global_step, metrics="")
+
+            def on_step_end(self, args, state, control, **kwargs):
+                if outer.task is not None:
+                    outer.progress.update(outer.task, completed=state.global_step)
+
+            def on_log(self, args, state, control, logs=None, **kwargs):
+                if outer.task is None or not logs:
+                    return
+                for key, label in (("loss", "loss"), ("eval_loss", "val loss"), ("eval_l2", "val L2")):
+                    if key in logs:
+                        outer.latest[label] = logs[key]
+                text = "  ".join(f"{label} {value:.3f}" for label, value in outer.latest.items())
+                outer.progress.update(outer.task, metrics=text)
+
+            def on_train_end(self, args, state, control, **kwargs):
+                if outer.task is not None:
+                    outer.progress.update(outer.task, completed=state.global_step)
+                    outer.progress.stop()
+
+        self.callback = Callback()

@@ -96,3 +96,17 @@ def test_user_errors_are_one_line_and_exit_1(tmp_path, capsys, dataset):
         code, stdout, stderr = run(capsys, "evaluate", *args)
         assert code == 1 and message in stderr, (args, stderr)
         assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_a_split_without_any_complete_future_is_an_error(tmp_path, capsys):
+    import dataclasses
+
+    from gptdriver.frames.types import Frame
+
+    frame = make_frame(token="end-of-scene")
+    truth = dataclasses.replace(frame.truth, future_mask=np.array([True, True, True, False, False, False]))
+    data = write_dataset(tmp_path / "d", [Frame.build(frame.observation, truth)], source="test", splits={"val": ["scene-0"]})
+    pred = tmp_path / "p.jsonl"
+    write_predictions(pred, [Plan("end-of-scene", None, failure="x")])
+    code, _, stderr = run(capsys, "evaluate", "--data", data, "--pred", pred)
+    assert code == 1 and "no frame of the split has a complete 6-step human future" in stderr

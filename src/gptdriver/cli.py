@@ -10,12 +10,16 @@ import json
 import sys
 from pathlib import Path
 
-import click
 import typer
 from rich.console import Console
 from rich.markup import escape
 
 from gptdriver.errors import GptDriverError
+
+try:  # typer >= 0.29 raises the usage errors of the click copy it bundles, not click's own.
+    from typer._click.exceptions import ClickException
+except ImportError:  # pragma: no cover - older typer uses click itself
+    from click import ClickException
 
 app = typer.Typer(
     name="gptdriver",
@@ -37,12 +41,12 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (also the console script's entry point)."""
     try:
         app(args=argv, prog_name="gptdriver", standalone_mode=False)
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         return exc.exit_code
-    except click.ClickException as exc:
+    except ClickException as exc:
         exc.show()
         return exc.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         err_console.print("aborted")
         return 130
     except GptDriverError as exc:

@@ -53,6 +53,7 @@ def test_an_unknown_exit_is_refused():
         build_scene(_config("intersection"), 0, destination="o9")
 
 
+@pytest.mark.slow
 def test_default_highway_traffic_is_dense():
     result = simulate_scene(_config("highway", duration=8.0), 1)
     assert len(result.frames) == 2 * 8 - 9

@@ -194,39 +194,56 @@ def test_a_failed_prompt_is_requested_again_on_resume(served, tmp_path):
 
 KILLED_RUN = """
 import sys
-from gptdriver.planners.lm.backend import ChatPrompt
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
-url, ledger, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-prompts = [ChatPrompt("You plan.", " ".join(["word"] * (i + 1))) for i in range(n)]
-OpenAIBackend("fake-model", base_url=url, ledger=ledger, max_concurrency=2).complete(prompts)
+from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.planners.lm.planning import plan_to_file
+from gptdriver.testing import make_frame
+url, ledger, out, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+frames = [make_frame(f"f{i:02d}", speed=1.0 + i) for i in range(n)]
+planner = LanguageModelPlanner(OpenAIBackend("fake-model", base_url=url, ledger=ledger, max_concurrency=2))
+plan_to_file(planner, frames, out, batch_size=4)
 """
 
 
-def test_a_run_killed_midway_resumes_without_duplicates(served, tmp_path):
+def test_a_planning_run_killed_midway_resumes_without_duplicates(served, tmp_path):
+    from gptdriver.evaluation.predictions import read_predictions
+    from gptdriver.planners.lm.planner import LanguageModelPlanner
+    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.testing import make_frame
+
     server, fake, _ = served
     fake.seconds_per_call = 0.05
-    path, n = tmp_path / "ledger.jsonl", 30
-    run = subprocess.Popen([sys.executable, "-c", KILLED_RUN, server.base_url + "/v1", str(path), str(n)])
+    ledger, out, n = tmp_path / "ledger.jsonl", tmp_path / "plans.jsonl", 24
+    url = server.base_url + "/v1"
+    run = subprocess.Popen([sys.executable, "-c", KILLED_RUN, url, str(ledger), str(out), str(n)])
     try:
         deadline = time.monotonic() + 60
-        while len(read_ledger(path)) < 8:
+        # Kill it in the middle of a batch: answers paid for, but the batch's plans not yet written.
+        while len(read_ledger(ledger)) < 10:
             assert run.poll() is None, "the run ended before it was killed"
             assert time.monotonic() < deadline, "the run made no progress"
-            time.sleep(0.02)
+            time.sleep(0.01)
         run.kill()
     finally:
         run.kill()
         run.wait(timeout=10)
-    done_before = len(read_ledger(path))
-    assert done_before < n
-    resumed = OpenAIBackend("fake-model", base_url=server.base_url + "/v1", ledger=path, max_concurrency=2)
-    completions = resumed.complete(prompts(n))
-    assert all(c.error is None for c in completions)
-    assert resumed.reused == done_before and resumed.usage_summary().requests == n - done_before
-    entries = read_ledger(path)
-    assert sorted(e.prompt_key for e in entries) == sorted({prompt_key("fake-model", p, True) for p in prompts(n)})
-    # Only requests in flight at the kill (at most max_concurrency) reached the server twice.
+    paid_before = len(read_ledger(ledger))
+    planned_before = len(read_predictions(out)) if out.exists() else 0
+    assert planned_before < n and paid_before < n
+
+    frames = [make_frame(f"f{i:02d}", speed=1.0 + i) for i in range(n)]
+    backend = OpenAIBackend("fake-model", base_url=url, ledger=ledger, max_concurrency=2)
+    planned, skipped = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=4)
+    assert (planned, skipped) == (n - planned_before, planned_before)
+    plans = read_predictions(out)  # raises on a token written twice
+    assert sorted(plans) == sorted(f.token for f in frames) and all(p.valid for p in plans.values())
+    # Answers paid for before the kill are reused, not bought again...
+    assert backend.reused == paid_before - planned_before
+    assert backend.usage_summary().requests == n - paid_before
+    # ...so only requests in flight at the kill (at most max_concurrency) reached the server twice.
     assert n <= len(fake.prompts) <= n + 2
+    keys = [e.prompt_key for e in read_ledger(ledger)]
+    assert len(keys) == len(set(keys)) == n
 
 
 def test_the_api_key_is_never_logged_or_recorded(monkeypatch, tmp_path, caplog):

@@ -423,6 +423,21 @@ def report(
     _say(f"wrote {files.markdown}, {files.metrics} and {len(files.charts)} charts")
 
 
+@app.command()
+def merge(
+    datasets: list[Path] = typer.Argument(..., help="Dataset directories to merge."),
+    out: Path = typer.Option(..., "--out", help="The merged dataset directory."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
+) -> None:
+    """Merge datasets (e.g. four simulated environments, or simulation + NGSIM); scenes keep their splits."""
+    from gptdriver.dataset.info import dataset_info
+    from gptdriver.dataset.merge import merge_datasets
+
+    merge_datasets(datasets, out, overwrite=overwrite)
+    summary = dataset_info(out)
+    console.print(f"wrote {out}: {summary['frames']} frames, {summary['scenes']} scenes, splits {summary['splits']}")
+
+
 # ---------------------------------------------------------------------------------------------
 # Language: prompts, reasoning targets, fine-tuning files, tokens
 # ---------------------------------------------------------------------------------------------
@@ -877,7 +892,9 @@ def finetune_openai_command(
 
 @app.command()
 def serve(
-    model: Path = typer.Option(..., "--model", help="A language-planner run directory (embedded or Hugging Face model)."),
+    model: str = typer.Option(
+        ..., "--model", help="What to serve: a run directory made by 'gptdriver train', 'embedded' or hf:PATH."
+    ),
     port: int = typer.Option(8000, "--port", min=0, max=65535, help="TCP port to listen on."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on; the default serves this machine only."),
     max_batch: int = typer.Option(8, "--max-batch", min=1, help="Most prompts the model answers in one batch."),
@@ -901,14 +918,21 @@ def serve(
     """
     from gptdriver.serving.faults import FaultInjector
     from gptdriver.serving.runs import app_for_run
+    from gptdriver.serving.server import listen
     from gptdriver.serving.server import serve as serve_app
 
     injector = FaultInjector.parse(faults) if faults else None
-    app_ = app_for_run(model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000)
-    if injector is not None:
-        err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")
-    console.print(f"serving {model} on http://{host}:{port}/v1 (Ctrl+C stops)", highlight=False)
-    serve_app(app_, host=host, port=port)
+    listener = listen(host, port)
+    try:
+        console.print(f"loading {model}", highlight=False, soft_wrap=True)
+        app_ = app_for_run(model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000)
+        if injector is not None:
+            err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")
+        bound = listener.getsockname()[1]
+        console.print(f"serving {model} on http://{host}:{bound}/v1 (Ctrl+C stops)", highlight=False, soft_wrap=True)
+        serve_app(app_, listener)
+    finally:
+        listener.close()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -67,6 +67,9 @@ def resolve_planner(spec: str) -> Planner | None:
     from gptdriver.planners.registry import load_planner, read_saved_config
 
     if spec == "embedded" or spec.startswith("hf:") or read_saved_config(spec)["planner"] == PLANNER_NAME:
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()  # one bar per worker would garble the episode bar
         return load_language_planner(spec, batch_size=1)
     return load_planner(spec)
 

@@ -53,6 +53,7 @@ def create_app(
     *,
     planner_factory: PlannerFactory | None = None,
     model_name: str | None = None,
+    default_reasoning: bool = True,
     faults: FaultInjector | None = None,
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
@@ -62,6 +63,8 @@ def create_app(
     planner_factory: builds the ``/v1/plan`` planner around the (batching) backend it is given;
         None leaves ``/v1/plan`` answering 503.
     model_name: the name clients see (``model`` in responses); the backend's name by default.
+    default_reasoning: what a chat request without the ``reasoning`` extension asks for (the way
+        the served model was trained).
     faults: injected into ``/v1/`` requests, for testing clients; None (the default) injects none.
     """
     batching = BatchingBackend(backend, max_batch=max_batch, max_wait_s=batch_wait_s)
@@ -128,7 +131,8 @@ def create_app(
             prompt = request.chat_prompt()
         except ValueError as exc:
             raise HTTPException(400, str(exc)) from None
-        completion = batching.complete([prompt], reasoning=request.reasoning)[0]
+        reasoning = default_reasoning if request.reasoning is None else request.reasoning
+        completion = batching.complete([prompt], reasoning=reasoning)[0]
         if completion.error is not None:
             raise HTTPException(500, f"the backend failed: {completion.error}")
         return ChatCompletionResponse(

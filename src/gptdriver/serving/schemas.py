@@ -37,7 +37,8 @@ class ChatMessage(BaseModel):
 class ChatCompletionRequest(BaseModel):
     """What OpenAI clients send. The model decodes with its own settings: temperature and
     max_tokens are accepted for compatibility. ``reasoning`` (an extension; send it with the SDK's
-    ``extra_body``) False asks the backend for the trajectory only."""
+    ``extra_body``) False asks the backend for the trajectory only; unset, the server asks the way
+    its model was trained."""
 
     model_config = ConfigDict(extra="ignore")
 
@@ -48,7 +49,7 @@ class ChatCompletionRequest(BaseModel):
     temperature: float | None = Field(default=None, ge=0, le=2)
     n: int = 1
     stream: bool = False
-    reasoning: bool = True
+    reasoning: bool | None = None
 
     def chat_prompt(self) -> ChatPrompt:
         """System and user messages joined into GPT-Driver's two-part prompt.

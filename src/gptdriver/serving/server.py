@@ -53,7 +53,7 @@ class ServerThread:
     def __enter__(self) -> "ServerThread":
         import uvicorn
 
-        listener = _listen(self.host, self.requested_port)
+        listener = listen(self.host, self.requested_port)
         self.port = listener.getsockname()[1]
         config = uvicorn.Config(
             self.app,
@@ -87,8 +87,9 @@ class ServerThread:
         self.port = None
 
 
-def _listen(host: str, port: int) -> socket.socket:
-    """A bound socket for uvicorn; a taken port or a bad address is the user's to fix."""
+def listen(host: str, port: int) -> socket.socket:
+    """A bound socket for uvicorn (port 0: a free one); a taken port or a bad address is the
+    user's to fix. Binding before loading a model reports those at once."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # IPPROTO_TCP explicitly: asyncio only sets TCP_NODELAY on connections of such sockets, and
     # without it every response waits ~40 ms on Nagle and delayed ACKs.
@@ -102,9 +103,8 @@ def _listen(host: str, port: int) -> socket.socket:
     return listener
 
 
-def serve(app: FastAPI, host: str = LOOPBACK, port: int = 8000) -> None:
-    """Serve in the foreground until interrupted (Ctrl+C)."""
+def serve(app: FastAPI, listener: socket.socket) -> None:
+    """Serve on a socket from :func:`listen`, in the foreground, until interrupted (Ctrl+C)."""
     import uvicorn
 
-    listener = _listen(host, port)
     uvicorn.Server(uvicorn.Config(app, log_level="info")).run(sockets=[listener])

@@ -98,6 +98,13 @@ def decode(
     """
     import torch
 
+    with torch.inference_mode():
+        return _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache)
+
+
+def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache):
+    import torch
+
     stats = DecodeStats()
     stop_ids = _stop_ids(model, tokenizer)
     # Role and padding tokens never belong inside an answer.

@@ -67,7 +67,7 @@ class IntersectionDriver(HumanDriver):
 INTERSECTION_EXITS = {"o3": "right", "o2": "straight", "o1": "left"}
 ROUNDABOUT_EXITS = {"exr": "first exit (right)", "nxr": "straight", "wxr": "third exit (left)"}
 
-TRUCK_SHARE = 0.15  # of the highway traffic
+TRUCK_SHARE = 0.4  # of the highway's right-lane traffic
 # The highway ego is keener to overtake than the traffic (highway-env's MOBIL threshold is 0.2).
 EGO_LANE_CHANGE_MIN_ACC_GAIN = 0.05  # m/s^2
 
@@ -115,10 +115,18 @@ def _spread_target_speeds(vehicles, rng: np.random.Generator, low: float, high: 
         vehicle.target_speed = float(rng.uniform(low, high))
 
 
-def _make_trucks(road, ego: Vehicle, rng: np.random.Generator) -> None:
-    """Turn a share of the traffic into slow trucks, so that the others overtake and brake."""
+def _keep_right_speeds(vehicles, rng: np.random.Generator, lanes: int) -> None:
+    """Desired speeds that rise from the right lane (about 20 m/s) to the left one (about 28 m/s),
+    as on a real highway: lanes differ, so MOBIL finds gains in changing lane."""
+    for vehicle in vehicles:
+        leftness = 1.0 - vehicle.lane_index[2] / max(lanes - 1, 1)  # lane 0 is the leftmost
+        vehicle.target_speed = float(20.0 + 8.0 * leftness + rng.uniform(-2.0, 2.0))
+
+
+def _make_trucks(road, ego: Vehicle, rng: np.random.Generator, lanes: int) -> None:
+    """Turn a share of the right-lane traffic into slow trucks, which the others overtake."""
     for vehicle in list(road.vehicles):
-        if vehicle is not ego and rng.random() < TRUCK_SHARE:
+        if vehicle is not ego and vehicle.lane_index[2] == lanes - 1 and rng.random() < TRUCK_SHARE:
             truck = Truck.create_from(vehicle)
             truck.target_speed = float(rng.uniform(16.0, 22.0))
             _replace_vehicle(road, vehicle, truck)
@@ -175,8 +183,8 @@ def build_scene(config: SimulationConfig, scene_seed: int, destination: str | No
         chosen = others[int(rng.integers(len(others) // 4, len(others) // 2 + 1))]
         ego = traffic_class.create_from(chosen)
         _replace_vehicle(road, chosen, ego)
-        _spread_target_speeds([v for v in road.vehicles if v is not ego], rng, 20.0, 30.0)
-        _make_trucks(road, ego, rng)
+        _keep_right_speeds([v for v in road.vehicles if v is not ego], rng, config.lanes)
+        _make_trucks(road, ego, rng, config.lanes)
         ego.target_speed = float(rng.uniform(26.0, 30.0))
         ego.LANE_CHANGE_MIN_ACC_GAIN = EGO_LANE_CHANGE_MIN_ACC_GAIN
         # As in highway-env's fast highway: only collisions that involve the ego are checked, which

@@ -1,0 +1,286 @@
+"""The main job, ``gptdriver demo``: the whole GPT-Driver pipeline on the embedded default.
+
+Stages, each resumable (a rerun with the same ``--out`` skips or continues what is done):
+
+1. **data**: simulate highway, merge, roundabout and intersection scenes, and merge them;
+2. **language**: build the prompts and chain-of-thought labels (an export of the train split);
+3. **train**: fine-tune the embedded language model (from the shipped checkpoint, unless
+   ``--from-scratch``);
+4. **plan**: plan the val split with it;
+5. **baselines**: plan the same frames with constant velocity, constant acceleration, the ego MLP and
+   the object-aware MLP;
+6. **report**: evaluate everything in the UniAD convention and write ``report.md``,
+   ``metrics.json``, the charts and a handful of reasoning figures.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from gptdriver.errors import GptDriverError
+
+ENVIRONMENTS = ("highway", "merge", "roundabout", "intersection")
+LM_NAME = "gpt-driver"
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
+    (None: the environment's default); the language model trains for at most ``train_minutes``."""
+
+    name: str
+    scenes: dict[str, int]
+    duration: float | None
+    train_minutes: float
+    train_epochs: float
+    max_val_frames: int | None
+    figures: int = 6
+    seed: int = 0
+
+
+PRESETS = {
+    "quick": DemoPreset(
+        name="quick",
+        scenes={"highway": 3, "merge": 3, "roundabout": 3, "intersection": 6},
+        duration=15.0,
+        train_minutes=1.5,
+        train_epochs=2.0,
+        max_val_frames=96,
+        figures=4,
+    ),
+    "default": DemoPreset(
+        name="default",
+        scenes={"highway": 24, "merge": 24, "roundabout": 24, "intersection": 48},
+        duration=None,
+        train_minutes=15.0,
+        train_epochs=6.0,
+        max_val_frames=640,
+        figures=8,
+    ),
+}
+
+
+@dataclass
+class DemoResult:
+    out: Path
+    metrics: dict
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _stage(console: Console, number: int, title: str) -> None:
+    console.rule(f"[bold]{number}/6 {title}")
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+    )
+
+
+def _simulate(out: Path, preset: DemoPreset, console: Console) -> Path:
+    from gptdriver.dataset.merge import merge_datasets
+    from gptdriver.dataset.store import read_manifest
+    from gptdriver.errors import DatasetError
+    from gptdriver.sources.highway.config import SimulationConfig
+    from gptdriver.sources.highway.simulate import simulate_dataset
+
+    def complete(path: Path) -> bool:
+        try:
+            read_manifest(path)
+            return True
+        except DatasetError:
+            return False
+
+    mixed = out / "data" / "mixed"
+    if complete(mixed):
+        console.print(f"data: reusing {mixed}")
+        return mixed
+    parts = []
+    for index, env in enumerate(ENVIRONMENTS):
+        path = out / "data" / env
+        if not complete(path):
+            config = SimulationConfig(env=env, scenes=preset.scenes[env], seed=preset.seed + index, duration=preset.duration)
+            console.print(f"simulating {preset.scenes[env]} {env} scenes")
+            simulate_dataset(config, path, overwrite=path.exists())
+        parts.append(path)
+    merge_datasets(parts, mixed, overwrite=mixed.exists())
+    return mixed
+
+
+def _export_language(data: Path, out: Path, console: Console) -> None:
+    from gptdriver.dataset import load_dataset
+    from gptdriver.language.chat import build_chat
+    from gptdriver.language.prompts import PromptConfig, PromptEncoder
+
+    target = out / "language" / "examples.txt"
+    if target.exists():
+        console.print(f"language: reusing {target.parent}")
+        return
+    frames = [f for f in load_dataset(data).split("train") if f.truth.future_mask.all()]
+    if not frames:
+        raise GptDriverError(f"{data}: no train frame has a complete future")
+    encoder = PromptEncoder(PromptConfig())
+    # A few complete examples, to read: the model is trained on the same messages.
+    picks = [frames[i] for i in range(0, len(frames), max(1, len(frames) // 3))][:3]
+    lines = []
+    for frame in picks:
+        example = build_chat(frame, encoder, reasoning=True)
+        lines += [f"=== {frame.token} ===", "--- system ---", example.system, "--- user ---", example.user,
+                  "--- assistant ---", example.assistant, ""]
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text("\n".join(lines))
+    console.print(f"language: {len(frames)} train examples; three of them written to {target}")
+
+
+def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = 32) -> None:
+    from gptdriver.planners.lm.planning import plan_to_file
+
+    with _progress(console) as progress:
+        task = progress.add_task(label, total=len(frames))
+        done_before = [0]
+
+        def advance(plans):
+            progress.advance(task, len(plans))
+
+        planned, skipped = plan_to_file(planner, frames, path, batch_size=batch_size, on_batch=advance)
+        done_before[0] = skipped
+        progress.update(task, completed=len(frames))
+
+
+def _val_frames(data: Path, preset: DemoPreset):
+    from gptdriver.dataset import load_dataset
+
+    frames = load_dataset(data).split("val")
+    if preset.max_val_frames is not None and len(frames) > preset.max_val_frames:
+        # An even spread over the split, so every environment stays represented.
+        step = len(frames) / preset.max_val_frames
+        frames = [frames[int(i * step)] for i in range(preset.max_val_frames)]
+    if not frames:
+        raise GptDriverError(f"{data}: the val split is empty; simulate more scenes")
+    return frames
+
+
+def run_demo(
+    out: str | Path,
+    preset: DemoPreset,
+    *,
+    from_scratch: bool = False,
+    console: Console | None = None,
+    log: Callable[[str], None] | None = None,
+) -> DemoResult:
+    """Run (or resume) the demo into ``out``; returns the metrics of every planner."""
+    from gptdriver.dataset import load_dataset
+    from gptdriver.evaluation.evaluate import evaluate_plans
+    from gptdriver.evaluation.predictions import read_predictions
+    from gptdriver.planners.lm.run import load_language_planner, packaged_embedded_dir
+    from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+    from gptdriver.planners.registry import baseline_names, fit_baseline
+    from gptdriver.reports.reasoning_figure import draw_reasoning_figure
+    from gptdriver.reports.report import write_json, write_report
+
+    console = console or Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = round(now - clock, 1)
+        clock = now
+
+    _stage(console, 1, "simulate a mixed dataset")
+    data = _simulate(out, preset, console)
+    lap("data")
+
+    _stage(console, 2, "prompts and chain-of-thought labels")
+    _export_language(data, out, console)
+    lap("language")
+
+    _stage(console, 3, "fine-tune the embedded language model")
+    start_from = None if from_scratch else packaged_embedded_dir()
+    config = TrainingConfig(
+        model="embedded",
+        epochs=preset.train_epochs,
+        max_minutes=preset.train_minutes,
+        seed=preset.seed,
+        **({"init_from": str(start_from)} if start_from is not None and (start_from / "run.json").exists() else {}),
+    )
+    run_dir = out / "model"
+    result = train_language_model(data, run_dir, config, resume=True, console=console)
+    console.print(f"trained: {json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}")
+    lap("train")
+
+    _stage(console, 4, "plan the val split with the language model")
+    frames = _val_frames(data, preset)
+    predictions = out / "predictions"
+    planner = load_language_planner(run_dir)
+    _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning")
+    lap("plan")
+
+    _stage(console, 5, "baselines")
+    train_frames = load_dataset(data).split("train")
+    for name in baseline_names():
+        path = predictions / f"{name}.jsonl"
+        baseline = fit_baseline(name, train_frames, seed=preset.seed)
+        _plan_with_progress(baseline, frames, path, console, name, batch_size=256)
+    lap("baselines")
+
+    _stage(console, 6, "evaluate and report")
+    plans = {LM_NAME: read_predictions(predictions / f"{LM_NAME}.jsonl")}
+    plans.update({name: read_predictions(predictions / f"{name}.jsonl") for name in baseline_names()})
+    results = {name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()}
+    write_report(out, results, title=f"gptdriver demo ({preset.name})")
+    figures = out / "figures"
+    lm_plans = plans[LM_NAME]
+    chosen = _interesting_frames(frames, lm_plans, preset.figures)
+    for frame in chosen:
+        draw_reasoning_figure(frame, lm_plans.get(frame.token), figures / f"{frame.token}.png")
+    lap("report")
+
+    metrics = {name: r.to_dict() for name, r in results.items()}
+    summary = {"preset": asdict(preset), "seconds": seconds, "training": result.metrics, "planners": metrics}
+    write_json(out / "demo.json", summary)
+    _summary_table(results, console)
+    console.print(f"wrote {out / 'report.md'}, {out / 'metrics.json'}, charts, and {len(chosen)} figures in {figures}")
+    return DemoResult(out=out, metrics=metrics, seconds=seconds)
+
+
+def _interesting_frames(frames, plans, count: int):
+    """Frames worth a figure: turns and frames with notable objects first, then the rest."""
+    def score(frame):
+        plan = plans.get(frame.token)
+        return (
+            plan is not None and bool(plan.notable_objects),
+            frame.command.value != "FORWARD",
+            plan is not None and not plan.valid,
+        )
+
+    return sorted(frames, key=score, reverse=True)[:count]
+
+
+def _summary_table(results, console: Console) -> None:
+    table = Table(title="open-loop results on the val split (UniAD convention)")
+    for column in ("planner", "L2 1s", "L2 2s", "L2 3s", "L2 avg", "coll. avg %", "invalid %"):
+        table.add_column(column, justify="right" if column != "planner" else "left")
+    for name, result in results.items():
+        l2, collision = result.l2, result.collision
+        fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        table.add_row(name, fmt(l2["1s"]), fmt(l2["2s"]), fmt(l2["3s"]), fmt(l2["avg"]), fmt(collision["avg"]),
+                      f"{100 * result.invalid_share:.1f}")
+    console.print(table)
+
+
+def preset_named(name: str, **overrides) -> DemoPreset:
+    if name not in PRESETS:
+        raise GptDriverError(f"unknown preset {name!r}; choose {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,118 @@
+"""What every experiment shares: its settings record, resumable per-cell results, names on disk.
+
+An experiment directory::
+
+    OUT/
+      experiment.json   the experiment's name and the settings its results depend on
+      runs/...          one JSON per finished cell (a method at a fraction, a model on a split, ...)
+
+Cells are written atomically as soon as they are done, so a killed run loses at most the cell in
+flight; a rerun into the same OUT reads the finished cells and computes only the others. Rerunning
+with settings that change the numbers (another seed, dataset or convention) is refused rather than
+mixing incomparable cells.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping
+from pathlib import Path
+
+from gptdriver.errors import GptDriverError
+from gptdriver.reports.report import write_json
+
+SETTINGS_FILE = "experiment.json"
+RUNS_DIR = "runs"
+
+
+def check_settings(out: Path, experiment: str, settings: Mapping) -> None:
+    """Record ``settings`` in ``out`` on the first run; on a rerun, refuse settings that differ."""
+    path = out / SETTINGS_FILE
+    record = {"experiment": experiment, "settings": json.loads(json.dumps(dict(settings)))}
+    if path.exists():
+        try:
+            previous = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc}); delete it to start over") from None
+        if not isinstance(previous, dict) or previous.get("experiment") != experiment:
+            found = previous.get("experiment") if isinstance(previous, dict) else None
+            raise GptDriverError(f"{out} holds a {found!r} experiment, not {experiment!r}; choose another --out")
+        old = previous.get("settings") or {}
+        changed = [key for key in sorted(set(old) | set(record["settings"])) if old.get(key) != record["settings"].get(key)]
+        if changed:
+            changes = ", ".join(f"{key}: {old.get(key)!r} -> {record['settings'].get(key)!r}" for key in changed)
+            raise GptDriverError(
+                f"{out} was run with other settings ({changes}); its results would not compare: "
+                "use another --out, or delete it to start over"
+            )
+        return
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GptDriverError(f"cannot create {out}: {exc.strerror or exc}") from None
+    write_json(path, record)
+
+
+class CellStore:
+    """Finished cells as JSON files under ``OUT/runs``: ``load`` the done ones, ``save`` each new one."""
+
+    def __init__(self, out: Path):
+        self.root = out / RUNS_DIR
+
+    def directory(self, *parts: str) -> Path:
+        """The directory of a cell (its predictions, models and result live there)."""
+        path = self.root.joinpath(*parts)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def result_path(self, *parts: str) -> Path:
+        return self.root.joinpath(*parts) / "result.json"
+
+    def load(self, *parts: str) -> dict | None:
+        """The cell's stored record, or None when it is not done yet."""
+        path = self.result_path(*parts)
+        if not path.exists():
+            return None
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc}); delete it and rerun to redo the cell") from None
+        if not isinstance(record, dict):
+            raise GptDriverError(f"{path}: expected a JSON object; delete it and rerun to redo the cell")
+        return record
+
+    def save(self, record: Mapping, *parts: str) -> Path:
+        path = self.result_path(*parts)
+        write_json(path, dict(record))
+        return path
+
+
+def fraction_key(fraction: float) -> str:
+    """The directory name of a training fraction: ``fraction-0.1``."""
+    return f"fraction-{fraction:g}"
+
+
+def fraction_label(fraction: float) -> str:
+    """A fraction as the paper writes it: ``1%``, ``10%``, ``0.5%``."""
+    return f"{100 * fraction:g}%"
+
+
+def parse_fractions(text: str) -> tuple[float, ...]:
+    """``"0.01,0.1,1"`` as sorted distinct fractions in (0, 1]; a clear error for anything else."""
+    values = []
+    for piece in text.split(","):
+        piece = piece.strip()
+        try:
+            value = float(piece)
+        except ValueError:
+            raise GptDriverError(f"--fractions: {piece!r} is not a number; give e.g. 0.01,0.1,0.5,1.0") from None
+        if not 0.0 < value <= 1.0:
+            raise GptDriverError(f"--fractions: {value:g} is not in (0, 1]; fractions are shares of the train scenes")
+        values.append(value)
+    return tuple(sorted(set(values)))
+
+
+def file_name(text: str) -> str:
+    """``text`` made safe as one path component (frame tokens, model names)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "unnamed"

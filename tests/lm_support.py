@@ -1,0 +1,55 @@
+"""Shared pieces of the language-model planner tests: varied hand-made frames, tiny models.
+
+Used by tests/test_lm_*.py. Everything is small enough to train for a few steps in seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gptdriver.dataset import write_dataset
+from gptdriver.language.chat import build_chat
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm.embedded import EmbeddedModelConfig
+from gptdriver.testing import make_frame
+
+TINY_MODEL = EmbeddedModelConfig(hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64, max_positions=1024)
+TINY_WORD_VOCAB = 320
+TIMES = 0.5 * np.arange(1, 7)
+
+
+def varied_frames(count: int, seed: int = 0, scenes: int = 6, prefix: str = "f"):
+    """Frames with speeds 0-25 m/s, braking or accelerating, drifting sideways, 0-3 neighbours."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for index in range(count):
+        speed = float(rng.uniform(0.0, 25.0))
+        acceleration = float(rng.uniform(-2.0, 2.0))
+        forward = np.maximum(speed * TIMES + 0.5 * acceleration * TIMES**2, 0.0)
+        sideways = float(rng.uniform(-0.4, 0.4)) * TIMES**2
+        objects = [
+            {"xy": (float(rng.uniform(-8, 8)), float(rng.uniform(-5, 19))), "velocity": (0.0, float(rng.uniform(0, 5)))}
+            for _ in range(int(rng.integers(0, 4)))
+        ]
+        frames.append(
+            make_frame(
+                token=f"{prefix}{index:03d}",
+                scene_id=f"scene-{index % scenes}",
+                speed=speed,
+                acceleration=acceleration,
+                future=np.column_stack([sideways, forward]),
+                objects=objects,
+            )
+        )
+    return frames
+
+
+def write_varied_dataset(path, count: int = 36, seed: int = 0, scenes: int = 6):
+    return write_dataset(path, varied_frames(count, seed, scenes), source="test", seed=seed, val_fraction=0.34)
+
+
+def corpus(frames, reasoning: bool = True) -> list[str]:
+    """The texts a tokenizer for these frames is trained on."""
+    encoder = PromptEncoder(PromptConfig(system_variant="short"))
+    examples = [build_chat(frame, encoder, reasoning=reasoning) for frame in frames]
+    return [text for e in examples for text in (e.system, e.user, e.assistant)]

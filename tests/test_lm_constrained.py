@@ -1,0 +1,136 @@
+"""Constrained decoding: the format automaton, batched decoding, and answers that always parse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
+
+from gptdriver.errors import GptDriverError
+from gptdriver.language.chat import chat_prompt
+from gptdriver.language.parser import parse_output
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm.constrained import TrajectoryGrammar
+from gptdriver.planners.lm.embedded import build_embedded_model
+from gptdriver.planners.lm.generation import PrefixCache, decode
+from gptdriver.planners.lm.local_backend import LocalBackend
+from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
+from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+ENCODER = PromptEncoder(PromptConfig(system_variant="short"))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return varied_frames(10, seed=3)
+
+
+@pytest.fixture(scope="module", params=["paper", "digits"])
+def tokenizer(request, frames):
+    return train_tokenizer(corpus(frames), TokenizerConfig(number_split=request.param, word_vocab_size=TINY_WORD_VOCAB))
+
+
+@pytest.fixture(scope="module")
+def model(tokenizer):
+    return build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
+
+
+def ids_of(tokenizer, text):
+    return tokenizer(text, add_special_tokens=False)["input_ids"]
+
+
+def test_paper_grammar_leaves_only_sign_integer_and_decimals_to_the_model(frames):
+    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split="paper", word_vocab_size=TINY_WORD_VOCAB))
+    grammar = TrajectoryGrammar(tokenizer)
+    forced, state = grammar.forced(grammar.start())
+    assert tokenizer.decode(forced) == "[("
+    first = grammar.allowed(state).tolist()
+    assert sorted(tokenizer.decode([t]) for t in first) == sorted(["-"] + [str(i) for i in range(100)])
+    forced, state = grammar.forced(grammar.advance(state, ids_of(tokenizer, "23")[0]))
+    assert tokenizer.decode(forced) == "."  # the decimal point is fixed: no model call
+    decimals = grammar.allowed(state).tolist()
+    assert sorted(tokenizer.decode([t]) for t in decimals) == [f"{d:02d}" for d in range(100)]
+    forced, state = grammar.forced(grammar.advance(state, ids_of(tokenizer, "17")[0]))
+    assert tokenizer.decode(forced) == ","
+    with pytest.raises(KeyError):  # 100 and beyond are out of the parser's range
+        grammar.advance(state, ids_of(tokenizer, "100")[0])
+
+
+def test_digit_grammar_lets_the_model_end_the_integer_part(frames):
+    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split="digits", word_vocab_size=TINY_WORD_VOCAB))
+    grammar = TrajectoryGrammar(tokenizer)
+    _, state = grammar.forced(grammar.start())
+    assert sorted(tokenizer.decode([t]) for t in grammar.allowed(state)) == sorted(["-", *"0123456789"])
+    after_two = grammar.advance(state, ids_of(tokenizer, "2")[0])
+    assert sorted(tokenizer.decode([t]) for t in grammar.allowed(after_two)) == sorted([".", *"0123456789"])
+    forced, _ = grammar.forced(grammar.advance(state, ids_of(tokenizer, "0")[0]))
+    assert tokenizer.decode(forced) == "."  # no leading zeros: "0" is followed by the point
+
+
+def test_a_tokenizer_that_cannot_spell_the_pieces_is_refused():
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    raw = Tokenizer(models.BPE(unk_token="<unk>"))
+    raw.pre_tokenizer = pre_tokenizers.Metaspace(prepend_scheme="always")  # a space before every piece
+    raw.decoder = decoders.Metaspace(prepend_scheme="always")
+    raw.train_from_iterator(["[(1.00,2.00), (3.00,4.00)] -5.67 89"] * 5, trainers.BpeTrainer(vocab_size=100, special_tokens=["<unk>", "</s>"]))
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=raw, eos_token="</s>", unk_token="<unk>")
+    with pytest.raises(GptDriverError, match="--no-constrained"):
+        TrajectoryGrammar(tokenizer)
+
+
+@pytest.mark.parametrize("reasoning", [False, True])
+def test_untrained_model_always_gives_a_parseable_trajectory(model, tokenizer, frames, reasoning):
+    backend = LocalBackend(model, tokenizer, batch_size=4, max_new_tokens=12)
+    prompts = [chat_prompt(f.observation, ENCODER, reasoning=reasoning) for f in frames]
+    completions = backend.complete(prompts, reasoning=reasoning)
+    for completion in completions:
+        parsed = parse_output(completion.text)
+        assert parsed.ok, completion.text
+        assert np.all(np.abs(parsed.trajectory) < 100)
+        assert completion.completion_tokens > 0 and completion.latency_s > 0
+    if not reasoning:
+        assert all(parse_output(c.text, strict=True).ok for c in completions)  # exactly the target format
+    # Only the format's choices cost a model call; its fixed tokens ride along.
+    assert backend.stats.forced_tokens > 0
+    assert backend.stats.model_calls < sum(c.completion_tokens for c in completions)
+
+
+def test_without_constraints_an_untrained_model_rarely_parses(model, tokenizer, frames):
+    prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames]
+    free = LocalBackend(model, tokenizer, constrained=False, max_new_tokens=40).complete(prompts, reasoning=False)
+    constrained = LocalBackend(model, tokenizer, max_new_tokens=40).complete(prompts, reasoning=False)
+    free_valid = np.mean([parse_output(c.text).ok for c in free])
+    constrained_valid = np.mean([parse_output(c.text).ok for c in constrained])
+    assert constrained_valid == 1.0 and free_valid < constrained_valid
+
+
+@pytest.mark.parametrize("reasoning", [False, True])
+def test_batched_decoding_matches_one_prompt_at_a_time(model, tokenizer, frames, reasoning):
+    """Left padding, ragged chunks, rows leaving the batch and the shared prefix change nothing."""
+    grammar = TrajectoryGrammar(tokenizer)
+    prompts = [prompt_ids(tokenizer, chat_prompt(f.observation, ENCODER, reasoning=reasoning)) for f in frames[:5]]
+    assert len({len(p) for p in prompts}) > 1  # different lengths: padding is exercised
+    options = dict(grammar=grammar, reasoning=reasoning, max_new_tokens=10)
+    alone = [decode(model, tokenizer, [p], **options)[0][0] for p in prompts]
+    batched, stats = decode(model, tokenizer, prompts, **options)
+    prefix = shared_prefix_ids(tokenizer, ENCODER.system_message(reasoning=reasoning))
+    cache = PrefixCache()
+    shared, shared_stats = decode(model, tokenizer, prompts, prefix=prefix, prefix_cache=cache, **options)
+    again, _ = decode(model, tokenizer, prompts, prefix=prefix, prefix_cache=cache, **options)  # cache reused
+    assert batched == alone and shared == alone and again == alone
+    assert shared_stats.fed_tokens < stats.fed_tokens  # the prefix was not fed again
+    # One prompt: every model call makes one choice, and choices + forced tokens are the answer.
+    answer, single = decode(model, tokenizer, prompts[:1], **options)
+    assert single.model_calls == single.chosen_tokens
+    written = single.chosen_tokens + single.forced_tokens
+    # A free-text token that met the end token (or the budget) is dropped for the forced header.
+    dropped = written - len(answer[0])
+    assert dropped == 0 if not reasoning else dropped in (0, 1)
+
+
+def test_backend_reports_prompts_too_long_for_the_model(model, tokenizer, frames):
+    backend = LocalBackend(model, tokenizer, max_new_tokens=TINY_MODEL.max_positions)
+    completion = backend.complete([chat_prompt(frames[0].observation, ENCODER)], reasoning=True)[0]
+    assert completion.error and "prompt_too_long" in completion.error and completion.text == ""

@@ -24,15 +24,19 @@ from gptdriver.serving.server import ServerThread
 from gptdriver.testing.fake_backend import FixedAnswerBackend
 
 
-def bench_prompts(n: int, run: str | None) -> list[ChatPrompt]:
-    if run is None:
+def bench_prompts(n: int, app) -> list[ChatPrompt]:
+    """Distinct prompts: the served planner's own prompts for hand-made frames, or short texts for
+    the test double."""
+    planner = app.state.planner
+    if planner is None:
         return [ChatPrompt("You plan.", f"frame {i}") for i in range(n)]
     from gptdriver.language.chat import chat_prompt
-    from gptdriver.language.prompts import PromptEncoder
     from gptdriver.testing import make_frame
 
-    encoder = PromptEncoder()
-    return [chat_prompt(make_frame(f"f{i}", speed=3.0 + 0.1 * i).observation, encoder) for i in range(n)]
+    return [
+        chat_prompt(make_frame(f"f{i}", speed=3.0 + 0.1 * i).observation, planner.encoder, reasoning=planner.reasoning)
+        for i in range(n)
+    ]
 
 
 def main() -> None:
@@ -53,7 +57,7 @@ def main() -> None:
 
         app = app_for_run(args.run, max_batch=args.max_batch)
         served = args.run
-    prompts = bench_prompts(args.prompts, args.run)
+    prompts = bench_prompts(args.prompts, app)
     print(f"{args.prompts} prompts against {served}, server max batch {args.max_batch}")
     baseline = None
     with ServerThread(app) as server:
@@ -63,8 +67,7 @@ def main() -> None:
             backend = OpenAIBackend("bench", base_url=server.base_url + "/v1", max_concurrency=concurrency, timeout=600)
             backend.complete(prompts[:2])  # warm the connection and the model
             sizes.clear()
-            # Distinct prompts per concurrency: nothing may be answered from a ledger or a cache.
-            batch = [ChatPrompt(p.system, f"{p.user}\n(c{concurrency})") for p in prompts]
+            batch = prompts  # no ledger file: every prompt is requested at every concurrency
             started = time.perf_counter()
             completions = backend.complete(batch)
             elapsed = time.perf_counter() - started

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 
 import httpx
@@ -180,6 +181,13 @@ def test_observations_round_trip_through_json():
 
 def test_the_serve_command_refuses_bad_input(tmp_path, capsys):
     assert main(["serve", "--model", str(tmp_path / "missing"), "--port", "0"]) == 1
-    assert "missing" in capsys.readouterr().err
+    assert "missing: no such run directory" in capsys.readouterr().err
     assert main(["serve", "--model", str(tmp_path), "--port", "0", "--faults", "boom"]) == 1
     assert "expected slow:SECONDS" in capsys.readouterr().err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["serve", "--model", str(tmp_path / "missing"), "--port", str(port)]) == 1
+        err = capsys.readouterr().err
+    assert f"cannot serve on 127.0.0.1:{port}" in err and "Traceback" not in err

@@ -945,9 +945,10 @@ def closed_loop(
     planner: str = typer.Option(
         ...,
         "--planner",
-        help="embedded (the shipped checkpoint), a run or saved-model directory (e.g. a trained ego-mlp), "
-        "baseline:NAME (baseline:constant-velocity, baseline:constant-acceleration) or idm (the IDM/MOBIL "
-        "driver the data was made of, driving itself: the reference).",
+        help="embedded (the packaged checkpoint), a language-model run (gptdriver train), hf:PATH, a saved "
+        "planner directory (e.g. an ego-mlp from 'gptdriver baseline ego-mlp --save'), baseline:NAME "
+        "(baseline:constant-velocity, baseline:constant-acceleration) or idm (the IDM/MOBIL driver the data "
+        "was made of, driving itself: the reference).",
     ),
     out: Path = typer.Option(..., "--out", help="Output directory; rerunning into it resumes the run."),
     env: str | None = typer.Option(None, "--env", help="highway, merge, roundabout or intersection."),

@@ -83,6 +83,7 @@ def create_app(
         lifespan=lifespan,
     )
     app.state.batching = batching
+    app.state.planner = planner
     app.state.faults = faults
 
     @app.exception_handler(StarletteHTTPException)

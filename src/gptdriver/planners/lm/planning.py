@@ -26,10 +26,10 @@ def done_tokens(path: Path) -> set[str]:
     if not path.exists():
         return set()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", TornLineWarning)
+        warnings.simplefilter("ignore", TornLineWarning)  # said once, below, when it is cut off
         plans = read_predictions(path)
-        # Appending nothing cuts a torn last line, so the next batch starts on a fresh line.
-        write_predictions(path, [], append=True)
+    # Appending nothing cuts a torn last line (with a warning), so the next batch starts on a fresh line.
+    write_predictions(path, [], append=True)
     return set(plans)
 
 

@@ -1,0 +1,262 @@
+"""In-context learning against fine-tuning (the paper's Table 3).
+
+A model is prompted with k solved train frames (prompt and target answer, as earlier chat turns)
+before each val frame, and compared with a fine-tuned model prompted plainly, on the same frames.
+Models: ``openai:MODEL`` (OpenAI or any compatible server via ``base_url``), ``hf:PATH``, a run
+directory of ``gptdriver train`` or ``embedded``. The embedded model is small and trained from
+scratch on planning answers only: it has no in-context ability, and the outputs say so.
+
+Layout of OUT::
+
+    experiment.json            the settings (a rerun with others is refused)
+    exemplars.json             each frame's exemplar tokens, in prompt order
+    icl.jsonl                  the in-context plans, appended batch by batch (a rerun skips done frames)
+    finetuned-<model>.jsonl    the fine-tuned model's plans, the same way
+    icl.md, icl.json           the Table 3 rows; report.md, metrics.json, l2.png, collision.png
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gptdriver.dataset import load_dataset
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.evaluate import EvaluationResult, evaluate_plans
+from gptdriver.evaluation.metrics import HORIZON_KEYS
+from gptdriver.evaluation.predictions import read_predictions
+from gptdriver.experiments.common import check_settings, file_name
+from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
+from gptdriver.experiments.few_shot import complete_future
+from gptdriver.reports.report import write_json, write_report
+from gptdriver.reports.tables import _markdown as markdown_table
+
+EXPERIMENT = "icl"
+OPENAI_PREFIX = "openai:"
+EMBEDDED_WARNING = (
+    "the embedded model is small and trained from scratch on planning answers alone: it has no in-context "
+    "ability, so its in-context numbers show a model that cannot use exemplars (and prompts longer than its "
+    "context fail as invalid). Use a pretrained model (hf:PATH, openai:MODEL) to study in-context learning."
+)
+
+
+@dataclass(frozen=True)
+class ICLConfig:
+    """model: the in-context model (``openai:MODEL``, ``hf:PATH``, a run directory or ``embedded``).
+    k, selection, seed: how many exemplars, chosen how (nearest or random) and the random seed.
+    finetuned: the fine-tuned model to compare with (the same specs), or None.
+    split, limit: the frames planned (those with a complete human future; the first ``limit``).
+    base_url: an OpenAI-compatible server for ``openai:`` models.
+    reasoning: ask for reasoning (None: as a local run was trained; on for OpenAI models).
+    batch_size: frames per request batch (each batch is appended to the predictions at once).
+    max_new_tokens: local models' free-text budget (None: the planner's default).
+    """
+
+    model: str
+    k: int = 3
+    selection: str = "nearest"
+    seed: int = 0
+    finetuned: str | None = None
+    split: str = "val"
+    limit: int | None = None
+    base_url: str | None = None
+    reasoning: bool | None = None
+    batch_size: int = 8
+    max_new_tokens: int | None = None
+    convention: str = "uniad"
+    collision: str = "grid"
+
+    def __post_init__(self):
+        if self.k < 1:
+            raise GptDriverError(f"--k must be at least 1 exemplar, got {self.k}")
+        if self.selection not in SELECTIONS:
+            raise GptDriverError(f"--selection must be {' or '.join(SELECTIONS)}, got {self.selection!r}")
+        if self.limit is not None and self.limit < 1:
+            raise GptDriverError(f"--limit must be at least 1, got {self.limit}")
+        if self.batch_size < 1:
+            raise GptDriverError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if self.split == "train":
+            raise GptDriverError("--split train: the exemplars come from the train split; plan val (or another split)")
+
+    def settings(self) -> dict:
+        """What the in-context plans depend on (the limit and the fine-tuned model may change)."""
+        return {
+            "model": self.model,
+            "k": self.k,
+            "selection": self.selection,
+            "seed": self.seed,
+            "split": self.split,
+            "base_url": self.base_url,
+            "reasoning": self.reasoning,
+            "max_new_tokens": self.max_new_tokens,
+            "convention": self.convention,
+            "collision": self.collision,
+        }
+
+
+@dataclass
+class ICLResult:
+    results: dict[str, EvaluationResult]
+    warnings: list[str]
+    markdown: Path
+    metrics: Path
+    report: Path
+
+
+def is_embedded_spec(spec: str) -> bool:
+    """Whether ``spec`` names the embedded model: ``embedded`` or a run directory trained from it."""
+    from gptdriver.planners.lm import run as runs
+
+    if spec == runs.EMBEDDED:
+        return True
+    path = Path(spec)
+    return not spec.startswith((OPENAI_PREFIX, runs.HF_PREFIX)) and runs.is_run_dir(path) and runs.read_run_config(path).model == runs.EMBEDDED
+
+
+def language_planner(spec: str, config: ICLConfig, ledger: Path | None = None):
+    """A LanguageModelPlanner for any model spec this experiment takes."""
+    if spec.startswith(OPENAI_PREFIX):
+        from gptdriver.language.prompts import PromptEncoder
+        from gptdriver.planners.lm.openai_backend import backend_from_spec
+        from gptdriver.planners.lm.planner import LanguageModelPlanner
+
+        backend = backend_from_spec(spec, base_url=config.base_url, ledger=ledger)
+        return LanguageModelPlanner(backend, PromptEncoder(), reasoning=True if config.reasoning is None else config.reasoning)
+    from gptdriver.planners.lm.run import load_language_planner
+
+    return load_language_planner(
+        spec, batch_size=config.batch_size, reasoning=config.reasoning, max_new_tokens=config.max_new_tokens
+    )
+
+
+def run_icl(
+    data: str | Path,
+    out: str | Path,
+    config: ICLConfig,
+    *,
+    planner=None,
+    finetuned_planner=None,
+    console=None,
+    echo: Callable[[str], None] | None = None,
+) -> ICLResult:
+    """Run (or resume) the in-context experiment. ``planner`` / ``finetuned_planner``: ready
+    LanguageModelPlanners to use instead of loading ``config.model`` / ``config.finetuned``."""
+    from gptdriver.planners.lm.planning import plan_to_file
+
+    out = Path(out)
+    say = echo or (lambda line: None)
+    dataset = load_dataset(data)
+    frames = complete_future(dataset.split(config.split))[: config.limit]
+    if not frames:
+        raise GptDriverError(f"{data}: split {config.split!r} has no frame with a complete human future to plan")
+    pool = complete_future(dataset.split("train"))
+    if not pool:
+        raise GptDriverError(f"{data}: the train split has no frame with a complete human future to use as an exemplar")
+    check_settings(out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()})
+
+    warnings = []
+    if is_embedded_spec(config.model):
+        warnings.append(f"{config.model}: {EMBEDDED_WARNING}")
+        say(f"warning: {warnings[-1]}")
+    if planner is None:
+        planner = language_planner(config.model, config, ledger=out / "ledger-icl.jsonl")
+    chosen = select_exemplars([f.observation for f in frames], pool, config.k, config.selection, config.seed)
+    write_json(out / "exemplars.json", {f.token: [pool[i].token for i in row] for f, row in zip(frames, chosen)})
+    used = sorted(set(chosen.ravel().tolist()))
+    pairs = dict(zip(used, exemplar_pairs([pool[i] for i in used], planner.encoder, planner.reasoning)))
+    exemplars = {f.token: tuple(pairs[i] for i in row) for f, row in zip(frames, chosen)}
+
+    icl_name = f"in-context ({config.model}, k={config.k}, {config.selection})"
+    runs = [(icl_name, InContextPlanner(planner, exemplars), out / "icl.jsonl")]
+    if config.finetuned is not None or finetuned_planner is not None:
+        spec = config.finetuned or "fine-tuned"
+        if finetuned_planner is None:
+            finetuned_planner = language_planner(spec, config, ledger=out / f"ledger-finetuned-{file_name(spec)}.jsonl")
+        runs.append((f"fine-tuned ({spec})", finetuned_planner, out / f"finetuned-{file_name(spec)}.jsonl"))
+
+    results = {}
+    for name, method, path in runs:
+        with _progress(console, f"planning: {name}", len(frames)) as advance:
+            planned, skipped = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
+        results[name] = evaluate_plans(frames, read_predictions(path), convention=config.convention, collision=config.collision)
+        say(
+            f"{name}: planned {planned} frames, {skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
+            f"collision avg {results[name].collision['avg']:.2f} %, invalid {100 * results[name].invalid_share:.1f} %"
+        )
+
+    report = write_report(out, results, title="In-context learning against fine-tuning").markdown
+    prompt_tokens = {name: _mean_prompt_tokens(read_predictions(path), frames) for name, _, path in runs}
+    markdown, metrics = _write_table(out, results, prompt_tokens, config, len(frames), warnings)
+    return ICLResult(results=results, warnings=warnings, markdown=markdown, metrics=metrics, report=report)
+
+
+def _mean_prompt_tokens(plans, frames: Sequence) -> float | None:
+    counts = [plans[f.token].prompt_tokens for f in frames if f.token in plans and plans[f.token].prompt_tokens is not None]
+    return float(np.mean(counts)) if counts else None
+
+
+def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames: int, warnings: list[str]) -> tuple[Path, Path]:
+    def number(value: float | None) -> str:
+        return "-" if value is None else f"{value:.2f}"
+
+    headers = ["method", *(f"L2 {k} (m)" for k in HORIZON_KEYS), *(f"Col. {k} (%)" for k in HORIZON_KEYS)]
+    headers += ["invalid (%)", "prompt tokens"]
+    rows = [
+        [
+            name,
+            *(number(r.l2[k]) for k in HORIZON_KEYS),
+            *(number(r.collision[k]) for k in HORIZON_KEYS),
+            f"{100 * r.invalid_share:.2f}",
+            "-" if prompt_tokens[name] is None else f"{prompt_tokens[name]:.0f}",
+        ]
+        for name, r in results.items()
+    ]
+    notes = [
+        f"- {n_frames} frames of split {config.split!r}; each in-context prompt holds {config.k} solved train frames "
+        f"chosen by {'nearest ego status' if config.selection == 'nearest' else f'random draw (seed {config.seed})'} "
+        "as earlier chat turns.",
+        f"- Convention **{config.convention}**, collision **{config.collision}**; invalid plans are filled by the "
+        "constant-velocity fallback (see report.md for valid-only numbers and the reasons).",
+    ]
+    notes += [f"- **Warning:** {warning}" for warning in warnings]
+    markdown = "\n\n".join(
+        [
+            "# In-context learning against fine-tuning (the paper's Table 3)",
+            "\n".join(notes),
+            markdown_table(headers, rows),
+            "Charts: ![L2 by horizon](l2.png) ![Collision by horizon](collision.png)",
+        ]
+    )
+    markdown_path = out / "icl.md"
+    markdown_path.write_text(markdown + "\n")
+    metrics_path = out / "icl.json"
+    write_json(
+        metrics_path,
+        {
+            "experiment": EXPERIMENT,
+            "settings": config.settings(),
+            "finetuned": config.finetuned,
+            "frames": n_frames,
+            "warnings": warnings,
+            "rows": {
+                name: {**result.to_dict(), "mean_prompt_tokens": prompt_tokens[name]} for name, result in results.items()
+            },
+        },
+    )
+    return markdown_path, metrics_path
+
+
+@contextlib.contextmanager
+def _progress(console, description: str, total: int):
+    if console is None:
+        yield lambda n: None
+        return
+    from rich.progress import Progress
+
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        yield lambda n: progress.advance(task, n)

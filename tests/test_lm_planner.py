@@ -1,0 +1,99 @@
+"""The language-model planner over any backend, and resumable planning into a predictions file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.predictions import read_predictions
+from gptdriver.language import formatting
+from gptdriver.language.prompts import PromptEncoder
+from gptdriver.planners.lm.backend import Completion
+from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.planners.lm.planning import plan_to_file
+from gptdriver.testing import make_frame
+
+
+class ScriptedBackend:
+    """Answers each prompt with the human future of its frame, or a scripted failure."""
+
+    name = "scripted"
+
+    def __init__(self, frames, broken=(), errors=()):
+        encoder = PromptEncoder()
+        self.frames = {encoder.user_message(f.observation): f for f in frames}
+        self.broken, self.errors = set(broken), set(errors)
+        self.calls = []
+
+    def complete(self, prompts, *, reasoning=True):
+        self.calls.append(len(prompts))
+        out = []
+        for prompt in prompts:
+            frame = self.frames[prompt.user]
+            if frame.token in self.errors:
+                out.append(Completion("", 10, 0, 0.1, error="timeout after 3 retries"))
+            elif frame.token in self.broken:
+                out.append(Completion("Meta Action: STOP\nTrajectory:\n[(1.00,2.00)]", 10, 5, 0.1))
+            else:
+                text = "Thoughts:\n - Notable Objects from Perception: car at (1.00,5.00)\n   Potential Effects from Prediction: x\n"
+                text += "Meta Action: MOVE FORWARD\nTrajectory:\n" + formatting.point_list(frame.truth.future)
+                out.append(Completion(text, 10, 40, 0.1))
+        return out
+
+
+@pytest.fixture()
+def frames():
+    return [make_frame(token=f"t{i}", scene_id=f"s{i % 3}", speed=2.0 + i) for i in range(7)]
+
+
+def test_parsed_answers_become_plans_and_failures_stay_invalid(frames):
+    backend = ScriptedBackend(frames, broken={"t1"}, errors={"t2"})
+    plans = LanguageModelPlanner(backend).plan([f.observation for f in frames])
+    assert [p.token for p in plans] == [f.token for f in frames]
+    good = plans[0]
+    np.testing.assert_allclose(good.trajectory, np.round(frames[0].truth.future, 2))
+    assert good.failure is None and good.meta_action == "MOVE FORWARD" and good.notable_objects == ["car at (1.00,5.00)"]
+    assert good.prompt_tokens == 10 and good.completion_tokens == 40 and good.latency_s == 0.1 and "Trajectory" in good.text
+    assert plans[1].trajectory is None and plans[1].failure == "wrong_count" and plans[1].text.startswith("Meta Action")
+    assert plans[2].trajectory is None and plans[2].failure.startswith("backend_error") and "timeout" in plans[2].failure
+
+
+def test_fallback_is_constant_velocity_from_the_velocity_vector():
+    frame = make_frame(speed=8.0)
+    trajectory = LanguageModelPlanner.fallback_trajectory(frame.observation)
+    np.testing.assert_allclose(trajectory, np.column_stack([np.zeros(6), 8.0 * 0.5 * np.arange(1, 7)]))
+
+
+def test_plan_to_file_resumes_after_a_kill_and_matches_an_uninterrupted_run(frames, tmp_path):
+    uninterrupted = tmp_path / "full.jsonl"
+    plan_to_file(LanguageModelPlanner(ScriptedBackend(frames, broken={"t4"})), frames, uninterrupted, batch_size=3)
+
+    resumed = tmp_path / "resumed.jsonl"
+    plan_to_file(LanguageModelPlanner(ScriptedBackend(frames[:3], broken={"t4"})), frames[:3], resumed, batch_size=3)
+    # A writer killed in the middle of its next batch leaves a torn line.
+    first_of_next = json.loads(uninterrupted.read_text().splitlines()[3])
+    with open(resumed, "a") as handle:
+        handle.write(json.dumps(first_of_next)[:25])
+    backend = ScriptedBackend(frames, broken={"t4"})
+    with pytest.warns(UserWarning, match="incomplete last line"):
+        planned, skipped = plan_to_file(LanguageModelPlanner(backend), frames, resumed, batch_size=3)
+    assert (planned, skipped) == (4, 3) and backend.calls == [3, 1]  # the same batches as the full run
+
+    def records(path):
+        return [{k: v for k, v in json.loads(line).items() if k != "latency_s"} for line in path.read_text().splitlines()]
+
+    assert records(resumed) == records(uninterrupted)
+    plans = read_predictions(resumed)
+    assert len(plans) == 7 and plans["t4"].trajectory is None and plans["t4"].failure == "wrong_count"
+    # A run over a finished file plans nothing.
+    assert plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, resumed) == (0, 7)
+
+
+def test_plan_to_file_refuses_a_directory(frames, tmp_path):
+    with pytest.raises(GptDriverError, match="directory"):
+        plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, tmp_path)
+    with pytest.raises(GptDriverError, match="batch size"):
+        plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, tmp_path / "p.jsonl", batch_size=0)

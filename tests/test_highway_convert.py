@@ -166,3 +166,20 @@ def test_live_observation_refuses_a_ground_truth_prediction():
         observation_at(
             _straight_log(), 5, command=Command.FORWARD, prediction=make_prediction_model("noisy-gt"), rng=np.random.default_rng(0)
         )
+
+
+def test_route_command_follows_roundabout_exits_from_any_lane():
+    """highway-env's route lookup indexes a missing lane for an ego in an inner lane before a road
+    with fewer lanes; route_command must name an existing lane and always give a command."""
+    from gptdriver.sources.highway.config import SimulationConfig
+    from gptdriver.sources.highway.ego import build_scene, leaving_map, route_command
+
+    seen = set()
+    for seed in range(6):
+        env, ego, _ = build_scene(SimulationConfig(env="roundabout", scenes=1, seed=seed).resolved(), seed)
+        for _ in range(120):
+            env.step(0)
+            seen.add(route_command(ego))
+            if leaving_map(ego) or ego.crashed:
+                break
+    assert len(seen) >= 2

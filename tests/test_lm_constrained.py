@@ -131,7 +131,17 @@ def test_batched_decoding_matches_one_prompt_at_a_time(model, tokenizer, frames,
     assert dropped == 0 if not reasoning else dropped in (0, 1)
 
 
-def test_backend_reports_prompts_too_long_for_the_model(model, tokenizer, frames):
+def test_long_prompts_get_less_free_text_or_an_error(model, tokenizer, frames):
+    prompt = chat_prompt(frames[0].observation, ENCODER)
+    length = len(prompt_ids(tokenizer, prompt))
     backend = LocalBackend(model, tokenizer, max_new_tokens=TINY_MODEL.max_positions)
-    completion = backend.complete([chat_prompt(frames[0].observation, ENCODER)], reasoning=True)[0]
-    assert completion.error and "prompt_too_long" in completion.error and completion.text == ""
+    # The free text shrinks to what fits; the trajectory still gets its room.
+    completion = backend.complete([prompt], reasoning=True)[0]
+    assert completion.error is None and parse_output(completion.text).ok
+    assert length + completion.completion_tokens <= TINY_MODEL.max_positions
+    model.config.max_position_embeddings = length + 10  # no room for a trajectory
+    try:
+        completion = backend.complete([prompt], reasoning=True)[0]
+    finally:
+        model.config.max_position_embeddings = TINY_MODEL.max_positions
+    assert completion.error and completion.error.startswith("prompt_too_long") and completion.text == ""

@@ -15,12 +15,16 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.planners.lm.backend import ChatPrompt
 from gptdriver.planners.lm.ledger import Ledger, read_ledger
 from gptdriver.planners.lm.openai_backend import OpenAIBackend, RetryPolicy, backend_from_spec, prompt_key
+from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.planners.lm.planning import plan_to_file
 from gptdriver.serving.app import create_app
 from gptdriver.serving.faults import FaultInjector, malformed, slow, status
 from gptdriver.serving.server import ServerThread
+from gptdriver.testing import make_frame
 from gptdriver.testing.fake_backend import FixedAnswerBackend
 
 FAST_RETRIES = RetryPolicy(max_retries=4, base_delay_s=0.01, max_delay_s=0.05)
@@ -206,11 +210,6 @@ plan_to_file(planner, frames, out, batch_size=4)
 
 
 def test_a_planning_run_killed_midway_resumes_without_duplicates(served, tmp_path):
-    from gptdriver.evaluation.predictions import read_predictions
-    from gptdriver.planners.lm.planner import LanguageModelPlanner
-    from gptdriver.planners.lm.planning import plan_to_file
-    from gptdriver.testing import make_frame
-
     server, fake, _ = served
     fake.seconds_per_call = 0.05
     ledger, out, n = tmp_path / "ledger.jsonl", tmp_path / "plans.jsonl", 24

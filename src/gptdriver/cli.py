@@ -998,3 +998,176 @@ def closed_loop(
         highlight=False,
         soft_wrap=True,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Experiments: the few-shot study (Table 2), in-context learning (Table 3), reasoning figures (Fig. 4)
+# ---------------------------------------------------------------------------------------------
+
+
+@experiment_app.command("few-shot")
+def experiment_few_shot(
+    data: Path = typer.Option(..., "--data", help="Dataset directory; methods train on shares of its train split, plan its val split."),
+    out: Path = typer.Option(..., "--out", help="Experiment directory; rerunning into it resumes (finished cells are kept)."),
+    fractions: str = typer.Option("0.01,0.1,0.5,1.0", "--fractions", help="Shares of the train scenes, comma-separated, each in (0, 1]."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene samples and of every method's training."),
+    model: str = typer.Option(
+        "embedded", "--model", help="The language model to fine-tune: 'embedded', hf:PATH, or 'none' (baselines only)."
+    ),
+    epochs: float = typer.Option(3.0, "--epochs", help="Language-model passes over each fraction's frames."),
+    max_minutes_per_run: float | None = typer.Option(
+        None, "--max-minutes-per-run", help="Stop each language-model training after this long (a rerun continues it)."
+    ),
+    baselines: str | None = typer.Option(
+        None, "--baselines", help="Baselines to include, comma-separated (default: all; analytic ones are reference rows)."
+    ),
+    mlp_epochs: int | None = typer.Option(None, "--mlp-epochs", min=1, help="Most epochs of the MLP baselines (default 200, early stopping)."),
+    reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Language-model targets with thoughts and meta action, or the trajectory alone."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Language-model training examples per step."),
+    plan_batch_size: int = typer.Option(32, "--plan-batch-size", min=1, help="Frames the language model plans together."),
+    max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Language-model free-text budget per answer (default 384)."),
+    convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
+    collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+) -> None:
+    """The paper's few-shot study (Table 2): the language model and the baselines trained on the same shares of the data.
+
+    Every method plans and is scored on the whole val split. Each fraction's train scenes are sampled
+    once (by scene, seeded) and every method trains on exactly those frames; the analytic baselines
+    need no training and appear as reference rows. Writes
+    OUT/few_shot.md (avg L2, avg collision and invalid share per method and fraction, as Table 2),
+    OUT/few_shot.json (every number) and OUT/few_shot.png (avg L2 and collision against the fraction).
+    Every cell is stored in OUT/runs/ when done: a rerun skips finished cells and resumes the
+    language-model training from its last checkpoint.
+
+    Example: gptdriver experiment few-shot --data runs/highway --fractions 0.1,0.5,1.0 --max-minutes-per-run 20 --out runs/few-shot
+    """
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.experiments.common import parse_fractions
+    from gptdriver.experiments.few_shot import FewShotConfig, run_few_shot
+    from gptdriver.planners.lm.training import TrainingConfig
+
+    _torch_threads(threads)
+    hf_logging.disable_progress_bar()
+    language_model = None
+    if model != "none":
+        language_model = TrainingConfig(model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size)
+    names = None if baselines is None else tuple(n.strip() for n in baselines.split(",") if n.strip())
+    config = FewShotConfig(
+        fractions=parse_fractions(fractions),
+        seed=seed,
+        baselines=names,
+        language_model=language_model,
+        max_minutes_per_run=max_minutes_per_run,
+        mlp_epochs=mlp_epochs,
+        convention=convention,
+        collision=collision,
+        plan_batch_size=plan_batch_size,
+        max_new_tokens=max_new_tokens,
+    )
+    result = run_few_shot(data, out, config, console=err_console, echo=_say)
+    _say(f"{result.computed} cells computed, {result.reused} done before; wrote {result.markdown}, {result.metrics} and {result.chart}")
+
+
+@experiment_app.command("icl")
+def experiment_icl(
+    data: Path = typer.Option(..., "--data", help="Dataset directory: exemplars come from its train split."),
+    model: str = typer.Option(
+        ..., "--model", help="The model prompted with exemplars: openai:MODEL (with --base-url for a compatible server), "
+        "hf:PATH, a run directory of 'gptdriver train', or 'embedded'."
+    ),
+    out: Path = typer.Option(..., "--out", help="Experiment directory; rerunning into it skips the frames already planned."),
+    k: int = typer.Option(3, "--k", min=1, help="Exemplars per prompt (GPT-3.5's context held at most 5 in the paper)."),
+    selection: str = typer.Option(
+        "nearest", "--selection", help="nearest: the train frames nearest in ego status (Agent-Driver's memory); random: seeded draws."
+    ),
+    finetuned: str | None = typer.Option(None, "--finetuned", help="A fine-tuned model to compare with (the same kinds of spec as --model)."),
+    limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the first N frames of the split."),
+    base_url: str | None = typer.Option(None, "--base-url", help="OpenAI-compatible server for openai: models, e.g. http://127.0.0.1:8000/v1."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random exemplar draws."),
+    split: str = typer.Option("val", "--split", help="Split to plan."),
+    reasoning: bool | None = typer.Option(None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as a run was trained; on for openai:)."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Frames per batch of requests; each batch is saved when answered."),
+    max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Local models' free-text budget per answer (default 384)."),
+    convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
+    collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+) -> None:
+    """The paper's in-context learning study (Table 3): a model prompted with k solved train frames, against fine-tuning.
+
+    Each frame's prompt holds its k exemplars (prompt and target answer) as earlier chat turns; the
+    fine-tuned model (--finetuned) is prompted plainly, on the same frames.
+
+    Writes OUT/icl.md (Table 3: L2 and collision at 1/2/3 s and avg, invalid share and prompt length per
+    method), OUT/icl.json, and report.md, metrics.json and charts for both. Plans are appended as each
+    batch is answered: a rerun skips frames already planned (and OpenAI answers are kept in a ledger,
+    so none is paid for twice). The small embedded model has no in-context ability; the output says so.
+
+    Example: gptdriver experiment icl --data runs/highway --model openai:gpt-4o-mini --k 3 --finetuned runs/lm --limit 200 --out runs/icl
+    """
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.experiments.icl import ICLConfig, run_icl
+
+    _torch_threads(threads)
+    hf_logging.disable_progress_bar()
+    config = ICLConfig(
+        model=model,
+        k=k,
+        selection=selection,
+        seed=seed,
+        finetuned=finetuned,
+        split=split,
+        limit=limit,
+        base_url=base_url,
+        reasoning=reasoning,
+        batch_size=batch_size,
+        max_new_tokens=max_new_tokens,
+        convention=convention,
+        collision=collision,
+    )
+
+    def echo(line: str) -> None:
+        if line.startswith("warning: "):
+            err_console.print(f"[yellow]warning:[/yellow] {escape(line[len('warning: '):])}", highlight=False, soft_wrap=True)
+        else:
+            _say(line)
+
+    result = run_icl(data, out, config, console=err_console, echo=echo)
+    _say(f"wrote {result.markdown}, {result.metrics} and {result.report}")
+
+
+@app.command()
+def viz(
+    data: Path = typer.Option(..., "--data", help="Dataset directory with the frames."),
+    pred: Path = typer.Option(..., "--pred", help="Predictions (.jsonl as planners write, or GPT-Driver's .pkl)."),
+    out: Path = typer.Option(..., "--out", help="A .png for one frame, or a directory (--auto: always a directory)."),
+    token: str | None = _TOKEN,
+    index: int | None = _INDEX,
+    auto: int | None = typer.Option(
+        None, "--auto", help="Draw the N most telling frames: notable objects, turns, invalid outputs, collisions, largest errors."
+    ),
+    split: str | None = _SPLIT_ALL,
+) -> None:
+    """Draw frames as the paper's Fig. 4: bird's-eye view beside the model's reasoning.
+
+    Left: the ego, the objects as boxes with their predicted futures, the human (green) and planned
+    (orange) trajectories, the objects the model called notable in red. Right: the thoughts and meta
+    action the model wrote.
+
+    Example: gptdriver viz --data runs/highway --pred runs/lm-val.jsonl --auto 6 --out runs/figures
+    """
+    from gptdriver.dataset import load_dataset
+    from gptdriver.experiments.figures import draw_auto, draw_one
+
+    if sum(choice is not None for choice in (token, index, auto)) != 1:
+        raise GptDriverError("give exactly one of --token, --index or --auto")
+    dataset = load_dataset(data)
+    plans = _load_plans(pred)
+    if auto is None:
+        path = draw_one(dataset, plans, out, token=token, index=index, split=split, source=str(pred))
+        _say(f"wrote {path}")
+        return
+    for path, pick in draw_auto(dataset, plans, out, auto, split=split, source=str(pred)):
+        _say(f"{pick.reason}: {pick.frame.token} -> {path}")

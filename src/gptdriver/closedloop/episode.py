@@ -181,21 +181,6 @@ def _ttc_ahead(road, ego) -> float:
     return ttc_to_leader(leader_s - ego_s - (leader.LENGTH + ego.LENGTH) / 2, ego.speed, leader.speed)
 
 
-def _mission_command(ego, previous: Command) -> Command:
-    """The route's command now; the previous one where highway-env cannot follow the route.
-
-    highway-env guesses the lane of the route's next road from the current road's lane count, so
-    an ego in an inner lane before a road with fewer lanes (a roundabout exit) makes
-    ``position_heading_along_route`` index a lane that does not exist.
-    """
-    from gptdriver.sources.highway.ego import route_command
-
-    try:
-        return route_command(ego)
-    except (IndexError, KeyError):
-        return previous
-
-
 def _checked_trajectory(plan: Plan | None) -> tuple[np.ndarray | None, str | None]:
     """The plan's (6, 2) trajectory if usable, else None and why."""
     if plan is None:
@@ -300,7 +285,7 @@ def run_episode(
     recorded, to stage a situation (clear the road, park a car ahead).
     """
     from gptdriver.sources.highway.convert import observation_at
-    from gptdriver.sources.highway.ego import build_scene, leaving_map
+    from gptdriver.sources.highway.ego import build_scene, leaving_map, route_command
     from gptdriver.sources.highway.recorder import VehicleRecorder
 
     config = settings.simulation_config(seed)
@@ -352,7 +337,7 @@ def run_episode(
                     if ego.autopilot:  # hand over from the human driver
                         ego.autopilot = False
                         tracker.reset(steering=float(ego.action.get("steering", 0.0)))
-                    command = _mission_command(ego, command)
+                    command = route_command(ego)
                     observation = observation_at(
                         recorder.log,
                         len(recorder.log) - 1,

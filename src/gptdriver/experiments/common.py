@@ -14,9 +14,10 @@ mixing incomparable cells.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 from gptdriver.errors import GptDriverError
@@ -116,3 +117,16 @@ def parse_fractions(text: str) -> tuple[float, ...]:
 def file_name(text: str) -> str:
     """``text`` made safe as one path component (frame tokens, model names)."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "unnamed"
+
+
+@contextlib.contextmanager
+def progress_counter(console, description: str, total: int) -> Iterator[Callable[[int], None]]:
+    """A transient rich progress bar on ``console`` (nothing without one); yields ``advance(n)``."""
+    if console is None:
+        yield lambda n: None
+        return
+    from rich.progress import Progress
+
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        yield lambda n: progress.advance(task, n)

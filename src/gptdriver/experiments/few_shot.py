@@ -34,7 +34,7 @@ from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_datase
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
-from gptdriver.experiments.common import CellStore, check_settings, fraction_key, fraction_label
+from gptdriver.experiments.common import CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.planners.registry import baseline_names, fit_baseline, planner_spec
@@ -268,7 +268,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     status = runs.read_run_config(run_dir).status
     planner = load_language_planner(run_dir, batch_size=config.plan_batch_size, max_new_tokens=config.max_new_tokens)
     to_plan = complete_future(val)  # evaluation scores only these; planning the rest would be wasted
-    with _plan_progress(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
+    with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
         plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))
     metrics = _evaluated(val, read_predictions(predictions), config)
     training_metrics = json.loads((run_dir / runs.METRICS_FILE).read_text())
@@ -285,16 +285,3 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
         "run": str(run_dir),
         "metrics": metrics,
     }
-
-
-@contextlib.contextmanager
-def _plan_progress(console, description: str, total: int) -> Iterator[Callable[[int], None]]:
-    """A rich progress bar on ``console`` (nothing without one); yields advance(n)."""
-    if console is None:
-        yield lambda n: None
-        return
-    from rich.progress import Progress
-
-    with Progress(console=console, transient=True) as progress:
-        task = progress.add_task(description, total=total)
-        yield lambda n: progress.advance(task, n)

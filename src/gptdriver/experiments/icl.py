@@ -17,7 +17,6 @@ Layout of OUT::
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +28,7 @@ from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import EvaluationResult, evaluate_plans
 from gptdriver.evaluation.metrics import HORIZON_KEYS
 from gptdriver.evaluation.predictions import read_predictions
-from gptdriver.experiments.common import check_settings, file_name
+from gptdriver.experiments.common import check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.reports.report import write_json, write_report
@@ -180,7 +179,7 @@ def run_icl(
 
     results = {}
     for name, method, path in runs:
-        with _progress(console, f"planning: {name}", len(frames)) as advance:
+        with progress_counter(console, f"planning: {name}", len(frames)) as advance:
             planned, skipped = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
         results[name] = evaluate_plans(frames, read_predictions(path), convention=config.convention, collision=config.collision)
         say(
@@ -248,15 +247,3 @@ def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames:
         },
     )
     return markdown_path, metrics_path
-
-
-@contextlib.contextmanager
-def _progress(console, description: str, total: int):
-    if console is None:
-        yield lambda n: None
-        return
-    from rich.progress import Progress
-
-    with Progress(console=console, transient=True) as progress:
-        task = progress.add_task(description, total=total)
-        yield lambda n: progress.advance(task, n)

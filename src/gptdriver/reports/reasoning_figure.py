@@ -11,46 +11,58 @@ import re
 import textwrap
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
+from gptdriver.frames.categories import short_name
+from gptdriver.frames.geometry import box_corners
+from gptdriver.frames.types import Frame
+from gptdriver.planners.base import Plan
 
-from gptdriver.frames.categories import short_name  # noqa: E402
-from gptdriver.frames.geometry import box_corners  # noqa: E402
-from gptdriver.frames.types import Frame  # noqa: E402
-from gptdriver.planners.base import Plan  # noqa: E402
-
-_COORDINATE = re.compile(r"\(\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*\)")
+# "car at (0.50,12.00)": an optional category word, then a point. A line may name several objects.
+_MENTION = re.compile(r"(?:([A-Za-z_]+)\s+at\s*)?\(\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*\)")
 # An object mentioned at (x, y) with two decimals is within this distance of its box centre.
 _MATCH_RADIUS_M = 0.5
 
 
 def notable_object_indices(frame: Frame, notable: list[str]) -> list[int]:
-    """Indices of the frame's objects that the notable-object lines name, by category and position."""
+    """Indices of the frame's objects that the notable-object lines name, in mention order.
+
+    A mention names the object of its category (when it gives one the frame has) whose centre is
+    nearest its point, if within 0.5 m; each object is named at most once.
+    """
     centres = frame.objects.boxes[:, :2]
-    names = [short_name(c) for c in frame.objects.categories]
+    names = np.array([short_name(c) for c in frame.objects.categories])
     chosen: list[int] = []
+    if len(centres) == 0:
+        return chosen
     for line in notable:
-        match = _COORDINATE.search(line)
-        if match is None or len(centres) == 0:
-            continue
-        point = np.array([float(match.group(1)), float(match.group(2))])
-        distance = np.hypot(*(centres - point).T)
-        same_kind = np.array([name in line for name in names])
-        distance = np.where(same_kind, distance, np.inf) if same_kind.any() else distance
-        best = int(np.argmin(distance))
-        if distance[best] <= _MATCH_RADIUS_M and best not in chosen:
-            chosen.append(best)
+        for match in _MENTION.finditer(line):
+            point = np.array([float(match.group(2)), float(match.group(3))])
+            distance = np.hypot(*(centres - point).T)
+            same_kind = names == match.group(1)
+            if same_kind.any():  # an unknown or missing category word: match by position alone
+                distance = np.where(same_kind, distance, np.inf)
+            best = int(np.argmin(distance))
+            if distance[best] <= _MATCH_RADIUS_M and best not in chosen:
+                chosen.append(best)
     return chosen
 
 
-def draw_reasoning_figure(frame: Frame, plan: Plan | None, out: str | Path, view_m: float = 40.0) -> Path:
-    """Write a PNG of ``frame`` with ``plan`` (may be None: the human trajectory alone)."""
+def draw_reasoning_figure(
+    frame: Frame, plan: Plan | None, out: str | Path, view_m: float = 40.0, note: str | None = None
+) -> Path:
+    """Write a PNG of ``frame`` with ``plan`` (may be None: the human trajectory alone).
+
+    note: a line added under the title (e.g. why the frame was picked). Drawn on matplotlib's Agg
+    canvas directly, so it works headless and leaves pyplot's global state alone.
+    """
     out = Path(out)
-    fig, (bev, text_panel) = plt.subplots(1, 2, figsize=(12, 6.5), gridspec_kw={"width_ratios": [1, 1.1]})
+    fig = Figure(figsize=(12, 6.5))
+    FigureCanvasAgg(fig)
+    bev, text_panel = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.1]})
     notable = set(notable_object_indices(frame, plan.notable_objects)) if plan else set()
 
     objects = frame.objects
@@ -72,17 +84,20 @@ def draw_reasoning_figure(frame: Frame, plan: Plan | None, out: str | Path, view
 
     human = np.vstack([[0.0, 0.0], frame.truth.future[frame.truth.future_mask]])
     bev.plot(human[:, 0], human[:, 1], color="tab:green", lw=2, marker="o", ms=3, label="human", zorder=4)
+    shown = human
     if plan is not None and plan.trajectory is not None:
         planned = np.vstack([[0.0, 0.0], plan.trajectory])
         bev.plot(planned[:, 0], planned[:, 1], color="tab:orange", lw=2, marker="o", ms=3, label="planned", zorder=5)
+        shown = np.vstack([human, planned])
 
-    reach = max(view_m / 2, float(np.abs(human).max()) + 5)
+    reach = max(view_m / 2, float(np.abs(shown).max()) + 5)
     bev.set_xlim(-reach, reach)
     bev.set_ylim(-reach / 2, reach * 1.5)
     bev.set_aspect("equal")
     bev.set_xlabel("x (m, right)")
     bev.set_ylabel("y (m, forward)")
-    bev.set_title(f"{frame.token}   command: {frame.command.value}", fontsize=9)
+    title = f"{frame.token}   command: {frame.command.value}"
+    bev.set_title(title if note is None else f"{title}\n{note}", fontsize=9)
     bev.legend(loc="lower right", fontsize=8)
     bev.grid(alpha=0.3)
 
@@ -100,5 +115,4 @@ def draw_reasoning_figure(frame: Frame, plan: Plan | None, out: str | Path, view
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out

@@ -110,8 +110,9 @@ def create_app(
                 return await call_next(request)
             if fault.kind == "status":
                 headers = {"Retry-After": f"{fault.retry_after_s:g}"} if fault.retry_after_s is not None else None
-                kind = "rate_limit_error" if fault.status_code == 429 else "server_error"
-                return _error(fault.status_code, f"injected fault: HTTP {fault.status_code}", kind, headers)
+                code = fault.status_code
+                kind = "rate_limit_error" if code == 429 else "server_error" if code >= 500 else "invalid_request_error"
+                return _error(code, f"injected fault: HTTP {code}", kind, headers)
             return Response(b'{"id": "chatcmpl-injected", "choices": [{"mess', media_type="application/json")
 
     @app.get("/health")

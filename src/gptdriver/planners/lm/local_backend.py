@@ -17,6 +17,7 @@ from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, decode
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
+TRAJECTORY_ROOM = 128  # positions kept for the constrained header and trajectory (at most ~100 tokens)
 
 
 class LocalBackend:
@@ -72,19 +73,20 @@ class LocalBackend:
 
         encoded = [prompt_ids(self.tokenizer, prompt) for prompt in prompts]
         completions: list[Completion | None] = [None] * len(prompts)
-        limit = self.max_positions()
-        budget = self.max_new_tokens + 128  # the constrained trajectory's tokens on top of the free ones
+        budgets = {}  # free tokens each prompt leaves room for
         runnable = []
         for index, ids in enumerate(encoded):
-            if limit is not None and len(ids) + budget > limit:
+            budget = self._budget(len(ids))
+            if budget < 1:
                 completions[index] = Completion(
                     text="",
                     prompt_tokens=len(ids),
                     completion_tokens=0,
                     latency_s=0.0,
-                    error=f"prompt_too_long: {len(ids)} prompt tokens + {budget} answer tokens exceed the model's {limit}",
+                    error=f"prompt_too_long: no room for an answer in the model's {self.max_positions()} positions",
                 )
             else:
+                budgets[index] = budget
                 runnable.append(index)
         # Similar lengths together: less padding.
         runnable.sort(key=lambda i: len(encoded[i]))
@@ -95,7 +97,8 @@ class LocalBackend:
                 for start in range(0, len(runnable), self.batch_size):
                     batch = runnable[start : start + self.batch_size]
                     started = time.perf_counter()
-                    answers = self._decode([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning)
+                    budget = min(budgets[i] for i in batch)
+                    answers = self._decode([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
                     latency = (time.perf_counter() - started) / len(batch)
                     for index, ids in zip(batch, answers):
                         completions[index] = Completion(
@@ -108,7 +111,15 @@ class LocalBackend:
             self.model.train(was_training)
         return completions
 
-    def _decode(self, batch: list[list[int]], systems: list[str], reasoning: bool) -> list[list[int]]:
+    def _budget(self, prompt_tokens: int) -> int:
+        """The free-token budget a prompt of this length leaves (below 1: it does not fit)."""
+        limit = self.max_positions()
+        if limit is None:
+            return self.max_new_tokens
+        room = limit - prompt_tokens - (TRAJECTORY_ROOM if self.constrained else 0)
+        return min(self.max_new_tokens, room)
+
+    def _decode(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[list[int]]:
         prefix = None
         if len(set(systems)) == 1:
             candidate = self._prefixes.get(systems[0])
@@ -123,7 +134,7 @@ class LocalBackend:
             batch,
             grammar=self.grammar if self.constrained else None,
             reasoning=reasoning,
-            max_new_tokens=self.max_new_tokens,
+            max_new_tokens=budget,
             prefix=prefix,
             prefix_cache=self._prefix_cache,
         )

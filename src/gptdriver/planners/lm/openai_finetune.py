@@ -93,6 +93,7 @@ class _Run:
         for name, value in changes.items():
             setattr(self.record, name, value)
         self.record.updated_unix = time.time()
+        self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / JOB_FILE
         partial = path.with_name(f".{JOB_FILE}.partial-{os.getpid()}")
         partial.write_text(self.record.to_json() + "\n", encoding="utf-8")
@@ -114,23 +115,19 @@ def finetune_openai(
     Returns the record; raises GptDriverError when the job fails or is cancelled, or when
     ``max_wait_s`` passes first (rerun to keep polling).
     """
-    from openai import OpenAI
+    import openai
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     key = resolve_api_key(base_url)
     run = _Run(out, _resume_or_start(out, settings, echo))
-    with OpenAI(api_key=key, base_url=base_url, max_retries=5, timeout=120.0) as client:
+    # The SDK's own retries (with backoff) cover rate limits and server errors here.
+    with openai.OpenAI(api_key=key, base_url=base_url, max_retries=5, timeout=120.0) as client:
         try:
             return _drive(client, run, wait, poll_seconds, max_wait_s, echo)
         except GptDriverError as exc:
             raise GptDriverError(redact(str(exc), key)) from None
-        except Exception as exc:
-            import openai
-
-            if isinstance(exc, openai.OpenAIError):
-                raise GptDriverError(f"OpenAI API: {redact(str(exc), key)}") from None
-            raise
+        except openai.OpenAIError as exc:
+            raise GptDriverError(f"OpenAI API: {redact(str(exc), key)}") from None
 
 
 def _resume_or_start(out: Path, settings: FinetuneSettings, echo: Callable[[str], None]) -> JobRecord:

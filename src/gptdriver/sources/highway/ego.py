@@ -239,6 +239,13 @@ def route_command(vehicle: ControlledVehicle, horizon_s: float = 3.0):
     route = list(getattr(vehicle, "route", None) or [])
     if not route or tuple(route[0][:2]) != tuple(vehicle.lane_index[:2]):
         route = [vehicle.lane_index] + route
+    # highway-env keeps the current lane id on roads whose lane id the route leaves open, even where
+    # the road has fewer lanes (a roundabout exit); name the nearest existing lane instead.
+    current_lane = vehicle.lane_index[2]
+    route = [
+        (start, end, lane if lane is not None else min(current_lane, len(network.graph[start][end]) - 1))
+        for start, end, lane in route
+    ]
     longitudinal, _ = vehicle.lane.local_coordinates(vehicle.position)
     ahead = max(vehicle.LENGTH, vehicle.speed * horizon_s)
     point, _ = network.position_heading_along_route(route, longitudinal + ahead, 0.0, vehicle.lane_index)

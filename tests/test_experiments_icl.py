@@ -1,0 +1,119 @@
+"""The in-context learning experiment: exemplar prompts, fine-tuned comparison, resuming, outputs, errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from gptdriver.cli import main
+from gptdriver.dataset import write_dataset
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.predictions import read_predictions
+from gptdriver.experiments.icl import EMBEDDED_WARNING, ICLConfig, run_icl
+from gptdriver.planners.lm import run as runs
+from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.testing import make_frame
+from gptdriver.testing.fake_backend import FixedAnswerBackend
+
+
+def frames():
+    made = []
+    for scene in range(6):
+        for step in range(3):
+            made.append(
+                make_frame(
+                    token=f"s{scene}-{step}",
+                    scene_id=f"scene-{scene}",
+                    speed=3.0 + scene + 0.5 * step,
+                    objects=[{"xy": (0.5, 10.0 + step)}] if step == 1 else [],
+                )
+            )
+    return made
+
+
+@pytest.fixture
+def data(tmp_path):
+    splits = {"train": [f"scene-{i}" for i in range(4)], "val": ["scene-4", "scene-5"]}
+    return write_dataset(tmp_path / "data", frames(), source="test", splits=splits)
+
+
+def planners():
+    icl, finetuned = FixedAnswerBackend(name="icl"), FixedAnswerBackend(name="ft")
+    return icl, finetuned, LanguageModelPlanner(icl), LanguageModelPlanner(finetuned)
+
+
+def test_icl_prompts_k_exemplars_compares_with_fine_tuning_and_writes_the_table(tmp_path, data):
+    icl, finetuned, icl_planner, finetuned_planner = planners()
+    out = tmp_path / "icl"
+    lines = []
+    config = ICLConfig(model="fake", k=2, selection="random", seed=1)
+    result = run_icl(data, out, config, planner=icl_planner, finetuned_planner=finetuned_planner, echo=lines.append)
+    assert len(icl.prompts) == 6 and all(len(p.exemplars) == 2 for p in icl.prompts)
+    assert all(p.exemplars == () for p in finetuned.prompts) and len(finetuned.prompts) == 6
+    exemplars = json.loads((out / "exemplars.json").read_text())
+    assert set(exemplars) == {f"s{s}-{i}" for s in (4, 5) for i in range(3)}
+    assert all(len(tokens) == 2 and all(t.split("-")[0] in {"s0", "s1", "s2", "s3"} for t in tokens) for tokens in exemplars.values())
+    assert result.warnings == []
+    names = list(result.results)
+    assert names == ["in-context (fake, k=2, random)", "fine-tuned (fine-tuned)"]
+    markdown = (out / "icl.md").read_text()
+    for name, evaluation in result.results.items():
+        assert f"| {name} | {evaluation.l2['1s']:.2f} | {evaluation.l2['2s']:.2f} |" in markdown
+        assert evaluation.frames == 6 and evaluation.invalid == 0
+    metrics = json.loads((out / "icl.json").read_text())
+    assert metrics["rows"][names[0]]["l2"] == result.results[names[0]].l2
+    # The in-context prompts are longer: k solved frames ride along.
+    assert metrics["rows"][names[0]]["mean_prompt_tokens"] > 2 * metrics["rows"][names[1]]["mean_prompt_tokens"]
+    assert (out / "report.md").exists() and (out / "l2.png").exists() and (out / "collision.png").exists()
+    assert any("planned 6 frames, 0 done before" in line for line in lines)
+
+
+def test_icl_resumes_skipping_planned_frames(tmp_path, data):
+    out = tmp_path / "icl"
+    config = ICLConfig(model="fake", k=1, limit=4, batch_size=1)
+    run_icl(data, out, config, planner=planners()[2])
+    path = out / "icl.jsonl"
+    kept = path.read_text().splitlines()[:2]
+    path.write_text("\n".join(kept) + "\n")
+    icl, _, icl_planner, _ = planners()
+    lines = []
+    run_icl(data, out, config, planner=icl_planner, echo=lines.append)
+    assert len(icl.prompts) == 2 and len(read_predictions(path)) == 4
+    assert any("planned 2 frames, 2 done before" in line for line in lines)
+    with pytest.raises(GptDriverError, match=r"other settings \(k: 1 -> 2\)"):
+        run_icl(data, out, ICLConfig(model="fake", k=2, limit=4), planner=icl_planner)
+
+
+def test_embedded_model_gets_a_warning_in_console_and_report(tmp_path, data):
+    run_dir = tmp_path / "embedded-run"
+    runs.write_run_config(run_dir, runs.RunConfig(model="embedded", reasoning=True, prompt={}))
+    lines = []
+    result = run_icl(data, tmp_path / "icl", ICLConfig(model=str(run_dir), k=1), planner=planners()[2], echo=lines.append)
+    assert result.warnings and "no in-context ability" in result.warnings[0]
+    assert lines[0].startswith("warning: ") and EMBEDDED_WARNING in lines[0]
+    assert "no in-context ability" in (tmp_path / "icl" / "icl.md").read_text()
+    assert json.loads((tmp_path / "icl" / "icl.json").read_text())["warnings"] == result.warnings
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--selection", "closest"], "--selection must be nearest or random"),
+        (["--split", "train"], "exemplars come from the train split"),
+        (["--split", "test"], "no split 'test'"),
+        (["--model", "missing-run"], "missing-run: no such run directory"),
+        (["--model", "hf:"], "needs a path"),
+    ],
+)
+def test_icl_cli_errors_are_one_line(tmp_path, data, capsys, extra, message):
+    args = ["experiment", "icl", "--data", str(data), "--model", "missing-run", "--out", str(tmp_path / "o")]
+    assert main(args + extra) == 1
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_icl_needs_train_exemplars(tmp_path):
+    only_val = write_dataset(tmp_path / "d", frames()[:3], source="test", splits={"train": [], "val": ["scene-0"]})
+    with pytest.raises(GptDriverError, match="train split has no frame"):
+        run_icl(only_val, tmp_path / "o", ICLConfig(model="fake"), planner=planners()[2])

@@ -1,0 +1,170 @@
+"""Supervised fine-tuning: the loss mask, train -> save -> load -> plan -> evaluate, resuming."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
+
+from gptdriver.dataset import load_dataset, sample_scenes
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.evaluate import evaluate_plans
+from gptdriver.language.chat import build_chat
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm.embedded import build_embedded_model
+from gptdriver.planners.lm.run import load_language_planner, read_run_config
+from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from gptdriver.planners.lm.training import IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model
+
+TINY = TrainingConfig(
+    max_steps=4, batch_size=4, evaluations=2, eval_frames=2, reasoning=False,
+    embedded=TINY_MODEL, word_vocab_size=TINY_WORD_VOCAB,
+)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_varied_dataset(tmp_path_factory.mktemp("lm-data") / "data")
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lm-run") / "run"
+    return train_language_model(data, out, TINY)
+
+
+def test_loss_mask_covers_only_the_answer():
+    import torch
+
+    frames = varied_frames(3)
+    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
+    example = build_chat(frames[0], PromptEncoder(PromptConfig(system_variant="short")))
+    features = tokenize_example(tokenizer, example)
+    answer_start = next(i for i, label in enumerate(features.labels) if label != IGNORE_INDEX)
+    assert all(label == IGNORE_INDEX for label in features.labels[:answer_start])
+    assert features.labels[answer_start:] == features.input_ids[answer_start:]
+    assert tokenizer.decode(features.input_ids[:answer_start]).endswith("<|assistant|>")
+    assert tokenizer.decode(features.labels[answer_start:]) == example.assistant + "<|end|>"
+
+    # The model's loss is the cross-entropy of the answer tokens alone; padding adds nothing.
+    other = tokenize_example(tokenizer, build_chat(frames[1], PromptEncoder(PromptConfig(system_variant="short"))))
+    batch = collate(tokenizer.pad_token_id)([vars(features), vars(other)])
+    assert batch["labels"].shape == batch["input_ids"].shape
+    short = int(np.argmin([len(features.input_ids), len(other.input_ids)]))
+    assert (batch["labels"][short][batch["attention_mask"][short] == 0] == IGNORE_INDEX).all()
+    model = build_embedded_model(TINY_MODEL, tokenizer).eval()
+    single = collate(tokenizer.pad_token_id)([vars(features)])
+    with torch.no_grad():
+        loss = model(**single).loss
+        logits = model(input_ids=single["input_ids"]).logits[0, answer_start - 1 : -1]
+    manual = torch.nn.functional.cross_entropy(logits, single["input_ids"][0, answer_start:])
+    assert torch.allclose(loss, manual, atol=1e-5)
+
+
+def test_train_save_load_plan_evaluate(trained, data):
+    run_dir = trained.run_dir
+    assert {p.name for p in run_dir.iterdir()} >= {"config.json", "model", "checkpoints", "logs", "metrics.json"}
+    assert (run_dir / "model" / "model.safetensors").exists() and (run_dir / "model" / "tokenizer.json").exists()
+    assert any((run_dir / "logs").iterdir())  # TensorBoard events
+    config = read_run_config(run_dir)
+    assert config.status == "done" and config.reasoning is False and config.prompt["system_variant"] == "short"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["steps"] == 4 and metrics["parameters"] > 0 and metrics["train_tokens_per_second"] > 0
+    assert np.isfinite(metrics["eval_loss"]) and np.isfinite(metrics["eval_l2"])
+
+    planner = load_language_planner(run_dir, batch_size=4)
+    assert planner.reasoning is False  # as trained
+    val = load_dataset(data).split("val")
+    plans = planner.plan([f.observation for f in val])
+    assert all(p.valid for p in plans)  # constrained decoding
+    assert all(p.prompt_tokens > 0 and p.completion_tokens > 0 and p.latency_s > 0 for p in plans)
+    result = evaluate_plans(val, {p.token: p for p in plans})
+    assert result.overall.invalid == 0 and np.isfinite(result.overall.l2["avg"])
+
+
+def test_fraction_samples_train_scenes(data, tmp_path):
+    result = train_language_model(data, tmp_path / "run", replace(TINY, fraction=0.5, max_steps=1, evaluations=1))
+    train = load_dataset(data).split("train")
+    scenes = set(sample_scenes([f.scene_id for f in train], 0.5, seed=0))
+    assert result.metrics["train_frames"] == sum(f.scene_id in scenes for f in train) < len(train)
+
+
+def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
+    out = tmp_path / "run"
+    stopped = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3, max_minutes=1e-6))
+    assert stopped.metrics["stopped_by_time_limit"] and stopped.metrics["steps"] < 6
+    assert read_run_config(out).status == "stopped"
+    load_language_planner(out)  # a stopped run is usable
+    resumed = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3))
+    assert resumed.resumed_from and resumed.resumed_from.endswith(f"checkpoint-{stopped.metrics['steps']}")
+    assert resumed.metrics["steps"] == 6 and read_run_config(out).status == "done"
+
+
+def test_resume_refuses_other_settings_and_no_resume_starts_over(trained, data):
+    with pytest.raises(GptDriverError, match="other settings.*reasoning"):
+        train_language_model(data, trained.run_dir, replace(TINY, reasoning=True))
+    again = train_language_model(data, trained.run_dir, replace(TINY, reasoning=True, max_steps=1, evaluations=1), resume=False)
+    assert again.resumed_from is None and read_run_config(trained.run_dir).reasoning is True
+
+
+def test_bad_training_inputs_are_user_errors(data, tmp_path):
+    with pytest.raises(GptDriverError, match="embedded' or 'hf:PATH"):
+        TrainingConfig(model="gpt2")
+    with pytest.raises(GptDriverError, match="fraction"):
+        TrainingConfig(fraction=0)
+    not_a_run = tmp_path / "taken"
+    not_a_run.mkdir()
+    (not_a_run / "notes.txt").write_text("mine")
+    with pytest.raises(GptDriverError, match="not a gptdriver run"):
+        train_language_model(data, not_a_run, TINY)
+    with pytest.raises(GptDriverError, match="no such dataset"):
+        train_language_model(tmp_path / "missing", tmp_path / "run", TINY)
+
+
+_TRAIN_SCRIPT = """
+import sys
+from dataclasses import replace
+sys.path.insert(0, {tests!r})
+import torch
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB
+from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+torch.set_num_threads(1)
+config = TrainingConfig(max_steps=60, evaluations=6, batch_size=4, eval_frames=2, reasoning=False,
+                        embedded=TINY_MODEL, word_vocab_size=TINY_WORD_VOCAB)
+result = train_language_model({data!r}, {out!r}, config)
+print("resumed from", result.resumed_from)
+"""
+
+
+@pytest.mark.slow
+def test_training_killed_mid_run_resumes_from_its_last_checkpoint(data, tmp_path):
+    """kill -9 while training, then the same command again: it continues and finishes."""
+    out = tmp_path / "run"
+    script = _TRAIN_SCRIPT.format(tests=str(Path(__file__).parent), data=str(data), out=str(out))
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while not list((out / "checkpoints").glob("checkpoint-*/trainer_state.json")):
+            assert process.poll() is None and time.monotonic() < deadline, "training ended before a checkpoint"
+            time.sleep(0.05)
+        process.send_signal(signal.SIGKILL)
+    finally:
+        process.wait()
+    assert read_run_config(out).status == "training"
+    with pytest.raises(GptDriverError, match="not finished"):
+        load_language_planner(out)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "resumed from" in result.stdout and "checkpoint-" in result.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["steps"] == metrics["max_steps"] == 60
+    assert (out / "model" / "model.safetensors").exists() and read_run_config(out).status == "done"

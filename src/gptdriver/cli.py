@@ -717,6 +717,7 @@ def train(
     number_split: str = typer.Option(
         "paper", "--number-split", help="Embedded tokenizer: 'paper' (23.17 -> 23 . 17) or 'digits' (one token per digit)."
     ),
+    size: str = typer.Option("small", "--size", help="Embedded model size: tiny (smoke tests), small (3.6 M parameters) or medium (11 M)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
 ) -> None:
@@ -730,6 +731,7 @@ def train(
     """
     from transformers.utils import logging as hf_logging
 
+    from gptdriver.planners.lm.embedded import embedded_size
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
 
     _torch_threads(threads)
@@ -745,6 +747,7 @@ def train(
         batch_size=batch_size,
         learning_rate=lr,
         number_split=number_split,
+        embedded=embedded_size(size),
         system_variant=system,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
@@ -776,6 +779,7 @@ def plan(
     constrained: bool = typer.Option(True, "--constrained/--no-constrained", help="Force the trajectory's format, so every answer parses."),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
 ) -> None:
     """Plan a split with a local language model, resumably (a rerun skips frames already done).
@@ -801,7 +805,7 @@ def plan(
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
     planner = load_language_planner(
-        model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens
+        model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype
     )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
@@ -1052,7 +1056,8 @@ def experiment_few_shot(
     hf_logging.disable_progress_bar()
     language_model = None
     if model != "none":
-        language_model = TrainingConfig(model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size)
+        # eval_frames=0: no planning during training; the experiment plans the whole val split after it.
+        language_model = TrainingConfig(model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size, eval_frames=0)
     names = None if baselines is None else tuple(n.strip() for n in baselines.split(",") if n.strip())
     config = FewShotConfig(
         fractions=parse_fractions(fractions),

@@ -27,8 +27,10 @@ SETTINGS_FILE = "experiment.json"
 RUNS_DIR = "runs"
 
 
-def check_settings(out: Path, experiment: str, settings: Mapping) -> None:
-    """Record ``settings`` in ``out`` on the first run; on a rerun, refuse settings that differ."""
+def check_settings(out: Path, experiment: str, settings: Mapping, has_results: Callable[[], bool]) -> None:
+    """Record ``settings`` in ``out``; on a rerun, refuse settings that differ from those of the
+    results already there. ``has_results`` says whether any are (without, the new settings replace
+    the old: a run that failed before its first result leaves nothing to mix)."""
     path = out / SETTINGS_FILE
     record = {"experiment": experiment, "settings": json.loads(json.dumps(dict(settings)))}
     if path.exists():
@@ -41,13 +43,18 @@ def check_settings(out: Path, experiment: str, settings: Mapping) -> None:
             raise GptDriverError(f"{out} holds a {found!r} experiment, not {experiment!r}; choose another --out")
         old = previous.get("settings") or {}
         changed = [key for key in sorted(set(old) | set(record["settings"])) if old.get(key) != record["settings"].get(key)]
-        if changed:
+        if not changed:
+            return
+        if has_results():
             changes = ", ".join(f"{key}: {old.get(key)!r} -> {record['settings'].get(key)!r}" for key in changed)
             raise GptDriverError(
                 f"{out} was run with other settings ({changes}); its results would not compare: "
                 "use another --out, or delete it to start over"
             )
-        return
+    elif out.exists() and not out.is_dir():
+        raise GptDriverError(f"{out} is a file; --out takes a directory")
+    elif out.is_dir() and any(out.iterdir()):
+        raise GptDriverError(f"{out} exists and holds no gptdriver experiment; choose another --out")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -82,6 +89,9 @@ class CellStore:
         if not isinstance(record, dict):
             raise GptDriverError(f"{path}: expected a JSON object; delete it and rerun to redo the cell")
         return record
+
+    def any_results(self) -> bool:
+        return self.root.is_dir() and any(self.root.rglob("result.json"))
 
     def save(self, record: Mapping, *parts: str) -> Path:
         path = self.result_path(*parts)

@@ -51,7 +51,8 @@ class FewShotConfig:
     seed: the scene samples, the baselines' and the language model's training.
     baselines: registered baselines to include (None: all; analytic ones become reference rows).
     language_model: how to train the language-model planner (None: baselines only); its
-        ``fraction``, ``seed`` and ``max_minutes`` are set by the experiment.
+        ``fraction``, ``seed`` and ``max_minutes`` are set by the experiment. The default plans no
+        validation frames while training (``eval_frames=0``): the whole val split is planned after.
     max_minutes_per_run: a wall-clock limit for each language-model training (None: none).
     mlp_epochs: most epochs of the learned baselines (None: their default, with early stopping).
     convention, collision: how plans are scored (see ``gptdriver evaluate --help``).
@@ -61,7 +62,7 @@ class FewShotConfig:
     fractions: tuple[float, ...] = (0.01, 0.1, 0.5, 1.0)
     seed: int = 0
     baselines: tuple[str, ...] | None = None
-    language_model: TrainingConfig | None = field(default_factory=TrainingConfig)
+    language_model: TrainingConfig | None = field(default_factory=lambda: TrainingConfig(eval_frames=0))
     max_minutes_per_run: float | None = None
     mlp_epochs: int | None = None
     convention: str = "uniad"
@@ -152,8 +153,8 @@ def run_few_shot(
         raise GptDriverError(f"{data}: the train split has no frames; the few-shot study trains on it")
     if not complete_future(val):
         raise GptDriverError(f"{data}: no val frame has a complete 6-step human future; there is nothing to score")
-    check_settings(out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()})
     store = CellStore(out)
+    check_settings(out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()}, store.any_results)
     train_scenes = sorted({frame.scene_id for frame in train})
     subsets = {f: set(sample_scenes(train_scenes, f, seed=config.seed)) for f in config.fractions}
 
@@ -183,12 +184,15 @@ def run_few_shot(
         else:
             record = _baseline_cell(method, frames, val, cell_dir, config, console)
         record.update(fraction=fraction, train_scenes=len({f.scene_id for f in frames}), train_frames=len(frames))
+        for name in ("predictions", "run"):  # relative to OUT, so the directory can move
+            if name in record:
+                record[name] = str(Path(record[name]).relative_to(out))
         store.save(record, *key)
         cells.append(record)
         computed += 1
         say(f"{where}: {_summary(record)}" + ("" if record["complete"] else f" ({record['note']})"))
 
-    files = write_few_shot_report(out, cells, config, train_scenes=len(train_scenes), subsets=subsets, val_frames=len(val))
+    files = write_few_shot_report(out, cells, config, train_scenes=len(train_scenes), subsets=subsets, val_frames=len(complete_future(val)))
     return FewShotResult(
         cells=cells, computed=computed, reused=len(cells) - computed, markdown=files[0], metrics=files[1], chart=files[2]
     )
@@ -260,9 +264,11 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     run_dir = cell_dir / "run"
     predictions = cell_dir / PREDICTIONS_FILE
     started = time.perf_counter()
+    trained_now, resumed_from = False, None
     if not (runs.is_run_dir(run_dir) and runs.read_run_config(run_dir).status == "done"):
         with subset_dataset(dataset, data, frames, fraction, cell_dir.parent) as subset:
-            train_language_model(subset, run_dir, training, resume=True, console=console)
+            resumed_from = train_language_model(subset, run_dir, training, resume=True, console=console).resumed_from
+        trained_now = True
         predictions.unlink(missing_ok=True)  # planned by an earlier (time-limited) state of the model
     trained = time.perf_counter()
     status = runs.read_run_config(run_dir).status
@@ -279,7 +285,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
         "kind": LANGUAGE_MODEL,
         "complete": complete,
         "note": None if complete else "training stopped at the time limit; rerun to continue it",
-        "training": training_metrics,
+        "training": {**training_metrics, "trained_in_this_run": trained_now, "resumed_from": resumed_from},
         "seconds": {"train": trained - started, "plan": time.perf_counter() - trained},
         "predictions": str(predictions),
         "run": str(run_dir),

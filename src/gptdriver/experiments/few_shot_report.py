@@ -98,7 +98,7 @@ def write_few_shot_report(
     notes = [
         f"- Trained on shares of the {train_scenes} train scenes, sampled by scene with seed {config.seed}; "
         f"every method at a fraction trains on the same scenes ({sizes} scenes).",
-        f"- Scored on the {val_frames} val frames: convention **{config.convention}**, collision "
+        f"- Scored on the {val_frames} val frames with a complete human future: convention **{config.convention}**, collision "
         f"**{config.collision}**; L2 in metres, collision in percent; avg is the mean of 1 s, 2 s and 3 s.",
         "- Analytic baselines learn nothing: one evaluation, repeated in every column, as a reference.",
         f"- invalid: share of val frames without a usable plan (an answer that did not parse, a failed "
@@ -165,16 +165,17 @@ def fraction_chart(
     FigureCanvasAgg(figure)
     panels = figure.subplots(1, 2)
     for axes, metric, label in zip(panels, ("l2", "collision"), ("avg. L2 (m)", "avg. collision (%)")):
-        for method, by_fraction in table.items():
+        for number, (method, by_fraction) in enumerate(table.items()):
+            color = f"C{number % 10}"  # the same colour for a method in both panels
             points = [(f, c["metrics"][metric]["avg"]) for f, c in by_fraction.items() if c is not None]
             points = [(f, v) for f, v in points if v is not None]
             if not points:
                 continue
             xs, ys = zip(*points)
             if kinds[method] == "analytic":
-                axes.plot([min(fractions), max(fractions)], [ys[0], ys[0]], ls="--", lw=1, label=labels[method])
+                axes.plot([min(fractions), max(fractions)], [ys[0], ys[0]], ls="--", lw=1, color=color, label=labels[method])
             else:
-                axes.plot(xs, ys, marker="o", lw=2, label=labels[method])
+                axes.plot(xs, ys, marker="o", lw=2, color=color, label=labels[method])
         if len(fractions) > 1 and min(fractions) > 0:
             axes.set_xscale("log")
         axes.set_xticks(list(fractions), [fraction_label(f) for f in fractions])

@@ -35,6 +35,7 @@ from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import _markdown as markdown_table
 
 EXPERIMENT = "icl"
+ICL_FILE = "icl.jsonl"
 OPENAI_PREFIX = "openai:"
 EMBEDDED_WARNING = (
     "the embedded model is small and trained from scratch on planning answers alone: it has no in-context "
@@ -155,7 +156,9 @@ def run_icl(
     pool = complete_future(dataset.split("train"))
     if not pool:
         raise GptDriverError(f"{data}: the train split has no frame with a complete human future to use as an exemplar")
-    check_settings(out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()})
+    check_settings(
+        out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()}, lambda: _has_plans(out / ICL_FILE)
+    )
 
     warnings = []
     if is_embedded_spec(config.model):
@@ -170,12 +173,13 @@ def run_icl(
     exemplars = {f.token: tuple(pairs[i] for i in row) for f, row in zip(frames, chosen)}
 
     icl_name = f"in-context ({config.model}, k={config.k}, {config.selection})"
-    runs = [(icl_name, InContextPlanner(planner, exemplars), out / "icl.jsonl")]
+    runs = [(icl_name, InContextPlanner(planner, exemplars), out / ICL_FILE)]
     if config.finetuned is not None or finetuned_planner is not None:
-        spec = config.finetuned or "fine-tuned"
+        suffix = "" if config.finetuned is None else f"-{file_name(config.finetuned)}"
         if finetuned_planner is None:
-            finetuned_planner = language_planner(spec, config, ledger=out / f"ledger-finetuned-{file_name(spec)}.jsonl")
-        runs.append((f"fine-tuned ({spec})", finetuned_planner, out / f"finetuned-{file_name(spec)}.jsonl"))
+            finetuned_planner = language_planner(config.finetuned, config, ledger=out / f"ledger-finetuned{suffix}.jsonl")
+        name = "fine-tuned" if config.finetuned is None else f"fine-tuned ({config.finetuned})"
+        runs.append((name, finetuned_planner, out / f"finetuned{suffix}.jsonl"))
 
     results = {}
     for name, method, path in runs:
@@ -191,6 +195,10 @@ def run_icl(
     prompt_tokens = {name: _mean_prompt_tokens(read_predictions(path), frames) for name, _, path in runs}
     markdown, metrics = _write_table(out, results, prompt_tokens, config, len(frames), warnings)
     return ICLResult(results=results, warnings=warnings, markdown=markdown, metrics=metrics, report=report)
+
+
+def _has_plans(path: Path) -> bool:
+    return path.is_file() and path.stat().st_size > 0
 
 
 def _mean_prompt_tokens(plans, frames: Sequence) -> float | None:

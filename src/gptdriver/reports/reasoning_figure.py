@@ -68,9 +68,10 @@ def draw_reasoning_figure(
     objects = frame.objects
     for index, corners in enumerate(box_corners(objects.boxes)):
         highlighted = index in notable
+        # Notable objects drawn over the others, so an overlapping box never hides one.
         bev.add_patch(
             Polygon(corners, closed=True, facecolor="tab:red" if highlighted else "lightgray",
-                    edgecolor="darkred" if highlighted else "dimgray", alpha=0.8, zorder=2)
+                    edgecolor="darkred" if highlighted else "dimgray", alpha=0.8, zorder=2.5 if highlighted else 2)
         )
         mask = objects.predicted_mask[index]
         if mask.any():

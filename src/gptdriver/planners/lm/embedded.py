@@ -39,6 +39,21 @@ class EmbeddedModelConfig:
         return asdict(self)
 
 
+# Named sizes for the command line: tiny for tests and smoke runs, small (the default) and medium.
+EMBEDDED_SIZES: dict[str, EmbeddedModelConfig] = {
+    "tiny": EmbeddedModelConfig(hidden_size=64, num_layers=2, num_heads=2, intermediate_size=172),
+    "small": EmbeddedModelConfig(),
+    "medium": EmbeddedModelConfig(hidden_size=384, num_layers=6, num_heads=6, intermediate_size=1024),
+}
+
+
+def embedded_size(name: str) -> EmbeddedModelConfig:
+    try:
+        return EMBEDDED_SIZES[name]
+    except KeyError:
+        raise GptDriverError(f"unknown embedded model size {name!r}; choose {', '.join(EMBEDDED_SIZES)}") from None
+
+
 def build_embedded_model(config: EmbeddedModelConfig, tokenizer, seed: int = 0):
     """A freshly initialised ``LlamaForCausalLM`` sized for ``tokenizer`` (seeded)."""
     import torch

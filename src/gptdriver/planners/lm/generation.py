@@ -58,6 +58,79 @@ class _Row:
     free_tokens: int = 0
 
 
+def new_cache(model):
+    """A KV cache for ``model`` whose full-attention layers append in place (see :func:`_growing_layer`)."""
+    from transformers import DynamicCache
+    from transformers.cache_utils import DynamicLayer
+
+    cache = DynamicCache(config=model.config)
+    cache.layers = [_growing_layer() if type(layer) is DynamicLayer else layer for layer in cache.layers]
+    return cache
+
+
+def _growing_layer():
+    """A DynamicLayer whose keys and values live in a buffer with spare room.
+
+    ``DynamicLayer`` concatenates at every call, copying the whole cache each time: with a batch of
+    32 long prompts that was a quarter of the decoding time. Here a call writes its few new
+    positions into the buffer (doubling it when full) and the layer exposes views of the filled part.
+    """
+    from transformers.cache_utils import DynamicLayer
+
+    class GrowingLayer(DynamicLayer):
+        def lazy_initialization(self, key_states, value_states):
+            super().lazy_initialization(key_states, value_states)
+            self.length = 0
+            self.buffers = None
+
+        def update(self, key_states, value_states, *args, **kwargs):
+            if not self.is_initialized:
+                self.lazy_initialization(key_states, value_states)
+            new = key_states.shape[-2]
+            if self.buffers is None or self.length + new > self.buffers[0].shape[-2]:
+                self._reserve(2 * (self.length + new), key_states, value_states)
+            keys, values = self.buffers
+            keys[:, :, self.length : self.length + new] = key_states
+            values[:, :, self.length : self.length + new] = value_states
+            self.length += new
+            self._expose()
+            return self.keys, self.values
+
+        def _reserve(self, capacity, key_states, value_states):
+            shape = list(key_states.shape)
+            shape[-2] = capacity
+            keys = key_states.new_empty(shape)
+            values = value_states.new_empty(shape[:-1] + [value_states.shape[-1]])
+            if self.buffers is not None and self.length:
+                keys[:, :, : self.length] = self.buffers[0][:, :, : self.length]
+                values[:, :, : self.length] = self.buffers[1][:, :, : self.length]
+            self.buffers = (keys, values)
+
+        def _expose(self):
+            self.keys = self.buffers[0][:, :, : self.length]
+            self.values = self.buffers[1][:, :, : self.length]
+
+        def get_seq_length(self) -> int:
+            return self.length if self.is_initialized else 0
+
+        def batch_repeat_interleave(self, repeats: int) -> None:
+            if self.get_seq_length() > 0:
+                self.buffers = tuple(b.repeat_interleave(repeats, dim=0) for b in self.buffers)
+                self._expose()
+
+        def batch_select_indices(self, indices) -> None:
+            if self.get_seq_length() > 0:
+                self.buffers = tuple(b[indices] for b in self.buffers)
+                self._expose()
+
+        def crop(self, tokens_to_remove: int) -> None:
+            if tokens_to_remove < 0 and self.get_seq_length() > 0:
+                self.length = max(0, self.length + tokens_to_remove)
+                self._expose()
+
+    return GrowingLayer()
+
+
 class PrefixCache:
     """The KV cache of one shared prompt prefix (batch of one), kept between calls."""
 
@@ -65,16 +138,19 @@ class PrefixCache:
         self._ids: tuple[int, ...] | None = None
         self._cache = None
 
-    def get(self, model, ids: list[int]):
-        """A fresh copy of the cache for ``ids``, computed on first use."""
+    def get(self, model, ids: list[int], rows: int):
+        """A fresh cache of ``rows`` copies of the prefix ``ids``, computed on first use."""
         import torch
-        from transformers import DynamicCache
 
         if self._ids != tuple(ids):
-            cache = DynamicCache(config=model.config)
+            cache = new_cache(model)
             model(input_ids=torch.tensor([ids], device=model.device), cache=cache, use_cache=True, logits_to_keep=1)
             self._ids, self._cache = tuple(ids), cache
-        return copy.deepcopy(self._cache)
+        copied = copy.copy(self._cache)
+        copied.layers = [copy.copy(layer) for layer in self._cache.layers]
+        for layer in copied.layers:
+            layer.batch_repeat_interleave(rows)  # new tensors: the kept prefix stays as it is
+        return copied
 
 
 def decode(
@@ -119,13 +195,7 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
     for row, ids in zip(rows, prompts):
         row.pending = list(ids[start:]) + row.generated
         row.length = start
-    cache = prefix_cache.get(model, prefix) if prefix else None
-    if cache is None:
-        from transformers import DynamicCache
-
-        cache = DynamicCache(config=model.config)
-    elif len(rows) > 1:
-        cache.batch_repeat_interleave(len(rows))
+    cache = prefix_cache.get(model, prefix, len(rows)) if prefix else new_cache(model)
     device = model.device
     mask = torch.ones((len(rows), start), dtype=torch.long, device=device)
     active = list(range(len(rows)))

@@ -64,6 +64,10 @@ class LocalBackend:
             self._grammar = TrajectoryGrammar(self.tokenizer)
         return self._grammar
 
+    def weights_changed(self) -> None:
+        """Forget the cached prompt prefix (its keys and values came from the old weights)."""
+        self._prefix_cache = PrefixCache()
+
     def max_positions(self) -> int | None:
         return getattr(self.model.config, "max_position_embeddings", None)
 

@@ -156,13 +156,43 @@ def resolve_run_spec(spec: str | Path) -> Path | str:
     return path
 
 
+DTYPES = ("auto", "float32", "bfloat16")
+
+
 def default_device() -> str:
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def load_hf_model(path: str, device: str | None = None):
+def _cpu_has_fast_bf16() -> bool:
+    """True on CPUs with bfloat16 matrix units (AMX or AVX512-BF16): there bf16 prefill measured
+    4x faster than float32 for the embedded model."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def inference_dtype(name: str, device: str):
+    """The torch dtype for planning: ``auto`` is bfloat16 where it is fast, else float32."""
+    import torch
+
+    if name not in DTYPES:
+        raise GptDriverError(f"unknown dtype {name!r}; choose {', '.join(DTYPES)}")
+    if name == "auto":
+        fast = torch.cuda.is_bf16_supported() if device.startswith("cuda") else _cpu_has_fast_bf16()
+        name = "bfloat16" if fast else "float32"
+    return getattr(torch, name)
+
+
+def _placed(model, device: str | None, dtype: str):
+    device = device or default_device()
+    return model.to(device=device, dtype=inference_dtype(dtype, device)).eval()
+
+
+def load_hf_model(path: str, device: str | None = None, dtype: str = "auto"):
     """A causal LM and its tokenizer (with a chat template, see ``ensure_chat_template``)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -174,10 +204,10 @@ def load_hf_model(path: str, device: str | None = None):
     except (OSError, ValueError) as exc:
         raise GptDriverError(f"{path}: cannot load a causal language model ({exc})") from None
     ensure_chat_template(tokenizer, path)
-    return model.to(device or default_device()).eval(), tokenizer
+    return _placed(model, device, dtype), tokenizer
 
 
-def load_run_model(run_dir: Path, config: RunConfig, device: str | None = None):
+def load_run_model(run_dir: Path, config: RunConfig, device: str | None = None, dtype: str = "auto"):
     """The run's model (LoRA merged into its base, for speed) and tokenizer."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -198,7 +228,7 @@ def load_run_model(run_dir: Path, config: RunConfig, device: str | None = None):
             model = AutoModelForCausalLM.from_pretrained(model_dir)
     except (OSError, ValueError) as exc:
         raise GptDriverError(f"{model_dir}: cannot load the run's model ({exc})") from None
-    return model.to(device or default_device()).eval(), tokenizer
+    return _placed(model, device, dtype), tokenizer
 
 
 def load_language_planner(
@@ -209,11 +239,14 @@ def load_language_planner(
     reasoning: bool | None = None,
     max_new_tokens: int | None = None,
     device: str | None = None,
+    dtype: str = "auto",
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
     ``hf:PATH`` or ``embedded`` (see the module docstring).
 
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
+    device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
+    makes it fast), ``float32`` or ``bfloat16``.
     """
     from gptdriver.planners.lm.local_backend import DEFAULT_MAX_NEW_TOKENS, LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -221,11 +254,11 @@ def load_language_planner(
     target = resolve_run_spec(spec)
     if isinstance(target, Path):
         config = read_run_config(target)
-        model, tokenizer = load_run_model(target, config, device)
+        model, tokenizer = load_run_model(target, config, device, dtype)
         encoder = PromptEncoder(config.prompt_config(target))
         trained_reasoning, name, run_dir = config.reasoning, f"local:{target.name}", target
     else:
-        model, tokenizer = load_hf_model(target, device)
+        model, tokenizer = load_hf_model(target, device, dtype)
         encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, f"hf:{target}", None
     backend = LocalBackend(
         model,

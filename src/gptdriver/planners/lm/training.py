@@ -165,17 +165,18 @@ def chat_examples(frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bo
     return kept, examples, skipped
 
 
-def validation_l2(model, tokenizer, encoder: PromptEncoder, frames: Sequence[Frame], reasoning: bool, max_new_tokens: int) -> float:
-    """Mean L2 (metres, over frames and the 6 steps) of ``frames`` planned with the current weights.
-    Decoding is constrained, so every frame has a trajectory."""
+def validation_l2(planner, frames: Sequence[Frame]) -> float:
+    """Mean L2 (metres, over frames and the 6 steps) of ``frames`` planned with the current weights
+    by a planner over a LocalBackend. Decoding is constrained, so every frame that fits the model
+    has a trajectory."""
     from gptdriver.evaluation.metrics import l2_per_step
-    from gptdriver.planners.lm.local_backend import LocalBackend
-    from gptdriver.planners.lm.planner import LanguageModelPlanner
 
-    backend = LocalBackend(model, tokenizer, batch_size=max(1, len(frames)), max_new_tokens=max_new_tokens)
-    plans = LanguageModelPlanner(backend, encoder, reasoning=reasoning).plan([f.observation for f in frames])
-    planned = np.array([plan.trajectory for plan in plans], dtype=np.float64)
-    truth = np.array([frame.truth.future for frame in frames], dtype=np.float64)
+    planner.backend.weights_changed()
+    plans = planner.plan([f.observation for f in frames])
+    pairs = [(p.trajectory, f.truth.future) for p, f in zip(plans, frames) if p.trajectory is not None]
+    if not pairs:  # every prompt was too long for the model
+        return float("nan")
+    planned, truth = (np.array(side, dtype=np.float64) for side in zip(*pairs))
     return float(l2_per_step(planned, truth).mean())
 
 
@@ -224,14 +225,14 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
 
     limit = config.embedded.max_positions if config.is_embedded else None
     train_features = _features(tokenizer, train_examples, limit)
-    val_loss_features = _features(tokenizer, val_examples[: 4 * config.eval_frames], limit)
+    val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
     model = _model(config, tokenizer)
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
 
     trainer, time_limit = _trainer(
         model, tokenizer, encoder, config, run_dir, train_features, val_loss_features,
-        val_frames[: config.eval_frames], val_examples[: config.eval_frames], console,
+        _spread(val_frames, config.eval_frames), _spread(val_examples, config.eval_frames), console,
     )
     checkpoint = _last_checkpoint(run_dir / runs.CHECKPOINTS_DIR) if resume else None
     started = time.perf_counter()
@@ -249,7 +250,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         "epochs": trainer.state.epoch,
         "train_loss": output.training_loss,
         "train_seconds": seconds,
-        "train_tokens_per_second": trainer.state.num_input_tokens_seen / max(output.metrics.get("train_runtime", seconds), 1e-9),
+        "train_tokens_per_second": _tokens_per_second(trainer, output, seconds),
         "stopped_by_time_limit": stopped,
         **_last_logged(trainer.state.log_history, ("loss", "eval_loss", "eval_l2")),
     }
@@ -260,6 +261,22 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         done.status = "stopped" if stopped else "done"
         runs.write_run_config(run_dir, done)
     return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint) if checkpoint else None)
+
+
+def _spread(items: Sequence, count: int) -> list:
+    """``count`` items evenly spaced through ``items`` (consecutive frames are near duplicates)."""
+    if count <= 0 or not items:
+        return []
+    step = max(1, len(items) // count)
+    return list(items[::step][:count])
+
+
+def _tokens_per_second(trainer, output, seconds: float) -> float:
+    """Tokens trained per second of this invocation, evaluations left out (after a resume the
+    Trainer's count includes the tokens of the earlier invocations)."""
+    seen = trainer.state.num_input_tokens_seen - getattr(trainer, "tokens_at_start", 0)
+    training_seconds = output.metrics.get("train_runtime", seconds) - type(trainer).eval_seconds
+    return seen / max(training_seconds, 1e-9)
 
 
 def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> None:
@@ -411,12 +428,30 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
     # The validation planner's free-text budget: the longest target answer, with some room.
     budget = max((len(tokenizer(e.assistant)["input_ids"]) for e in l2_examples), default=32) + 16
 
+    planner = None  # built at the first evaluation, on the unwrapped model
+
     class SFTTrainer(Trainer):
+        eval_seconds = 0.0  # time spent evaluating, left out of the training throughput
+
         def evaluate(self, *args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return self._evaluate_with_l2(*args, **kwargs)
+            finally:
+                SFTTrainer.eval_seconds += time.perf_counter() - started
+
+        def _evaluate_with_l2(self, *args, **kwargs):
+            nonlocal planner
             metrics = super().evaluate(*args, **kwargs)
             if l2_frames and self.is_world_process_zero():
-                unwrapped = self.accelerator.unwrap_model(self.model)
-                extra = {"eval_l2": validation_l2(unwrapped, tokenizer, encoder, l2_frames, config.reasoning, budget)}
+                if planner is None:
+                    from gptdriver.planners.lm.local_backend import LocalBackend
+                    from gptdriver.planners.lm.planner import LanguageModelPlanner
+
+                    unwrapped = self.accelerator.unwrap_model(self.model)
+                    backend = LocalBackend(unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget)
+                    planner = LanguageModelPlanner(backend, encoder, reasoning=config.reasoning)
+                extra = {"eval_l2": validation_l2(planner, l2_frames)}
                 self.log(extra)
                 metrics.update(extra)
             return metrics
@@ -465,6 +500,12 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
 
     for default in (PrinterCallback, ProgressCallback):
         trainer.remove_callback(default)
+
+    class TokensAtStart(TrainerCallback):
+        def on_train_begin(self, args, state, control, **kwargs):
+            trainer.tokens_at_start = state.num_input_tokens_seen  # restored from a checkpoint when resuming
+
+    trainer.add_callback(TokensAtStart())
     return trainer, time_limit
 
 

@@ -1,0 +1,82 @@
+"""The train and plan commands: thin wrappers, resumable output, clear errors for user mistakes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
+from lm_support import write_varied_dataset
+
+from gptdriver.cli import main
+from gptdriver.dataset import load_dataset
+from gptdriver.evaluation.predictions import read_predictions
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_varied_dataset(tmp_path_factory.mktemp("cli-data") / "data", count=24)
+
+
+@pytest.fixture(scope="module")
+def run_dir(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli-run") / "run"
+    code = main(["train", "--data", str(data), "--out", str(out), "--size", "tiny", "--epochs", "1", "--no-reasoning", "--batch-size", "8"])
+    assert code == 0
+    return out
+
+
+def test_train_then_plan_writes_one_record_per_frame_and_resumes(run_dir, data, tmp_path, capsys):
+    assert (run_dir / "model" / "model.safetensors").exists()
+    out = tmp_path / "preds.jsonl"
+    val = [f.token for f in load_dataset(data).split("val")]
+    assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--limit", "3", "--batch-size", "2"]) == 0
+    assert list(read_predictions(out)) == val[:3]
+    capsys.readouterr()
+    assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--batch-size", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert f"planned {len(val) - 3} frames" in printed and "3 already in" in printed
+    plans = read_predictions(out)
+    assert list(plans) == val and all(p.valid for p in plans.values())
+    record = json.loads(out.read_text().splitlines()[0])
+    assert {"token", "trajectory", "failure", "text", "prompt_tokens", "completion_tokens", "latency_s"} <= set(record)
+
+
+def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(run_dir, data, tmp_path):
+    out = tmp_path / "free.jsonl"
+    code = main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--no-constrained", "--max-new-tokens", "8", "--limit", "4"])
+    assert code == 0
+    plans = read_predictions(out)
+    assert len(plans) == 4
+    assert all((p.trajectory is None) == (p.failure is not None) for p in plans.values())
+    assert any(p.failure for p in plans.values())  # 8 tokens cannot hold a trajectory
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["plan", "--model", "embedded"], "train one first"),
+        (["plan", "--model", "{tmp}/nowhere"], "no such run directory"),
+        (["plan", "--model", "{tmp}"], "not a run directory"),
+        (["plan", "--model", "{run}", "--split", "test"], "no split 'test'"),
+        (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
+        (["train", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
+        (["train", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
+        (["train", "--fraction", "2", "--out", "{tmp}/r"], "--fraction"),
+    ],
+)
+def test_user_mistakes_exit_1_with_one_line(arguments, message, run_dir, data, tmp_path, capsys):
+    filled = [a.format(tmp=tmp_path, run=run_dir) for a in arguments]
+    if filled[0] == "plan":
+        filled += ["--data", str(data), "--out", str(tmp_path / "p.jsonl")]
+    else:
+        filled += ["--data", str(data)]
+    assert main(filled) == 1
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_help_teaches_with_examples(capsys):
+    for command in ("train", "plan"):
+        assert main([command, "--help"]) == 0
+        assert f"gptdriver {command} --" in capsys.readouterr().out

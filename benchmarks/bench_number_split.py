@@ -1,13 +1,14 @@
 """Which number tokenization plans better: the paper's ("23.17" -> "23" "." "17") or one digit per token?
 
-Trains one embedded model per split on the same frames for the same wall-clock budget, then plans
+Trains one embedded model per split on the same frames for the same number of epochs (a wall-clock
+cap keeps it bounded; the learning-rate schedule spans the epochs), then plans
 the same validation frames with and without constrained decoding, and prints per split: tokens per
 target trajectory, epochs reached, validation L2 (ST-P3 style average over 1/2/3 s, invalid frames
 filled with constant velocity as evaluation does), valid-output rates with and without constraints
 for the trained model and for the same model untrained, and plans/s. A constant-velocity row gives
 the floor every planner must beat.
 
-    .venv/bin/python benchmarks/bench_number_split.py --data runs/highway --minutes 8 --out runs/bench-split
+    .venv/bin/python benchmarks/bench_number_split.py --data runs/highway --epochs 4 --out runs/bench-split
 
 Reruns reuse finished runs in ``--out`` (delete it to start over).
 """
@@ -30,7 +31,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, required=True, help="a dataset directory (gptdriver simulate)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-number-split"))
-    parser.add_argument("--minutes", type=float, default=8.0, help="training budget per split")
+    parser.add_argument("--epochs", type=float, default=4.0)
+    parser.add_argument("--minutes", type=float, default=20.0, help="wall-clock cap on training, per split")
     parser.add_argument("--fraction", type=float, default=1.0, help="share of train scenes")
     parser.add_argument("--val-frames", type=int, default=96)
     parser.add_argument("--threads", type=int, default=None)
@@ -65,13 +67,16 @@ def main() -> None:
     for split in ("paper", "digits"):
         run_dir = args.out / split
         config = TrainingConfig(
-            number_split=split, reasoning=False, epochs=100, max_minutes=args.minutes, seed=args.seed,
+            number_split=split, reasoning=False, epochs=args.epochs, max_minutes=args.minutes, seed=args.seed,
             fraction=args.fraction, evaluations=4, eval_frames=8,
         )
         if not (run_dir / "metrics.json").exists():
             train_language_model(args.data, run_dir, config, resume=False)
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        row = {"epochs": metrics["epochs"], "train_tokens_per_s": metrics["train_tokens_per_second"]}
+        row = {
+            "epochs": metrics["epochs"], "train_minutes": metrics["train_seconds"] / 60,
+            "train_tokens_per_s": metrics["train_tokens_per_second"],
+        }
         for constrained in (True, False):
             planner = load_language_planner(run_dir, batch_size=32, constrained=constrained, max_new_tokens=160)
             started = time.perf_counter()
@@ -95,12 +100,13 @@ def main() -> None:
         rows[split] = row
         (args.out / "results.json").write_text(json.dumps(rows, indent=2))
 
-    print(f"{len(val)} val frames of {args.data}; {args.minutes} min of training per split")
-    print("split    traj tokens (chosen+forced)  epochs  L2 constrained  L2 free  valid constrained/free  untrained valid c/f  plans/s")
+    print(f"{len(val)} val frames of {args.data}; {args.epochs} epochs (at most {args.minutes} min) per split")
+    print("L2: m, ST-P3 average; frames without a valid answer count with the constant-velocity fallback")
+    print("split    traj tokens (chosen+forced)  epochs  minutes  L2 constrained  L2 free  valid constrained/free  untrained valid c/f  plans/s")
     for name in ("paper", "digits"):
         r = rows[name]
         print(
-            f"{name:8s} {r['trajectory_tokens']:11d} ({r['chosen_per_plan']:.0f}+{r['forced_per_plan']:.0f})  {r['epochs']:6.2f}  {r['l2_constrained']:14.3f}  {r['l2_free']:7.3f}"
+            f"{name:8s} {r['trajectory_tokens']:11d} ({r['chosen_per_plan']:.0f}+{r['forced_per_plan']:.0f})  {r['epochs']:6.2f}  {r['train_minutes']:7.1f}  {r['l2_constrained']:14.3f}  {r['l2_free']:7.3f}"
             f"  {r['valid_constrained']:10.0%} / {r['valid_free']:4.0%}  {r['untrained_valid_constrained']:12.0%} / "
             f"{r['untrained_valid_free']:4.0%}  {r['plans_per_s_constrained']:7.1f}"
         )

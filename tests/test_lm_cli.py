@@ -59,6 +59,8 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{tmp}/nowhere"], "no such run directory"),
         (["plan", "--model", "{tmp}"], "not a run directory"),
         (["plan", "--model", "{run}", "--split", "test"], "no split 'test'"),
+        (["plan", "--model", "{run}", "--dtype", "half"], "unknown dtype"),
+        (["plan", "--model", "hf:"], "needs a path"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
         (["train", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),

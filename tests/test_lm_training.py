@@ -109,11 +109,30 @@ def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
     assert resumed.metrics["steps"] == 6 and read_run_config(out).status == "done"
 
 
-def test_resume_refuses_other_settings_and_no_resume_starts_over(trained, data):
+def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path):
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     with pytest.raises(GptDriverError, match="other settings.*reasoning"):
-        train_language_model(data, trained.run_dir, replace(TINY, reasoning=True))
-    again = train_language_model(data, trained.run_dir, replace(TINY, reasoning=True, max_steps=1, evaluations=1), resume=False)
-    assert again.resumed_from is None and read_run_config(trained.run_dir).reasoning is True
+        train_language_model(data, out, replace(TINY, reasoning=True))
+    again = train_language_model(data, out, replace(TINY, reasoning=True, max_steps=1, evaluations=1), resume=False)
+    assert again.resumed_from is None and read_run_config(out).reasoning is True
+
+
+def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    config = replace(TINY, init_from=str(trained.run_dir), number_split="digits", max_steps=1, evaluations=1, learning_rate=1e-12)
+    train_language_model(data, tmp_path / "run", config)
+    before = AutoModelForCausalLM.from_pretrained(trained.run_dir / "model")
+    after = AutoModelForCausalLM.from_pretrained(tmp_path / "run" / "model")
+    # A negligible learning rate: the weights are the starting run's, and so is the tokenizer.
+    for (name, a), b in zip(before.state_dict().items(), after.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6), name
+    assert (tmp_path / "run" / "model" / "tokenizer.json").read_text() == (trained.run_dir / "model" / "tokenizer.json").read_text()
+    assert read_run_config(tmp_path / "run").tokenizer["number_split"] == "paper"  # the starting run's
+    with pytest.raises(GptDriverError, match="init_from"):
+        TrainingConfig(model="hf:somewhere", init_from=str(trained.run_dir))
 
 
 def test_bad_training_inputs_are_user_errors(data, tmp_path):

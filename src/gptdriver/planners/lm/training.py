@@ -35,7 +35,7 @@ from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 
 IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
-_RESUME_KEYS = ("model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed")
+_RESUME_KEYS = ("model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from")
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,8 @@ class TrainingConfig:
         teaches a model trained from scratch nothing), ``full`` for ``hf:`` models.
     eval_frames: validation frames planned at each evaluation (the loss uses 4x as many).
     evaluations: evaluations and checkpoints per run.
+    init_from: a finished embedded run directory (e.g. the packaged checkpoint) whose weights and
+        tokenizer training starts from, instead of a new model.
     """
 
     model: str = runs.EMBEDDED
@@ -70,6 +72,7 @@ class TrainingConfig:
     system_variant: str | None = None
     eval_frames: int = 16
     evaluations: int = 10
+    init_from: str | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -89,6 +92,8 @@ class TrainingConfig:
         if self.eval_frames < 0 or self.evaluations < 1:
             raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
+        if self.init_from is not None and not self.is_embedded:
+            raise GptDriverError("init_from continues an embedded run; an hf: model starts from its own weights")
 
     @property
     def is_embedded(self) -> bool:
@@ -221,12 +226,12 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
             _prepare_run_dir(run_dir, config, resume)
         tokenizer = _tokenizer(run_dir, config, train_examples, state.is_main_process)
     if state.is_main_process:
-        runs.write_run_config(run_dir, _run_config(config, tokenizer, data, len(train_frames), skipped))
+        runs.write_run_config(run_dir, _run_config(config, data, len(train_frames), skipped))
 
-    limit = config.embedded.max_positions if config.is_embedded else None
+    model = _model(config, tokenizer)
+    limit = getattr(model.config, "max_position_embeddings", None)
     train_features = _features(tokenizer, train_examples, limit)
     val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
-    model = _model(config, tokenizer)
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
 
@@ -301,19 +306,20 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
         )
 
 
-def _run_config(config: TrainingConfig, tokenizer, data, n_frames: int, skipped: int) -> runs.RunConfig:
+def _run_config(config: TrainingConfig, data, n_frames: int, skipped: int) -> runs.RunConfig:
     prompt = PromptConfig(system_variant=config.system_variant)
+    tokenizer_config = TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size).to_dict()
+    embedded = config.embedded.to_dict()
+    if config.init_from is not None:  # the starting run's tokenizer and size carry over
+        previous = runs.read_run_config(config.init_from)
+        tokenizer_config, embedded = previous.tokenizer, previous.embedded
     return runs.RunConfig(
         model=config.model,
         reasoning=config.reasoning,
         prompt=runs.prompt_to_dict(prompt),
         adapter=config.lora,
-        tokenizer=(
-            TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size).to_dict()
-            if config.is_embedded
-            else None
-        ),
-        embedded=config.embedded.to_dict() if config.is_embedded else None,
+        tokenizer=tokenizer_config if config.is_embedded else None,
+        embedded=embedded if config.is_embedded else None,
         training={**config.to_dict(), "data": str(Path(data).resolve()), "train_frames": n_frames, "skipped_frames": skipped},
     )
 
@@ -325,7 +331,9 @@ def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExa
     saved = run_dir / runs.MODEL_DIR
     if (saved / "tokenizer.json").exists() or (saved / "tokenizer_config.json").exists():
         return AutoTokenizer.from_pretrained(saved)
-    if config.is_embedded:
+    if config.init_from is not None:
+        tokenizer = AutoTokenizer.from_pretrained(_init_model_dir(config.init_from))
+    elif config.is_embedded:
         texts = (text for example in examples for text in (example.system, example.user, example.assistant))
         tokenizer = train_tokenizer(
             texts, TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size)
@@ -354,10 +362,22 @@ def _features(tokenizer, examples: Sequence[ChatExample], max_positions: int | N
     return features
 
 
+def _init_model_dir(init_from: str) -> Path:
+    """The model directory of a finished, full-weight embedded run to start from."""
+    run_dir = Path(init_from)
+    previous = runs.read_run_config(run_dir)
+    if previous.model != runs.EMBEDDED or previous.adapter or previous.status not in runs.USABLE_STATUSES:
+        raise GptDriverError(f"{run_dir}: init_from needs a finished embedded run (it is {previous.model!r}, {previous.status})")
+    return run_dir / runs.MODEL_DIR
+
+
 def _model(config: TrainingConfig, tokenizer):
+    from transformers import AutoModelForCausalLM
+
+    if config.init_from is not None:
+        return AutoModelForCausalLM.from_pretrained(_init_model_dir(config.init_from))
     if config.is_embedded:
         return build_embedded_model(config.embedded, tokenizer, seed=config.seed)
-    from transformers import AutoModelForCausalLM
 
     path = runs.hf_path(config.model)
     try:

@@ -41,12 +41,11 @@ def check_settings(out: Path, experiment: str, settings: Mapping, has_results: C
         if not isinstance(previous, dict) or previous.get("experiment") != experiment:
             found = previous.get("experiment") if isinstance(previous, dict) else None
             raise GptDriverError(f"{out} holds a {found!r} experiment, not {experiment!r}; choose another --out")
-        old = previous.get("settings") or {}
-        changed = [key for key in sorted(set(old) | set(record["settings"])) if old.get(key) != record["settings"].get(key)]
+        changed = _differences(previous.get("settings") or {}, record["settings"])
         if not changed:
             return
         if has_results():
-            changes = ", ".join(f"{key}: {old.get(key)!r} -> {record['settings'].get(key)!r}" for key in changed)
+            changes = ", ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in changed)
             raise GptDriverError(
                 f"{out} was run with other settings ({changes}); its results would not compare: "
                 "use another --out, or delete it to start over"
@@ -60,6 +59,19 @@ def check_settings(out: Path, experiment: str, settings: Mapping, has_results: C
     except OSError as exc:
         raise GptDriverError(f"cannot create {out}: {exc.strerror or exc}") from None
     write_json(path, record)
+
+
+def _differences(old, new, prefix: str = "") -> list[tuple[str, object, object]]:
+    """(dotted key, old, new) of every setting that differs, nested dicts compared key by key.
+
+    A key on one side only counts as None on the other: an option added to gptdriver later, at its
+    default None, leaves older results comparable."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        found = []
+        for key in sorted(set(old) | set(new)):
+            found += _differences(old.get(key), new.get(key), f"{prefix}{key}.")
+        return found
+    return [] if old == new else [(prefix.rstrip("."), old, new)]
 
 
 class CellStore:

@@ -208,3 +208,17 @@ def test_empty_system_prompt_file_is_an_error(tmp_path):
     empty.write_text("  \n")
     with pytest.raises(GptDriverError, match="empty"):
         PromptEncoder(PromptConfig(system_prompt_path=empty))
+
+
+def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
+    from gptdriver.language.prompts import MOTION_HINT_SECTION, PromptConfig, PromptEncoder
+    from gptdriver.testing import make_frame
+
+    observation = make_frame(speed=8.0).observation
+    plain = PromptEncoder(PromptConfig()).user_message(observation)
+    hinted = PromptEncoder(PromptConfig(motion_hint=True)).user_message(observation)
+    assert MOTION_HINT_SECTION not in plain
+    line = next(l for l in hinted.splitlines() if l.startswith(MOTION_HINT_SECTION))
+    assert line.endswith("[(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]")
+    # The hint sits before the mission goal and leaves every other line as it was.
+    assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()

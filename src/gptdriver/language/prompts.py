@@ -33,7 +33,7 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import short_name
-from gptdriver.frames.types import STEP_SECONDS, Observation
+from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Observation
 from gptdriver.language import formatting
 from gptdriver.language.kinematics import step_acceleration, step_velocity
 from gptdriver.language.visibility import prompt_object_mask
@@ -119,12 +119,16 @@ class PromptConfig:
     full_prediction: list all 6 predicted positions of each object instead of the last one.
     system_variant: ``full`` (role, context, inputs, task, output) or ``short`` (role and output).
     system_prompt_path: a text file that replaces the system message entirely.
+    motion_hint: add the ego's constant-velocity rollout (6 waypoints) to the user message. Not in
+        the paper: a lever for small models, which then correct numbers they can copy instead of
+        doing k x 0.5 x speed digit by digit. Off by default, so prompts stay GPT-Driver's.
     """
 
     perception_range_m: float = 20.0
     full_prediction: bool = False
     system_variant: SystemVariant = "full"
     system_prompt_path: Path | None = None
+    motion_hint: bool = False
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -161,6 +165,7 @@ class PromptEncoder:
                 self._perception_section(observation),
                 _ego_section(observation),
                 _history_section(observation),
+                _motion_hint_section(observation) if self.config.motion_hint else "",
                 f"{USER_SECTIONS[3]} {observation.command.value}\n",
             ]
         )
@@ -201,6 +206,15 @@ def _ego_section(observation: Observation) -> str:
 def _history_section(observation: Observation) -> str:
     # The 4 past waypoints (t-2 s .. t-0.5 s); the current position (0, 0) is left out.
     return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1])}\n"
+
+
+MOTION_HINT_SECTION = "Constant-Velocity Rollout (next 3 seconds):"
+
+
+def _motion_hint_section(observation: Observation) -> str:
+    times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
+    rollout = np.asarray(observation.ego.velocity)[None, :] * times[:, None]
+    return f"{MOTION_HINT_SECTION} {formatting.point_list(rollout)}\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

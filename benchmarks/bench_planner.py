@@ -41,6 +41,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=64, help="frames planned at batch 32 (batch 1 plans 16)")
     parser.add_argument("--number-split", default="paper", help="untrained model: paper or digits")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeats", type=int, default=3, help="timings are the best of this many runs")
+    parser.add_argument("--dtypes", default="float32,bfloat16", help="bfloat16 only runs where the CPU has bf16 units")
     args = parser.parse_args()
 
     import torch
@@ -85,7 +87,8 @@ def main() -> None:
     lengths = [len(prompt_ids(tokenizer, _prompt(encoder, o, False))) for o in observations]
     print(f"prompt tokens: mean {np.mean(lengths):.0f}, max {max(lengths)}")
 
-    dtypes = [torch.float32] + ([torch.bfloat16] if _cpu_has_fast_bf16() else [])
+    wanted = args.dtypes.split(",")
+    dtypes = [torch.float32] * ("float32" in wanted) + [torch.bfloat16] * ("bfloat16" in wanted and _cpu_has_fast_bf16())
     for dtype in dtypes:
         model = model.to(dtype)
         raw = raw_forward_tokens_per_s(model, tokenizer, encoder, observations)
@@ -100,13 +103,19 @@ def main() -> None:
                 backend = LocalBackend(model, tokenizer, batch_size=batch, max_new_tokens=budget)
                 planner = LanguageModelPlanner(backend, encoder, reasoning=reasoning)
                 planner.plan(subset[:batch])  # warm-up: the shared prefix cache, allocator
-                latencies, plans = [], []
-                started = time.perf_counter()
-                for i in range(0, len(subset), batch):
-                    t0 = time.perf_counter()
-                    plans += planner.plan(subset[i : i + batch])
-                    latencies.append(time.perf_counter() - t0)
-                seconds = time.perf_counter() - started
+                # The best of a few repeats: the machine is shared, and other work only adds time.
+                best = None
+                for _ in range(args.repeats):
+                    latencies, plans = [], []
+                    started = time.perf_counter()
+                    for i in range(0, len(subset), batch):
+                        t0 = time.perf_counter()
+                        plans += planner.plan(subset[i : i + batch])
+                        latencies.append(time.perf_counter() - t0)
+                    seconds = time.perf_counter() - started
+                    if best is None or seconds < best[0]:
+                        best = (seconds, latencies, plans)
+                seconds, latencies, plans = best
                 tokens = sum(p.prompt_tokens + p.completion_tokens for p in plans)
                 rate = len(plans) / seconds
                 versus = f"{rate / baseline['plans_per_s']:.2f}x" if batch == 32 and not reasoning else ""

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
 
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
@@ -13,6 +15,7 @@ from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.icl import EMBEDDED_WARNING, ICLConfig, run_icl
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.serving.server import ServerThread
 from gptdriver.testing import make_frame
 from gptdriver.testing.fake_backend import FixedAnswerBackend
 
@@ -116,3 +119,32 @@ def test_icl_needs_train_exemplars(tmp_path):
     only_val = write_dataset(tmp_path / "d", frames()[:3], source="test", splits={"train": [], "val": ["scene-0"]})
     with pytest.raises(GptDriverError, match="train split has no frame"):
         run_icl(only_val, tmp_path / "o", ICLConfig(model="fake"), planner=planners()[2])
+
+
+def test_icl_over_an_openai_compatible_server_sends_exemplars_as_chat_turns(tmp_path, data, capsys, monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    mock = FastAPI()
+    requests = []
+
+    @mock.post("/v1/chat/completions")
+    async def complete(request: Request) -> JSONResponse:
+        body = await request.json()
+        requests.append(body)
+        answer = {"role": "assistant", "content": FixedAnswerBackend.answer()}
+        usage = {"prompt_tokens": 10 * len(body["messages"]), "completion_tokens": 5, "total_tokens": 0}
+        return JSONResponse({"object": "chat.completion", "choices": [{"index": 0, "message": answer}], "usage": usage})
+
+    with ServerThread(mock) as server:
+        args = ["experiment", "icl", "--data", str(data), "--model", "openai:base", "--base-url", server.base_url + "/v1",
+                "--finetuned", "openai:ft:base:tuned", "--k", "2", "--limit", "3", "--out", str(tmp_path / "o")]
+        assert main(args) == 0
+    assert "warning" not in capsys.readouterr().err
+    by_model = {name: [r for r in requests if r["model"] == name] for name in ("base", "ft:base:tuned")}
+    assert len(by_model["base"]) == 3 and len(by_model["ft:base:tuned"]) == 3
+    for body in by_model["base"]:
+        assert [m["role"] for m in body["messages"]] == ["system", "user", "assistant", "user", "assistant", "user"]
+        assert body["messages"][2]["content"].startswith("Thoughts:")  # a solved exemplar, reasoning included
+    assert all([m["role"] for m in body["messages"]] == ["system", "user"] for body in by_model["ft:base:tuned"])
+    metrics = json.loads((tmp_path / "o" / "icl.json").read_text())
+    assert [row["mean_prompt_tokens"] for row in metrics["rows"].values()] == [60.0, 20.0]
+    assert (tmp_path / "o" / "ledger-icl.jsonl").exists()

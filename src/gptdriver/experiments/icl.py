@@ -160,12 +160,12 @@ def run_icl(
         out, EXPERIMENT, {"data": str(Path(data).resolve()), **config.settings()}, lambda: _has_plans(out / ICL_FILE)
     )
 
+    if planner is None:
+        planner = language_planner(config.model, config, ledger=out / "ledger-icl.jsonl")
     warnings = []
     if is_embedded_spec(config.model):
         warnings.append(f"{config.model}: {EMBEDDED_WARNING}")
         say(f"warning: {warnings[-1]}")
-    if planner is None:
-        planner = language_planner(config.model, config, ledger=out / "ledger-icl.jsonl")
     chosen = select_exemplars([f.observation for f in frames], pool, config.k, config.selection, config.seed)
     write_json(out / "exemplars.json", {f.token: [pool[i].token for i in row] for f, row in zip(frames, chosen)})
     used = sorted(set(chosen.ravel().tolist()))

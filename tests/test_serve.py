@@ -69,11 +69,24 @@ def test_text_parts_and_several_messages_are_joined(server):
     assert server.fake.prompts == [ChatPrompt(system="You plan.", user="first\n\nsecond")]
 
 
+def test_earlier_turns_become_in_context_exemplars(server):
+    messages = [
+        MESSAGES[0],
+        {"role": "user", "content": "frame a"},
+        {"role": "assistant", "content": "answer a"},
+        {"role": "user", "content": "frame b"},
+    ]
+    sdk(server).chat.completions.create(model="m", messages=messages)
+    assert server.fake.prompts == [ChatPrompt(system="You plan.", user="frame b", exemplars=(("frame a", "answer a"),))]
+
+
 @pytest.mark.parametrize(
     "body, message",
     [
-        ({"model": "m", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]}, "messages[2]: role 'assistant'"),
-        ({"model": "m", "messages": [MESSAGES[0]]}, "no user message"),
+        ({"model": "m", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]}, "last conversation message"),
+        ({"model": "m", "messages": [MESSAGES[0], {"role": "assistant", "content": "x"}, MESSAGES[1]]}, "messages[1]: an assistant"),
+        ({"model": "m", "messages": [*MESSAGES, {"role": "tool", "content": "x"}]}, "messages[2]: role 'tool'"),
+        ({"model": "m", "messages": [MESSAGES[0]]}, "last conversation message"),
         ({"model": "m", "messages": []}, "messages"),
         ({"model": "m"}, "messages: Field required"),
         ({"model": "m", "messages": MESSAGES, "stream": True}, "streaming is not supported"),

@@ -52,20 +52,31 @@ class ChatCompletionRequest(BaseModel):
     reasoning: bool | None = None
 
     def chat_prompt(self) -> ChatPrompt:
-        """System and user messages joined into GPT-Driver's two-part prompt.
+        """The messages as GPT-Driver's prompt: system messages joined, the last user message as the
+        question, and earlier user/assistant turns as in-context exemplars.
 
-        Raises ValueError for what the planner cannot take (other roles, no user message)."""
-        system, user = [], []
+        Raises ValueError for what the planner cannot take (other roles, no user message last, an
+        assistant turn without a user turn before it)."""
+        system, turns = [], []
         for index, message in enumerate(self.messages):
             if message.role in ("system", "developer"):
                 system.append(message.text())
-            elif message.role == "user":
-                user.append(message.text())
+            elif message.role in ("user", "assistant"):
+                turns.append((index, message.role, message.text()))
             else:
-                raise ValueError(f"messages[{index}]: role {message.role!r}; this server takes system and user messages")
-        if not user:
-            raise ValueError("messages: no user message")
-        return ChatPrompt(system="\n\n".join(system), user="\n\n".join(user))
+                raise ValueError(f"messages[{index}]: role {message.role!r}; this server takes system, user and assistant messages")
+        if not turns or turns[-1][1] != "user":
+            raise ValueError("messages: the last conversation message must be a user message")
+        exemplars, question = [], []
+        for index, role, text in turns:
+            if role == "user":
+                question.append(text)
+            elif not question:
+                raise ValueError(f"messages[{index}]: an assistant message must follow a user message")
+            else:
+                exemplars.append(("\n\n".join(question), text))
+                question = []
+        return ChatPrompt(system="\n\n".join(system), user="\n\n".join(question), exemplars=tuple(exemplars))
 
 
 class AssistantMessage(BaseModel):

@@ -31,6 +31,7 @@ from gptdriver.planners.lm.constrained import GrammarState, TrajectoryGrammar
 
 _FREE, _CONSTRAINED, _DONE = range(3)
 _HEADER_TAIL_TOKENS = 8  # enough tokens to hold "Trajectory:" however it was cut
+_SPARE_POSITIONS = 128  # room a KV buffer keeps for the tokens still to come
 
 
 @dataclass
@@ -73,7 +74,8 @@ def _growing_layer():
 
     ``DynamicLayer`` concatenates at every call, copying the whole cache each time: with a batch of
     32 long prompts that was a quarter of the decoding time. Here a call writes its few new
-    positions into the buffer (doubling it when full) and the layer exposes views of the filled part.
+    positions into the buffer (growing it by a fixed margin when full: a copy every 128 positions,
+    not every call) and the layer exposes views of the filled part.
     """
     from transformers.cache_utils import DynamicLayer
 
@@ -88,7 +90,7 @@ def _growing_layer():
                 self.lazy_initialization(key_states, value_states)
             new = key_states.shape[-2]
             if self.buffers is None or self.length + new > self.buffers[0].shape[-2]:
-                self._reserve(2 * (self.length + new), key_states, value_states)
+                self._reserve(self.length + new + _SPARE_POSITIONS, key_states, value_states)
             keys, values = self.buffers
             keys[:, :, self.length : self.length + new] = key_states
             values[:, :, self.length : self.length + new] = value_states

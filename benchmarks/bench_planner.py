@@ -55,7 +55,7 @@ def main() -> None:
     from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
-    from gptdriver.planners.lm.run import _cpu_has_fast_bf16, load_run_model, read_run_config
+    from gptdriver.planners.lm.run import cpu_has_fast_bf16, load_run_model, read_run_config
     from gptdriver.planners.lm.templates import prompt_ids
     from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 
@@ -88,7 +88,7 @@ def main() -> None:
     print(f"prompt tokens: mean {np.mean(lengths):.0f}, max {max(lengths)}")
 
     wanted = args.dtypes.split(",")
-    dtypes = [torch.float32] * ("float32" in wanted) + [torch.bfloat16] * ("bfloat16" in wanted and _cpu_has_fast_bf16())
+    dtypes = [torch.float32] * ("float32" in wanted) + [torch.bfloat16] * ("bfloat16" in wanted and cpu_has_fast_bf16())
     for dtype in dtypes:
         model = model.to(dtype)
         raw = raw_forward_tokens_per_s(model, tokenizer, encoder, observations)

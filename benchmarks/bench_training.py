@@ -1,9 +1,10 @@
 """Training throughput of the embedded model: gptdriver's Trainer-based SFT against a plain loop.
 
 For each embedded size: tokens/s (non-padding tokens, prompt and answer) of ``train_language_model``
-(HF Trainer, length-grouped batches, checkpoints and evaluations excluded from the timing), and in
+(HF Trainer, length-grouped batches, bf16 autocast where the hardware makes it fast, checkpoints and
+evaluations excluded from the timing), and in
 the same process a plain PyTorch loop (forward, backward, AdamW) over the same batches, in float32
-and with bfloat16 autocast. The ratio Trainer / plain loop is the cost of the machinery.
+and with bfloat16 autocast. The ratio Trainer / plain loop (same precision) is the cost of the machinery.
 
     .venv/bin/python benchmarks/bench_training.py --data runs/highway --steps 20
 
@@ -58,7 +59,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch threads {torch.get_num_threads()}, batch {args.batch_size}, {args.steps} steps, data {args.data}")
-    print("size    parameters  Trainer tok/s  plain fp32 tok/s  plain bf16-autocast tok/s  Trainer/plain")
+    print("size    parameters  Trainer tok/s  plain fp32 tok/s  plain bf16-autocast tok/s  Trainer/plain (same precision)")
     for size in args.sizes.split(","):
         with tempfile.TemporaryDirectory() as scratch:
             config = TrainingConfig(
@@ -67,6 +68,7 @@ def main() -> None:
             )
             result = train_language_model(args.data, Path(scratch) / "run", config, resume=False)
             trainer_rate = result.metrics["train_tokens_per_second"]
+            result_bf16 = bool(config.resolved().bf16)
             from transformers import AutoTokenizer
 
             tokenizer = AutoTokenizer.from_pretrained(Path(scratch) / "run" / "model")
@@ -81,7 +83,7 @@ def main() -> None:
             rates[autocast] = plain_loop_tokens_per_s(model, batches, autocast)
         print(
             f"{size:7s} {parameter_count(model) / 1e6:9.2f}M  {trainer_rate:13,.0f}  {rates[False]:16,.0f}  "
-            f"{rates[True]:25,.0f}  {trainer_rate / rates[False]:13.2f}"
+            f"{rates[True]:25,.0f}  {trainer_rate / rates[result_bf16]:13.2f}"
         )
 
 

@@ -424,6 +424,25 @@ def report(
 
 
 @app.command()
+def demo(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Output directory; a rerun resumes what is there."),
+    quick: bool = typer.Option(False, "--quick", help="Less data and training: about 5 minutes on 2 CPU cores."),
+    from_scratch: bool = typer.Option(
+        False, "--from-scratch", help="Train the embedded model from random weights, not the shipped checkpoint."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulation, the training and the baselines."),
+) -> None:
+    """The main job: simulate, label, fine-tune the embedded model, plan, compare with baselines, report.
+
+    Writes DIR/report.md, DIR/metrics.json, charts and reasoning figures (DIR/figures). Every
+    stage resumes: rerun the same command after an interruption.
+    """
+    from gptdriver.demo import preset_named, run_demo
+
+    run_demo(out, preset_named("quick" if quick else "default", seed=seed), from_scratch=from_scratch, console=console)
+
+
+@app.command()
 def merge(
     datasets: list[Path] = typer.Argument(..., help="Dataset directories to merge."),
     out: Path = typer.Option(..., "--out", help="The merged dataset directory."),
@@ -718,6 +737,7 @@ def train(
         "paper", "--number-split", help="Embedded tokenizer: 'paper' (23.17 -> 23 . 17) or 'digits' (one token per digit)."
     ),
     size: str = typer.Option("small", "--size", help="Embedded model size: tiny (smoke tests), small (3.6 M parameters) or medium (11 M)."),
+    bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
 ) -> None:
@@ -749,6 +769,7 @@ def train(
         number_split=number_split,
         embedded=embedded_size(size),
         system_variant=system,
+        bf16=bf16,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics

@@ -115,8 +115,7 @@ def _simulate(out: Path, preset: DemoPreset, console: Console) -> Path:
     return mixed
 
 
-def _export_language(data: Path, out: Path, console: Console) -> None:
-    from gptdriver.dataset import load_dataset
+def _export_language(dataset, out: Path, console: Console) -> None:
     from gptdriver.language.chat import build_chat
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
@@ -124,9 +123,9 @@ def _export_language(data: Path, out: Path, console: Console) -> None:
     if target.exists():
         console.print(f"language: reusing {target.parent}")
         return
-    frames = [f for f in load_dataset(data).split("train") if f.truth.future_mask.all()]
+    frames = [f for f in dataset.split("train") if f.truth.future_mask.all()]
     if not frames:
-        raise GptDriverError(f"{data}: no train frame has a complete future")
+        raise GptDriverError(f"{dataset.path}: no train frame has a complete future")
     encoder = PromptEncoder(PromptConfig())
     # A few complete examples, to read: the model is trained on the same messages.
     picks = [frames[i] for i in range(0, len(frames), max(1, len(frames) // 3))][:3]
@@ -141,30 +140,25 @@ def _export_language(data: Path, out: Path, console: Console) -> None:
 
 
 def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = 32) -> None:
+    """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
     from gptdriver.planners.lm.planning import plan_to_file
 
     with _progress(console) as progress:
         task = progress.add_task(label, total=len(frames))
-        done_before = [0]
-
-        def advance(plans):
-            progress.advance(task, len(plans))
-
-        planned, skipped = plan_to_file(planner, frames, path, batch_size=batch_size, on_batch=advance)
-        done_before[0] = skipped
-        progress.update(task, completed=len(frames))
+        _, skipped = plan_to_file(
+            planner, frames, path, batch_size=batch_size, on_batch=lambda plans: progress.advance(task, len(plans))
+        )
+        progress.advance(task, skipped)
 
 
-def _val_frames(data: Path, preset: DemoPreset):
-    from gptdriver.dataset import load_dataset
-
-    frames = load_dataset(data).split("val")
+def _val_frames(dataset, preset: DemoPreset):
+    frames = dataset.split("val")
     if preset.max_val_frames is not None and len(frames) > preset.max_val_frames:
         # An even spread over the split, so every environment stays represented.
         step = len(frames) / preset.max_val_frames
         frames = [frames[int(i * step)] for i in range(preset.max_val_frames)]
     if not frames:
-        raise GptDriverError(f"{data}: the val split is empty; simulate more scenes")
+        raise GptDriverError(f"{dataset.path}: the val split is empty; simulate more scenes")
     return frames
 
 
@@ -180,10 +174,10 @@ def run_demo(
     from gptdriver.dataset import load_dataset
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
-    from gptdriver.planners.lm.run import load_language_planner, packaged_embedded_dir
+    from gptdriver.planners.lm.run import is_run_dir, load_language_planner, packaged_embedded_dir
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
-    from gptdriver.reports.reasoning_figure import draw_reasoning_figure
+    from gptdriver.experiments.figures import draw_auto
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()
@@ -200,20 +194,24 @@ def run_demo(
 
     _stage(console, 1, "simulate a mixed dataset")
     data = _simulate(out, preset, console)
+    dataset = load_dataset(data)
     lap("data")
 
     _stage(console, 2, "prompts and chain-of-thought labels")
-    _export_language(data, out, console)
+    _export_language(dataset, out, console)
     lap("language")
 
     _stage(console, 3, "fine-tune the embedded language model")
-    start_from = None if from_scratch else packaged_embedded_dir()
+    packaged = packaged_embedded_dir()
+    start_from = None if from_scratch or not is_run_dir(packaged) else packaged
+    if start_from is None and not from_scratch:
+        console.print("no shipped embedded checkpoint is installed: training from scratch")
     config = TrainingConfig(
         model="embedded",
         epochs=preset.train_epochs,
         max_minutes=preset.train_minutes,
         seed=preset.seed,
-        **({"init_from": str(start_from)} if start_from is not None and (start_from / "run.json").exists() else {}),
+        init_from=str(start_from) if start_from is not None else None,
     )
     run_dir = out / "model"
     result = train_language_model(data, run_dir, config, resume=True, console=console)
@@ -221,14 +219,14 @@ def run_demo(
     lap("train")
 
     _stage(console, 4, "plan the val split with the language model")
-    frames = _val_frames(data, preset)
+    frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
     planner = load_language_planner(run_dir)
     _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning")
     lap("plan")
 
     _stage(console, 5, "baselines")
-    train_frames = load_dataset(data).split("train")
+    train_frames = dataset.split("train")
     for name in baseline_names():
         path = predictions / f"{name}.jsonl"
         baseline = fit_baseline(name, train_frames, seed=preset.seed)
@@ -240,32 +238,15 @@ def run_demo(
     plans.update({name: read_predictions(predictions / f"{name}.jsonl") for name in baseline_names()})
     results = {name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()}
     write_report(out, results, title=f"gptdriver demo ({preset.name})")
-    figures = out / "figures"
-    lm_plans = plans[LM_NAME]
-    chosen = _interesting_frames(frames, lm_plans, preset.figures)
-    for frame in chosen:
-        draw_reasoning_figure(frame, lm_plans.get(frame.token), figures / f"{frame.token}.png")
+    figures = draw_auto(dataset, plans[LM_NAME], out / "figures", preset.figures, split="val")
     lap("report")
 
     metrics = {name: r.to_dict() for name, r in results.items()}
     summary = {"preset": asdict(preset), "seconds": seconds, "training": result.metrics, "planners": metrics}
     write_json(out / "demo.json", summary)
     _summary_table(results, console)
-    console.print(f"wrote {out / 'report.md'}, {out / 'metrics.json'}, charts, and {len(chosen)} figures in {figures}")
+    console.print(f"wrote {out / 'report.md'}, {out / 'metrics.json'}, charts, and {len(figures)} figures in {out / 'figures'}")
     return DemoResult(out=out, metrics=metrics, seconds=seconds)
-
-
-def _interesting_frames(frames, plans, count: int):
-    """Frames worth a figure: turns and frames with notable objects first, then the rest."""
-    def score(frame):
-        plan = plans.get(frame.token)
-        return (
-            plan is not None and bool(plan.notable_objects),
-            frame.command.value != "FORWARD",
-            plan is not None and not plan.valid,
-        )
-
-    return sorted(frames, key=score, reverse=True)[:count]
 
 
 def _summary_table(results, console: Console) -> None:

@@ -13,7 +13,7 @@ from gptdriver.evaluation.evaluate import FALLBACK
 from gptdriver.evaluation.metrics import HORIZON_KEYS
 from gptdriver.experiments.common import fraction_label
 from gptdriver.reports.report import write_json
-from gptdriver.reports.tables import _markdown as markdown_table
+from gptdriver.reports.tables import markdown_table
 
 MARKDOWN_FILE = "few_shot.md"
 METRICS_FILE = "few_shot.json"

@@ -32,7 +32,7 @@ from gptdriver.experiments.common import check_settings, file_name, progress_cou
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.reports.report import write_json, write_report
-from gptdriver.reports.tables import _markdown as markdown_table
+from gptdriver.reports.tables import markdown_table
 
 EXPERIMENT = "icl"
 ICL_FILE = "icl.jsonl"

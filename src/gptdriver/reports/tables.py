@@ -25,7 +25,7 @@ def _metric_cells(group: GroupMetrics) -> list[str]:
 _METRIC_HEADERS = [f"L2 {key} (m)" for key in HORIZON_KEYS] + [f"Col. {key} (%)" for key in HORIZON_KEYS]
 
 
-def _markdown(headers: list[str], rows: list[list[str]]) -> str:
+def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(headers))) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)
@@ -50,11 +50,11 @@ def markdown_tables(results: Mapping[str, EvaluationResult]) -> str:
     return "\n\n".join(
         [
             f"### All frames (invalid plans filled by the {FALLBACK} fallback)",
-            _markdown(["planner", "convention", "collision", "frames", *_METRIC_HEADERS], filled),
+            markdown_table(["planner", "convention", "collision", "frames", *_METRIC_HEADERS], filled),
             "### Valid plans only",
-            _markdown(["planner", "frames", *_METRIC_HEADERS], valid),
+            markdown_table(["planner", "frames", *_METRIC_HEADERS], valid),
             "### Invalid plans",
-            _markdown(["planner", "invalid", "share (%)", "reasons"], invalid),
+            markdown_table(["planner", "invalid", "share (%)", "reasons"], invalid),
         ]
     )
 

@@ -165,9 +165,9 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def _cpu_has_fast_bf16() -> bool:
-    """True on CPUs with bfloat16 matrix units (AMX or AVX512-BF16): there bf16 prefill measured
-    4x faster than float32 for the embedded model."""
+def cpu_has_fast_bf16() -> bool:
+    """True on CPUs with bfloat16 matrix units (AMX or AVX512-BF16): there bf16 planning measured
+    about 2x the float32 plans/s at batch 32 for the embedded model."""
     try:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -182,7 +182,7 @@ def inference_dtype(name: str, device: str):
     if name not in DTYPES:
         raise GptDriverError(f"unknown dtype {name!r}; choose {', '.join(DTYPES)}")
     if name == "auto":
-        fast = torch.cuda.is_bf16_supported() if device.startswith("cuda") else _cpu_has_fast_bf16()
+        fast = torch.cuda.is_bf16_supported() if device.startswith("cuda") else cpu_has_fast_bf16()
         name = "bfloat16" if fast else "float32"
     return getattr(torch, name)
 

@@ -53,6 +53,8 @@ class TrainingConfig:
     evaluations: evaluations and checkpoints per run.
     init_from: a finished embedded run directory (e.g. the packaged checkpoint) whose weights and
         tokenizer training starts from, instead of a new model.
+    bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
+        fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     """
 
     model: str = runs.EMBEDDED
@@ -73,6 +75,7 @@ class TrainingConfig:
     eval_frames: int = 16
     evaluations: int = 10
     init_from: str | None = None
+    bf16: bool | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -103,7 +106,12 @@ class TrainingConfig:
         """The config with its automatic choices filled in."""
         rate = self.learning_rate or (1e-3 if self.is_embedded else 2e-4 if self.lora else 5e-5)
         variant = self.system_variant or ("short" if self.is_embedded else "full")
-        return replace(self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded)
+        bf16 = self.bf16
+        if bf16 is None:
+            import torch
+
+            bf16 = torch.cuda.is_bf16_supported() if torch.cuda.is_available() else runs.cpu_has_fast_bf16()
+        return replace(self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -502,6 +510,7 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
         include_num_input_tokens_seen="non_padding",
         train_sampling_strategy="group_by_length",
         use_cpu=not torch.cuda.is_available(),
+        bf16=config.bf16,
     )
     progress = _RichProgress(console, TrainerCallback)
     time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback) if config.max_minutes else None

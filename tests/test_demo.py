@@ -1,0 +1,54 @@
+"""The main job end to end, on a tiny preset: every stage runs, writes its outputs and resumes."""
+
+import json
+
+import pytest
+
+from gptdriver.demo import DemoPreset, preset_named, run_demo
+from gptdriver.errors import GptDriverError
+
+TINY = DemoPreset(
+    name="tiny",
+    scenes={"highway": 2, "merge": 2, "roundabout": 2, "intersection": 3},
+    duration=8.0,
+    train_minutes=0.3,
+    train_epochs=1.0,
+    max_val_frames=8,
+    figures=2,
+)
+
+
+@pytest.mark.slow
+def test_demo_runs_every_stage_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    result = run_demo(out, TINY, from_scratch=True)
+    for name in ("report.md", "metrics.json", "demo.json", "l2.png", "collision.png", "language/examples.txt"):
+        assert (out / name).exists(), name
+    assert len(list((out / "figures").glob("*.png"))) >= 1
+    planners = set(result.metrics)
+    assert planners == {"gpt-driver", "constant-velocity", "constant-acceleration", "ego-mlp", "object-mlp"}
+    frames = {m["frames"] for m in result.metrics.values()}
+    assert len(frames) == 1  # every planner is scored on the same frames
+    lm = result.metrics["gpt-driver"]
+    assert lm["invalid"] <= lm["frames"]
+    report = (out / "report.md").read_text()
+    assert "gpt-driver" in report and "ego-mlp" in report
+
+    # A rerun reuses the data and predictions: the frames already planned are not planned again.
+    predictions = (out / "predictions" / "gpt-driver.jsonl").read_text()
+    again = run_demo(out, TINY, from_scratch=True)
+    assert (out / "predictions" / "gpt-driver.jsonl").read_text() == predictions
+    assert again.metrics["gpt-driver"]["l2"] == lm["l2"]
+    assert json.loads((out / "demo.json").read_text())["preset"]["name"] == "tiny"
+
+
+def test_unknown_preset_is_a_clear_error():
+    with pytest.raises(GptDriverError, match="unknown preset 'huge'"):
+        preset_named("huge")
+
+
+def test_presets_scale_up():
+    quick, default = preset_named("quick"), preset_named("default")
+    assert sum(quick.scenes.values()) < sum(default.scenes.values())
+    assert quick.train_minutes < default.train_minutes
+    assert preset_named("quick", seed=3).seed == 3

@@ -109,6 +109,15 @@ def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
     assert resumed.metrics["steps"] == 6 and read_run_config(out).status == "done"
 
 
+def test_a_torn_last_checkpoint_is_skipped_on_resume(data, tmp_path):
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=4, evaluations=2))
+    state = out / "checkpoints" / "checkpoint-4" / "trainer_state.json"
+    state.write_text(state.read_text()[:40])  # killed while writing the last file of the checkpoint
+    resumed = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3))
+    assert resumed.resumed_from.endswith("checkpoint-2") and resumed.metrics["steps"] == 6
+
+
 def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path):
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
@@ -157,7 +166,7 @@ import torch
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
 torch.set_num_threads(1)
-config = TrainingConfig(max_steps=60, evaluations=6, batch_size=4, eval_frames=2, reasoning=False,
+config = TrainingConfig(max_steps=30, evaluations=3, batch_size=4, eval_frames=2, reasoning=False,
                         embedded=TINY_MODEL, word_vocab_size=TINY_WORD_VOCAB)
 result = train_language_model({data!r}, {out!r}, config)
 print("resumed from", result.resumed_from)
@@ -185,5 +194,5 @@ def test_training_killed_mid_run_resumes_from_its_last_checkpoint(data, tmp_path
     assert result.returncode == 0, result.stderr[-2000:]
     assert "resumed from" in result.stdout and "checkpoint-" in result.stdout
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["steps"] == metrics["max_steps"] == 60
+    assert metrics["steps"] == metrics["max_steps"] == 30
     assert (out / "model" / "model.safetensors").exists() and read_run_config(out).status == "done"

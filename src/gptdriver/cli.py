@@ -802,8 +802,15 @@ def plan(
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+    base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
+    concurrency: int | None = typer.Option(None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."),
 ) -> None:
-    """Plan a split with a local language model, resumably (a rerun skips frames already done).
+    """Plan a split with a language model, resumably (a rerun skips frames already done).
+
+    --model takes a run directory, hf:PATH, 'embedded', or openai:MODEL (the OpenAI API, or any
+    OpenAI-compatible server with --base-url; the key comes from OPENAI_API_KEY). For openai:
+    models, a ledger of tokens and cost sits beside the predictions (OUT.ledger.jsonl), so a rerun
+    never pays twice for a frame.
 
     Batched greedy decoding with a KV cache, the trajectory constrained to its format. Each frame's
     record holds the trajectory (null and the reason when the answer did not parse), the text,
@@ -825,9 +832,19 @@ def plan(
     frames = load_dataset(data).split(split)[:limit]
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
-    planner = load_language_planner(
-        model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype
-    )
+    backend = None
+    if model.startswith("openai:"):
+        from gptdriver.planners.lm.openai_backend import backend_from_spec
+        from gptdriver.planners.lm.planner import LanguageModelPlanner
+
+        backend = backend_from_spec(
+            model, base_url=base_url, max_concurrency=concurrency, ledger=out.with_suffix(".ledger.jsonl"), progress=False
+        )
+        planner = LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
+    else:
+        planner = load_language_planner(
+            model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype
+        )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
     with Progress(console=err_console) as progress:
@@ -844,10 +861,12 @@ def plan(
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
     console.print(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
-        f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained else 'off'}",
+        f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}",
         highlight=False,
         soft_wrap=True,
     )
+    if backend is not None:
+        console.print(backend.usage_summary().line(), highlight=False)
 
 
 # ---------------------------------------------------------------------------------------------

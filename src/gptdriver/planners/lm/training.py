@@ -14,6 +14,7 @@ decoding, so every frame counts); TensorBoard logs go to ``RUN/logs``.
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import time
@@ -409,15 +410,24 @@ def _model(config: TrainingConfig, tokenizer):
 
 
 def _last_checkpoint(directory: Path) -> Path | None:
-    """The newest complete checkpoint: one killed while being written lacks its trainer state."""
+    """The newest complete checkpoint. The Trainer writes ``trainer_state.json`` last, so one killed
+    while being written lacks it (or holds it torn)."""
     if not directory.is_dir():
         return None
     candidates = []
     for path in directory.glob("checkpoint-*"):
         suffix = path.name.rpartition("-")[2]
-        if suffix.isdigit() and (path / "trainer_state.json").is_file():
+        if suffix.isdigit() and _readable_json(path / "trainer_state.json"):
             candidates.append((int(suffix), path))
     return max(candidates)[1] if candidates else None
+
+
+def _readable_json(path: Path) -> bool:
+    try:
+        json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return True
 
 
 def _last_logged(history: list[dict], keys: Sequence[str]) -> dict:

@@ -47,8 +47,6 @@ class TrajectoryGrammar:
     """The token automaton of one tokenizer (build once per tokenizer; it is reused)."""
 
     def __init__(self, tokenizer, steps: int = FUTURE_STEPS):
-        import torch
-
         self._tokenizer = tokenizer
         probe = formatting.point_list(np.zeros((steps, 2)))
         pieces = re.split(r"-?\d+\.\d+", probe)  # 2 * steps numbers between 2 * steps + 1 pieces
@@ -57,7 +55,7 @@ class TrajectoryGrammar:
         self._children: list[dict[int, int]] = [{}]
         self._leaf: list[bool] = [False]
         self._build_number_trie()
-        self._allowed: dict[int, torch.Tensor] = {}
+        self._allowed: dict = {}  # trie node -> (K,) tensor of its children's token ids
         self.header_ids = self.tokenize(TRAJECTORY_HEADER + "\n")  # written after the reasoning
         self.newline_ids = self.tokenize("\n")
         self._check_round_trip(steps)

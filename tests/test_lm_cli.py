@@ -55,7 +55,6 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [
-        (["plan", "--model", "embedded"], "train one first"),
         (["plan", "--model", "{tmp}/nowhere"], "no such run directory"),
         (["plan", "--model", "{tmp}"], "not a run directory"),
         (["plan", "--model", "{run}", "--split", "test"], "no split 'test'"),
@@ -76,6 +75,18 @@ def test_user_mistakes_exit_1_with_one_line(arguments, message, run_dir, data, t
     assert main(filled) == 1
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+def test_embedded_means_the_packaged_checkpoint(run_dir, data, tmp_path, monkeypatch, capsys):
+    from gptdriver.planners.lm import run as runs
+
+    arguments = ["plan", "--model", "embedded", "--data", str(data), "--out", str(tmp_path / "p.jsonl"), "--limit", "2"]
+    monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: tmp_path / "not-installed")
+    assert main(arguments) == 1
+    err = capsys.readouterr().err
+    assert "train one first" in err and "Traceback" not in err
+    monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
+    assert main(arguments) == 0 and len(read_predictions(tmp_path / "p.jsonl")) == 2
 
 
 def test_help_teaches_with_examples(capsys):

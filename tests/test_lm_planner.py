@@ -97,3 +97,15 @@ def test_plan_to_file_refuses_a_directory(frames, tmp_path):
         plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, tmp_path)
     with pytest.raises(GptDriverError, match="batch size"):
         plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, tmp_path / "p.jsonl", batch_size=0)
+
+
+def test_the_shipped_checkpoint_loads_through_the_registry_and_plans():
+    """`--model embedded` names the packaged run; load_planner finds it by its config's planner name."""
+    from gptdriver.planners.lm.run import packaged_embedded_dir
+    from gptdriver.planners.registry import load_planner
+    from gptdriver.testing import make_frame
+
+    planner = load_planner(packaged_embedded_dir())
+    (plan,) = planner.plan([make_frame(objects=[{"xy": (0.0, 15.0)}]).observation])
+    assert plan.valid and plan.trajectory.shape == (6, 2)  # constrained decoding always parses
+    assert plan.text and "Trajectory:" in plan.text

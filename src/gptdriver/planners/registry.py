@@ -116,3 +116,4 @@ register_planner("constant-velocity", "gptdriver.planners.baselines:ConstantVelo
 register_planner("constant-acceleration", "gptdriver.planners.baselines:ConstantAccelerationPlanner", baseline=True)
 register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=True, baseline=True)
 register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)
+register_planner("language-model", "gptdriver.planners.lm.planner:LanguageModelPlanner", trainable=True)

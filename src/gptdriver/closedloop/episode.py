@@ -39,7 +39,7 @@ import numpy as np
 from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
-from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Command, Observation
+from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
@@ -313,7 +313,6 @@ def run_episode(
 
     tracked: TrackedPlan | None = None
     plan_step = warmup_steps
-    command = Command.FORWARD
     ended = "duration"
     for step in range(total_steps + 1):
         if step and step % steps_per_sample == 0:

@@ -21,7 +21,7 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_dir(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("cli-run") / "run"
-    code = main(["train", "--data", str(data), "--out", str(out), "--size", "tiny", "--epochs", "1", "--no-reasoning", "--batch-size", "8"])
+    code = main(["train", "--data", str(data), "--out", str(out), "--from-scratch", "--size", "tiny", "--epochs", "1", "--no-reasoning", "--batch-size", "8"])
     assert code == 0
     return out
 
@@ -61,8 +61,11 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{run}", "--dtype", "half"], "unknown dtype"),
         (["plan", "--model", "hf:"], "needs a path"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
-        (["train", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
-        (["train", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
+        (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
+        (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
+        (["train", "--init-from", "{run}", "--size", "tiny", "--out", "{tmp}/r"], "add --from-scratch"),
+        (["train", "--init-from", "{run}", "--from-scratch", "--out", "{tmp}/r"], "not both"),
+        (["train", "--init-from", "{tmp}/nowhere", "--out", "{tmp}/r"], "no such run directory"),
         (["train", "--fraction", "2", "--out", "{tmp}/r"], "--fraction"),
     ],
 )
@@ -87,6 +90,27 @@ def test_embedded_means_the_packaged_checkpoint(run_dir, data, tmp_path, monkeyp
     assert "train one first" in err and "Traceback" not in err
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     assert main(arguments) == 0 and len(read_predictions(tmp_path / "p.jsonl")) == 2
+
+
+def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):
+    from gptdriver.planners.lm import run as runs
+
+    monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
+    hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
+    common = ["--data", str(data), "--epochs", "1", "--no-reasoning", "--batch-size", "8"]
+    assert main(["train", "--out", str(hinted), "--motion-hint", *common]) == 0
+    assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
+
+    first, second = runs.read_run_config(hinted), runs.read_run_config(inherited)
+    assert first.training["init_from"] == str(run_dir) and second.training["init_from"] == str(hinted)
+    assert first.tokenizer == runs.read_run_config(run_dir).tokenizer  # the starting run's tokenizer carries over
+    shipped_vocab = json.loads((run_dir / "model" / "tokenizer.json").read_text())["model"]["vocab"]
+    assert json.loads((inherited / "model" / "tokenizer.json").read_text())["model"]["vocab"] == shipped_vocab
+    assert not runs.read_run_config(run_dir).prompt["motion_hint"]
+    assert first.prompt["motion_hint"] and second.prompt["motion_hint"]  # None inherits from init_from
+    planner = runs.load_language_planner(inherited)
+    observation = load_dataset(data).split("val")[0].observation
+    assert "Constant-Velocity Rollout" in planner.encoder.user_message(observation)
 
 
 def test_help_teaches_with_examples(capsys):

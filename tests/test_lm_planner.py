@@ -13,7 +13,7 @@ from gptdriver.language import formatting
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.lm.backend import Completion
 from gptdriver.planners.lm.planner import LanguageModelPlanner
-from gptdriver.planners.lm.planning import plan_to_file
+from gptdriver.planners.planning import plan_to_file
 from gptdriver.testing import make_frame
 
 

@@ -20,7 +20,7 @@ from gptdriver.planners.lm.backend import ChatPrompt
 from gptdriver.planners.lm.ledger import Ledger, read_ledger
 from gptdriver.planners.lm.openai_backend import OpenAIBackend, RetryPolicy, backend_from_spec, prompt_key
 from gptdriver.planners.lm.planner import LanguageModelPlanner
-from gptdriver.planners.lm.planning import plan_to_file
+from gptdriver.planners.planning import plan_to_file
 from gptdriver.serving.app import create_app
 from gptdriver.serving.faults import FaultInjector, malformed, slow, status
 from gptdriver.serving.server import ServerThread
@@ -200,7 +200,7 @@ KILLED_RUN = """
 import sys
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
 from gptdriver.planners.lm.planner import LanguageModelPlanner
-from gptdriver.planners.lm.planning import plan_to_file
+from gptdriver.planners.planning import plan_to_file
 from gptdriver.testing import make_frame
 url, ledger, out, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 frames = [make_frame(f"f{i:02d}", speed=1.0 + i) for i in range(n)]

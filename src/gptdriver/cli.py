@@ -720,8 +720,8 @@ def _torch_threads(threads: int | None) -> None:
 def train(
     data: Path = typer.Option(..., "--data", help="Dataset directory; trains on its train split."),
     model: str = typer.Option(
-        "embedded", "--model", help="'embedded' (a small model trained from scratch) or hf:PATH (a local causal-LM "
-        "directory or hub id, fine-tuned)."
+        "embedded", "--model", help="'embedded' (the small embedded model: fine-tunes the shipped checkpoint, or "
+        "--from-scratch) or hf:PATH (a local causal-LM directory or hub id, fine-tuned)."
     ),
     out: Path = typer.Option(..., "--out", help="Run directory: model, tokenizer, config, checkpoints, logs, metrics."),
     fraction: float = typer.Option(1.0, "--fraction", help="Share of train scenes to use (sampled by scene, seeded)."),
@@ -733,10 +733,22 @@ def train(
     batch_size: int = typer.Option(8, "--batch-size", help="Examples per step (per device)."),
     lr: float | None = typer.Option(None, "--lr", help="Learning rate (default 1e-3 embedded, 2e-4 LoRA, 5e-5 full)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."),
-    number_split: str = typer.Option(
-        "paper", "--number-split", help="Embedded tokenizer: 'paper' (23.17 -> 23 . 17) or 'digits' (one token per digit)."
+    init_from: str | None = typer.Option(
+        None, "--init-from", help="Embedded: a finished run to start from ('embedded', the shipped checkpoint, is the default)."
     ),
-    size: str = typer.Option("small", "--size", help="Embedded model size: tiny (smoke tests), small (3.6 M parameters) or medium (11 M)."),
+    from_scratch: bool = typer.Option(False, "--from-scratch", help="Embedded: start from random weights and a new tokenizer."),
+    number_split: str | None = typer.Option(
+        None, "--number-split", help="New embedded tokenizer (with --from-scratch): 'paper' (23.17 -> 23 . 17, the default) or "
+        "'digits' (one token per digit)."
+    ),
+    size: str | None = typer.Option(
+        None, "--size", help="New embedded model (with --from-scratch): tiny (smoke tests), small (3.6 M parameters, the "
+        "default) or medium (11 M)."
+    ),
+    motion_hint: bool | None = typer.Option(
+        None, "--motion-hint/--no-motion-hint", help="Put the constant-velocity rollout in the prompt (not in the paper; "
+        "default: as the starting run was trained, else off)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -746,16 +758,24 @@ def train(
     The targets are GPT-Driver's answers: reasoning and the human trajectory (or the trajectory
     alone with --no-reasoning). Checkpoints go to RUN/checkpoints and TensorBoard logs to RUN/logs; rerunning the same command
     resumes a killed or time-limited run. Runs under 'accelerate launch' for several GPUs.
+    The embedded model starts from the shipped checkpoint (its tokenizer and size), as the paper
+    fine-tunes a pretrained GPT; --from-scratch trains a new one (--size, --number-split).
 
     Example: gptdriver train --data runs/highway --model embedded --out runs/lm --epochs 5 --max-minutes 30
     """
     from transformers.utils import logging as hf_logging
 
     from gptdriver.planners.lm.embedded import embedded_size
+    from gptdriver.planners.lm.run import embedded_start
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
 
     _torch_threads(threads)
     hf_logging.disable_progress_bar()
+    start = embedded_start(from_scratch, init_from) if model == "embedded" else None
+    if start is not None and (size is not None or number_split is not None):
+        raise GptDriverError(
+            f"--size and --number-split describe a new model, but training starts from {start}; add --from-scratch"
+        )
     config = TrainingConfig(
         model=model,
         fraction=fraction,
@@ -766,10 +786,12 @@ def train(
         lora=lora,
         batch_size=batch_size,
         learning_rate=lr,
-        number_split=number_split,
-        embedded=embedded_size(size),
+        number_split=number_split or "paper",
+        embedded=embedded_size(size or "small"),
         system_variant=system,
         bf16=bf16,
+        init_from=str(start) if start is not None else None,
+        motion_hint=motion_hint,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics
@@ -824,7 +846,7 @@ def plan(
     from transformers.utils import logging as hf_logging
 
     from gptdriver.dataset import load_dataset
-    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.lm.run import load_language_planner
 
     _torch_threads(threads)

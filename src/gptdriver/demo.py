@@ -141,7 +141,7 @@ def _export_language(dataset, out: Path, console: Console) -> None:
 
 def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = 32) -> None:
     """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
-    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file
 
     with _progress(console) as progress:
         task = progress.add_task(label, total=len(frames))
@@ -174,7 +174,7 @@ def run_demo(
     from gptdriver.dataset import load_dataset
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
-    from gptdriver.planners.lm.run import is_run_dir, load_language_planner, packaged_embedded_dir
+    from gptdriver.planners.lm.run import embedded_start, load_language_planner
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
     from gptdriver.experiments.figures import draw_auto
@@ -202,8 +202,7 @@ def run_demo(
     lap("language")
 
     _stage(console, 3, "fine-tune the embedded language model")
-    packaged = packaged_embedded_dir()
-    start_from = None if from_scratch or not is_run_dir(packaged) else packaged
+    start_from = embedded_start(from_scratch)
     if start_from is None and not from_scratch:
         console.print("no shipped embedded checkpoint is installed: training from scratch")
     config = TrainingConfig(

@@ -115,7 +115,8 @@ def write_predictions(path: str | Path, plans: Iterable[Plan], append: bool = Fa
     """Write plans as JSON lines, one per frame; returns how many were written.
 
     ``append=True`` adds to an existing file (for resumable runs), first removing a torn last line.
-    Each line is flushed as it is written, so an interrupted run loses at most the frame in flight.
+    Each line is flushed as it is written, and the file is fsynced at the end, so an interrupted
+    run loses at most the frame in flight, and a finished call survives a power loss.
     To resume, :func:`read_predictions` the file, plan only the tokens it lacks and append those:
     a token written twice makes the file unreadable.
     """
@@ -133,6 +134,10 @@ def write_predictions(path: str | Path, plans: Iterable[Plan], append: bool = Fa
             handle.write(json.dumps(plan_to_record(plan), allow_nan=False) + "\n")
             handle.flush()
             count += 1
+        try:
+            os.fsync(handle.fileno())
+        except OSError as exc:
+            raise PredictionFileError(f"cannot write predictions to {path}: {exc.strerror or exc}") from None
     return count
 
 

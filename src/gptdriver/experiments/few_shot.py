@@ -257,7 +257,7 @@ def subset_dataset(dataset: Dataset, data: str | Path, train_frames: Sequence[Fr
 def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: TrainingConfig, config, fraction, console) -> dict:
     """Train (or resume) the language model on ``frames``, plan val resumably, evaluate."""
     from gptdriver.planners.lm import run as runs
-    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.lm.run import load_language_planner
     from gptdriver.planners.lm.training import train_language_model
 

@@ -145,7 +145,7 @@ def run_icl(
 ) -> ICLResult:
     """Run (or resume) the in-context experiment. ``planner`` / ``finetuned_planner``: ready
     LanguageModelPlanners to use instead of loading ``config.model`` / ``config.finetuned``."""
-    from gptdriver.planners.lm.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file
 
     out = Path(out)
     say = echo or (lambda line: None)

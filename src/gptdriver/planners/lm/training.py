@@ -36,7 +36,9 @@ from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 
 IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
-_RESUME_KEYS = ("model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from")
+_RESUME_KEYS = (
+    "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint"
+)
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,9 @@ class TrainingConfig:
     evaluations: evaluations and checkpoints per run.
     init_from: a finished embedded run directory (e.g. the packaged checkpoint) whose weights and
         tokenizer training starts from, instead of a new model.
+    motion_hint: put the ego's constant-velocity rollout in the prompt
+        (:class:`~gptdriver.language.prompts.PromptConfig`); None: as the ``init_from`` run was
+        trained, else off (GPT-Driver's prompt).
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     """
@@ -77,6 +82,7 @@ class TrainingConfig:
     evaluations: int = 10
     init_from: str | None = None
     bf16: bool | None = None
+    motion_hint: bool | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -112,7 +118,17 @@ class TrainingConfig:
             import torch
 
             bf16 = torch.cuda.is_bf16_supported() if torch.cuda.is_available() else runs.cpu_has_fast_bf16()
-        return replace(self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16)
+        hint = self.motion_hint
+        if hint is None:
+            hint = bool(self.init_from and runs.read_run_config(self.init_from).prompt.get("motion_hint"))
+        return replace(
+            self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16,
+            motion_hint=hint,
+        )
+
+    def prompt_config(self) -> PromptConfig:
+        """The prompts this run trains on (of a :meth:`resolved` config)."""
+        return PromptConfig(system_variant=self.system_variant, motion_hint=bool(self.motion_hint))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -223,7 +239,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     if config.fraction < 1:
         scenes = set(sample_scenes([f.scene_id for f in train_frames], config.fraction, seed=config.seed))
         train_frames = [f for f in train_frames if f.scene_id in scenes]
-    encoder = PromptEncoder(PromptConfig(system_variant=config.system_variant))
+    encoder = PromptEncoder(config.prompt_config())
     train_frames, train_examples, skipped = chat_examples(train_frames, encoder, config.reasoning)
     if not train_examples:
         raise GptDriverError(f"{data}: no train frame has a complete human future to learn from")
@@ -316,7 +332,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
 
 
 def _run_config(config: TrainingConfig, data, n_frames: int, skipped: int) -> runs.RunConfig:
-    prompt = PromptConfig(system_variant=config.system_variant)
+    prompt = config.prompt_config()
     tokenizer_config = TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size).to_dict()
     embedded = config.embedded.to_dict()
     if config.init_from is not None:  # the starting run's tokenizer and size carry over

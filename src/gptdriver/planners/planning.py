@@ -1,22 +1,19 @@
-"""Planning a dataset split into a predictions file, resumably.
+"""Planning a dataset split into a predictions file, resumably, with any :class:`Planner`.
 
 The file is JSON lines in :mod:`gptdriver.evaluation.predictions`' format, one record per frame,
-in frame order. Each batch's records go to the file in one write, flushed and fsynced, so a run
-killed at any moment leaves whole batches (and at worst one torn last line, which the next run cuts
-off). A rerun reads the records already there, skips those frames and plans the rest in the same
+in frame order. Each batch's records are appended line by line and fsynced, so a run killed at any
+moment leaves whole records (and at worst one torn last line, which the next run cuts off). A rerun reads the records already there, skips those frames and plans the rest in the same
 batches, so the file it finishes is the one an uninterrupted run writes.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import TornLineWarning, plan_to_record, read_predictions, write_predictions
+from gptdriver.evaluation.predictions import TornLineWarning, read_predictions, write_predictions
 from gptdriver.frames.types import Frame
 from gptdriver.planners.base import Plan, Planner
 
@@ -31,18 +28,6 @@ def done_tokens(path: Path) -> set[str]:
     # Appending nothing cuts a torn last line (with a warning), so the next batch starts on a fresh line.
     write_predictions(path, [], append=True)
     return set(plans)
-
-
-def append_batch(path: Path, plans: Sequence[Plan]) -> None:
-    """Append the plans' records in one write, then flush and fsync."""
-    payload = "".join(json.dumps(plan_to_record(plan), allow_nan=False) + "\n" for plan in plans)
-    try:
-        with open(path, "a", encoding="utf-8") as handle:
-            handle.write(payload)
-            handle.flush()
-            os.fsync(handle.fileno())
-    except OSError as exc:
-        raise GptDriverError(f"cannot write predictions to {path}: {exc.strerror or exc}") from None
 
 
 def plan_to_file(
@@ -66,7 +51,7 @@ def plan_to_file(
     for start in range(0, len(remaining), batch_size):
         batch = remaining[start : start + batch_size]
         plans = planner.plan([frame.observation for frame in batch])
-        append_batch(out, plans)
+        write_predictions(out, plans, append=True)
         if on_batch is not None:
             on_batch(plans)
     return len(remaining), len(frames) - len(remaining)

@@ -33,6 +33,13 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert lm["invalid"] <= lm["frames"]
     report = (out / "report.md").read_text()
     assert "gpt-driver" in report and "ego-mlp" in report
+    # The examples to read are written with the prompts the model was trained on.
+    from gptdriver.language.prompts import PromptEncoder
+    from gptdriver.planners.lm.run import read_run_config
+
+    trained = read_run_config(out / "model")
+    system = PromptEncoder(trained.prompt_config(out / "model")).system_message(reasoning=True)
+    assert system in (out / "language" / "examples.txt").read_text()
 
     # A rerun reuses the data and predictions: the frames already planned are not planned again.
     predictions = (out / "predictions" / "gpt-driver.jsonl").read_text()

@@ -246,3 +246,21 @@ def test_icl_through_the_real_local_model_warns_that_embedded_has_no_icl(few_sho
     assert rows[0]["mean_prompt_tokens"] > 2 * rows[1]["mean_prompt_tokens"]
     assert all(np.isfinite(r["l2"]["avg"]) for r in rows)
     assert main(args) == 0 and "planned 0 frames, 3 done before" in capsys.readouterr().out
+
+
+def test_few_shot_cli_fine_tunes_the_shipped_checkpoint_unless_from_scratch(tmp_path, data, monkeypatch):
+    from types import SimpleNamespace
+
+    from gptdriver.experiments import few_shot
+    from gptdriver.planners.lm.run import packaged_embedded_dir
+
+    seen = []
+
+    def record(data, out, config, **kwargs):
+        seen.append(config.language_model)
+        return SimpleNamespace(computed=0, reused=0, markdown="m", metrics="j", chart="c")
+
+    monkeypatch.setattr(few_shot, "run_few_shot", record)
+    args = ["experiment", "few-shot", "--data", str(data), "--out", str(tmp_path / "o")]
+    assert main(args) == 0 and main(args + ["--from-scratch"]) == 0
+    assert seen[0].init_from == str(packaged_embedded_dir()) and seen[1].init_from is None

@@ -1080,6 +1080,9 @@ def experiment_few_shot(
     model: str = typer.Option(
         "embedded", "--model", help="The language model to fine-tune: 'embedded', hf:PATH, or 'none' (baselines only)."
     ),
+    from_scratch: bool = typer.Option(
+        False, "--from-scratch", help="Train the embedded model from random weights, not from the shipped checkpoint."
+    ),
     epochs: float = typer.Option(3.0, "--epochs", help="Language-model passes over each fraction's frames."),
     max_minutes_per_run: float | None = typer.Option(
         None, "--max-minutes-per-run", help="Stop each language-model training after this long (a rerun continues it)."
@@ -1112,14 +1115,20 @@ def experiment_few_shot(
 
     from gptdriver.experiments.common import parse_fractions
     from gptdriver.experiments.few_shot import FewShotConfig, run_few_shot
+    from gptdriver.planners.lm.run import embedded_start
     from gptdriver.planners.lm.training import TrainingConfig
 
     _torch_threads(threads)
     hf_logging.disable_progress_bar()
     language_model = None
     if model != "none":
+        # As the paper fine-tunes a pretrained GPT on each share, the embedded model starts from the shipped checkpoint.
+        start = embedded_start(from_scratch) if model == "embedded" else None
         # eval_frames=0: no planning during training; the experiment plans the whole val split after it.
-        language_model = TrainingConfig(model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size, eval_frames=0)
+        language_model = TrainingConfig(
+            model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size, eval_frames=0,
+            init_from=str(start) if start is not None else None,
+        )
     names = None if baselines is None else tuple(n.strip() for n in baselines.split(",") if n.strip())
     config = FewShotConfig(
         fractions=parse_fractions(fractions),

@@ -115,9 +115,8 @@ def _simulate(out: Path, preset: DemoPreset, console: Console) -> Path:
     return mixed
 
 
-def _export_language(dataset, out: Path, console: Console) -> None:
+def _export_language(dataset, encoder, out: Path, console: Console) -> None:
     from gptdriver.language.chat import build_chat
-    from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
     target = out / "language" / "examples.txt"
     if target.exists():
@@ -126,7 +125,6 @@ def _export_language(dataset, out: Path, console: Console) -> None:
     frames = [f for f in dataset.split("train") if f.truth.future_mask.all()]
     if not frames:
         raise GptDriverError(f"{dataset.path}: no train frame has a complete future")
-    encoder = PromptEncoder(PromptConfig())
     # A few complete examples, to read: the model is trained on the same messages.
     picks = [frames[i] for i in range(0, len(frames), max(1, len(frames) // 3))][:3]
     lines = []
@@ -174,6 +172,7 @@ def run_demo(
     from gptdriver.dataset import load_dataset
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
+    from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.run import embedded_start, load_language_planner
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
@@ -197,14 +196,7 @@ def run_demo(
     dataset = load_dataset(data)
     lap("data")
 
-    _stage(console, 2, "prompts and chain-of-thought labels")
-    _export_language(dataset, out, console)
-    lap("language")
-
-    _stage(console, 3, "fine-tune the embedded language model")
     start_from = embedded_start(from_scratch)
-    if start_from is None and not from_scratch:
-        console.print("no shipped embedded checkpoint is installed: training from scratch")
     config = TrainingConfig(
         model="embedded",
         epochs=preset.train_epochs,
@@ -212,6 +204,14 @@ def run_demo(
         seed=preset.seed,
         init_from=str(start_from) if start_from is not None else None,
     )
+
+    _stage(console, 2, "prompts and chain-of-thought labels")
+    _export_language(dataset, PromptEncoder(config.resolved().prompt_config()), out, console)
+    lap("language")
+
+    _stage(console, 3, "fine-tune the embedded language model")
+    if start_from is None and not from_scratch:
+        console.print("no shipped embedded checkpoint is installed: training from scratch")
     run_dir = out / "model"
     result = train_language_model(data, run_dir, config, resume=True, console=console)
     console.print(f"trained: {json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}")

@@ -537,6 +537,7 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
         train_sampling_strategy="group_by_length",
         use_cpu=not torch.cuda.is_available(),
         bf16=config.bf16,
+        ddp_find_unused_parameters=False,  # every weight takes part in each step; the search costs time
     )
     progress = _RichProgress(console, TrainerCallback)
     time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback) if config.max_minutes else None

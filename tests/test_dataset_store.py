@@ -190,3 +190,12 @@ def test_sample_scenes_is_a_seeded_subset():
     assert sample_scenes(scenes, 0.01, seed=1) and len(sample_scenes(scenes, 1.0)) == 20
     with pytest.raises(GptDriverError, match="fraction"):
         sample_scenes(scenes, 0.0)
+
+
+def test_even_spread_takes_evenly_spaced_items_and_all_when_short():
+    from gptdriver.dataset import even_spread
+
+    assert even_spread(list(range(10)), 4) == [0, 2, 5, 7]
+    assert even_spread(list(range(3)), 5) == [0, 1, 2]
+    with pytest.raises(GptDriverError, match="at least one frame"):
+        even_spread([1, 2], 0)

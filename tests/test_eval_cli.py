@@ -110,3 +110,33 @@ def test_a_split_without_any_complete_future_is_an_error(tmp_path, capsys):
     write_predictions(pred, [Plan("end-of-scene", None, failure="x")])
     code, _, stderr = run(capsys, "evaluate", "--data", data, "--pred", pred)
     assert code == 1 and "no frame of the split has a complete 6-step human future" in stderr
+
+
+def test_sample_scores_an_even_spread_and_plans_outside_it_are_not_called_outside_the_split(tmp_path, capsys, dataset):
+    from gptdriver.dataset import even_spread
+
+    data, val, plans = dataset
+    foreign = Plan("not-in-the-split", np.zeros((6, 2)))
+    pred = tmp_path / "plans.jsonl"
+    write_predictions(pred, [*plans.values(), foreign])
+    out = tmp_path / "metrics.json"
+    code, stdout, _ = run(capsys, "evaluate", "--data", data, "--pred", pred, "--sample", 3, "--out", out)
+    assert code == 0, stdout
+    chosen = even_spread(val, 3)
+    assert [f.token for f in chosen] == ["f3", "f6", "f9"]  # one frame of each val scene
+    metrics = json.loads(out.read_text())
+    assert metrics["frames"] == 3 and metrics["sample"] == 3
+    assert metrics["l2"] == pytest.approx(evaluate_plans(chosen, plans).to_dict()["l2"])
+    assert metrics["unmatched_predictions"] == 1  # only the frame of no split, not the 6 left out
+    assert "even spread of 3 of the 9 frames" in stdout
+
+
+def test_report_sample_scores_every_planner_on_the_same_frames(tmp_path, capsys, dataset):
+    data, val, plans = dataset
+    pred = tmp_path / "plans.jsonl"
+    write_predictions(pred, plans.values())
+    code, stdout, _ = run(capsys, "report", "--data", data, "--pred", pred, "--pred", pred, "--name", "a", "--name", "b",
+                          "--sample", 2, "--out", tmp_path / "r")
+    assert code == 0, stdout
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert {m["frames"] for m in metrics.values()} == {2}

@@ -60,6 +60,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{run}", "--split", "test"], "no split 'test'"),
         (["plan", "--model", "{run}", "--dtype", "half"], "unknown dtype"),
         (["plan", "--model", "hf:"], "needs a path"),
+        (["plan", "--model", "{run}", "--limit", "2", "--sample", "2"], "not both"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
         (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
@@ -90,6 +91,15 @@ def test_embedded_means_the_packaged_checkpoint(run_dir, data, tmp_path, monkeyp
     assert "train one first" in err and "Traceback" not in err
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     assert main(arguments) == 0 and len(read_predictions(tmp_path / "p.jsonl")) == 2
+
+
+def test_plan_sample_plans_an_even_spread_of_the_split(run_dir, data, tmp_path):
+    from gptdriver.dataset import even_spread
+
+    out = tmp_path / "sample.jsonl"
+    val = load_dataset(data).split("val")
+    assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--sample", "3", "--batch-size", "3"]) == 0
+    assert list(read_predictions(out)) == [f.token for f in even_spread(val, 3)] != [f.token for f in val[:3]]
 
 
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):

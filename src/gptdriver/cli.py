@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import typer
@@ -336,19 +337,39 @@ def _load_plans(pred: Path):
     return plans
 
 
-def _split_frames(data: Path, split: str):
-    from gptdriver.dataset import load_dataset
+_SAMPLE_HELP = (
+    "Score only an even spread of N frames of the split (every scene kind represented; the same N frames "
+    "as plan --sample N)."
+)
+
+
+@dataclass(frozen=True)
+class _ScoredFrames:
+    """The frames scored, and the split's frames left out by --sample (their plans are not 'outside the split')."""
+
+    frames: list
+    left_out: frozenset = frozenset()
+
+
+def _split_frames(data: Path, split: str, sample: int | None = None) -> _ScoredFrames:
+    from gptdriver.dataset import even_spread, load_dataset
 
     frames = load_dataset(data).split(split)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to evaluate")
-    return frames
+    if sample is None or sample >= len(frames):
+        return _ScoredFrames(frames)
+    chosen = even_spread(frames, sample)
+    _say(f"scoring an even spread of {len(chosen)} of the {len(frames)} frames of split {split!r} (--sample)")
+    kept = {frame.token for frame in chosen}
+    return _ScoredFrames(chosen, frozenset(frame.token for frame in frames if frame.token not in kept))
 
 
-def _evaluated(frames, pred: Path, convention: str, collision: str, snap_small: float):
+def _evaluated(scored: _ScoredFrames, pred: Path, convention: str, collision: str, snap_small: float):
     from gptdriver.evaluation.evaluate import evaluate_plans
 
-    result = evaluate_plans(frames, _load_plans(pred), convention=convention, collision=collision, snap_below_m=snap_small)
+    plans = {token: plan for token, plan in _load_plans(pred).items() if token not in scored.left_out}
+    result = evaluate_plans(scored.frames, plans, convention=convention, collision=collision, snap_below_m=snap_small)
     if result.frames == 0:
         raise GptDriverError("no frame of the split has a complete 6-step human future; there is nothing to score")
     return result
@@ -362,6 +383,7 @@ def evaluate(
     convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
     snap_small: float = typer.Option(0.0, "--snap-small", help=_SNAP_HELP),
+    sample: int | None = typer.Option(None, "--sample", min=1, help=_SAMPLE_HELP),
     out: Path | None = typer.Option(None, "--out", help="Write every number as JSON here (e.g. metrics.json)."),
 ) -> None:
     """L2 (m) and collision rate (%) at 1 s, 2 s, 3 s and avg, by mission command and meta action.
@@ -374,8 +396,7 @@ def evaluate(
     from gptdriver.reports.report import write_json
     from gptdriver.reports.tables import result_tables
 
-    frames = _split_frames(data, split)
-    result = _evaluated(frames, pred, convention, collision, snap_small)
+    result = _evaluated(_split_frames(data, split, sample), pred, convention, collision, snap_small)
     for table in result_tables(result):
         console.print(table)
     if result.unmatched_predictions:
@@ -385,7 +406,7 @@ def evaluate(
     if result.meta_action_note:
         _say(f"note: {result.meta_action_note}")
     if out is not None:
-        write_json(out, {"split": split, "predictions": str(pred), **result.to_dict()})
+        write_json(out, {"split": split, "sample": sample, "predictions": str(pred), **result.to_dict()})
         _say(f"wrote {out}")
 
 
@@ -398,6 +419,7 @@ def report(
     convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
     snap_small: float = typer.Option(0.0, "--snap-small", help=_SNAP_HELP),
+    sample: int | None = typer.Option(None, "--sample", min=1, help=_SAMPLE_HELP),
     out: Path = typer.Option(..., "--out", help="Directory for report.md, l2.png, collision.png and metrics.json."),
 ) -> None:
     """Compare planners: a Markdown table, PNG charts per horizon and every number as JSON.
@@ -412,8 +434,8 @@ def report(
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise GptDriverError(f"planner names must differ, {', '.join(repeated)} repeats; name them with --name")
-    frames = _split_frames(data, split)
-    results = {planner: _evaluated(frames, path, convention, collision, snap_small) for planner, path in zip(names, pred)}
+    scored = _split_frames(data, split, sample)
+    results = {planner: _evaluated(scored, path, convention, collision, snap_small) for planner, path in zip(names, pred)}
     files = write_report(out, results)
     for planner, result in results.items():
         _say(
@@ -821,6 +843,9 @@ def plan(
     batch_size: int = typer.Option(32, "--batch-size", min=1, help="Frames decoded together."),
     constrained: bool = typer.Option(True, "--constrained/--no-constrained", help="Force the trajectory's format, so every answer parses."),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
+    sample: int | None = typer.Option(
+        None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
+    ),
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -845,13 +870,17 @@ def plan(
     from rich.progress import Progress
     from transformers.utils import logging as hf_logging
 
-    from gptdriver.dataset import load_dataset
+    from gptdriver.dataset import even_spread, load_dataset
     from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.lm.run import load_language_planner
 
     _torch_threads(threads)
     hf_logging.disable_progress_bar()
+    if limit is not None and sample is not None:
+        raise GptDriverError("choose --limit (the first N frames) or --sample (an even spread of N), not both")
     frames = load_dataset(data).split(split)[:limit]
+    if sample is not None:
+        frames = even_spread(frames, sample)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
     backend = None

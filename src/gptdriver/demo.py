@@ -150,11 +150,11 @@ def _plan_with_progress(planner, frames, path: Path, console: Console, label: st
 
 
 def _val_frames(dataset, preset: DemoPreset):
+    from gptdriver.dataset import even_spread
+
     frames = dataset.split("val")
-    if preset.max_val_frames is not None and len(frames) > preset.max_val_frames:
-        # An even spread over the split, so every environment stays represented.
-        step = len(frames) / preset.max_val_frames
-        frames = [frames[int(i * step)] for i in range(preset.max_val_frames)]
+    if preset.max_val_frames is not None:
+        frames = even_spread(frames, preset.max_val_frames)
     if not frames:
         raise GptDriverError(f"{dataset.path}: the val split is empty; simulate more scenes")
     return frames

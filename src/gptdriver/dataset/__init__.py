@@ -1,6 +1,6 @@
 """The dataset store: Parquet frames, a manifest, and scene-level splits."""
 
-from gptdriver.dataset.splits import assign_splits, sample_scenes
+from gptdriver.dataset.splits import assign_splits, even_spread, sample_scenes
 from gptdriver.dataset.store import Dataset, describe, load_dataset, read_manifest, write_dataset
 
-__all__ = ["Dataset", "assign_splits", "describe", "load_dataset", "read_manifest", "sample_scenes", "write_dataset"]
+__all__ = ["Dataset", "assign_splits", "describe", "even_spread", "load_dataset", "read_manifest", "sample_scenes", "write_dataset"]

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterable, Sequence
+from typing import TypeVar
 
 import numpy as np
 
 from gptdriver.errors import GptDriverError
+
+T = TypeVar("T")
 
 
 def _scene_key(scene_id: str, seed: int) -> float:
@@ -43,3 +46,17 @@ def sample_scenes(scene_ids: Sequence[str], fraction: float, seed: int = 0) -> l
     count = max(1, int(round(fraction * len(scenes))))
     chosen = np.random.default_rng(seed).choice(len(scenes), size=count, replace=False)
     return [scenes[i] for i in sorted(chosen)]
+
+
+def even_spread(items: Sequence[T], count: int) -> list[T]:
+    """``count`` items evenly spaced through ``items`` (all of them when there are no more).
+
+    Frames are stored scene by scene, and consecutive frames are near duplicates, so the first N
+    frames of a split are a few scenes of one kind; an even spread keeps every scene kind in.
+    """
+    if count < 1:
+        raise GptDriverError(f"a sample needs at least one frame, got {count}")
+    if count >= len(items):
+        return list(items)
+    step = len(items) / count
+    return [items[int(i * step)] for i in range(count)]

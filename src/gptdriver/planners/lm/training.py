@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gptdriver.dataset import load_dataset, sample_scenes
+from gptdriver.dataset import even_spread, load_dataset, sample_scenes
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
@@ -295,10 +295,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
 
 def _spread(items: Sequence, count: int) -> list:
     """``count`` items evenly spaced through ``items`` (consecutive frames are near duplicates)."""
-    if count <= 0 or not items:
-        return []
-    step = max(1, len(items) // count)
-    return list(items[::step][:count])
+    return even_spread(items, count) if count > 0 else []
 
 
 def _tokens_per_second(trainer, output, seconds: float) -> float:

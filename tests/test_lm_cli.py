@@ -107,10 +107,11 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
 
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
-    common = ["--data", str(data), "--epochs", "1", "--no-reasoning", "--batch-size", "8"]
+    common = ["--data", str(data), "--max-steps", "2", "--no-reasoning", "--batch-size", "4"]
     assert main(["train", "--out", str(hinted), "--motion-hint", *common]) == 0
     assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
 
+    assert json.loads((hinted / "metrics.json").read_text())["steps"] == 2
     first, second = runs.read_run_config(hinted), runs.read_run_config(inherited)
     assert first.training["init_from"] == str(run_dir) and second.training["init_from"] == str(hinted)
     assert first.tokenizer == runs.read_run_config(run_dir).tokenizer  # the starting run's tokenizer carries over

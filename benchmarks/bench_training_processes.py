@@ -11,8 +11,9 @@ processes together, evaluations left out) and its ratio to the first layout:
 
     .venv/bin/python benchmarks/bench_training_processes.py --data runs/highway --steps 30
 
-Measured on the 2-core machine (3.6 M parameters, batch 8): one process, two threads ~3,500
-tokens/s; one thread ~3,700; two one-thread processes ~5,300 (1.45x).
+Measured on the 2-core machine (3.6 M parameters, batch 8, 40 steps, the default demo's data): one
+process with its default 2 threads 4,247 tokens/s; one thread 4,034 (0.95x); two one-thread
+processes 4,214 (0.99x). On two cores the layout hardly matters; the batch size does more.
 """
 
 from __future__ import annotations

@@ -125,6 +125,20 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
         train_language_model(data, out, replace(TINY, reasoning=True))
     again = train_language_model(data, out, replace(TINY, reasoning=True, max_steps=1, evaluations=1), resume=False)
     assert again.resumed_from is None and read_run_config(out).reasoning is True
+    with pytest.raises(GptDriverError, match="other settings.*motion_hint"):
+        train_language_model(data, out, replace(TINY, reasoning=True, motion_hint=True))
+
+
+def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
+    from gptdriver.planners.lm import run as runs
+
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
+    old = runs.read_run_config(out)
+    del old.training["motion_hint"]  # as an older gptdriver wrote it
+    runs.write_run_config(out, old)
+    resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    assert resumed.resumed_from and resumed.metrics["steps"] == 2
 
 
 def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):

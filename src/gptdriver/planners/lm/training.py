@@ -39,6 +39,8 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint"
 )
+# What a run written before a setting existed trained with.
+_RESUME_DEFAULTS = {"motion_hint": False}
 
 
 @dataclass(frozen=True)
@@ -320,7 +322,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
         (run_dir / runs.METRICS_FILE).unlink(missing_ok=True)
         return
     mine = config.to_dict()
-    different = [key for key in _RESUME_KEYS if previous.training.get(key) != mine[key]]
+    different = [key for key in _RESUME_KEYS if previous.training.get(key, _RESUME_DEFAULTS.get(key)) != mine[key]]
     if different:
         changes = ", ".join(f"{k}: {previous.training.get(k)!r} -> {mine[k]!r}" for k in different)
         raise GptDriverError(

@@ -814,7 +814,7 @@ def train(
         embedded=embedded_size(size or "small"),
         system_variant=system,
         bf16=bf16,
-        init_from=str(start) if start is not None else None,
+        init_from=start,
         motion_hint=motion_hint,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
@@ -1158,7 +1158,7 @@ def experiment_few_shot(
         # eval_frames=0: no planning during training; the experiment plans the whole val split after it.
         language_model = TrainingConfig(
             model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size, eval_frames=0,
-            init_from=str(start) if start is not None else None,
+            init_from=start,
         )
     names = None if baselines is None else tuple(n.strip() for n in baselines.split(",") if n.strip())
     config = FewShotConfig(

@@ -202,7 +202,7 @@ def run_demo(
         epochs=preset.train_epochs,
         max_minutes=preset.train_minutes,
         seed=preset.seed,
-        init_from=str(start_from) if start_from is not None else None,
+        init_from=start_from,
     )
 
     _stage(console, 2, "prompts and chain-of-thought labels")

@@ -48,18 +48,19 @@ def packaged_embedded_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "checkpoints" / EMBEDDED
 
 
-def embedded_start(from_scratch: bool = False, init_from: str | Path | None = None) -> Path | None:
-    """The run an embedded training starts from: ``init_from`` (a run directory, or ``embedded``
-    for the shipped checkpoint) when given, else the shipped checkpoint, as the paper fine-tunes a
-    pretrained model; None (random weights) with ``from_scratch`` or when none is installed."""
+def embedded_start(from_scratch: bool = False, init_from: str | Path | None = None) -> str | None:
+    """The run an embedded training starts from, as ``TrainingConfig.init_from`` takes it:
+    ``init_from`` (a run directory, or ``embedded`` for the shipped checkpoint) when given, else the
+    shipped checkpoint, as the paper fine-tunes a pretrained model; None (random weights) with
+    ``from_scratch`` or when none is installed."""
     if from_scratch:
         if init_from is not None:
             raise GptDriverError("choose --init-from or --from-scratch, not both")
         return None
     if init_from is not None:
-        return packaged_embedded_dir() if str(init_from) == EMBEDDED else Path(init_from)
+        return str(packaged_embedded_dir() if str(init_from) == EMBEDDED else Path(init_from))
     packaged = packaged_embedded_dir()
-    return packaged if is_run_dir(packaged) else None
+    return str(packaged) if is_run_dir(packaged) else None
 
 
 @dataclass

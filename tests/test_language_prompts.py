@@ -1,5 +1,7 @@
 """The prompt encoder: GPT-Driver's exact user/assistant text for a cache entry, filtering, options."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -196,6 +198,7 @@ def test_system_message_variants_and_custom_file(tmp_path):
         ({"perception_range_m": 0.0}, "perception range"),
         ({"perception_range_m": float("nan")}, "perception range"),
         ({"system_prompt_path": "/nonexistent/system.txt"}, "not found"),
+        ({"answer_offsets": True}, "turn the motion hint on"),
     ],
 )
 def test_bad_prompt_config_is_a_clear_error(config, message):
@@ -222,3 +225,27 @@ def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
     assert line.endswith("[(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]")
     # The hint sits before the mission goal and leaves every other line as it was.
     assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()
+
+
+def test_answer_offsets_write_the_target_relative_to_the_rollout_and_say_so():
+    from gptdriver.language.parser import parse_output
+    from gptdriver.language.prompts import constant_velocity_rollout
+
+    frame = make_frame(speed=8.0)
+    straight = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True)))
+    # The human future here is the rollout itself, so every offset is zero, written without a sign.
+    assert straight.assistant.endswith("[" + ", ".join(["(0.00,0.00)"] * 6) + "]")
+
+    future = frame.truth.future + np.array([0.3, -1.2]) * np.arange(1, 7)[:, None] ** 2 / 36
+    bending = replace(frame, truth=replace(frame.truth, future=future))
+    for variant in ("full", "short"):
+        encoder = PromptEncoder(PromptConfig(system_variant=variant, motion_hint=True, answer_offsets=True))
+        example = build_chat(bending, encoder)
+        assert "offsets from the Constant-Velocity Rollout" in example.system
+        assert "offsets" not in PromptEncoder(PromptConfig(system_variant=variant, motion_hint=True)).system_message()
+        offsets = parse_output(example.assistant).trajectory
+        np.testing.assert_allclose(offsets[-1], [0.3, -1.2], atol=0.005)
+        np.testing.assert_allclose(offsets + constant_velocity_rollout(frame.observation), future, atol=0.005)
+    # The default stays GPT-Driver's absolute waypoints.
+    absolute = parse_output(build_chat(bending, PromptEncoder(PromptConfig(motion_hint=True))).assistant).trajectory
+    np.testing.assert_allclose(absolute, future, atol=0.005)

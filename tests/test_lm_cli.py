@@ -108,7 +108,7 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
     common = ["--data", str(data), "--max-steps", "2", "--no-reasoning", "--batch-size", "4"]
-    assert main(["train", "--out", str(hinted), "--motion-hint", *common]) == 0
+    assert main(["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", *common]) == 0
     assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
 
     assert json.loads((hinted / "metrics.json").read_text())["steps"] == 2
@@ -119,9 +119,18 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     assert json.loads((inherited / "model" / "tokenizer.json").read_text())["model"]["vocab"] == shipped_vocab
     assert not runs.read_run_config(run_dir).prompt["motion_hint"]
     assert first.prompt["motion_hint"] and second.prompt["motion_hint"]  # None inherits from init_from
+    assert first.prompt["answer_offsets"] and second.prompt["answer_offsets"]
     planner = runs.load_language_planner(inherited)
     observation = load_dataset(data).split("val")[0].observation
     assert "Constant-Velocity Rollout" in planner.encoder.user_message(observation)
+    assert planner.encoder.trajectory_origin(observation) is not None
+
+
+def test_train_answer_offsets_without_the_hint_is_a_one_line_error(run_dir, data, tmp_path, capsys):
+    common = ["train", "--data", str(data), "--max-steps", "1", "--init-from", str(run_dir), "--out", str(tmp_path / "r")]
+    assert main([*common, "--no-motion-hint", "--answer-offsets"]) != 0
+    err = capsys.readouterr().err
+    assert "turn the motion hint on" in err and "Traceback" not in err
 
 
 def test_help_teaches_with_examples(capsys):

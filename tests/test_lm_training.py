@@ -127,6 +127,8 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
     assert again.resumed_from is None and read_run_config(out).reasoning is True
     with pytest.raises(GptDriverError, match="other settings.*motion_hint"):
         train_language_model(data, out, replace(TINY, reasoning=True, motion_hint=True))
+    with pytest.raises(GptDriverError, match="other settings.*answer_offsets"):
+        train_language_model(data, out, replace(TINY, reasoning=True, answer_offsets=True, motion_hint=True))
 
 
 def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
@@ -135,7 +137,7 @@ def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path)
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     old = runs.read_run_config(out)
-    del old.training["motion_hint"]  # as an older gptdriver wrote it
+    del old.training["motion_hint"], old.training["answer_offsets"]  # as an older gptdriver wrote it
     runs.write_run_config(out, old)
     resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
     assert resumed.resumed_from and resumed.metrics["steps"] == 2

@@ -772,6 +772,11 @@ def train(
         None, "--motion-hint/--no-motion-hint", help="Put the constant-velocity rollout in the prompt (not in the paper; "
         "default: as the starting run was trained, else off)."
     ),
+    answer_offsets: bool | None = typer.Option(
+        None, "--answer-offsets/--absolute-answers", help="Write the target trajectory as offsets from that rollout "
+        "(needs --motion-hint; not in the paper) or as absolute waypoints, as GPT-Driver does (default: as the "
+        "starting run was trained, else absolute)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -816,6 +821,7 @@ def train(
         bf16=bf16,
         init_from=start,
         motion_hint=motion_hint,
+        answer_offsets=answer_offsets,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics

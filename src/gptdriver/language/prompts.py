@@ -108,6 +108,11 @@ _OUTPUT_TRAJECTORY = (
     "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
 )
 
+_OFFSETS_NOTE = (
+    "- The trajectory is written as offsets from the Constant-Velocity Rollout: waypoint k = rollout "
+    "waypoint k + offset k.\n"
+)
+
 _UNKNOWN_NOTE = " (UN,UN) marks a predicted position that is unknown."
 
 
@@ -122,6 +127,10 @@ class PromptConfig:
     motion_hint: add the ego's constant-velocity rollout (6 waypoints) to the user message. Not in
         the paper: a lever for small models, which then correct numbers they can copy instead of
         doing k x 0.5 x speed digit by digit. Off by default, so prompts stay GPT-Driver's.
+    answer_offsets: the answer's trajectory is written as offsets from that rollout (waypoint k =
+        rollout k + offset k) instead of GPT-Driver's absolute waypoints, so the numbers a model
+        writes are small corrections. Needs ``motion_hint``; the system message says so. Off by
+        default.
     """
 
     perception_range_m: float = 20.0
@@ -129,6 +138,7 @@ class PromptConfig:
     system_variant: SystemVariant = "full"
     system_prompt_path: Path | None = None
     motion_hint: bool = False
+    answer_offsets: bool = False
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -137,6 +147,8 @@ class PromptConfig:
             raise GptDriverError(f"unknown system prompt variant {self.system_variant!r}; choose full or short")
         if self.system_prompt_path is not None:
             object.__setattr__(self, "system_prompt_path", Path(self.system_prompt_path))
+        if self.answer_offsets and not self.motion_hint:
+            raise GptDriverError("answer offsets are relative to the motion hint; turn the motion hint on too")
 
 
 class PromptEncoder:
@@ -150,13 +162,19 @@ class PromptEncoder:
         """The fixed context. ``reasoning`` False describes the trajectory-only output."""
         if self._custom_system is not None:
             return self._custom_system
+        offsets_note = _OFFSETS_NOTE if self.config.answer_offsets else ""
         if self.config.system_variant == "short":
             output = _OUTPUT_REASONING_SHORT if reasoning else _OUTPUT_TRAJECTORY
-            return _ROLE + output
+            return _ROLE + output + offsets_note
         unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
-        return _ROLE + _CONTEXT + _INPUTS.format(unknown_note=unknown_note) + task + output
+        return _ROLE + _CONTEXT + _INPUTS.format(unknown_note=unknown_note) + task + output + offsets_note
+
+    def trajectory_origin(self, observation: Observation) -> np.ndarray | None:
+        """(6, 2) ego frame, metres: what the answer's waypoints are offsets from, or None where
+        they are absolute (GPT-Driver's format)."""
+        return constant_velocity_rollout(observation) if self.config.answer_offsets else None
 
     def user_message(self, observation: Observation) -> str:
         """The description of one frame (perception and prediction, ego states, history, goal)."""
@@ -211,10 +229,14 @@ def _history_section(observation: Observation) -> str:
 MOTION_HINT_SECTION = "Constant-Velocity Rollout (next 3 seconds):"
 
 
-def _motion_hint_section(observation: Observation) -> str:
+def constant_velocity_rollout(observation: Observation) -> np.ndarray:
+    """(6, 2) ego frame, x right, y forward, metres: the ego velocity vector times 0.5 s .. 3 s."""
     times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
-    rollout = np.asarray(observation.ego.velocity)[None, :] * times[:, None]
-    return f"{MOTION_HINT_SECTION} {formatting.point_list(rollout)}\n"
+    return np.asarray(observation.ego.velocity, dtype=np.float64)[None, :] * times[:, None]
+
+
+def _motion_hint_section(observation: Observation) -> str:
+    return f"{MOTION_HINT_SECTION} {formatting.point_list(constant_velocity_rollout(observation))}\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

@@ -151,12 +151,26 @@ def trajectory_text(points: np.ndarray) -> str:
     return formatting.point_list(points)
 
 
-def assistant_message(frame: Frame, reasoning: bool = True, config: ReasoningConfig | None = None) -> str:
+def assistant_message(
+    frame: Frame,
+    reasoning: bool = True,
+    config: ReasoningConfig | None = None,
+    trajectory_origin: np.ndarray | None = None,
+) -> str:
     """The fine-tuning target of a frame: thoughts, meta action and the human trajectory, or the
-    trajectory alone when ``reasoning`` is False. The human future must be complete."""
+    trajectory alone when ``reasoning`` is False. The human future must be complete.
+
+    trajectory_origin: (6, 2) ego frame, metres; the trajectory is written as offsets from it
+    (see ``PromptConfig.answer_offsets``). None writes absolute waypoints, as GPT-Driver does."""
     if not np.all(frame.truth.future_mask):
         raise FrameError(frame.token, "truth.future_mask", "the human future is incomplete; no training target")
-    trajectory = trajectory_text(frame.truth.future)
+    if trajectory_origin is None:
+        trajectory = trajectory_text(frame.truth.future)
+    else:
+        # Offsets are mostly near zero; rounding first and adding +0.0 writes "0.00", never "-0.00",
+        # so the target carries no sign the model would have to guess.
+        offsets = np.round(frame.truth.future - trajectory_origin, formatting.DECIMALS) + 0.0
+        trajectory = trajectory_text(offsets)
     if not reasoning:
         return trajectory
     return label_reasoning(frame, config).thoughts_text() + TRAJECTORY_HEADER + "\n" + trajectory

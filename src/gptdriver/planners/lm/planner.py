@@ -17,9 +17,8 @@ import numpy as np
 from gptdriver.frames.types import Observation
 from gptdriver.language.chat import chat_prompt
 from gptdriver.language.parser import parse_output
-from gptdriver.language.prompts import PromptEncoder
+from gptdriver.language.prompts import PromptEncoder, constant_velocity_rollout
 from gptdriver.planners.base import Plan, Planner
-from gptdriver.planners.baselines import FUTURE_TIMES
 from gptdriver.planners.lm.backend import TextBackend
 
 BACKEND_ERROR = "backend_error"
@@ -67,9 +66,13 @@ class LanguageModelPlanner(Planner):
                 plans.append(Plan(trajectory=None, failure=f"{BACKEND_ERROR}: {completion.error}", **common))
                 continue
             parsed = parse_output(completion.text, strict=self.strict)
+            trajectory = parsed.trajectory
+            origin = self.encoder.trajectory_origin(observation)
+            if trajectory is not None and origin is not None:
+                trajectory = trajectory + origin  # the answer wrote offsets; plans are absolute
             plans.append(
                 Plan(
-                    trajectory=parsed.trajectory,
+                    trajectory=trajectory,
                     failure=parsed.failure,
                     meta_action=parsed.meta_action,
                     notable_objects=parsed.notable_objects,
@@ -82,7 +85,7 @@ class LanguageModelPlanner(Planner):
     def fallback_trajectory(observation: Observation) -> np.ndarray:
         """(6, 2) constant velocity from the ego velocity vector (v * t), ego frame, metres: what
         closed-loop driving follows when a plan failed."""
-        return np.asarray(observation.ego.velocity, dtype=np.float64)[None, :] * FUTURE_TIMES[:, None]
+        return constant_velocity_rollout(observation)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, **options) -> "LanguageModelPlanner":

@@ -37,10 +37,13 @@ from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
-    "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint"
+    "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
+    "answer_offsets",
 )
 # What a run written before a setting existed trained with.
-_RESUME_DEFAULTS = {"motion_hint": False}
+_RESUME_DEFAULTS = {"motion_hint": False, "answer_offsets": False}
+# Prompt settings that, unset, follow the run training starts from (else off).
+_INHERITED_PROMPT_KEYS = ("motion_hint", "answer_offsets")
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,8 @@ class TrainingConfig:
     motion_hint: put the ego's constant-velocity rollout in the prompt
         (:class:`~gptdriver.language.prompts.PromptConfig`); None: as the ``init_from`` run was
         trained, else off (GPT-Driver's prompt).
+    answer_offsets: write the target trajectory as offsets from that rollout; None: as the
+        ``init_from`` run was trained, else off (GPT-Driver's absolute waypoints).
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     """
@@ -85,6 +90,7 @@ class TrainingConfig:
     init_from: str | None = None
     bf16: bool | None = None
     motion_hint: bool | None = None
+    answer_offsets: bool | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -120,17 +126,23 @@ class TrainingConfig:
             import torch
 
             bf16 = torch.cuda.is_bf16_supported() if torch.cuda.is_available() else runs.cpu_has_fast_bf16()
-        hint = self.motion_hint
-        if hint is None:
-            hint = bool(self.init_from and runs.read_run_config(self.init_from).prompt.get("motion_hint"))
+        start_prompt = runs.read_run_config(self.init_from).prompt if self.init_from else {}
+        inherited = {
+            key: bool(start_prompt.get(key)) if getattr(self, key) is None else getattr(self, key)
+            for key in _INHERITED_PROMPT_KEYS
+        }
         return replace(
             self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16,
-            motion_hint=hint,
+            **inherited,
         )
 
     def prompt_config(self) -> PromptConfig:
         """The prompts this run trains on (of a :meth:`resolved` config)."""
-        return PromptConfig(system_variant=self.system_variant, motion_hint=bool(self.motion_hint))
+        return PromptConfig(
+            system_variant=self.system_variant,
+            motion_hint=bool(self.motion_hint),
+            answer_offsets=bool(self.answer_offsets),
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -11,7 +11,7 @@ from gptdriver.dataset import load_dataset, write_dataset
 from gptdriver.frames.types import Frame, GroundTruth
 from gptdriver.language.chat import build_chat
 from gptdriver.language.export import TOKENS_PER_EXAMPLE, TOKENS_PER_MESSAGE, export_chat_jsonl, training_frames
-from gptdriver.language.prompts import PromptEncoder
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
 from gptdriver.testing import make_frame
 
@@ -143,6 +143,7 @@ def test_export_system_prompt_file_replaces_the_system_message(dataset_dir, tmp_
         (["--system-prompt", "/nonexistent.txt"], "system prompt file not found"),
         (["--system-variant", "long"], "unknown system prompt variant"),
         (["--price-per-million", "-1"], "--price-per-million"),
+        (["--answer-offsets"], "turn the motion hint on"),
     ],
 )
 def test_export_errors_are_one_line(dataset_dir, tmp_path, capsys, extra, message):
@@ -170,6 +171,16 @@ def test_prompt_prints_the_three_messages(dataset_dir, capsys):
         assert f"===== {role} ({frame.token}) =====\n{text}\n" in stdout
     by_index = _run(capsys, "prompt", dataset_dir, "--index", 4)[1]
     assert by_index == stdout
+
+
+def test_prompt_shows_the_motion_hint_and_offset_targets_when_asked(dataset_dir, capsys):
+    frame = load_dataset(dataset_dir).frames[4]
+    example = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True)))
+    stdout = _run(capsys, "prompt", dataset_dir, "--token", frame.token, "--motion-hint", "--answer-offsets")[1]
+    assert "Constant-Velocity Rollout" in example.user and "offsets from" in example.system
+    for role, text in (("system", example.system), ("user", example.user), ("assistant", example.assistant)):
+        assert f"===== {role} ({frame.token}) =====\n{text}\n" in stdout
+    assert example.assistant != build_chat(frame, PromptEncoder()).assistant
 
 
 def test_prompt_of_a_frame_without_target_still_shows_the_prompt(dataset_dir, capsys):

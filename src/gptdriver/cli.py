@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import typer
@@ -494,6 +494,12 @@ _PERCEPTION_RANGE = typer.Option(
 _FULL_PREDICTION = typer.Option(
     False, "--full-prediction", help="List all 6 predicted positions of each object, not only where it ends up."
 )
+_MOTION_HINT = typer.Option(
+    False, "--motion-hint", help="Add the ego's constant-velocity rollout to the prompt (not in the paper)."
+)
+_ANSWER_OFFSETS = typer.Option(
+    False, "--answer-offsets", help="Write the target trajectory as offsets from that rollout (needs --motion-hint)."
+)
 _NO_REASONING = typer.Option(
     False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
 )
@@ -502,7 +508,14 @@ _TOKEN = typer.Option(None, "--token", help="Token of the frame (instead of --in
 _SPLIT_ALL = typer.Option(None, "--split", help="Look in this split only (default: all frames).")
 
 
-def _prompt_encoder(system_prompt: Path | None, system_variant: str, perception_range: float, full_prediction: bool):
+def _prompt_encoder(
+    system_prompt: Path | None,
+    system_variant: str,
+    perception_range: float,
+    full_prediction: bool,
+    motion_hint: bool,
+    answer_offsets: bool,
+):
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
     return PromptEncoder(
@@ -511,6 +524,8 @@ def _prompt_encoder(system_prompt: Path | None, system_variant: str, perception_
             full_prediction=full_prediction,
             system_variant=system_variant,
             system_prompt_path=system_prompt,
+            motion_hint=motion_hint,
+            answer_offsets=answer_offsets,
         )
     )
 
@@ -533,6 +548,8 @@ def export(
     system_variant: str = _SYSTEM_VARIANT,
     perception_range: float = _PERCEPTION_RANGE,
     full_prediction: bool = _FULL_PREDICTION,
+    motion_hint: bool = _MOTION_HINT,
+    answer_offsets: bool = _ANSWER_OFFSETS,
     price_per_million: float = typer.Option(
         8.0, "--price-per-million", help="USD per million training tokens, for the cost estimate (gpt-3.5-turbo: 8)."
     ),
@@ -550,7 +567,9 @@ def export(
     check_format(fmt)
     if price_per_million < 0:
         raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
-    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    encoder = _prompt_encoder(
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+    )
     frames = training_frames(load_dataset(data), split, fraction, seed)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to export")
@@ -589,6 +608,8 @@ def prompt(
     system_variant: str = _SYSTEM_VARIANT,
     perception_range: float = _PERCEPTION_RANGE,
     full_prediction: bool = _FULL_PREDICTION,
+    motion_hint: bool = _MOTION_HINT,
+    answer_offsets: bool = _ANSWER_OFFSETS,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -597,7 +618,9 @@ def prompt(
     from gptdriver.language.lookup import pick_frame
 
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
-    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    encoder = _prompt_encoder(
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+    )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
         assistant = build_chat(frame, encoder, reasoning=not no_reasoning).assistant
@@ -623,6 +646,8 @@ def tokens(
     system_variant: str = _SYSTEM_VARIANT,
     perception_range: float = _PERCEPTION_RANGE,
     full_prediction: bool = _FULL_PREDICTION,
+    motion_hint: bool = _MOTION_HINT,
+    answer_offsets: bool = _ANSWER_OFFSETS,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -637,7 +662,9 @@ def tokens(
 
     text_tokenizer = load_tokenizer(tokenizer)
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
-    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)
+    encoder = _prompt_encoder(
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+    )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
     for column in ("role", "section", "tokens", "characters"):
@@ -953,6 +980,8 @@ def finetune_openai_command(
     system_variant: str = _SYSTEM_VARIANT,
     perception_range: float = _PERCEPTION_RANGE,
     full_prediction: bool = _FULL_PREDICTION,
+    motion_hint: bool = _MOTION_HINT,
+    answer_offsets: bool = _ANSWER_OFFSETS,
 ) -> None:
     """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
 
@@ -965,11 +994,11 @@ def finetune_openai_command(
     """
     from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
 
-    encoder = _prompt_encoder(system_prompt, system_variant, perception_range, full_prediction)  # checks them
+    encoder = _prompt_encoder(
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+    )  # checks them
     prompt = {
-        "perception_range_m": encoder.config.perception_range_m,
-        "full_prediction": encoder.config.full_prediction,
-        "system_variant": encoder.config.system_variant,
+        **asdict(encoder.config),
         "system_prompt_path": str(system_prompt.resolve()) if system_prompt else None,
     }
     settings = FinetuneSettings(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import write_varied_dataset
@@ -61,6 +62,9 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{run}", "--dtype", "half"], "unknown dtype"),
         (["plan", "--model", "hf:"], "needs a path"),
         (["plan", "--model", "{run}", "--limit", "2", "--sample", "2"], "not both"),
+        (["plan", "--model", "{run}", "--samples", "4", "--no-constrained"], "need constrained decoding"),
+        (["plan", "--model", "{run}", "--samples", "4", "--temperature", "0"], "temperature must be positive"),
+        (["plan", "--model", "openai:gpt-4o", "--samples", "4"], "--samples works with local models"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
         (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
@@ -100,6 +104,19 @@ def test_plan_sample_plans_an_even_spread_of_the_split(run_dir, data, tmp_path):
     val = load_dataset(data).split("val")
     assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--sample", "3", "--batch-size", "3"]) == 0
     assert list(read_predictions(out)) == [f.token for f in even_spread(val, 3)] != [f.token for f in val[:3]]
+
+
+def test_plan_samples_writes_the_median_of_sampled_trajectories(run_dir, data, tmp_path, capsys):
+    greedy, sampled, again = (tmp_path / f"{name}.jsonl" for name in ("greedy", "sampled", "again"))
+    common = ["plan", "--model", str(run_dir), "--data", str(data), "--limit", "3"]
+    assert main([*common, "--out", str(greedy)]) == 0
+    assert main([*common, "--out", str(sampled), "--samples", "5", "--temperature", "2", "--batch-size", "2"]) == 0
+    assert "median of 5 sampled trajectories" in capsys.readouterr().out
+    assert main([*common, "--out", str(again), "--samples", "5", "--temperature", "2", "--batch-size", "3"]) == 0
+    plain, median, repeat = (read_predictions(path) for path in (greedy, sampled, again))
+    assert all(median[t].valid and median[t].meta_action == plain[t].meta_action for t in plain)  # one greedy reasoning
+    assert any(not np.allclose(median[t].trajectory, plain[t].trajectory) for t in plain)
+    assert all(np.allclose(median[t].trajectory, repeat[t].trajectory) for t in plain)  # seeded, whatever the batch
 
 
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):

@@ -13,7 +13,7 @@ from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.constrained import TrajectoryGrammar
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm.generation import PrefixCache, decode
+from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
@@ -145,3 +145,49 @@ def test_long_prompts_get_less_free_text_or_an_error(model, tokenizer, frames):
     finally:
         model.config.max_position_embeddings = TINY_MODEL.max_positions
     assert completion.error and completion.error.startswith("prompt_too_long") and completion.text == ""
+
+
+@pytest.mark.parametrize("reasoning", [False, True])
+def test_sampled_trajectories_share_the_greedy_reasoning_and_its_cache(model, tokenizer, frames, reasoning):
+    grammar = TrajectoryGrammar(tokenizer)
+    prompts = [prompt_ids(tokenizer, chat_prompt(f.observation, ENCODER, reasoning=reasoning)) for f in frames[:3]]
+    options = dict(grammar=grammar, reasoning=reasoning, max_new_tokens=10)
+    sampling = TrajectorySampling(samples=4, temperature=1.0, seed=7)
+    greedy, greedy_stats = decode(model, tokenizer, prompts, **options)
+    sampled, stats = decode(model, tokenizer, prompts, sampling=sampling, **options)
+    assert len(sampled) == 4 * len(prompts)
+    header = "Trajectory:"
+    for p, answer in enumerate(greedy):
+        group = [tokenizer.decode(ids) for ids in sampled[4 * p : 4 * p + 4]]
+        reasoning_text = tokenizer.decode(answer).rpartition(header)[0]
+        assert all(text.rpartition(header)[0] == reasoning_text for text in group)
+        assert all(parse_output(text).ok for text in group)
+    # An untrained model at temperature 1 spreads its choices: the samples differ.
+    assert len({tuple(ids) for ids in sampled}) > len(prompts)
+    # The samples fork the cache at the trajectory instead of feeding each prompt 4 times.
+    replicated, replicated_stats = decode(model, tokenizer, [p for p in prompts for _ in range(4)], **options)
+    assert stats.fed_tokens < replicated_stats.fed_tokens
+    # Seeded by the prompt, not the batch: one prompt alone samples the same trajectories.
+    assert decode(model, tokenizer, prompts[1:2], sampling=sampling, **options)[0] == sampled[4:8]
+    other_seed = decode(model, tokenizer, prompts, sampling=TrajectorySampling(4, 1.0, seed=8), **options)[0]
+    assert other_seed != sampled
+
+
+def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, frames):
+    from gptdriver.language.consensus import median_trajectory
+
+    sampling = TrajectorySampling(samples=5, temperature=1.0, seed=0)
+    prompts = [chat_prompt(f.observation, ENCODER) for f in frames[:2]]
+    completions = LocalBackend(model, tokenizer, max_new_tokens=10, sampling=sampling).complete(prompts)
+    options = dict(grammar=TrajectoryGrammar(tokenizer), reasoning=True, max_new_tokens=10, sampling=sampling)
+    for prompt, completion in zip(prompts, completions, strict=True):
+        samples = decode(model, tokenizer, [prompt_ids(tokenizer, prompt)], **options)[0]
+        trajectories = [parse_output(tokenizer.decode(ids, skip_special_tokens=True)).trajectory for ids in samples]
+        np.testing.assert_allclose(parse_output(completion.text).trajectory, np.round(median_trajectory(trajectories), 2))
+        # The reasoning was written once: the tokens count it once.
+        assert len(samples[0]) < completion.completion_tokens < sum(len(ids) for ids in samples)
+    with pytest.raises(GptDriverError, match="constrained"):
+        LocalBackend(model, tokenizer, constrained=False, sampling=sampling)
+    for bad in (dict(samples=0), dict(temperature=0.0)):
+        with pytest.raises(GptDriverError):
+            TrajectorySampling(**bad)

@@ -882,6 +882,12 @@ def plan(
         None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
     ),
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
+    samples: int = typer.Option(
+        1, "--samples", min=1, help="Local models: write the coordinate-wise median of this many sampled trajectories "
+        "(the reasoning stays greedy; 1: greedy decoding)."
+    ),
+    temperature: float = typer.Option(0.6, "--temperature", help="Sampling temperature for --samples."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
     base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
@@ -894,9 +900,11 @@ def plan(
     models, a ledger of tokens and cost sits beside the predictions (OUT.ledger.jsonl), so a rerun
     never pays twice for a frame.
 
-    Batched greedy decoding with a KV cache, the trajectory constrained to its format. Each frame's
-    record holds the trajectory (null and the reason when the answer did not parse), the text,
-    token counts and latency.
+    Batched greedy decoding with a KV cache, the trajectory constrained to its format. With
+    --samples K the reasoning is written once and the trajectory sampled K times from the same
+    cache; the answer keeps their median, which scores better than greedy (K times the trajectory's
+    decoding cost). Each frame's record holds the trajectory (null and the reason when the answer
+    did not parse), the text, token counts and latency.
 
     Example: gptdriver plan --model runs/lm --data runs/highway --split val --out runs/lm-val.jsonl
     """
@@ -918,7 +926,12 @@ def plan(
         frames = even_spread(frames, sample)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
+    from gptdriver.planners.lm.generation import TrajectorySampling
+
+    sampling = TrajectorySampling(samples, temperature, seed)  # checks them
     backend = None
+    if samples > 1 and model.startswith("openai:"):
+        raise GptDriverError("--samples works with local models; openai: models decode on their server")
     if model.startswith("openai:"):
         from gptdriver.planners.lm.openai_backend import backend_from_spec
         from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -929,7 +942,8 @@ def plan(
         planner = LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
     else:
         planner = load_language_planner(
-            model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype
+            model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
+            sampling=sampling if samples > 1 else None,
         )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
@@ -947,7 +961,8 @@ def plan(
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
     console.print(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
-        f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}",
+        f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
+        + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else ""),
         highlight=False,
         soft_wrap=True,
     )

@@ -1,5 +1,5 @@
-"""Batched greedy decoding with a KV cache, free text first, then (optionally) the constrained
-trajectory.
+"""Batched decoding with a KV cache, free text first, then (optionally) the constrained
+trajectory, greedy or sampled.
 
 One loop serves every case. Each row of the batch is in one of three modes:
 
@@ -19,13 +19,18 @@ and every row keeps its own position ids, so holes in the cache change nothing.
 
 Prompts that share a prefix (the system message and the chat template's opening) reuse its KV
 cache: it is computed once (:class:`PrefixCache`) and copied into each batch.
+
+With :class:`TrajectorySampling`, a row that reaches its trajectory forks into ``samples`` rows
+that share its reasoning and its KV cache rows (the cache rows are copied, not recomputed), and
+each samples its numbers. The reasoning is written once, greedily.
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+from gptdriver.errors import GptDriverError
 from gptdriver.language.reasoning import TRAJECTORY_HEADER
 from gptdriver.planners.lm.constrained import GrammarState, TrajectoryGrammar
 
@@ -49,14 +54,44 @@ class DecodeStats:
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
+@dataclass(frozen=True)
+class TrajectorySampling:
+    """Sample each prompt's trajectory ``samples`` times at ``temperature`` instead of greedily.
+
+    seed: with the prompt's token ids, seeds each sample's own generator, so a prompt's samples
+    are the same whatever batch it is decoded in.
+    """
+
+    samples: int = 1
+    temperature: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.samples < 1:
+            raise GptDriverError(f"samples must be at least 1, got {self.samples}")
+        if not self.temperature > 0:
+            raise GptDriverError(f"temperature must be positive, got {self.temperature}")
+
+    def generator(self, prompt: list[int], sample: int):
+        import torch
+
+        # hash() of a tuple of ints is the same in every process (only str and bytes are salted).
+        seed = hash((self.seed, sample, tuple(prompt))) & 0xFFFF_FFFF_FFFF_FFFF
+        return torch.Generator().manual_seed(seed)
+
+
 @dataclass
 class _Row:
+    prompt: int = 0  # index of the prompt this row answers
+    sample: int = 0
     generated: list[int] = field(default_factory=list)
     pending: list[int] = field(default_factory=list)  # tokens to feed at the next call
     length: int = 0  # real tokens in the cache: the next position id
     mode: int = _FREE
     state: GrammarState | None = None
     free_tokens: int = 0
+    generator: object | None = None  # torch.Generator of a sampled trajectory; None: greedy
+    forked: bool = False
 
 
 def new_cache(model):
@@ -165,8 +200,11 @@ def decode(
     max_new_tokens: int,
     prefix: list[int] | None = None,
     prefix_cache: PrefixCache | None = None,
+    sampling: TrajectorySampling | None = None,
 ) -> tuple[list[list[int]], DecodeStats]:
-    """Greedy answers (token ids, the end-of-sequence token left out) for a batch of prompts.
+    """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
+    with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
+    greedy reasoning and differ in their sampled trajectories. Sampling needs a grammar.
 
     grammar: constrain the trajectory (None: free text until end-of-sequence).
     reasoning: let the model write free text before the trajectory (only matters with a grammar;
@@ -177,17 +215,19 @@ def decode(
     import torch
 
     with torch.inference_mode():
-        return _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache)
+        return _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling)
 
 
-def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache):
+def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling):
     import torch
 
+    if sampling is not None and grammar is None:
+        raise GptDriverError("sampled trajectories need constrained decoding")
     stats = DecodeStats()
     stop_ids = _stop_ids(model, tokenizer)
     # Role and padding tokens never belong inside an answer.
     banned = torch.tensor(sorted(set(tokenizer.all_special_ids) - stop_ids), dtype=torch.long)
-    rows = [_Row() for _ in prompts]
+    rows = [_Row(prompt=i) for i in range(len(prompts))]
     if grammar is not None and not reasoning:
         for row in rows:
             forced, row.state = grammar.forced(grammar.start())
@@ -218,24 +258,44 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
         stats.model_calls += 1
         stats.fed_tokens += int(chunk_mask.sum())
         greedy = logits.argmax(dim=-1).tolist()
-        keep = []
+        keep, still_active = [], []  # per surviving row: its batch position (repeated for forks), its index
         for j, r in enumerate(active):
             row = rows[r]
             row.length += len(row.pending)
             if row.mode == _FREE:
                 _free_step(row, greedy[j], grammar, tokenizer, stop_ids, max_new_tokens, stats)
+                group = [r]
             else:
-                _constrained_step(row, logits[j], grammar, stats)
-            if row.mode != _DONE:
-                keep.append(j)
+                group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
+                for member in group:
+                    _constrained_step(rows[member], logits[j], grammar, stats, sampling)
+            for member in group:
+                if rows[member].mode != _DONE:
+                    keep.append(j)
+                    still_active.append(member)
         if not keep:
             break
-        if len(keep) < len(active):
+        if keep != list(range(len(active))):
             index = torch.tensor(keep, dtype=torch.long, device=device)
-            cache.batch_select_indices(index)
+            cache.batch_select_indices(index)  # drops finished rows, copies forked ones
             mask = mask[index]
-            active = [active[j] for j in keep]
+        active = still_active
+    rows.sort(key=lambda row: (row.prompt, row.sample))
     return [row.generated for row in rows], stats
+
+
+def _fork(rows: list[_Row], r: int, prompt: list[int], sampling: TrajectorySampling) -> list[int]:
+    """Split row ``r``, about to choose its first number, into ``sampling.samples`` rows (appended
+    to ``rows``), each with its own generator. Returns their indices, ``r`` first."""
+    row = rows[r]
+    row.forked, row.generator = True, sampling.generator(prompt, 0)
+    group = [r]
+    for sample in range(1, sampling.samples):
+        clone = copy.deepcopy(replace(row, generator=None))
+        clone.sample, clone.generator = sample, sampling.generator(prompt, sample)
+        rows.append(clone)
+        group.append(len(rows) - 1)
+    return group
 
 
 def _stop_ids(model, tokenizer) -> set[int]:
@@ -292,9 +352,16 @@ def _enter_grammar(row: _Row, header: list[int], grammar: TrajectoryGrammar, sta
     stats.forced_tokens += len(header) + len(forced)
 
 
-def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats) -> None:
+def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats, sampling) -> None:
     allowed = grammar.allowed(row.state)
-    token = int(allowed[int(logits[allowed].argmax())])
+    if row.generator is None:
+        choice = int(logits[allowed].argmax())
+    else:
+        import torch
+
+        probabilities = torch.softmax(logits[allowed] / sampling.temperature, dim=-1)
+        choice = int(torch.multinomial(probabilities, 1, generator=row.generator))
+    token = int(allowed[choice])
     stats.chosen_tokens += 1
     forced, row.state = grammar.forced(grammar.advance(row.state, token))
     row.generated += [token, *forced]

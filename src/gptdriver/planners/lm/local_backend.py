@@ -4,6 +4,12 @@ The same class serves the embedded model and any Hugging Face causal LM: prompts
 tokenizer's chat template (:mod:`gptdriver.planners.lm.templates`), are sorted by length and
 decoded in batches (:mod:`gptdriver.planners.lm.generation`), greedily, with the trajectory
 constrained unless asked otherwise.
+
+With a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` of K samples, each answer
+keeps its greedy reasoning and writes the coordinate-wise median of K sampled trajectories: the
+model's per-token choices are a mode, not an estimate of where the car will be, and a median of
+samples is a better estimate (on the shipped checkpoint, 16 samples at temperature 0.6 cut the
+average L2 by a tenth; see the checkpoint's README).
 """
 
 from __future__ import annotations
@@ -13,7 +19,8 @@ from collections.abc import Sequence
 
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
-from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, decode
+from gptdriver.language.consensus import median_answer
+from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, TrajectorySampling, decode
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
@@ -29,6 +36,7 @@ class LocalBackend:
     constrained: force the trajectory's format (the text always parses); False lets the model write
         freely until it ends its answer.
     max_new_tokens: the budget of free tokens per answer.
+    sampling: sample the trajectory (the median of ``sampling.samples``); None: greedy.
     """
 
     def __init__(
@@ -40,17 +48,21 @@ class LocalBackend:
         batch_size: int = 32,
         constrained: bool = True,
         max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
+        sampling: TrajectorySampling | None = None,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
         if max_new_tokens < 1:
             raise GptDriverError(f"max new tokens must be at least 1, got {max_new_tokens}")
+        if sampling is not None and not constrained:
+            raise GptDriverError("sampled trajectories need constrained decoding")
         self.name = name
         self.model = model
         self.tokenizer = tokenizer
         self.batch_size = batch_size
         self.constrained = constrained
         self.max_new_tokens = max_new_tokens
+        self.sampling = sampling
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -104,11 +116,12 @@ class LocalBackend:
                     budget = min(budgets[i] for i in batch)
                     answers = self._decode([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
                     latency = (time.perf_counter() - started) / len(batch)
-                    for index, ids in zip(batch, answers):
+                    for index, samples in zip(batch, answers):
+                        texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
                         completions[index] = Completion(
-                            text=self.tokenizer.decode(ids, skip_special_tokens=True),
+                            text=texts[0] if len(texts) == 1 else median_answer(texts),
                             prompt_tokens=len(encoded[index]),
-                            completion_tokens=len(ids),
+                            completion_tokens=_generated_tokens(samples),
                             latency_s=latency,
                         )
         finally:
@@ -123,7 +136,8 @@ class LocalBackend:
         room = limit - prompt_tokens - (TRAJECTORY_ROOM if self.constrained else 0)
         return min(self.max_new_tokens, room)
 
-    def _decode(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[list[int]]:
+    def _decode(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[list[list[int]]]:
+        """Per prompt of the batch, its answers' token ids (one, or one per sample)."""
         prefix = None
         if len(set(systems)) == 1:
             candidate = self._prefixes.get(systems[0])
@@ -141,6 +155,18 @@ class LocalBackend:
             max_new_tokens=budget,
             prefix=prefix,
             prefix_cache=self._prefix_cache,
+            sampling=self.sampling,
         )
         self.stats.add(stats)
-        return answers
+        per_prompt = self.sampling.samples if self.sampling else 1
+        return [answers[i : i + per_prompt] for i in range(0, len(answers), per_prompt)]
+
+
+def _generated_tokens(samples: list[list[int]]) -> int:
+    """Tokens the decoder wrote for one prompt: the shared reasoning once, then each sample's own."""
+    first = samples[0]
+    total = len(first)
+    for other in samples[1:]:
+        shared = next((i for i, (a, b) in enumerate(zip(first, other)) if a != b), min(len(first), len(other)))
+        total += len(other) - shared
+    return total

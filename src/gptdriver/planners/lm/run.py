@@ -255,11 +255,14 @@ def load_language_planner(
     max_new_tokens: int | None = None,
     device: str | None = None,
     dtype: str = "auto",
+    sampling=None,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
     ``hf:PATH`` or ``embedded`` (see the module docstring).
 
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
+    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` (the median of
+    sampled trajectories); None decodes greedily.
     device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
     makes it fast), ``float32`` or ``bfloat16``.
     """
@@ -282,6 +285,7 @@ def load_language_planner(
         batch_size=batch_size,
         constrained=constrained,
         max_new_tokens=max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
+        sampling=sampling,
     )
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir

@@ -1,0 +1,89 @@
+"""What `plan --samples K` costs and buys: the median of K sampled trajectories against greedy.
+
+Three ways to plan the same frames with the same model, in this process:
+
+* greedy: one answer per frame (the default);
+* forked: ``TrajectorySampling(K)``; the reasoning is decoded once, then each row forks into K rows
+  that copy its KV cache and sample only the trajectory;
+* naive baseline: K separate sampled decodes per frame (reasoning and prompt decoded K times), the
+  way a server without forking would do it (e.g. K requests at temperature T).
+
+It prints plans/s of each, the forked/naive speed ratio, and the average L2 (UniAD convention:
+the errors at 1, 2 and 3 s averaged) of greedy, of the forked median, and
+of a single sample, so the trade of time for accuracy is on one screen.
+
+    .venv/bin/python benchmarks/bench_trajectory_sampling.py --data corpus/all --frames 64 --samples 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; an even spread of its val split is planned")
+    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
+    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--samples", type=int, default=8)
+    parser.add_argument("--temperature", type=float, default=0.6)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+
+    import torch
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.dataset import even_spread, load_dataset
+    from gptdriver.language.consensus import median_trajectory
+    from gptdriver.planners.lm.generation import TrajectorySampling
+    from gptdriver.planners.lm.run import load_language_planner
+
+    hf_logging.disable_progress_bar()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    frames = even_spread(load_dataset(args.data).split("val"), args.frames)
+    observations = [f.observation for f in frames]
+    truth = np.stack([f.truth.future for f in frames])
+    planner = load_language_planner(args.run, dtype="float32")
+    backend = planner.backend
+    print(f"{args.run}: {len(frames)} val frames of {args.data}, {args.samples} samples at temperature "
+          f"{args.temperature}, torch threads {torch.get_num_threads()}")
+
+    def plan(sampling) -> tuple[np.ndarray, float]:
+        backend.sampling = sampling
+        started = time.perf_counter()
+        plans = []
+        for i in range(0, len(observations), backend.batch_size):
+            plans += planner.plan(observations[i : i + backend.batch_size])
+        seconds = time.perf_counter() - started
+        return np.stack([p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]), seconds
+
+    plan(None)  # warm-up: the shared prefix cache, the allocator
+    greedy, greedy_s = plan(None)
+    forked, forked_s = plan(TrajectorySampling(args.samples, args.temperature, seed=0))
+    singles, naive_s = [], 0.0
+    for sample in range(args.samples):
+        trajectories, seconds = plan(TrajectorySampling(1, args.temperature, seed=sample))
+        singles.append(trajectories)
+        naive_s += seconds
+    backend.sampling = None
+
+    def l2(trajectories) -> float:
+        errors = np.linalg.norm(trajectories - truth, axis=-1)  # (N, 6)
+        return float(errors[:, [1, 3, 5]].mean())
+
+    n = len(frames)
+    print("way                         plans/s   avg L2 (m)")
+    print(f"greedy                      {n / greedy_s:7.2f}   {l2(greedy):.3f}")
+    print(f"forked median of {args.samples:<3d}        {n / forked_s:7.2f}   {l2(forked):.3f}")
+    print(f"naive: {args.samples} separate decodes    {n / naive_s:7.2f}   {l2(median_trajectory(singles)):.3f} (median), "
+          f"{np.mean([l2(s) for s in singles]):.3f} (one sample)")
+    print(f"forked / naive speed: {naive_s / forked_s:.2f}x; forked costs {forked_s / greedy_s:.1f}x greedy's time")
+
+
+if __name__ == "__main__":
+    main()

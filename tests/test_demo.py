@@ -33,6 +33,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert lm["invalid"] <= lm["frames"]
     report = (out / "report.md").read_text()
     assert "gpt-driver" in report and "ego-mlp" in report
+    assert f"median of {TINY.samples} sampled trajectories" in report  # how the LM decoded is on the report
     # The examples to read are written with the prompts the model was trained on.
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.run import read_run_config

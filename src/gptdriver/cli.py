@@ -886,7 +886,9 @@ def plan(
         1, "--samples", min=1, help="Local models: write the coordinate-wise median of this many sampled trajectories "
         "(the reasoning stays greedy; 1: greedy decoding)."
     ),
-    temperature: float = typer.Option(0.6, "--temperature", help="Sampling temperature for --samples."),
+    temperature: float = typer.Option(
+        0.6, "--temperature", help="Sampling temperature for --samples (0.6 scored best of those measured)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),

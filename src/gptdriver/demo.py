@@ -34,7 +34,8 @@ LM_NAME = "gpt-driver"
 @dataclass(frozen=True)
 class DemoPreset:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
-    (None: the environment's default); the language model trains for at most ``train_minutes``."""
+    (None: the environment's default); the language model trains for at most ``train_minutes``
+    and plans each frame with the median of ``samples`` sampled trajectories (1: greedy)."""
 
     name: str
     scenes: dict[str, int]
@@ -44,6 +45,7 @@ class DemoPreset:
     max_val_frames: int | None
     figures: int = 6
     seed: int = 0
+    samples: int = 8
 
 
 PRESETS = {
@@ -173,6 +175,7 @@ def run_demo(
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
     from gptdriver.language.prompts import PromptEncoder
+    from gptdriver.planners.lm.generation import TrajectorySampling
     from gptdriver.planners.lm.run import embedded_start, load_language_planner
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
@@ -220,7 +223,8 @@ def run_demo(
     _stage(console, 4, "plan the val split with the language model")
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
-    planner = load_language_planner(run_dir)
+    sampling = TrajectorySampling(preset.samples, seed=preset.seed) if preset.samples > 1 else None
+    planner = load_language_planner(run_dir, sampling=sampling)
     _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning")
     lap("plan")
 
@@ -236,7 +240,7 @@ def run_demo(
     plans = {LM_NAME: read_predictions(predictions / f"{LM_NAME}.jsonl")}
     plans.update({name: read_predictions(predictions / f"{name}.jsonl") for name in baseline_names()})
     results = {name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()}
-    write_report(out, results, title=f"gptdriver demo ({preset.name})")
+    write_report(out, results, title=f"gptdriver demo ({preset.name}){_decoding_note(preset)}")
     figures = draw_auto(dataset, plans[LM_NAME], out / "figures", preset.figures, split="val")
     lap("report")
 
@@ -264,3 +268,9 @@ def preset_named(name: str, **overrides) -> DemoPreset:
     if name not in PRESETS:
         raise GptDriverError(f"unknown preset {name!r}; choose {', '.join(PRESETS)}")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def _decoding_note(preset: DemoPreset) -> str:
+    if preset.samples == 1:
+        return f"; {LM_NAME} decodes greedily"
+    return f"; {LM_NAME} writes the median of {preset.samples} sampled trajectories"

@@ -928,9 +928,9 @@ def plan(
         frames = even_spread(frames, sample)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
-    from gptdriver.planners.lm.generation import TrajectorySampling
+    from gptdriver.planners.lm.generation import sampling_for
 
-    sampling = TrajectorySampling(samples, temperature, seed)  # checks them
+    sampling = sampling_for(samples, temperature, seed)
     backend = None
     if samples > 1 and model.startswith("openai:"):
         raise GptDriverError("--samples works with local models; openai: models decode on their server")
@@ -945,7 +945,7 @@ def plan(
     else:
         planner = load_language_planner(
             model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
-            sampling=sampling if samples > 1 else None,
+            sampling=sampling,
         )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()

@@ -175,7 +175,7 @@ def run_demo(
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
     from gptdriver.language.prompts import PromptEncoder
-    from gptdriver.planners.lm.generation import TrajectorySampling
+    from gptdriver.planners.lm.generation import sampling_for
     from gptdriver.planners.lm.run import embedded_start, load_language_planner
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
@@ -223,8 +223,7 @@ def run_demo(
     _stage(console, 4, "plan the val split with the language model")
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
-    sampling = TrajectorySampling(preset.samples, seed=preset.seed) if preset.samples > 1 else None
-    planner = load_language_planner(run_dir, sampling=sampling)
+    planner = load_language_planner(run_dir, sampling=sampling_for(preset.samples, seed=preset.seed))
     _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning")
     lap("plan")
 

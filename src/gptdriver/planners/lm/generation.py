@@ -80,6 +80,13 @@ class TrajectorySampling:
         return torch.Generator().manual_seed(seed)
 
 
+def sampling_for(samples: int, temperature: float = TrajectorySampling.temperature, seed: int = 0):
+    """What ``--samples K`` means: None (greedy decoding) for K = 1, else a
+    :class:`TrajectorySampling`. The settings are checked either way."""
+    sampling = TrajectorySampling(samples, temperature, seed)
+    return sampling if samples > 1 else None
+
+
 @dataclass
 class _Row:
     prompt: int = 0  # index of the prompt this row answers

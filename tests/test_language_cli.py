@@ -173,11 +173,15 @@ def test_prompt_prints_the_three_messages(dataset_dir, capsys):
     assert by_index == stdout
 
 
-def test_prompt_shows_the_motion_hint_and_offset_targets_when_asked(dataset_dir, capsys):
+def test_prompt_shows_both_hints_and_offset_targets_when_asked(dataset_dir, capsys):
     frame = load_dataset(dataset_dir).frames[4]
-    example = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True)))
-    stdout = _run(capsys, "prompt", dataset_dir, "--token", frame.token, "--motion-hint", "--answer-offsets")[1]
+    config = PromptConfig(motion_hint=True, answer_offsets=True, acceleration_hint=True)
+    example = build_chat(frame, PromptEncoder(config))
+    stdout = _run(
+        capsys, "prompt", dataset_dir, "--token", frame.token, "--motion-hint", "--answer-offsets", "--acceleration-hint"
+    )[1]
     assert "Constant-Velocity Rollout" in example.user and "offsets from" in example.system
+    assert "Constant-Acceleration Rollout" in example.user
     for role, text in (("system", example.system), ("user", example.user), ("assistant", example.assistant)):
         assert f"===== {role} ({frame.token}) =====\n{text}\n" in stdout
     assert example.assistant != build_chat(frame, PromptEncoder()).assistant

@@ -227,6 +227,48 @@ def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
     assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()
 
 
+def test_acceleration_hint_adds_the_constant_acceleration_rollout_after_the_velocity_one():
+    from gptdriver.language.prompts import ACCELERATION_HINT_SECTION, MOTION_HINT_SECTION
+
+    braking = make_frame(speed=8.0, acceleration=-2.0)
+    plain = PromptEncoder(PromptConfig(motion_hint=True)).user_message(braking.observation)
+    both = PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True)).user_message(braking.observation)
+    assert ACCELERATION_HINT_SECTION not in plain
+    lines = both.splitlines()
+    line = next(l for l in lines if l.startswith(ACCELERATION_HINT_SECTION))
+    assert lines.index(line) == next(i for i, l in enumerate(lines) if l.startswith(MOTION_HINT_SECTION)) + 1
+    # 8 m/s braking at 2 m/s^2 is 8 t - t^2: the human future of this frame, to the centimetre.
+    assert line.endswith("[(0.00,3.75), (0.00,7.00), (0.00,9.75), (0.00,12.00), (0.00,13.75), (0.00,15.00)]")
+    assert [l for l in lines if l != line] == plain.splitlines()
+    # Without the velocity rollout the acceleration one still comes alone.
+    alone = PromptEncoder(PromptConfig(acceleration_hint=True)).user_message(braking.observation)
+    assert ACCELERATION_HINT_SECTION in alone and MOTION_HINT_SECTION not in alone
+
+
+def test_constant_acceleration_rollout_stops_a_braking_ego_and_follows_its_heading():
+    from gptdriver.language.prompts import constant_acceleration_rollout, constant_velocity_rollout
+
+    # 2 m/s braking at 2 m/s^2 stops after 1 s, 1 m on, and stays there rather than reversing.
+    stopping = constant_acceleration_rollout(make_frame(speed=2.0, acceleration=-2.0).observation)
+    np.testing.assert_allclose(stopping[:, 1], [0.75, 1.0, 1.0, 1.0, 1.0, 1.0])
+    # No acceleration: the constant-velocity rollout.
+    cruising = make_frame(speed=8.0).observation
+    np.testing.assert_allclose(constant_acceleration_rollout(cruising), constant_velocity_rollout(cruising))
+    # The along-track part of the acceleration counts, along the velocity vector (here 45 degrees left).
+    ego = cruising.ego
+    diagonal = replace(
+        cruising,
+        ego=replace(ego, velocity=np.array([-3.0, 3.0]), acceleration=np.array([-1.0, 1.0])),
+    )
+    rollout = constant_acceleration_rollout(diagonal)
+    times = 0.5 * np.arange(1, 7)
+    distance = np.hypot(3.0, 3.0) * times + 0.5 * np.hypot(1.0, 1.0) * times**2
+    np.testing.assert_allclose(rollout, distance[:, None] * np.array([-1.0, 1.0]) / np.sqrt(2))
+    # A standing ego has no direction to accelerate along: it stays put.
+    standing = replace(cruising, ego=replace(ego, velocity=np.zeros(2), acceleration=np.array([0.0, 3.0])))
+    np.testing.assert_allclose(constant_acceleration_rollout(standing), np.zeros((6, 2)))
+
+
 def test_answer_offsets_write_the_target_relative_to_the_rollout_and_say_so():
     from gptdriver.language.parser import parse_output
     from gptdriver.language.prompts import constant_velocity_rollout

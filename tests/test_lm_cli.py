@@ -125,7 +125,7 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
     common = ["--data", str(data), "--max-steps", "2", "--no-reasoning", "--batch-size", "4"]
-    assert main(["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", *common]) == 0
+    assert main(["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", "--acceleration-hint", *common]) == 0
     assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
 
     assert json.loads((hinted / "metrics.json").read_text())["steps"] == 2
@@ -137,9 +137,11 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     assert not runs.read_run_config(run_dir).prompt["motion_hint"]
     assert first.prompt["motion_hint"] and second.prompt["motion_hint"]  # None inherits from init_from
     assert first.prompt["answer_offsets"] and second.prompt["answer_offsets"]
+    assert first.prompt["acceleration_hint"] and second.prompt["acceleration_hint"]
     planner = runs.load_language_planner(inherited)
     observation = load_dataset(data).split("val")[0].observation
     assert "Constant-Velocity Rollout" in planner.encoder.user_message(observation)
+    assert "Constant-Acceleration Rollout" in planner.encoder.user_message(observation)
     assert planner.encoder.trajectory_origin(observation) is not None
 
 

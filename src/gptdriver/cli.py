@@ -500,6 +500,9 @@ _MOTION_HINT = typer.Option(
 _ANSWER_OFFSETS = typer.Option(
     False, "--answer-offsets", help="Write the target trajectory as offsets from that rollout (needs --motion-hint)."
 )
+_ACCELERATION_HINT = typer.Option(
+    False, "--acceleration-hint", help="Add the ego's constant-acceleration rollout to the prompt too (not in the paper)."
+)
 _NO_REASONING = typer.Option(
     False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
 )
@@ -515,6 +518,7 @@ def _prompt_encoder(
     full_prediction: bool,
     motion_hint: bool,
     answer_offsets: bool,
+    acceleration_hint: bool,
 ):
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
@@ -526,6 +530,7 @@ def _prompt_encoder(
             system_prompt_path=system_prompt,
             motion_hint=motion_hint,
             answer_offsets=answer_offsets,
+            acceleration_hint=acceleration_hint,
         )
     )
 
@@ -550,6 +555,7 @@ def export(
     full_prediction: bool = _FULL_PREDICTION,
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
+    acceleration_hint: bool = _ACCELERATION_HINT,
     price_per_million: float = typer.Option(
         8.0, "--price-per-million", help="USD per million training tokens, for the cost estimate (gpt-3.5-turbo: 8)."
     ),
@@ -568,7 +574,8 @@ def export(
     if price_per_million < 0:
         raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
     encoder = _prompt_encoder(
-        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
+        acceleration_hint,
     )
     frames = training_frames(load_dataset(data), split, fraction, seed)
     if not frames:
@@ -610,6 +617,7 @@ def prompt(
     full_prediction: bool = _FULL_PREDICTION,
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
+    acceleration_hint: bool = _ACCELERATION_HINT,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -619,7 +627,8 @@ def prompt(
 
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
-        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
+        acceleration_hint,
     )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
@@ -648,6 +657,7 @@ def tokens(
     full_prediction: bool = _FULL_PREDICTION,
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
+    acceleration_hint: bool = _ACCELERATION_HINT,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -663,7 +673,8 @@ def tokens(
     text_tokenizer = load_tokenizer(tokenizer)
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
-        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
+        acceleration_hint,
     )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
@@ -804,6 +815,10 @@ def train(
         "(needs --motion-hint; not in the paper) or as absolute waypoints, as GPT-Driver does (default: as the "
         "starting run was trained, else absolute)."
     ),
+    acceleration_hint: bool | None = typer.Option(
+        None, "--acceleration-hint/--no-acceleration-hint", help="Put the constant-acceleration rollout in the prompt "
+        "too (not in the paper; default: as the starting run was trained, else off)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -849,6 +864,7 @@ def train(
         init_from=start,
         motion_hint=motion_hint,
         answer_offsets=answer_offsets,
+        acceleration_hint=acceleration_hint,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics
@@ -999,6 +1015,7 @@ def finetune_openai_command(
     full_prediction: bool = _FULL_PREDICTION,
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
+    acceleration_hint: bool = _ACCELERATION_HINT,
 ) -> None:
     """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
 
@@ -1012,7 +1029,8 @@ def finetune_openai_command(
     from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
 
     encoder = _prompt_encoder(
-        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets
+        system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
+        acceleration_hint,
     )  # checks them
     prompt = {
         **asdict(encoder.config),

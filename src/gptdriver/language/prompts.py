@@ -131,6 +131,11 @@ class PromptConfig:
         rollout k + offset k) instead of GPT-Driver's absolute waypoints, so the numbers a model
         writes are small corrections. Needs ``motion_hint``; the system message says so. Off by
         default.
+    acceleration_hint: add the ego's constant-acceleration rollout too (its speed changing at the
+        current along-track acceleration, stopping rather than reversing). Not in the paper: where
+        the acceleration persists (simulated highway and merge traffic) it is 2x closer to the
+        human future than the constant-velocity rollout, and where it does not (turns, stop-and-go)
+        2x further, so the model learns which to follow. Off by default.
     """
 
     perception_range_m: float = 20.0
@@ -139,6 +144,7 @@ class PromptConfig:
     system_prompt_path: Path | None = None
     motion_hint: bool = False
     answer_offsets: bool = False
+    acceleration_hint: bool = False
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -184,6 +190,7 @@ class PromptEncoder:
                 _ego_section(observation),
                 _history_section(observation),
                 _motion_hint_section(observation) if self.config.motion_hint else "",
+                _acceleration_hint_section(observation) if self.config.acceleration_hint else "",
                 f"{USER_SECTIONS[3]} {observation.command.value}\n",
             ]
         )
@@ -237,6 +244,30 @@ def constant_velocity_rollout(observation: Observation) -> np.ndarray:
 
 def _motion_hint_section(observation: Observation) -> str:
     return f"{MOTION_HINT_SECTION} {formatting.point_list(constant_velocity_rollout(observation))}\n"
+
+
+ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
+
+
+def constant_acceleration_rollout(observation: Observation) -> np.ndarray:
+    """(6, 2) ego frame, x right, y forward, metres: the ego driving straight along its velocity
+    vector, its speed changing at the along-track part of ``ego.acceleration``; a braking ego stops
+    where its speed reaches zero instead of reversing."""
+    times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
+    velocity = np.asarray(observation.ego.velocity, dtype=np.float64)
+    speed = float(np.hypot(*velocity))
+    if speed < 1e-6:  # no direction of travel to accelerate along
+        return np.zeros((FUTURE_STEPS, 2))
+    direction = velocity / speed
+    acceleration = float(np.dot(observation.ego.acceleration, direction))
+    if acceleration < 0:
+        times = np.minimum(times, speed / -acceleration)
+    distance = speed * times + 0.5 * acceleration * times**2
+    return distance[:, None] * direction[None, :]
+
+
+def _acceleration_hint_section(observation: Observation) -> str:
+    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(constant_acceleration_rollout(observation))}\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

@@ -38,12 +38,12 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets",
+    "answer_offsets", "acceleration_hint",
 )
 # What a run written before a setting existed trained with.
-_RESUME_DEFAULTS = {"motion_hint": False, "answer_offsets": False}
+_RESUME_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False}
 # Prompt settings that, unset, follow the run training starts from (else off).
-_INHERITED_PROMPT_KEYS = ("motion_hint", "answer_offsets")
+_INHERITED_PROMPT_KEYS = ("motion_hint", "answer_offsets", "acceleration_hint")
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,8 @@ class TrainingConfig:
         trained, else off (GPT-Driver's prompt).
     answer_offsets: write the target trajectory as offsets from that rollout; None: as the
         ``init_from`` run was trained, else off (GPT-Driver's absolute waypoints).
+    acceleration_hint: put the ego's constant-acceleration rollout in the prompt too; None: as the
+        ``init_from`` run was trained, else off.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     """
@@ -91,6 +93,7 @@ class TrainingConfig:
     bf16: bool | None = None
     motion_hint: bool | None = None
     answer_offsets: bool | None = None
+    acceleration_hint: bool | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -142,6 +145,7 @@ class TrainingConfig:
             system_variant=self.system_variant,
             motion_hint=bool(self.motion_hint),
             answer_offsets=bool(self.answer_offsets),
+            acceleration_hint=bool(self.acceleration_hint),
         )
 
     def to_dict(self) -> dict:

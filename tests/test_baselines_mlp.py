@@ -127,6 +127,38 @@ def test_object_mlp_uses_the_objects_that_ego_mlp_cannot_see():
     assert object_error < 0.4 * ego_error
 
 
+def test_object_mlp_learns_the_objects_from_a_few_scenes():
+    # 48 frames of 12 scenes: too few for a network with separate weights per object slot.
+    train, test = lead_vehicle_frames(48, seed=8), lead_vehicle_frames(80, seed=9)
+    with_objects = ObjectMLPPlanner(seed=0, **SMALL).fit(train)
+    ego_only = EgoMLPPlanner(seed=0, **SMALL).fit(train)
+    object_error, ego_error = mean_l2(trajectories(with_objects, test), test), mean_l2(trajectories(ego_only, test), test)
+    assert object_error < 0.1 * ego_error  # a braking ego or not, told apart from 12 scenes
+
+
+def test_object_mlp_reads_its_objects_as_a_set():
+    from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES
+    from gptdriver.planners.mlp import WaypointMLP
+
+    with seeded_torch(0):
+        network = WaypointMLP(EGO_FEATURES + 3 * OBJECT_FEATURES, (32,), num_objects=3).eval()
+    rows = torch.randn(3, OBJECT_FEATURES)
+    rows[:, -1] = torch.tensor([1.0, 1.0, 0.0])  # two present objects, then padding
+    ego = torch.randn(EGO_FEATURES)
+
+    def plan(*object_rows):
+        return network(torch.cat([ego, *object_rows])[None])
+
+    reference = plan(rows[0], rows[1], rows[2])
+    torch.testing.assert_close(plan(rows[1], rows[0], rows[2]), reference)  # order does not matter
+    torch.testing.assert_close(plan(rows[0], rows[1], torch.zeros(OBJECT_FEATURES)), reference)  # padding is ignored
+    third = rows[2].clone()
+    third[-1] = 1.0
+    assert not torch.allclose(plan(rows[0], rows[1], third), reference)  # a present object counts
+    with pytest.raises(ValueError, match="does not hold"):
+        WaypointMLP(EGO_FEATURES + 5, (32,), num_objects=1)
+
+
 def test_planning_never_depends_on_the_ground_truth(turning, ego_mlp):
     frame = turning[1][0]
     changed = dataclasses.replace(frame, truth=dataclasses.replace(frame.truth, future=frame.truth.future * 0 + 7.0))

@@ -2,7 +2,11 @@
 
 * ``ego-mlp``: ego history, ego state and the one-hot command (:func:`~.features.ego_features`).
 * ``object-mlp``: the same plus the K nearest objects with their predicted futures
-  (:func:`~.features.object_features`).
+  (:func:`~.features.object_features`). One small encoder, shared by all K objects, reads each
+  present object; their max-pool joins the ego features (a Deep Sets / PointNet-style set input).
+  Sharing the weights is what lets it learn from little data: the flat concatenation of K object
+  slots it replaced had K times the input weights, and on the 211 frames of ``demo --quick`` its
+  early stopping kept an untrained epoch (13.9 m average L2 against the ego MLP's 0.79 m).
 
 Both output (6, 2) waypoints in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. They
 train in seconds on a CPU: Adam on an L1 (default) or L2 loss in metres over the logged waypoints,
@@ -38,7 +42,7 @@ from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES, ego_featu
 from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
 
 WEIGHTS_FILE = "model.safetensors"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the object MLP reads objects through a shared encoder
 
 
 class MLPConfig(BaseModel):
@@ -48,6 +52,7 @@ class MLPConfig(BaseModel):
 
     num_objects: int = Field(0, ge=0, description="K nearest objects in the input; 0 for ego-mlp")
     hidden_sizes: tuple[PositiveInt, ...] = (256, 256)
+    object_width: PositiveInt = Field(64, description="object-mlp: width of the per-object encoder and its pool")
     dropout: float = Field(0.0, ge=0, lt=1, description="dropout after each hidden layer while training")
     loss: Literal["l1", "l2"] = Field("l1", description="l1: mean |error| per coordinate; l2: mean squared error")
     learning_rate: float = Field(1e-3, gt=0)
@@ -77,12 +82,29 @@ class TrainingSummary(BaseModel):
 
 
 class WaypointMLP(nn.Module):
-    """Raw features (B, input_dim) -> waypoints (B, 6, 2) in metres, normalisation included."""
+    """Raw features (B, input_dim) -> waypoints (B, 6, 2) in metres, normalisation included.
 
-    def __init__(self, input_dim: int, hidden_sizes: Sequence[int], dropout: float = 0.0):
+    The input is ``ego_features`` followed by ``num_objects`` rows of ``object_features``
+    (flattened). Each object row goes through one shared encoder (two ReLU layers of
+    ``object_width``); the encodings of the present objects are max-pooled, so the pool does not
+    depend on the order or number of objects, and joined to the ego features for the waypoint
+    layers. Absent rows pool as zeros, the ReLU's floor.
+    """
+
+    def __init__(
+        self, input_dim: int, hidden_sizes: Sequence[int], dropout: float = 0.0, num_objects: int = 0, object_width: int = 64
+    ):
         super().__init__()
+        if input_dim != EGO_FEATURES + num_objects * OBJECT_FEATURES:
+            raise ValueError(f"input_dim {input_dim} does not hold ego features and {num_objects} objects")
+        self.num_objects = num_objects
+        self.objects = (
+            nn.Sequential(nn.Linear(OBJECT_FEATURES, object_width), nn.ReLU(), nn.Linear(object_width, object_width), nn.ReLU())
+            if num_objects
+            else None
+        )
         layers: list[nn.Module] = []
-        width = input_dim
+        width = EGO_FEATURES + (object_width if num_objects else 0)
         for hidden in hidden_sizes:
             # Dropout always sits in the stack (p = 0 is the identity) so weight names never depend on it.
             layers += [nn.Linear(width, hidden), nn.ReLU(), nn.Dropout(dropout)]
@@ -96,7 +118,13 @@ class WaypointMLP(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         normalised = (features - self.feature_mean) / self.feature_std
-        return (self.layers(normalised) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
+        inputs = normalised[:, :EGO_FEATURES]
+        if self.objects is not None:
+            rows = normalised[:, EGO_FEATURES:].view(-1, self.num_objects, OBJECT_FEATURES)
+            present = features[:, EGO_FEATURES:].view(-1, self.num_objects, OBJECT_FEATURES)[..., -1:] > 0.5
+            pooled = (self.objects(rows) * present).amax(dim=1)  # (B, object_width)
+            inputs = torch.cat([inputs, pooled], dim=1)
+        return (self.layers(inputs) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
 
 
 class MLPPlanner(Planner):
@@ -135,6 +163,10 @@ class MLPPlanner(Planner):
             waypoints = network(torch.from_numpy(self.features(observations))).double().numpy()
         return timed_plans(observations, waypoints, started)
 
+    def _new_network(self) -> WaypointMLP:
+        config = self.config
+        return WaypointMLP(config.input_dim, config.hidden_sizes, config.dropout, config.num_objects, config.object_width)
+
     def _trained_network(self) -> WaypointMLP:
         if self.network is None:
             raise GptDriverError(f"{self.name} is not trained: call fit(frames) or load it with from_pretrained(dir)")
@@ -156,7 +188,7 @@ class MLPPlanner(Planner):
         train, held = torch.from_numpy(~held_out), torch.from_numpy(held_out)
 
         with seeded_torch(config.seed):
-            network = WaypointMLP(config.input_dim, config.hidden_sizes, config.dropout)
+            network = self._new_network()
             fit_normalisation(network, features[train], targets[train], masks[train])
             optimizer = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
             order = torch.Generator().manual_seed(config.seed)
@@ -266,7 +298,7 @@ class MLPPlanner(Planner):
             tensors = load_file(weights)
         except (SafetensorError, OSError, ValueError) as exc:
             raise GptDriverError(f"{weights}: unreadable or corrupt safetensors ({exc})") from None
-        network = WaypointMLP(planner.config.input_dim, planner.config.hidden_sizes, planner.config.dropout)
+        network = planner._new_network()
         try:
             network.load_state_dict(tensors, strict=True)
         except RuntimeError as exc:
@@ -316,17 +348,30 @@ def held_out_mask(frames: Sequence[Frame], fraction: float, seed: int) -> np.nda
 
 
 def fit_normalisation(network: WaypointMLP, features: torch.Tensor, targets: torch.Tensor, masks: torch.Tensor) -> None:
-    """Standardise inputs and outputs with training statistics; constant inputs keep scale 1."""
-    std = features.std(dim=0, unbiased=False)
-    network.feature_mean.copy_(features.mean(dim=0))
-    network.feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+    """Standardise inputs and outputs with training statistics; constant inputs keep scale 1.
+
+    Object rows share one set of statistics, taken over the present objects only, because one
+    encoder reads every row (zero padding would drag the mean of a sparse slot to zero)."""
+    mean, std = features.mean(dim=0), features.std(dim=0, unbiased=False)
+    if network.num_objects:
+        rows = features[:, EGO_FEATURES:].reshape(-1, OBJECT_FEATURES)
+        present = rows[rows[:, -1] > 0.5]
+        if len(present):
+            mean[EGO_FEATURES:] = present.mean(dim=0).repeat(network.num_objects)
+            std[EGO_FEATURES:] = present.std(dim=0, unbiased=False).repeat(network.num_objects)
+    network.feature_mean.copy_(mean)
+    network.feature_std.copy_(_unit_where_constant(std))
     weights = masks[:, :, None].expand_as(targets).reshape(len(targets), -1)  # (N, 12)
     flat = targets.reshape(len(targets), -1)
     count = weights.sum(dim=0).clamp(min=1.0)
-    mean = (flat * weights).sum(dim=0) / count
-    target_std = (((flat - mean) ** 2 * weights).sum(dim=0) / count).sqrt()
-    network.target_mean.copy_(mean)
-    network.target_std.copy_(torch.where(target_std > 1e-6, target_std, torch.ones_like(target_std)))
+    target_mean = (flat * weights).sum(dim=0) / count
+    target_std = (((flat - target_mean) ** 2 * weights).sum(dim=0) / count).sqrt()
+    network.target_mean.copy_(target_mean)
+    network.target_std.copy_(_unit_where_constant(target_std))
+
+
+def _unit_where_constant(std: torch.Tensor) -> torch.Tensor:
+    return torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
 def waypoint_loss(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tensor:

@@ -135,6 +135,8 @@ def test_cli_drives_and_reports(tmp_path, capsys):
         (["--planner", "idm", "--env", "highway", "--episodes", "0"], "--episodes must be positive"),
         (["--planner", "idm", "--env", "highway", "--duration", "-1"], "--duration must be positive"),
         (["--planner", "idm", "--env", "merge", "--density", "2"], "no vehicle density"),
+        (["--planner", "baseline:constant-velocity", "--env", "highway", "--samples", "2"], "applies to language-model planners"),
+        (["--planner", "embedded", "--env", "highway", "--samples", "2", "--temperature", "0"], "temperature must be positive"),
     ],
 )
 def test_cli_errors_are_one_line(tmp_path, capsys, args, message):
@@ -158,3 +160,19 @@ def test_a_saved_planner_directory_drives(tmp_path, capsys):
     code, stdout, stderr = run_cli(capsys, *args, "--out", str(out))
     assert code == 0, stderr
     assert json.loads((out / "metrics.json").read_text())["plans"] == 2
+
+
+@pytest.mark.slow
+def test_the_embedded_model_drives_with_sampled_trajectories_and_the_run_records_it(tmp_path, capsys):
+    common = ["--planner", "embedded", "--env", "highway", "--vehicles", "3", "--duration", "1", "--episodes", "1"]
+    sampled, greedy = tmp_path / "sampled", tmp_path / "greedy"
+    code, stdout, stderr = run_cli(capsys, *common, "--samples", "3", "--out", str(sampled))
+    assert code == 0, stderr
+    assert json.loads((sampled / "metrics.json").read_text())["plans"] == 2
+    recorded = json.loads((sampled / "run.json").read_text())
+    assert (recorded["samples"], recorded["temperature"]) == (3, 0.6)
+    # Greedy decoding records nothing (runs from before sampling existed resume), and the two never mix.
+    assert run_cli(capsys, *common, "--out", str(greedy))[0] == 0
+    assert "samples" not in json.loads((greedy / "run.json").read_text())
+    code, _, stderr = run_cli(capsys, *common, "--out", str(sampled))
+    assert code == 1 and "samples, temperature differ" in stderr

@@ -142,6 +142,7 @@ def test_few_shot_cli_runs_and_resumes(tmp_path, data, capsys):
         (["--baselines", "nope"], "unknown planner 'nope'"),
         (["--max-minutes-per-run", "0"], "must be positive"),
         (["--model", "gpt"], "must be 'embedded' or 'hf:PATH'"),
+        (["--samples", "2", "--temperature", "0"], "temperature must be positive"),
     ],
 )
 def test_few_shot_cli_errors_are_one_line(tmp_path, data, capsys, extra, message):
@@ -264,3 +265,25 @@ def test_few_shot_cli_fine_tunes_the_shipped_checkpoint_unless_from_scratch(tmp_
     args = ["experiment", "few-shot", "--data", str(data), "--out", str(tmp_path / "o")]
     assert main(args) == 0 and main(args + ["--from-scratch"]) == 0
     assert seen[0].init_from == str(packaged_embedded_dir()) and seen[1].init_from is None
+
+
+def test_few_shot_can_plan_with_the_median_of_samples(tmp_path, data, monkeypatch):
+    from types import SimpleNamespace
+
+    from gptdriver.experiments import few_shot
+    from gptdriver.planners.lm.generation import TrajectorySampling
+
+    seen = []
+
+    def record(data, out, config, **kwargs):
+        seen.append(config)
+        return SimpleNamespace(computed=0, reused=0, markdown="m", metrics="j", chart="c")
+
+    monkeypatch.setattr(few_shot, "run_few_shot", record)
+    args = ["experiment", "few-shot", "--data", str(data), "--out", str(tmp_path / "o"), "--seed", "4"]
+    assert main(args) == 0 and main(args + ["--samples", "8", "--temperature", "0.5"]) == 0
+    greedy, sampled = seen
+    assert greedy.sampling() is None and "samples" not in greedy.settings()  # older studies still resume
+    assert sampled.sampling() == TrajectorySampling(8, 0.5, seed=4)
+    assert (sampled.settings()["samples"], sampled.settings()["temperature"]) == (8, 0.5)
+    assert few_shot.language_model_label(sampled.language_model, sampled.samples) == "GPT-Driver (embedded, median of 8 samples)"

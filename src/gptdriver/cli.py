@@ -506,6 +506,11 @@ _ACCELERATION_HINT = typer.Option(
 _NO_REASONING = typer.Option(
     False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
 )
+_SAMPLES = typer.Option(
+    1, "--samples", min=1, help="Local language models: plan with the coordinate-wise median of this many sampled "
+    "trajectories (the reasoning stays greedy; 1: greedy decoding)."
+)
+_TEMPERATURE = typer.Option(0.6, "--temperature", help="Sampling temperature for --samples (0.6 scored best of those measured).")
 _INDEX = typer.Option(None, "--index", help="Position of the frame in the split (0-based).")
 _TOKEN = typer.Option(None, "--token", help="Token of the frame (instead of --index).")
 _SPLIT_ALL = typer.Option(None, "--split", help="Look in this split only (default: all frames).")
@@ -898,13 +903,8 @@ def plan(
         None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
     ),
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
-    samples: int = typer.Option(
-        1, "--samples", min=1, help="Local models: write the coordinate-wise median of this many sampled trajectories "
-        "(the reasoning stays greedy; 1: greedy decoding)."
-    ),
-    temperature: float = typer.Option(
-        0.6, "--temperature", help="Sampling temperature for --samples (0.6 scored best of those measured)."
-    ),
+    samples: int = _SAMPLES,
+    temperature: float = _TEMPERATURE,
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -1131,6 +1131,8 @@ def closed_loop(
     workers: int = typer.Option(1, "--workers", help="Episodes in parallel processes."),
     simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Hz the controller runs at (even)."),
     render_gif: bool = typer.Option(False, "--render-gif", help="Write a GIF per episode, with the plan drawn in."),
+    samples: int = _SAMPLES,
+    temperature: float = _TEMPERATURE,
 ) -> None:
     """Drive episodes in closed loop and score them: collisions (DiLu's success rate), progress,
     speed, time to collision, comfort and off-road time.
@@ -1147,6 +1149,8 @@ def closed_loop(
     settings = RunSettings(
         planner=planner,
         seed=seed,
+        samples=samples,
+        temperature=temperature,
         episode=episode_settings(
             env,
             preset=preset,
@@ -1198,6 +1202,8 @@ def experiment_few_shot(
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Language-model free-text budget per answer (default 384)."),
     convention: str = typer.Option("uniad", "--convention", help=_CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=_COLLISION_HELP),
+    samples: int = _SAMPLES,
+    temperature: float = _TEMPERATURE,
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
 ) -> None:
     """The paper's few-shot study (Table 2): the language model and the baselines trained on the same shares of the data.
@@ -1242,6 +1248,8 @@ def experiment_few_shot(
         collision=collision,
         plan_batch_size=plan_batch_size,
         max_new_tokens=max_new_tokens,
+        samples=samples,
+        temperature=temperature,
     )
     result = run_few_shot(data, out, config, console=err_console, echo=_say)
     _say(f"{result.computed} cells computed, {result.reused} done before; wrote {result.markdown}, {result.metrics} and {result.chart}")

@@ -48,8 +48,11 @@ DILU_REFERENCE = {"DiLu (40 memories)": 0.70, "RL baseline (DiLu paper)": 0.69}
 # --- planners -----------------------------------------------------------------------------------
 
 
-def resolve_planner(spec: str) -> Planner | None:
+def resolve_planner(spec: str, sampling=None) -> Planner | None:
     """The planner named by a ``--planner`` value; None for ``idm`` (the human driver drives).
+
+    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` for a language
+    model (the median of sampled trajectories); None decodes greedily. Other planners refuse it.
 
     ``embedded`` (the packaged checkpoint), a language-model run directory and ``hf:PATH`` load as
     the ``plan`` command loads them (:func:`~gptdriver.planners.lm.run.load_language_planner`);
@@ -57,21 +60,36 @@ def resolve_planner(spec: str) -> Planner | None:
     ``config.json`` naming it, e.g. an ego-mlp saved by ``gptdriver baseline ... --save``).
     """
     check_planner_spec(spec)
+    check_sampling(spec, sampling)
     if spec == IDM_PLANNER:
         return None
+    from gptdriver.planners.registry import load_planner, make_planner
+
     if spec.startswith("baseline:"):
-        from gptdriver.planners.registry import make_planner
-
         return make_planner(spec.removeprefix("baseline:"))
-    from gptdriver.planners.lm.run import PLANNER_NAME, load_language_planner
-    from gptdriver.planners.registry import load_planner, read_saved_config
-
-    if spec == "embedded" or spec.startswith("hf:") or read_saved_config(spec)["planner"] == PLANNER_NAME:
+    if is_language_model_spec(spec):
         from transformers.utils import logging as hf_logging
 
+        from gptdriver.planners.lm.run import load_language_planner
+
         hf_logging.disable_progress_bar()  # one bar per worker would garble the episode bar
-        return load_language_planner(spec, batch_size=1)
+        return load_language_planner(spec, batch_size=1, sampling=sampling)
     return load_planner(spec)
+
+
+def is_language_model_spec(spec: str) -> bool:
+    """Whether a (checked) ``--planner`` value names a language model."""
+    if spec == IDM_PLANNER or spec.startswith("baseline:"):
+        return False
+    from gptdriver.planners.lm.run import PLANNER_NAME
+    from gptdriver.planners.registry import read_saved_config
+
+    return spec == "embedded" or spec.startswith("hf:") or read_saved_config(spec)["planner"] == PLANNER_NAME
+
+
+def check_sampling(spec: str, sampling) -> None:
+    if sampling is not None and not is_language_model_spec(spec):
+        raise GptDriverError(f"--samples applies to language-model planners, not {spec}")
 
 
 def check_planner_spec(spec: str) -> None:
@@ -140,9 +158,19 @@ class RunSettings:
     planner: str
     episode: EpisodeSettings
     seed: int = 0
+    samples: int = 1  # a language model plans with the median of this many sampled trajectories
+    temperature: float = 0.6
+
+    def sampling(self):
+        """The planner's TrajectorySampling (seeded with the run's seed), None for greedy decoding."""
+        from gptdriver.planners.lm.generation import sampling_for
+
+        return sampling_for(self.samples, self.temperature, self.seed)
 
     def to_json(self) -> dict:
-        return {"planner": self.planner, "seed": self.seed, **self.episode.to_json()}
+        # Greedy decoding records nothing, so a run made before sampling existed still resumes.
+        decoding = {"samples": self.samples, "temperature": self.temperature} if self.samples > 1 else {}
+        return {"planner": self.planner, "seed": self.seed, **decoding, **self.episode.to_json()}
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
@@ -210,11 +238,11 @@ _worker_planner: Planner | None = None
 _worker_error: GptDriverError | None = None
 
 
-def _init_worker(planner_spec: str) -> None:
+def _init_worker(settings: RunSettings) -> None:
     # A user's mistake here must reach the parent as that error, not as a broken process pool.
     global _worker_planner, _worker_error
     try:
-        _worker_planner = resolve_planner(planner_spec)
+        _worker_planner = resolve_planner(settings.planner, settings.sampling())
     except GptDriverError as exc:
         _worker_error = exc
 
@@ -248,8 +276,10 @@ def run_closed_loop(
         raise GptDriverError(f"--workers must be positive, got {workers}")
     if settings.seed < 0:
         raise GptDriverError(f"--seed must be >= 0, got {settings.seed}")
+    sampling = settings.sampling()  # checks samples and temperature
     if planner is None:
         check_planner_spec(settings.planner)
+        check_sampling(settings.planner, sampling)
     out = Path(out)
     _check_run_file(out, settings)
 
@@ -280,14 +310,14 @@ def run_closed_loop(
         progress.update(task, crashes=sum(m.collided for m, _ in done.values()))
         if todo and workers == 1:
             global _worker_planner
-            _worker_planner = planner if planner is not None else resolve_planner(settings.planner)
+            _worker_planner = planner if planner is not None else resolve_planner(settings.planner, settings.sampling())
             for seed in todo:
                 finished(seed, _worker_episode(settings, seed, out, render_gif))
         elif todo:
             # spawn: fresh interpreters, so no highway-env class state or torch threads leak in.
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(
-                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(settings.planner,)
+                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(settings,)
             ) as pool:
                 futures = {pool.submit(_worker_episode, settings, seed, out, render_gif): seed for seed in todo}
                 try:

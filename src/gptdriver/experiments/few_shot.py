@@ -57,6 +57,8 @@ class FewShotConfig:
     mlp_epochs: most epochs of the learned baselines (None: their default, with early stopping).
     convention, collision: how plans are scored (see ``gptdriver evaluate --help``).
     plan_batch_size, max_new_tokens: language-model planning (None: the planner's budget).
+    samples, temperature: the language model plans with the median of this many sampled
+        trajectories (``plan --samples``); 1 decodes greedily, as the paper.
     """
 
     fractions: tuple[float, ...] = (0.01, 0.1, 0.5, 1.0)
@@ -69,6 +71,8 @@ class FewShotConfig:
     collision: str = "grid"
     plan_batch_size: int = 32
     max_new_tokens: int | None = None
+    samples: int = 1
+    temperature: float = 0.6
 
     def __post_init__(self):
         if not self.fractions:
@@ -85,9 +89,17 @@ class FewShotConfig:
             raise GptDriverError(f"--mlp-epochs must be at least 1, got {self.mlp_epochs}")
         if self.plan_batch_size < 1:
             raise GptDriverError(f"the planning batch size must be at least 1, got {self.plan_batch_size}")
+        self.sampling()  # checks samples and temperature
 
     def baseline_list(self) -> list[str]:
         return list(baseline_names() if self.baselines is None else self.baselines)
+
+    def sampling(self):
+        """The language model's :class:`~gptdriver.planners.lm.generation.TrajectorySampling`, or
+        None for greedy decoding."""
+        from gptdriver.planners.lm.generation import sampling_for
+
+        return sampling_for(self.samples, self.temperature, self.seed)
 
     def training_config(self) -> TrainingConfig | None:
         """The language model's training settings for one fraction's subset dataset (used whole)."""
@@ -107,6 +119,8 @@ class FewShotConfig:
             "language_model": training,
             "mlp_epochs": self.mlp_epochs,
             "max_new_tokens": self.max_new_tokens,
+            # Greedy decoding records nothing, so a study made before sampling existed still resumes.
+            **({"samples": self.samples, "temperature": self.temperature} if self.samples > 1 else {}),
         }
 
 
@@ -122,8 +136,9 @@ class FewShotResult:
     chart: Path
 
 
-def language_model_label(config: TrainingConfig) -> str:
-    return f"GPT-Driver ({config.model})"
+def language_model_label(config: TrainingConfig, samples: int = 1) -> str:
+    decoding = f", median of {samples} samples" if samples > 1 else ""
+    return f"GPT-Driver ({config.model}{decoding})"
 
 
 def complete_future(frames: Sequence[Frame]) -> list[Frame]:
@@ -272,7 +287,9 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
         predictions.unlink(missing_ok=True)  # planned by an earlier (time-limited) state of the model
     trained = time.perf_counter()
     status = runs.read_run_config(run_dir).status
-    planner = load_language_planner(run_dir, batch_size=config.plan_batch_size, max_new_tokens=config.max_new_tokens)
+    planner = load_language_planner(
+        run_dir, batch_size=config.plan_batch_size, max_new_tokens=config.max_new_tokens, sampling=config.sampling()
+    )
     to_plan = complete_future(val)  # evaluation scores only these; planning the rest would be wasted
     with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
         plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))
@@ -281,7 +298,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     complete = status == "done"
     return {
         "method": LANGUAGE_MODEL,
-        "label": language_model_label(training),
+        "label": language_model_label(training, config.samples),
         "kind": LANGUAGE_MODEL,
         "complete": complete,
         "note": None if complete else "training stopped at the time limit; rerun to continue it",

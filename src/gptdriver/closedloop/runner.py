@@ -310,7 +310,7 @@ def run_closed_loop(
         progress.update(task, crashes=sum(m.collided for m, _ in done.values()))
         if todo and workers == 1:
             global _worker_planner
-            _worker_planner = planner if planner is not None else resolve_planner(settings.planner, settings.sampling())
+            _worker_planner = planner if planner is not None else resolve_planner(settings.planner, sampling)
             for seed in todo:
                 finished(seed, _worker_episode(settings, seed, out, render_gif))
         elif todo:

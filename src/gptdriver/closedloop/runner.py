@@ -31,6 +31,7 @@ from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_epi
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.base import Planner
+from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 
 IDM_PLANNER = "idm"
 _UMASK = os.umask(0)
@@ -159,12 +160,10 @@ class RunSettings:
     episode: EpisodeSettings
     seed: int = 0
     samples: int = 1  # a language model plans with the median of this many sampled trajectories
-    temperature: float = 0.6
+    temperature: float = TrajectorySampling.temperature
 
     def sampling(self):
         """The planner's TrajectorySampling (seeded with the run's seed), None for greedy decoding."""
-        from gptdriver.planners.lm.generation import sampling_for
-
         return sampling_for(self.samples, self.temperature, self.seed)
 
     def to_json(self) -> dict:

@@ -36,6 +36,7 @@ from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
 from gptdriver.experiments.common import CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
+from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.planners.registry import baseline_names, fit_baseline, planner_spec
 
@@ -72,7 +73,7 @@ class FewShotConfig:
     plan_batch_size: int = 32
     max_new_tokens: int | None = None
     samples: int = 1
-    temperature: float = 0.6
+    temperature: float = TrajectorySampling.temperature
 
     def __post_init__(self):
         if not self.fractions:
@@ -97,8 +98,6 @@ class FewShotConfig:
     def sampling(self):
         """The language model's :class:`~gptdriver.planners.lm.generation.TrajectorySampling`, or
         None for greedy decoding."""
-        from gptdriver.planners.lm.generation import sampling_for
-
         return sampling_for(self.samples, self.temperature, self.seed)
 
     def training_config(self) -> TrainingConfig | None:

@@ -2,7 +2,10 @@
 
 The prompt states velocities as distances covered in one 0.5 s step (m/s x 0.5), and acceleration
 as the change of that step distance over the last two history steps; the reasoning labeler rolls
-the ego forward with the same two numbers.
+the ego forward with the same two numbers (:func:`hypothetical_trajectory`).
+
+The prompt's optional motion hints (not in the paper) are rollouts in SI units from the ego state:
+:func:`constant_velocity_rollout` and :func:`constant_acceleration_rollout`.
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, EgoState
+
+_FUTURE_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds ahead
 
 
 def step_velocity(ego: EgoState) -> np.ndarray:
@@ -33,6 +38,26 @@ def hypothetical_trajectory(ego: EgoState) -> np.ndarray:
     ramps = np.arange(FUTURE_STEPS, dtype=np.float64)[:, None]
     displacements = step_velocity(ego)[None, :] + ramps * step_acceleration(ego)[None, :]
     return np.vstack([np.zeros((1, 2)), np.cumsum(displacements, axis=0)])
+
+
+def constant_velocity_rollout(ego: EgoState) -> np.ndarray:
+    """(6, 2) ego frame, x right, y forward, metres: the ego velocity vector times 0.5 s .. 3 s."""
+    return np.asarray(ego.velocity, dtype=np.float64)[None, :] * _FUTURE_TIMES[:, None]
+
+
+def constant_acceleration_rollout(ego: EgoState) -> np.ndarray:
+    """(6, 2) ego frame, x right, y forward, metres: the ego driving straight along its velocity
+    vector, its speed changing at the along-track part of ``ego.acceleration``; a braking ego stops
+    where its speed reaches zero instead of reversing."""
+    velocity = np.asarray(ego.velocity, dtype=np.float64)
+    speed = float(np.hypot(*velocity))
+    if speed < 1e-6:  # no direction of travel to accelerate along
+        return np.zeros((FUTURE_STEPS, 2))
+    direction = velocity / speed
+    acceleration = float(np.dot(ego.acceleration, direction))
+    times = _FUTURE_TIMES if acceleration >= 0 else np.minimum(_FUTURE_TIMES, speed / -acceleration)
+    distance = speed * times + 0.5 * acceleration * times**2
+    return distance[:, None] * direction[None, :]
 
 
 def step_speeds(path: np.ndarray) -> np.ndarray:

@@ -33,9 +33,14 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import short_name
-from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Observation
+from gptdriver.frames.types import STEP_SECONDS, Observation
 from gptdriver.language import formatting
-from gptdriver.language.kinematics import step_acceleration, step_velocity
+from gptdriver.language.kinematics import (
+    constant_acceleration_rollout,
+    constant_velocity_rollout,
+    step_acceleration,
+    step_velocity,
+)
 from gptdriver.language.visibility import prompt_object_mask
 
 SystemVariant = Literal["full", "short"]
@@ -180,7 +185,7 @@ class PromptEncoder:
     def trajectory_origin(self, observation: Observation) -> np.ndarray | None:
         """(6, 2) ego frame, metres: what the answer's waypoints are offsets from, or None where
         they are absolute (GPT-Driver's format)."""
-        return constant_velocity_rollout(observation) if self.config.answer_offsets else None
+        return constant_velocity_rollout(observation.ego) if self.config.answer_offsets else None
 
     def user_message(self, observation: Observation) -> str:
         """The description of one frame (perception and prediction, ego states, history, goal)."""
@@ -236,38 +241,15 @@ def _history_section(observation: Observation) -> str:
 MOTION_HINT_SECTION = "Constant-Velocity Rollout (next 3 seconds):"
 
 
-def constant_velocity_rollout(observation: Observation) -> np.ndarray:
-    """(6, 2) ego frame, x right, y forward, metres: the ego velocity vector times 0.5 s .. 3 s."""
-    times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
-    return np.asarray(observation.ego.velocity, dtype=np.float64)[None, :] * times[:, None]
-
-
 def _motion_hint_section(observation: Observation) -> str:
-    return f"{MOTION_HINT_SECTION} {formatting.point_list(constant_velocity_rollout(observation))}\n"
+    return f"{MOTION_HINT_SECTION} {formatting.point_list(constant_velocity_rollout(observation.ego))}\n"
 
 
 ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
 
 
-def constant_acceleration_rollout(observation: Observation) -> np.ndarray:
-    """(6, 2) ego frame, x right, y forward, metres: the ego driving straight along its velocity
-    vector, its speed changing at the along-track part of ``ego.acceleration``; a braking ego stops
-    where its speed reaches zero instead of reversing."""
-    times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
-    velocity = np.asarray(observation.ego.velocity, dtype=np.float64)
-    speed = float(np.hypot(*velocity))
-    if speed < 1e-6:  # no direction of travel to accelerate along
-        return np.zeros((FUTURE_STEPS, 2))
-    direction = velocity / speed
-    acceleration = float(np.dot(observation.ego.acceleration, direction))
-    if acceleration < 0:
-        times = np.minimum(times, speed / -acceleration)
-    distance = speed * times + 0.5 * acceleration * times**2
-    return distance[:, None] * direction[None, :]
-
-
 def _acceleration_hint_section(observation: Observation) -> str:
-    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(constant_acceleration_rollout(observation))}\n"
+    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(constant_acceleration_rollout(observation.ego))}\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

@@ -17,7 +17,8 @@ import numpy as np
 from gptdriver.frames.types import Observation
 from gptdriver.language.chat import chat_prompt
 from gptdriver.language.parser import parse_output
-from gptdriver.language.prompts import PromptEncoder, constant_velocity_rollout
+from gptdriver.language.kinematics import constant_velocity_rollout
+from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.planners.lm.backend import TextBackend
 
@@ -85,7 +86,7 @@ class LanguageModelPlanner(Planner):
     def fallback_trajectory(observation: Observation) -> np.ndarray:
         """(6, 2) constant velocity from the ego velocity vector (v * t), ego frame, metres: what
         closed-loop driving follows when a plan failed."""
-        return constant_velocity_rollout(observation)
+        return constant_velocity_rollout(observation.ego)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, **options) -> "LanguageModelPlanner":

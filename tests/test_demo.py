@@ -41,6 +41,10 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     trained = read_run_config(out / "model")
     system = PromptEncoder(trained.prompt_config(out / "model")).system_message(reasoning=True)
     assert system in (out / "language" / "examples.txt").read_text()
+    # Its schedule is fitted to the time limit, so training ends annealed, never cut off mid-way.
+    training = json.loads((out / "demo.json").read_text())["training"]
+    assert trained.training["fit_to_time"] and trained.status == "done"
+    assert training["steps"] == training["schedule_steps"] and not training["stopped_by_time_limit"]
 
     # A rerun reuses the data and predictions: the frames already planned are not planned again.
     predictions = (out / "predictions" / "gpt-driver.jsonl").read_text()

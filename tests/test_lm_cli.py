@@ -72,6 +72,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["train", "--init-from", "{run}", "--from-scratch", "--out", "{tmp}/r"], "not both"),
         (["train", "--init-from", "{tmp}/nowhere", "--out", "{tmp}/r"], "no such run directory"),
         (["train", "--fraction", "2", "--out", "{tmp}/r"], "--fraction"),
+        (["train", "--fit-to-time", "--out", "{tmp}/r"], "give --max-minutes too"),
     ],
 )
 def test_user_mistakes_exit_1_with_one_line(arguments, message, run_dir, data, tmp_path, capsys):

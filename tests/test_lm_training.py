@@ -109,6 +109,75 @@ def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
     assert resumed.metrics["steps"] == 6 and read_run_config(out).status == "done"
 
 
+def test_the_cosine_schedule_is_transformers_cosine():
+    import torch
+    from transformers import get_cosine_schedule_with_warmup
+
+    from gptdriver.planners.lm.training import cosine_factor
+
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    reference = get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=4, num_training_steps=40)
+    for step in range(41):
+        assert cosine_factor(step, 4, 40) == pytest.approx(reference.lr_lambdas[0](step), abs=1e-12)
+    assert cosine_factor(55, 4, 40) == 0.0  # past its end it stays at 0 (transformers' rises again)
+
+
+def test_fitting_the_schedule_ends_it_where_the_time_runs_out():
+    from gptdriver.planners.lm.training import CosineSchedule
+
+    schedule = CosineSchedule()
+    schedule.start(300)
+    assert (schedule.warmup_steps, schedule.horizon) == (10, 300)
+    assert schedule.fit(step=20, steps_per_second=2.0, seconds_left=50.0) == 20 + 98  # 2 % kept for the save
+    assert schedule.fit(step=20, steps_per_second=100.0, seconds_left=50.0) == 300  # never past the run's steps
+    assert schedule.fit(step=20, steps_per_second=2.0, seconds_left=-5.0) == 20  # out of time: it ends now
+    resumed = CosineSchedule({"steps": 118, "warmup_steps": 10})
+    resumed.start(300)
+    assert (resumed.warmup_steps, resumed.cap) == (10, 118)  # a resume keeps the fitted schedule
+
+
+def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, tmp_path, monkeypatch):
+    from gptdriver.planners.lm import training
+
+    ticks = iter(range(0, 10_000, 10))  # every reading of the clock is 10 s later: a step takes 10 s
+    monkeypatch.setattr(training, "_clock", lambda: float(next(ticks)))
+    out = tmp_path / "run"
+    config = replace(TINY, max_steps=30, evaluations=3, max_minutes=1.0, fit_to_time=True)
+    fitted = train_language_model(data, out, config)
+    # 6 steps fit in the minute; the 2 % margin leaves 5, and the schedule ends there, finished.
+    assert fitted.metrics["steps"] == fitted.metrics["schedule_steps"] == 5
+    assert not fitted.metrics["stopped_by_time_limit"] and read_run_config(out).status == "done"
+    assert json.loads((out / "schedule.json").read_text()) == {"steps": 5, "warmup_steps": 1}
+    rates = [entry["learning_rate"] for entry in _trainer_log(out, 5) if "learning_rate" in entry]
+    # Each step's rate along a 5-step cosine: the last step is its smallest, where 30 steps would
+    # still be near the peak.
+    assert rates == pytest.approx([1e-3 * training.cosine_factor(step, 1, 5) for step in range(5)])
+
+    again = train_language_model(data, out, replace(config, max_minutes=None, fit_to_time=False))
+    assert again.resumed_from.endswith("checkpoint-5") and again.metrics["steps"] == 5  # not on to 30
+
+    with pytest.raises(GptDriverError, match="give --max-minutes"):
+        TrainingConfig(fit_to_time=True)
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1), resume=False)
+    assert not (out / "schedule.json").exists()  # starting over forgets the fit
+
+
+def _trainer_log(run_dir: Path, step: int) -> list[dict]:
+    state = run_dir / "checkpoints" / f"checkpoint-{step}" / "trainer_state.json"
+    return json.loads(state.read_text())["log_history"]
+
+
+def test_rerunning_a_finished_run_trains_nothing_more(data, tmp_path):
+    out = tmp_path / "run"
+    first = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    weights = (out / "model" / "model.safetensors").read_bytes()
+    again = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    assert again.metrics == first.metrics and again.resumed_from.endswith("checkpoint-2")
+    assert (out / "model" / "model.safetensors").read_bytes() == weights and read_run_config(out).status == "done"
+    longer = train_language_model(data, out, replace(TINY, max_steps=3, evaluations=1))
+    assert longer.metrics["steps"] == 3  # asking for more steps still continues it
+
+
 def test_a_torn_last_checkpoint_is_skipped_on_resume(data, tmp_path):
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=4, evaluations=2))

@@ -113,6 +113,31 @@ def test_a_run_directory_is_served_under_its_name(run_dir, local_planner):
     assert answer["text"] == expected.text
 
 
+def test_a_sampling_server_answers_the_median_of_its_samples(run_dir):
+    from gptdriver.planners.lm.generation import TrajectorySampling
+    from gptdriver.planners.lm.run import load_language_planner
+
+    sampling = TrajectorySampling(samples=3, temperature=0.6, seed=4)
+    observation = FRAMES[2].observation
+    body = {"observation": ObservationModel.from_observation(observation).model_dump(mode="json")}
+    with ServerThread(app_for_run(run_dir, sampling=sampling)) as running:
+        assert httpx.get(running.base_url + "/health").json()["samples"] == 3
+        answer = httpx.post(running.base_url + "/v1/plan", json=body, timeout=120).json()
+    (sampled,) = load_language_planner(run_dir, sampling=sampling).plan([observation])
+    (greedy,) = load_language_planner(run_dir).plan([observation])
+    np.testing.assert_allclose(np.array(answer["trajectory"]), sampled.trajectory)
+    assert answer["text"] == sampled.text != greedy.text  # it sampled, and did not fall back to greedy
+
+
+def test_serve_refuses_bad_sampling_settings_in_one_line_before_loading(capsys):
+    from gptdriver.cli import main
+
+    assert main(["serve", "--model", "embedded", "--samples", "2", "--temperature", "0", "--port", "0"]) == 1
+    captured = capsys.readouterr()
+    assert "temperature must be positive" in captured.err and "Traceback" not in captured.err
+    assert "loading" not in captured.out
+
+
 def test_the_serve_command_serves_injects_faults_and_stops_on_ctrl_c(run_dir):
     environment = {**os.environ, "GPTDRIVER_SERVE_FAULTS": "status:503"}
     command = [sys.executable, "-m", "gptdriver", "serve", "--model", str(run_dir), "--port", "0"]

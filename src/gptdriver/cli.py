@@ -793,6 +793,10 @@ def train(
     epochs: float = typer.Option(3.0, "--epochs", help="Passes over the training frames."),
     max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Optimizer steps in all (wins over --epochs)."),
     max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop cleanly after this long, saving a usable model."),
+    fit_to_time: bool = typer.Option(
+        False, "--fit-to-time", help="Fit the learning-rate schedule to --max-minutes, so the run ends annealed at its "
+        "deadline (measured speed; the fitted step count is saved, and a resume finishes it)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed for the scene sample, weights and batches."),
     reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Targets with thoughts and meta action, or the trajectory alone."),
     lora: bool = typer.Option(True, "--lora/--full", help="hf: models: LoRA adapters or full fine-tuning."),
@@ -836,7 +840,13 @@ def train(
     The embedded model starts from the shipped checkpoint (its tokenizer and size), as the paper
     fine-tunes a pretrained GPT; --from-scratch trains a new one (--size, --number-split).
 
+    The learning rate warms up, then decays along a cosine to 0 at the last step. --max-minutes
+    alone stops wherever the time runs out, often at a high learning rate (a rerun continues);
+    with --fit-to-time the schedule ends at the deadline instead, which scores better when time,
+    not data, is the limit.
+
     Example: gptdriver train --data runs/highway --model embedded --out runs/lm --epochs 5 --max-minutes 30
+    Example: gptdriver train --data runs/highway --out runs/lm --epochs 6 --max-minutes 15 --fit-to-time
     """
     from transformers.utils import logging as hf_logging
 
@@ -857,6 +867,7 @@ def train(
         epochs=epochs,
         max_steps=max_steps,
         max_minutes=max_minutes,
+        fit_to_time=fit_to_time,
         seed=seed,
         reasoning=reasoning,
         lora=lora,
@@ -1072,6 +1083,9 @@ def serve(
         None, "--faults", envvar="GPTDRIVER_SERVE_FAULTS", hidden=True,
         help="Testing only: faults for the next requests, e.g. status:429:1,status:500,slow:5,malformed.",
     ),
+    samples: int = _SAMPLES,
+    temperature: float = _TEMPERATURE,
+    seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so answers repeat)."),
 ) -> None:
     """Serve a language planner over HTTP: OpenAI-compatible /v1/chat/completions, /v1/plan, /health.
 
@@ -1081,18 +1095,27 @@ def serve(
     /v1/plan takes an observation as JSON and answers the planned trajectory; the API is described
     at http://HOST:PORT/docs. Stop with Ctrl+C.
 
+    With --samples K every answer, chat or plan, carries the median of K sampled trajectories
+    (as plan --samples does), at K times the trajectory's decoding cost; /health reports K.
+
     Example: gptdriver serve --model runs/embedded-sft --port 8000
+    Example: gptdriver serve --model embedded --samples 8
     """
     from gptdriver.serving.faults import FaultInjector
     from gptdriver.serving.runs import app_for_run
     from gptdriver.serving.server import listen
     from gptdriver.serving.server import serve as serve_app
 
+    from gptdriver.planners.lm.generation import sampling_for
+
+    sampling = sampling_for(samples, temperature, seed)  # checks them before the model loads
     injector = FaultInjector.parse(faults) if faults else None
     listener = listen(host, port)
     try:
         console.print(f"loading {model}", highlight=False, soft_wrap=True)
-        app_ = app_for_run(model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000)
+        app_ = app_for_run(
+            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, sampling=sampling
+        )
         if injector is not None:
             err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")
         bound = listener.getsockname()[1]

@@ -34,8 +34,8 @@ LM_NAME = "gpt-driver"
 @dataclass(frozen=True)
 class DemoPreset:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
-    (None: the environment's default); the language model trains for at most ``train_minutes``
-    and plans each frame with the median of ``samples`` sampled trajectories (1: greedy)."""
+    (None: the environment's default); the language model trains for at most ``train_minutes``,
+    its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame with the median of ``samples`` sampled trajectories (1: greedy)."""
 
     name: str
     scenes: dict[str, int]
@@ -204,6 +204,7 @@ def run_demo(
         model="embedded",
         epochs=preset.train_epochs,
         max_minutes=preset.train_minutes,
+        fit_to_time=True,  # a schedule cut off by the time limit leaves the model worse than it started
         seed=preset.seed,
         init_from=start_from,
     )

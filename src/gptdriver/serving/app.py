@@ -57,6 +57,7 @@ def create_app(
     faults: FaultInjector | None = None,
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
+    samples: int = 1,
 ) -> FastAPI:
     """The server for one backend.
 
@@ -66,6 +67,7 @@ def create_app(
     default_reasoning: what a chat request without the ``reasoning`` extension asks for (the way
         the served model was trained).
     faults: injected into ``/v1/`` requests, for testing clients; None (the default) injects none.
+    samples: trajectories the backend samples per answer (1: greedy), reported by ``/health``.
     """
     batching = BatchingBackend(backend, max_batch=max_batch, max_wait_s=batch_wait_s)
     planner = planner_factory(batching) if planner_factory is not None else None
@@ -117,7 +119,7 @@ def create_app(
 
     @app.get("/health")
     def health() -> HealthResponse:
-        return HealthResponse(model=served_name, backend=backend.name, planner=planner is not None)
+        return HealthResponse(model=served_name, backend=backend.name, planner=planner is not None, samples=samples)
 
     @app.get("/v1/models")
     def models() -> ModelList:

@@ -17,14 +17,19 @@ def app_for_run(
     faults: FaultInjector | None = None,
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
+    sampling=None,
 ) -> FastAPI:
     """Load a language planner (a run directory, ``embedded`` or ``hf:PATH``) and serve it: chat
     completions through its backend, ``/v1/plan`` through the planner, both batched. Clients see
-    a run directory's name as the model's."""
+    a run directory's name as the model's.
+
+    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling`; every answer then
+    carries the median of its sampled trajectories. None decodes greedily.
+    """
     from gptdriver.planners.lm.planner import LanguageModelPlanner
     from gptdriver.planners.lm.run import load_language_planner
 
-    loaded = load_language_planner(spec)
+    loaded = load_language_planner(spec, sampling=sampling)
 
     def around(backend: TextBackend) -> LanguageModelPlanner:
         # The same prompts, parser and reasoning setting, answering through the batching backend.
@@ -40,4 +45,5 @@ def app_for_run(
         faults=faults,
         max_batch=max_batch,
         batch_wait_s=batch_wait_s,
+        samples=sampling.samples if sampling is not None else 1,
     )

@@ -260,3 +260,4 @@ class HealthResponse(BaseModel):
     model: str
     backend: str
     planner: bool
+    samples: int = 1  # each answer's trajectory is the median of this many samples; 1: greedy

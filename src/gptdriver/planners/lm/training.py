@@ -51,6 +51,10 @@ class TrainingConfig:
     """model: ``embedded`` (a new embedded model) or ``hf:PATH``.
     fraction: the share of train scenes used (sampled by scene, seeded).
     epochs, max_steps: how long (max_steps, when set, wins); max_minutes: a wall-clock limit.
+    fit_to_time: fit the cosine schedule to ``max_minutes``: the run measures its speed as it goes
+        and ends its schedule (learning rate 0) at the step it can reach by then, instead of
+        stopping mid-schedule at a high learning rate. The fitted step count is saved with the run,
+        so a resume finishes that schedule; it never grows past ``epochs`` / ``max_steps``.
     reasoning: train on reasoning + trajectory, or the trajectory alone.
     lora: LoRA adapters (``hf:`` models; False: full fine-tuning). lora_rank: their rank.
     learning_rate: None picks 1e-3 (embedded, from scratch), 2e-4 (LoRA) or 5e-5 (full).
@@ -77,6 +81,7 @@ class TrainingConfig:
     epochs: float = 3.0
     max_steps: int | None = None
     max_minutes: float | None = None
+    fit_to_time: bool = False
     seed: int = 0
     reasoning: bool = True
     lora: bool = True
@@ -106,6 +111,8 @@ class TrainingConfig:
             raise GptDriverError(f"max steps must be at least 1, got {self.max_steps}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise GptDriverError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if self.fit_to_time and self.max_minutes is None:
+            raise GptDriverError("--fit-to-time fits the schedule to --max-minutes; give --max-minutes too")
         if self.batch_size < 1:
             raise GptDriverError(f"--batch-size must be at least 1, got {self.batch_size}")
         if self.learning_rate is not None and not self.learning_rate > 0:
@@ -278,11 +285,20 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
 
-    trainer, time_limit = _trainer(
+    checkpoint = _last_checkpoint(run_dir / runs.CHECKPOINTS_DIR) if resume else None
+    trainer, schedule, time_limit = _trainer(
         model, tokenizer, encoder, config, run_dir, train_features, val_loss_features,
         _spread(val_frames, config.eval_frames), _spread(val_examples, config.eval_frames), console,
+        fitted=_fitted_schedule(run_dir) if checkpoint else None,
     )
-    checkpoint = _last_checkpoint(run_dir / runs.CHECKPOINTS_DIR) if resume else None
+    # A finished run has nothing left to train (the Trainer would take one step more).
+    if checkpoint is not None and _step(checkpoint) >= _planned_steps(trainer) and (run_dir / runs.METRICS_FILE).exists():
+        if state.is_main_process:
+            done = runs.read_run_config(run_dir)
+            done.status = "done"
+            runs.write_run_config(run_dir, done)
+        metrics = json.loads((run_dir / runs.METRICS_FILE).read_text())
+        return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint))
     started = time.perf_counter()
     output = trainer.train(resume_from_checkpoint=str(checkpoint) if checkpoint else None)
     seconds = time.perf_counter() - started
@@ -295,6 +311,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         "skipped_frames": skipped,
         "steps": trainer.state.global_step,
         "max_steps": trainer.state.max_steps,
+        "schedule_steps": schedule.horizon,  # where the learning rate reaches 0 (fitted with fit_to_time)
         "epochs": trainer.state.epoch,
         "train_loss": output.training_loss,
         "train_seconds": seconds,
@@ -309,6 +326,18 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         done.status = "stopped" if stopped else "done"
         runs.write_run_config(run_dir, done)
     return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint) if checkpoint else None)
+
+
+def _step(checkpoint: Path) -> int:
+    return int(checkpoint.name.rpartition("-")[2])
+
+
+def _planned_steps(trainer) -> int:
+    """The optimizer steps the Trainer will run to (per process), as it counts them."""
+    if trainer.args.max_steps > 0:
+        return trainer.args.max_steps
+    per_epoch = max(1, len(trainer.get_train_dataloader()) // trainer.args.gradient_accumulation_steps)
+    return math.ceil(trainer.args.num_train_epochs * per_epoch)
 
 
 def _spread(items: Sequence, count: int) -> list:
@@ -335,7 +364,8 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
     if not resume:
         for name in (runs.MODEL_DIR, runs.CHECKPOINTS_DIR, runs.LOGS_DIR):
             shutil.rmtree(run_dir / name, ignore_errors=True)
-        (run_dir / runs.METRICS_FILE).unlink(missing_ok=True)
+        for name in (runs.METRICS_FILE, _FITTED_SCHEDULE_FILE):
+            (run_dir / name).unlink(missing_ok=True)
         return
     mine = config.to_dict()
     different = [key for key in _RESUME_KEYS if previous.training.get(key, _RESUME_DEFAULTS.get(key)) != mine[key]]
@@ -447,9 +477,8 @@ def _last_checkpoint(directory: Path) -> Path | None:
         return None
     candidates = []
     for path in directory.glob("checkpoint-*"):
-        suffix = path.name.rpartition("-")[2]
-        if suffix.isdigit() and _readable_json(path / "trainer_state.json"):
-            candidates.append((int(suffix), path))
+        if path.name.rpartition("-")[2].isdigit() and _readable_json(path / "trainer_state.json"):
+            candidates.append((_step(path), path))
     return max(candidates)[1] if candidates else None
 
 
@@ -485,7 +514,12 @@ def _save_model(trainer, tokenizer, run_dir: Path) -> None:
     shutil.rmtree(retired, ignore_errors=True)
 
 
-def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_features, l2_frames, l2_examples, console):
+def _trainer(
+    model, tokenizer, encoder, config, run_dir, train_features, val_features, l2_frames, l2_examples, console,
+    fitted=None,
+):
+    """The Trainer, its learning-rate schedule and its time limit (None without ``max_minutes``).
+    fitted: the schedule an earlier invocation of this run fitted to its time (resuming)."""
     import torch
     from transformers import Trainer, TrainerCallback, TrainingArguments
     from transformers.integrations import TensorBoardCallback
@@ -493,6 +527,7 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
     steps_per_epoch = math.ceil(len(train_features) / config.batch_size)
     total_steps = config.max_steps or max(1, math.ceil(steps_per_epoch * config.epochs))
     interval = max(1, total_steps // config.evaluations)
+    schedule = CosineSchedule(fitted)
     has_val = bool(val_features)
     # The validation planner's free-text budget: the longest target answer, with some room.
     budget = max((len(tokenizer(e.assistant)["input_ids"]) for e in l2_examples), default=32) + 16
@@ -501,6 +536,14 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
 
     class SFTTrainer(Trainer):
         eval_seconds = 0.0  # time spent evaluating, left out of the training throughput
+
+        def create_scheduler(self, num_training_steps, optimizer=None):
+            from torch.optim.lr_scheduler import LambdaLR
+
+            if self.lr_scheduler is None:  # a function of the schedule's horizon, which fit_to_time moves
+                schedule.start(num_training_steps)
+                self.lr_scheduler = LambdaLR(optimizer or self.optimizer, lambda step: schedule.factor(step))
+            return self.lr_scheduler
 
         def evaluate(self, *args, **kwargs):
             started = time.perf_counter()
@@ -530,10 +573,9 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
         per_device_train_batch_size=config.batch_size,
         per_device_eval_batch_size=config.batch_size,
         num_train_epochs=config.epochs,
-        max_steps=config.max_steps or -1,
+        # A fitted schedule ends where it was fitted to: a resume finishes it, and no more.
+        max_steps=fitted["steps"] if fitted else config.max_steps or -1,
         learning_rate=config.learning_rate,
-        lr_scheduler_type="cosine",
-        warmup_steps=max(1, total_steps // 30),
         weight_decay=0.01,
         logging_steps=max(1, min(interval, total_steps // 50 or 1)),
         logging_first_step=True,
@@ -554,8 +596,10 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
         bf16=config.bf16,
         ddp_find_unused_parameters=False,  # every weight takes part in each step; the search costs time
     )
-    progress = _RichProgress(console, TrainerCallback)
-    time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback) if config.max_minutes else None
+    progress = _RichProgress(console, TrainerCallback, schedule)
+    time_limit = None
+    if config.max_minutes:
+        time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback, schedule if config.fit_to_time else None, run_dir)
     tensorboard = TensorBoardCallback()
     tensorboard.logging_dir = str(run_dir / runs.LOGS_DIR)
     trainer = SFTTrainer(
@@ -577,34 +621,114 @@ def _trainer(model, tokenizer, encoder, config, run_dir, train_features, val_fea
             trainer.tokens_at_start = state.num_input_tokens_seen  # restored from a checkpoint when resuming
 
     trainer.add_callback(TokensAtStart())
-    return trainer, time_limit
+    return trainer, schedule, time_limit
+
+
+def cosine_factor(step: int, warmup_steps: int, horizon: int) -> float:
+    """The learning-rate factor at ``step``: linear warmup over ``warmup_steps``, then half a cosine
+    down to 0 at ``horizon`` (transformers' ``cosine`` schedule), and 0 after it."""
+    if step < warmup_steps:
+        return step / max(1, warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / max(1, horizon - warmup_steps))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+class CosineSchedule:
+    """Warmup over the first 1/30 of the steps, then cosine decay to 0 at ``horizon``, which
+    fitting to a deadline moves; it never passes ``cap``: the run's steps (``epochs`` /
+    ``max_steps``), or what an earlier invocation of a resumed run fitted."""
+
+    def __init__(self, fitted: dict | None = None):
+        self.fitted = fitted  # {"steps", "warmup_steps"} saved by an earlier invocation's fit
+        self.warmup_steps = self.horizon = self.cap = 0
+
+    def start(self, total_steps: int) -> None:
+        """Set out a run of ``total_steps`` optimizer steps (the Trainer's count, per process)."""
+        if self.fitted:
+            self.warmup_steps, total_steps = self.fitted["warmup_steps"], min(total_steps, self.fitted["steps"])
+        else:
+            self.warmup_steps = max(1, total_steps // 30)
+        self.cap = self.horizon = total_steps
+
+    def to_dict(self) -> dict:
+        return {"steps": self.horizon, "warmup_steps": self.warmup_steps}
+
+    def factor(self, step: int) -> float:
+        return cosine_factor(step, self.warmup_steps, self.horizon)
+
+    def fit(self, step: int, steps_per_second: float, seconds_left: float) -> int:
+        """End the schedule at the step this run reaches in ``seconds_left`` at its measured speed
+        (a 2 % margin for the final save), never before ``step`` or past ``cap``."""
+        reachable = step + math.floor(steps_per_second * max(0.0, seconds_left) * 0.98)
+        self.horizon = max(step, min(self.cap, reachable))
+        return self.horizon
+
+
+_FITTED_SCHEDULE_FILE = "schedule.json"
+
+
+def _fitted_schedule(run_dir: Path) -> dict | None:
+    """The schedule an earlier invocation fitted this run to (``CosineSchedule.to_dict``), if any."""
+    path = run_dir / _FITTED_SCHEDULE_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _clock() -> float:
+    return time.monotonic()
 
 
 class _TimeLimit:
-    """Ask the Trainer to save and stop once ``seconds`` of this invocation have passed."""
+    """Ask the Trainer to save and stop once ``seconds`` of this invocation have passed.
 
-    def __init__(self, seconds: float, base):
+    With a ``schedule`` to fit, each step also refits the schedule's end to the deadline from the
+    speed so far (evaluations included), and the run ends, finished, where its schedule does."""
+
+    def __init__(self, seconds: float, base, schedule: CosineSchedule | None = None, run_dir: Path | None = None):
         self.seconds = seconds
         self.stopped = False
         outer = self
 
         class Callback(base):
             def on_train_begin(self, args, state, control, **kwargs):
-                outer.started = time.monotonic()
+                outer.started, outer.first_step = _clock(), state.global_step
 
             def on_step_end(self, args, state, control, **kwargs):
-                if time.monotonic() - outer.started > outer.seconds and state.global_step < state.max_steps:
+                elapsed = _clock() - outer.started
+                if schedule is not None:
+                    done = state.global_step - outer.first_step
+                    horizon = schedule.fit(state.global_step, done / max(elapsed, 1e-9), outer.seconds - elapsed)
+                    schedule.horizon = _same_on_every_process(horizon)
+                    if state.global_step >= schedule.horizon:
+                        control.should_training_stop = True
+                        control.should_save = True
+                        return
+                if elapsed > outer.seconds and state.global_step < state.max_steps:
                     control.should_training_stop = True
                     control.should_save = True
                     outer.stopped = True
 
+            def on_save(self, args, state, control, **kwargs):
+                if schedule is not None and state.is_world_process_zero:
+                    (run_dir / _FITTED_SCHEDULE_FILE).write_text(json.dumps(schedule.to_dict()) + "\n")
+
         self.callback = Callback()
+
+
+def _same_on_every_process(value: int) -> int:
+    """The first process's ``value`` (one number for all processes of a distributed run)."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return value
+    box = [value]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
 
 
 class _RichProgress:
     """A rich progress bar with the latest train loss, validation loss and validation L2."""
 
-    def __init__(self, console, base):
+    def __init__(self, console, base, schedule: CosineSchedule):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         self.progress = Progress(
@@ -625,11 +749,13 @@ class _RichProgress:
             def on_train_begin(self, args, state, control, **kwargs):
                 if state.is_world_process_zero:
                     outer.progress.start()
-                    outer.task = outer.progress.add_task("train", total=state.max_steps, completed=state.global_step, metrics="")
+                    outer.task = outer.progress.add_task(
+                        "train", total=schedule.horizon or state.max_steps, completed=state.global_step, metrics=""
+                    )
 
             def on_step_end(self, args, state, control, **kwargs):
-                if outer.task is not None:
-                    outer.progress.update(outer.task, completed=state.global_step)
+                if outer.task is not None:  # the total moves with a schedule fitted to the time
+                    outer.progress.update(outer.task, completed=state.global_step, total=schedule.horizon)
 
             def on_log(self, args, state, control, logs=None, **kwargs):
                 if outer.task is None or not logs:

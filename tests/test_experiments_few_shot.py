@@ -141,6 +141,7 @@ def test_few_shot_cli_runs_and_resumes(tmp_path, data, capsys):
         (["--fractions", "half"], "'half' is not a number"),
         (["--baselines", "nope"], "unknown planner 'nope'"),
         (["--max-minutes-per-run", "0"], "must be positive"),
+        (["--fit-to-time"], "give it too"),
         (["--model", "gpt"], "must be 'embedded' or 'hf:PATH'"),
         (["--samples", "2", "--temperature", "0"], "temperature must be positive"),
     ],
@@ -177,6 +178,15 @@ def tiny_language_model() -> TrainingConfig:
 
 def with_language_model(**changes) -> FewShotConfig:
     return baselines_only(fractions=(0.5, 1.0), language_model=tiny_language_model(), plan_batch_size=8, **changes)
+
+
+def test_fit_to_time_reaches_each_training_and_older_studies_still_compare():
+    plain = with_language_model(max_minutes_per_run=5.0)
+    fitted = with_language_model(max_minutes_per_run=5.0, fit_to_time=True)
+    assert "fit_to_time" not in plain.settings()["language_model"]  # as studies recorded it before the option
+    assert fitted.settings()["language_model"]["fit_to_time"] is True  # so the two refuse to mix
+    training = fitted.training_config()
+    assert training.fit_to_time and training.max_minutes == 5.0
 
 
 @pytest.fixture(scope="module")

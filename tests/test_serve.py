@@ -38,7 +38,7 @@ def sdk(server: ServerThread) -> openai.OpenAI:
 
 def test_health_and_models(server):
     health = httpx.get(server.base_url + "/health").json()
-    assert health == {"status": "ok", "model": "gptdriver-test", "backend": "fixed-answer", "planner": False}
+    assert health == {"status": "ok", "model": "gptdriver-test", "backend": "fixed-answer", "planner": False, "samples": 1}
     assert [m.id for m in sdk(server).models.list().data] == ["gptdriver-test"]
 
 

@@ -1215,6 +1215,10 @@ def experiment_few_shot(
     max_minutes_per_run: float | None = typer.Option(
         None, "--max-minutes-per-run", help="Stop each language-model training after this long (a rerun continues it)."
     ),
+    fit_to_time: bool = typer.Option(
+        False, "--fit-to-time", help="Fit each language-model training's schedule to --max-minutes-per-run, so it ends "
+        "annealed at its deadline (as train --fit-to-time)."
+    ),
     baselines: str | None = typer.Option(
         None, "--baselines", help="Baselines to include, comma-separated (default: all; analytic ones are reference rows)."
     ),
@@ -1266,6 +1270,7 @@ def experiment_few_shot(
         baselines=names,
         language_model=language_model,
         max_minutes_per_run=max_minutes_per_run,
+        fit_to_time=fit_to_time,
         mlp_epochs=mlp_epochs,
         convention=convention,
         collision=collision,

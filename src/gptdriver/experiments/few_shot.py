@@ -55,6 +55,8 @@ class FewShotConfig:
         ``fraction``, ``seed`` and ``max_minutes`` are set by the experiment. The default plans no
         validation frames while training (``eval_frames=0``): the whole val split is planned after.
     max_minutes_per_run: a wall-clock limit for each language-model training (None: none).
+    fit_to_time: fit each training's learning-rate schedule to that limit, so every cell ends
+        annealed at its deadline instead of stopping mid-schedule (``train --fit-to-time``).
     mlp_epochs: most epochs of the learned baselines (None: their default, with early stopping).
     convention, collision: how plans are scored (see ``gptdriver evaluate --help``).
     plan_batch_size, max_new_tokens: language-model planning (None: the planner's budget).
@@ -67,6 +69,7 @@ class FewShotConfig:
     baselines: tuple[str, ...] | None = None
     language_model: TrainingConfig | None = field(default_factory=lambda: TrainingConfig(eval_frames=0))
     max_minutes_per_run: float | None = None
+    fit_to_time: bool = False
     mlp_epochs: int | None = None
     convention: str = "uniad"
     collision: str = "grid"
@@ -86,6 +89,8 @@ class FewShotConfig:
                 raise GptDriverError(f"{name!r} is not a baseline; baselines: {', '.join(baseline_names())}")
         if self.max_minutes_per_run is not None and not self.max_minutes_per_run > 0:
             raise GptDriverError(f"--max-minutes-per-run must be positive, got {self.max_minutes_per_run}")
+        if self.fit_to_time and self.max_minutes_per_run is None:
+            raise GptDriverError("--fit-to-time fits each training to --max-minutes-per-run; give it too")
         if self.mlp_epochs is not None and self.mlp_epochs < 1:
             raise GptDriverError(f"--mlp-epochs must be at least 1, got {self.mlp_epochs}")
         if self.plan_batch_size < 1:
@@ -104,13 +109,18 @@ class FewShotConfig:
         """The language model's training settings for one fraction's subset dataset (used whole)."""
         if self.language_model is None:
             return None
-        return replace(self.language_model, fraction=1.0, seed=self.seed, max_minutes=self.max_minutes_per_run)
+        return replace(
+            self.language_model, fraction=1.0, seed=self.seed, max_minutes=self.max_minutes_per_run,
+            fit_to_time=self.fit_to_time,
+        )
 
     def settings(self) -> dict:
         """What the numbers depend on: a rerun with other values would mix incomparable cells."""
         training = None
         if self.language_model is not None:
             training = {k: v for k, v in self.training_config().to_dict().items() if k != "max_minutes"}
+            if not training["fit_to_time"]:  # so a study made before the option existed still resumes
+                del training["fit_to_time"]
         return {
             "seed": self.seed,
             "convention": self.convention,

@@ -231,6 +231,13 @@ def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):
         TrainingConfig(model="hf:somewhere", init_from=str(trained.run_dir))
 
 
+def test_fine_tuning_a_trained_embedded_model_defaults_to_a_lower_learning_rate(trained):
+    assert TrainingConfig().resolved().learning_rate == 1e-3  # a new model
+    assert TrainingConfig(init_from=str(trained.run_dir)).resolved().learning_rate == 3e-4
+    assert TrainingConfig(init_from=str(trained.run_dir), learning_rate=1e-3).resolved().learning_rate == 1e-3
+    assert TrainingConfig(model="hf:somewhere").resolved().learning_rate == 2e-4  # LoRA
+
+
 def test_bad_training_inputs_are_user_errors(data, tmp_path):
     with pytest.raises(GptDriverError, match="embedded' or 'hf:PATH"):
         TrainingConfig(model="gpt2")

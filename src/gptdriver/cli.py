@@ -801,7 +801,7 @@ def train(
     reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Targets with thoughts and meta action, or the trajectory alone."),
     lora: bool = typer.Option(True, "--lora/--full", help="hf: models: LoRA adapters or full fine-tuning."),
     batch_size: int = typer.Option(8, "--batch-size", help="Examples per step (per device)."),
-    lr: float | None = typer.Option(None, "--lr", help="Learning rate (default 1e-3 embedded, 2e-4 LoRA, 5e-5 full)."),
+    lr: float | None = typer.Option(None, "--lr", help="Learning rate (default 1e-3 a new embedded model, 3e-4 the embedded model fine-tuned from a checkpoint, 2e-4 LoRA, 5e-5 full)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."),
     init_from: str | None = typer.Option(
         None, "--init-from", help="Embedded: a finished run to start from ('embedded', the shipped checkpoint, is the default)."

@@ -46,6 +46,9 @@ _RESUME_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration
 _INHERITED_PROMPT_KEYS = ("motion_hint", "answer_offsets", "acceleration_hint")
 
 
+FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
+
+
 @dataclass(frozen=True)
 class TrainingConfig:
     """model: ``embedded`` (a new embedded model) or ``hf:PATH``.
@@ -57,7 +60,8 @@ class TrainingConfig:
         so a resume finishes that schedule; it never grows past ``epochs`` / ``max_steps``.
     reasoning: train on reasoning + trajectory, or the trajectory alone.
     lora: LoRA adapters (``hf:`` models; False: full fine-tuning). lora_rank: their rank.
-    learning_rate: None picks 1e-3 (embedded, from scratch), 2e-4 (LoRA) or 5e-5 (full).
+    learning_rate: None picks 1e-3 (a new embedded model), 3e-4 (an embedded model from
+        ``init_from``), 2e-4 (LoRA) or 5e-5 (full).
     number_split, word_vocab_size: the embedded tokenizer; embedded: its model size.
     system_variant: the system message; None: ``short`` for the embedded model (a constant prompt
         teaches a model trained from scratch nothing), ``full`` for ``hf:`` models.
@@ -127,9 +131,17 @@ class TrainingConfig:
     def is_embedded(self) -> bool:
         return self.model == runs.EMBEDDED
 
+    def _default_learning_rate(self) -> float:
+        if self.is_embedded:
+            # Fine-tuning the shipped checkpoint on the default demo's data (700 steps, schedule run
+            # out): 1e-3 left it worse than it started (1.35 m avg L2 against 1.31), 3e-4 and 1e-4
+            # improved it (1.29 m both; 3e-4 collided less).
+            return FINE_TUNE_LEARNING_RATE if self.init_from is not None else 1e-3
+        return 2e-4 if self.lora else 5e-5
+
     def resolved(self) -> "TrainingConfig":
         """The config with its automatic choices filled in."""
-        rate = self.learning_rate or (1e-3 if self.is_embedded else 2e-4 if self.lora else 5e-5)
+        rate = self.learning_rate or self._default_learning_rate()
         variant = self.system_variant or ("short" if self.is_embedded else "full")
         bf16 = self.bf16
         if bf16 is None:

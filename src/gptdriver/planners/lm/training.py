@@ -780,7 +780,7 @@ class _RichProgress:
 
             def on_train_end(self, args, state, control, **kwargs):
                 if outer.task is not None:
-                    outer.progress.update(outer.task, completed=state.global_step)
+                    outer.progress.update(outer.task, completed=state.global_step, total=schedule.horizon)
                     outer.progress.stop()
 
         self.callback = Callback()

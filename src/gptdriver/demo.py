@@ -35,7 +35,8 @@ LM_NAME = "gpt-driver"
 class DemoPreset:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
     (None: the environment's default); the language model trains for at most ``train_minutes``,
-    its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame with the median of ``samples`` sampled trajectories (1: greedy)."""
+    its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame with the
+    median of ``samples`` sampled trajectories (1: greedy)."""
 
     name: str
     scenes: dict[str, int]

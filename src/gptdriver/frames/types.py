@@ -27,6 +27,7 @@ from gptdriver.frames.categories import is_known
 FUTURE_STEPS = 6  # 3 s at 2 Hz
 HISTORY_STEPS = 4  # 2 s at 2 Hz, before the current step
 STEP_SECONDS = 0.5
+FUTURE_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds ahead of each waypoint
 
 
 class Command(str, Enum):

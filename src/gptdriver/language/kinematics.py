@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, EgoState
-
-_FUTURE_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds ahead
+from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, STEP_SECONDS, EgoState
 
 
 def step_velocity(ego: EgoState) -> np.ndarray:
@@ -42,7 +40,7 @@ def hypothetical_trajectory(ego: EgoState) -> np.ndarray:
 
 def constant_velocity_rollout(ego: EgoState) -> np.ndarray:
     """(6, 2) ego frame, x right, y forward, metres: the ego velocity vector times 0.5 s .. 3 s."""
-    return np.asarray(ego.velocity, dtype=np.float64)[None, :] * _FUTURE_TIMES[:, None]
+    return np.asarray(ego.velocity, dtype=np.float64)[None, :] * FUTURE_TIMES[:, None]
 
 
 def constant_acceleration_rollout(ego: EgoState) -> np.ndarray:
@@ -55,7 +53,7 @@ def constant_acceleration_rollout(ego: EgoState) -> np.ndarray:
         return np.zeros((FUTURE_STEPS, 2))
     direction = velocity / speed
     acceleration = float(np.dot(ego.acceleration, direction))
-    times = _FUTURE_TIMES if acceleration >= 0 else np.minimum(_FUTURE_TIMES, speed / -acceleration)
+    times = FUTURE_TIMES if acceleration >= 0 else np.minimum(FUTURE_TIMES, speed / -acceleration)
     distance = speed * times + 0.5 * acceleration * times**2
     return distance[:, None] * direction[None, :]
 

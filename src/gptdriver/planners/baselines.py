@@ -12,10 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
+from gptdriver.frames.types import FUTURE_TIMES, HISTORY_STEPS, STEP_SECONDS, Observation
 from gptdriver.planners.base import Plan, Planner
-
-FUTURE_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds ahead
 
 HISTORY_TIMES = STEP_SECONDS * np.arange(-HISTORY_STEPS, 1)  # (5,) seconds, t-2 s .. t
 # (3, 5) least-squares map from 5 positions to the coefficients of c0 + c1 t + c2 t^2.

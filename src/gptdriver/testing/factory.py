@@ -8,6 +8,7 @@ import numpy as np
 
 from gptdriver.frames.types import (
     FUTURE_STEPS,
+    FUTURE_TIMES,
     HISTORY_STEPS,
     STEP_SECONDS,
     Command,
@@ -44,9 +45,8 @@ def make_frame(
     ``yaw`` (default pi/2, aligned with the ego), ``future`` (6, 2) ground truth (default: constant
     velocity), ``predicted`` (6, 2) (default: the ground truth) and ``predicted_mask`` (6,).
     """
-    times = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
     if future is None:
-        future = np.column_stack([np.zeros(FUTURE_STEPS), speed * times + 0.5 * acceleration * times**2])
+        future = np.column_stack([np.zeros(FUTURE_STEPS), speed * FUTURE_TIMES + 0.5 * acceleration * FUTURE_TIMES**2])
     future = np.asarray(future, dtype=np.float64)
     if command is None:
         from gptdriver.frames.geometry import command_from_future
@@ -58,7 +58,7 @@ def make_frame(
         velocity = np.asarray(spec.get("velocity", (0.0, 0.0)), dtype=np.float64)
         length, width = spec.get("size", (4.5, 1.9))
         yaw = float(spec.get("yaw", np.pi / 2))
-        gt = np.asarray(spec.get("future", xy + velocity * times[:, None]), dtype=np.float64)
+        gt = np.asarray(spec.get("future", xy + velocity * FUTURE_TIMES[:, None]), dtype=np.float64)
         categories.append(spec.get("category", "car"))
         boxes.append([xy[0], xy[1], 0.0, length, width, 1.6, yaw])
         velocities.append(velocity)

@@ -14,12 +14,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS
+from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES
 from gptdriver.language.reasoning import TRAJECTORY_HEADER, trajectory_text
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
 
 STRAIGHT_TRAJECTORY = np.column_stack(
-    [np.zeros(FUTURE_STEPS), 5.0 * STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)]
+    [np.zeros(FUTURE_STEPS), 5.0 * FUTURE_TIMES]
 )  # (6, 2) ego frame, metres: straight ahead at 5 m/s
 REASONING_TEXT = (
     "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects: None\n"

@@ -204,6 +204,7 @@ def test_prompt_of_a_frame_without_target_still_shows_the_prompt(dataset_dir, ca
         ("tokens", ["--index", "99"], "index 99 out of range"),
         ("tokens", ["--token", "nope"], "no frame with token 'nope'"),
         ("tokens", ["--index", "0", "--tokenizer", "/nonexistent/tok"], "neither 'cl100k' nor"),
+        ("prompt", ["--index", "0", "--decimals", "3"], "1 or 2 decimals"),
     ],
 )
 def test_inspection_errors_are_one_line(dataset_dir, capsys, command, extra, message):
@@ -271,6 +272,9 @@ def test_tokens_command_with_a_hugging_face_tokenizer(dataset_dir, tmp_path, cap
     assert str(directory) in stdout.replace("\n", "")
     # Digits one by one: the last waypoint of scene 0 (6 m/s for 3 s) is 18.00.
     assert '18.00 -> "1" "8" "." "0" "0"' in stdout
+    # One decimal: a token fewer per number.
+    _, one_decimal, _ = _run(capsys, "tokens", dataset_dir, "--index", 0, "--tokenizer", directory, "--decimals", 1)
+    assert '18.0 -> "1" "8" "." "0"' in one_decimal and "18.00" not in one_decimal
 
     loaded = load_tokenizer(str(directory))
     counts = section_token_counts(loaded, example)

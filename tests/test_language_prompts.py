@@ -291,3 +291,25 @@ def test_answer_offsets_write_the_target_relative_to_the_rollout_and_say_so():
     # The default stays GPT-Driver's absolute waypoints.
     absolute = parse_output(build_chat(bending, PromptEncoder(PromptConfig(motion_hint=True))).assistant).trajectory
     np.testing.assert_allclose(absolute, future, atol=0.005)
+
+
+def test_one_decimal_writes_every_number_of_prompt_and_answer_in_decimetres():
+    import re
+
+    from gptdriver.language.parser import parse_output
+
+    frame = make_frame(speed=8.3, acceleration=-0.7, objects=[{"xy": (0.4, 9.27)}, {"xy": (-3.61, 2.05), "velocity": (0.0, 3.3)}])
+    two = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True)))
+    one = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True, decimals=1)))
+    numbers = re.compile(r"-?\d+\.(\d+)")
+    assert "Notable Objects" in one.assistant and "at (" in one.assistant  # the thoughts name objects too
+    for example, decimals in ((two, 2), (one, 1)):
+        written = numbers.findall(example.user) + numbers.findall(example.assistant.split("Trajectory:")[-1])
+        assert written and {len(fraction) for fraction in written} == {decimals}
+        notable = [line for line in example.assistant.splitlines() if " at (" in line]
+        assert all(re.search(rf"\(-?\d+\.\d{{{decimals}}},-?\d+\.\d{{{decimals}}}\)", line) for line in notable)
+    # The same frame, rounded to the decimetre instead of the centimetre.
+    np.testing.assert_allclose(parse_output(one.assistant).trajectory, frame.truth.future, atol=0.05 + 1e-9)
+    assert one.user.count("\n") == two.user.count("\n")
+    with pytest.raises(GptDriverError, match="1 or 2 decimals"):
+        PromptConfig(decimals=3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from lm_support import write_varied_dataset
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
+from gptdriver.language.chat import chat_prompt
 from gptdriver.evaluation.predictions import read_predictions
 
 
@@ -126,7 +128,9 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
     common = ["--data", str(data), "--max-steps", "2", "--no-reasoning", "--batch-size", "4"]
-    assert main(["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", "--acceleration-hint", *common]) == 0
+    assert main(
+        ["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", "--acceleration-hint", "--decimals", "1", *common]
+    ) == 0
     assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
 
     assert json.loads((hinted / "metrics.json").read_text())["steps"] == 2
@@ -139,11 +143,22 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     assert first.prompt["motion_hint"] and second.prompt["motion_hint"]  # None inherits from init_from
     assert first.prompt["answer_offsets"] and second.prompt["answer_offsets"]
     assert first.prompt["acceleration_hint"] and second.prompt["acceleration_hint"]
+    assert first.prompt["decimals"] == second.prompt["decimals"] == 1
     planner = runs.load_language_planner(inherited)
     observation = load_dataset(data).split("val")[0].observation
     assert "Constant-Velocity Rollout" in planner.encoder.user_message(observation)
     assert "Constant-Acceleration Rollout" in planner.encoder.user_message(observation)
     assert planner.encoder.trajectory_origin(observation) is not None
+    # The planner decodes the trajectory as the run was trained to write it: one decimal.
+    answer = planner.backend.complete([chat_prompt(observation, planner.encoder, reasoning=False)], reasoning=False)[0]
+    assert re.fullmatch(r"\[(\(-?\d+\.\d,-?\d+\.\d\)(, )?){6}\]", answer.text.strip()), answer.text
+
+
+def test_train_decimals_other_than_one_or_two_is_a_one_line_error(run_dir, data, tmp_path, capsys):
+    common = ["train", "--data", str(data), "--max-steps", "1", "--init-from", str(run_dir), "--out", str(tmp_path / "r")]
+    assert main([*common, "--decimals", "3"]) != 0
+    err = capsys.readouterr().err
+    assert "--decimals must be 1 or 2" in err and "Traceback" not in err
 
 
 def test_train_answer_offsets_without_the_hint_is_a_one_line_error(run_dir, data, tmp_path, capsys):

@@ -200,6 +200,8 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
         train_language_model(data, out, replace(TINY, reasoning=True, answer_offsets=True, motion_hint=True))
     with pytest.raises(GptDriverError, match="other settings.*acceleration_hint"):
         train_language_model(data, out, replace(TINY, reasoning=True, acceleration_hint=True))
+    with pytest.raises(GptDriverError, match="other settings.*decimals"):
+        train_language_model(data, out, replace(TINY, reasoning=True, decimals=1))
 
 
 def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
@@ -208,7 +210,8 @@ def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path)
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     old = runs.read_run_config(out)
-    del old.training["motion_hint"], old.training["answer_offsets"], old.training["acceleration_hint"]  # as older gptdrivers wrote it
+    for key in ("motion_hint", "answer_offsets", "acceleration_hint", "decimals"):
+        del old.training[key]  # as older gptdrivers wrote it
     runs.write_run_config(out, old)
     resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
     assert resumed.resumed_from and resumed.metrics["steps"] == 2

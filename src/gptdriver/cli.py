@@ -503,6 +503,9 @@ _ANSWER_OFFSETS = typer.Option(
 _ACCELERATION_HINT = typer.Option(
     False, "--acceleration-hint", help="Add the ego's constant-acceleration rollout to the prompt too (not in the paper)."
 )
+_DECIMALS = typer.Option(
+    2, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 (not in the paper)."
+)
 _NO_REASONING = typer.Option(
     False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
 )
@@ -524,6 +527,7 @@ def _prompt_encoder(
     motion_hint: bool,
     answer_offsets: bool,
     acceleration_hint: bool,
+    decimals: int,
 ):
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
@@ -536,6 +540,7 @@ def _prompt_encoder(
             motion_hint=motion_hint,
             answer_offsets=answer_offsets,
             acceleration_hint=acceleration_hint,
+            decimals=decimals,
         )
     )
 
@@ -561,6 +566,7 @@ def export(
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
+    decimals: int = _DECIMALS,
     price_per_million: float = typer.Option(
         8.0, "--price-per-million", help="USD per million training tokens, for the cost estimate (gpt-3.5-turbo: 8)."
     ),
@@ -580,7 +586,7 @@ def export(
         raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint,
+        acceleration_hint, decimals,
     )
     frames = training_frames(load_dataset(data), split, fraction, seed)
     if not frames:
@@ -623,6 +629,7 @@ def prompt(
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
+    decimals: int = _DECIMALS,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -633,7 +640,7 @@ def prompt(
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint,
+        acceleration_hint, decimals,
     )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
@@ -663,6 +670,7 @@ def tokens(
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
+    decimals: int = _DECIMALS,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -679,7 +687,7 @@ def tokens(
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint,
+        acceleration_hint, decimals,
     )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
@@ -828,6 +836,10 @@ def train(
         None, "--acceleration-hint/--no-acceleration-hint", help="Put the constant-acceleration rollout in the prompt "
         "too (not in the paper; default: as the starting run was trained, else off)."
     ),
+    decimals: int | None = typer.Option(
+        None, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 "
+        "(a quarter fewer answer tokens; not in the paper; default: as the starting run was trained, else 2)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -881,6 +893,7 @@ def train(
         motion_hint=motion_hint,
         answer_offsets=answer_offsets,
         acceleration_hint=acceleration_hint,
+        decimals=decimals,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics
@@ -1027,6 +1040,7 @@ def finetune_openai_command(
     motion_hint: bool = _MOTION_HINT,
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
+    decimals: int = _DECIMALS,
 ) -> None:
     """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
 
@@ -1041,7 +1055,7 @@ def finetune_openai_command(
 
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint,
+        acceleration_hint, decimals,
     )  # checks them
     prompt = {
         **asdict(encoder.config),

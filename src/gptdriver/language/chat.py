@@ -54,5 +54,6 @@ def build_chat(
             reasoning=reasoning,
             config=reasoning_config,
             trajectory_origin=encoder.trajectory_origin(frame.observation),
+            decimals=encoder.config.decimals,
         ),
     )

@@ -26,6 +26,7 @@ without a CAN bus show 0.00 for the CAN-bus fields, as the cache does.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -141,6 +142,8 @@ class PromptConfig:
         the acceleration persists (simulated highway and merge traffic) it is 2x closer to the
         human future than the constant-velocity rollout, and where it does not (turns, stop-and-go)
         2x further, so the model learns which to follow. Off by default.
+    decimals: how every number of the prompt and the answer is written: 2 (GPT-Driver's
+        centimetres) or 1 (decimetres, not in the paper: a quarter fewer answer tokens).
     """
 
     perception_range_m: float = 20.0
@@ -150,6 +153,7 @@ class PromptConfig:
     motion_hint: bool = False
     answer_offsets: bool = False
     acceleration_hint: bool = False
+    decimals: int = formatting.DECIMALS
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -160,6 +164,8 @@ class PromptConfig:
             object.__setattr__(self, "system_prompt_path", Path(self.system_prompt_path))
         if self.answer_offsets and not self.motion_hint:
             raise GptDriverError("answer offsets are relative to the motion hint; turn the motion hint on too")
+        if self.decimals not in formatting.DECIMAL_CHOICES:
+            raise GptDriverError(f"numbers are written with 1 or 2 decimals, got {self.decimals!r}")
 
 
 class PromptEncoder:
@@ -189,67 +195,72 @@ class PromptEncoder:
 
     def user_message(self, observation: Observation) -> str:
         """The description of one frame (perception and prediction, ego states, history, goal)."""
+        decimals = self.config.decimals
         return "\n" + "".join(
             [
                 self._perception_section(observation),
-                _ego_section(observation),
-                _history_section(observation),
-                _motion_hint_section(observation) if self.config.motion_hint else "",
-                _acceleration_hint_section(observation) if self.config.acceleration_hint else "",
+                _ego_section(observation, decimals),
+                _history_section(observation, decimals),
+                _motion_hint_section(observation, decimals) if self.config.motion_hint else "",
+                _acceleration_hint_section(observation, decimals) if self.config.acceleration_hint else "",
                 f"{USER_SECTIONS[3]} {observation.command.value}\n",
             ]
         )
 
     def _perception_section(self, observation: Observation) -> str:
         objects = observation.objects
+        decimals = self.config.decimals
         lines = [USER_SECTIONS[0] + "\n"]
         for i in np.flatnonzero(prompt_object_mask(objects, self.config.perception_range_m)):
             name = short_name(objects.categories[i])
-            here = formatting.point(objects.boxes[i, :2])
+            here = formatting.point(objects.boxes[i, :2], decimals)
             future, known = objects.predicted_future[i], objects.predicted_mask[i]
             if self.config.full_prediction:
-                steps = ", ".join(formatting.point(p) if k else "(UN,UN)" for p, k in zip(future, known))
+                steps = ", ".join(formatting.point(p, decimals) if k else "(UN,UN)" for p, k in zip(future, known))
                 lines.append(f" - {name} at {here}. Future trajectory: [{steps}]\n")
             elif known[-1]:
-                lines.append(f" - {name} at {here}, moving to {formatting.point(future[-1])}.\n")
+                lines.append(f" - {name} at {here}, moving to {formatting.point(future[-1], decimals)}.\n")
             else:
                 lines.append(f" - {name} at {here}, moving to unknown location.\n")
         return "".join(lines)
 
 
-def _ego_section(observation: Observation) -> str:
+def _ego_section(observation: Observation, decimals: int) -> str:
     ego = observation.ego
-    n = formatting.number
+    n = partial(formatting.number, decimals=decimals)
+    point = partial(formatting.point, decimals=decimals)
     can_bus = ego.acceleration
     heading_speed = (ego.can_speed or 0.0) * STEP_SECONDS
     return (
         f"{USER_SECTIONS[1]}\n"
-        f" - Velocity (vx,vy): {formatting.point(step_velocity(ego))}\n"
+        f" - Velocity (vx,vy): {point(step_velocity(ego))}\n"
         f" - Heading Angular Velocity (v_yaw): ({n(ego.yaw_rate)})\n"
-        f" - Acceleration (ax,ay): {formatting.point(step_acceleration(ego))}\n"
-        f" - Can Bus: {formatting.point(can_bus)}\n"
+        f" - Acceleration (ax,ay): {point(step_acceleration(ego))}\n"
+        f" - Can Bus: {point(can_bus)}\n"
         f" - Heading Speed: ({n(heading_speed)})\n"
         f" - Steering: ({n(ego.steering_curvature or 0.0)})\n"
     )
 
 
-def _history_section(observation: Observation) -> str:
+def _history_section(observation: Observation, decimals: int) -> str:
     # The 4 past waypoints (t-2 s .. t-0.5 s); the current position (0, 0) is left out.
-    return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1])}\n"
+    return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1], decimals)}\n"
 
 
 MOTION_HINT_SECTION = "Constant-Velocity Rollout (next 3 seconds):"
 
 
-def _motion_hint_section(observation: Observation) -> str:
-    return f"{MOTION_HINT_SECTION} {formatting.point_list(constant_velocity_rollout(observation.ego))}\n"
+def _motion_hint_section(observation: Observation, decimals: int) -> str:
+    rollout = constant_velocity_rollout(observation.ego)
+    return f"{MOTION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
 
 
 ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
 
 
-def _acceleration_hint_section(observation: Observation) -> str:
-    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(constant_acceleration_rollout(observation.ego))}\n"
+def _acceleration_hint_section(observation: Observation, decimals: int) -> str:
+    rollout = constant_acceleration_rollout(observation.ego)
+    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

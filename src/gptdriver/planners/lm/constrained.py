@@ -1,7 +1,8 @@
 """Constrained decoding of the trajectory: a token-level automaton for ``[(x1,y1), ..., (x6,y6)]``.
 
 The trajectory is written exactly as :mod:`gptdriver.language.formatting` writes targets: fixed
-pieces (``[(``, ``,``, ``), (``, ``)]``) around 12 numbers with two decimals. The automaton walks
+pieces (``[(``, ``,``, ``), (``, ``)]``) around 12 numbers with two decimals (or one, as the
+run's prompts were written). The automaton walks
 that format one token at a time:
 
 * a fixed piece is tokenized once; its tokens are **forced**: the decoder appends them without a
@@ -46,9 +47,10 @@ class GrammarState:
 class TrajectoryGrammar:
     """The token automaton of one tokenizer (build once per tokenizer; it is reused)."""
 
-    def __init__(self, tokenizer, steps: int = FUTURE_STEPS):
+    def __init__(self, tokenizer, steps: int = FUTURE_STEPS, decimals: int = formatting.DECIMALS):
         self._tokenizer = tokenizer
-        probe = formatting.point_list(np.zeros((steps, 2)))
+        self.decimals = decimals
+        probe = formatting.point_list(np.zeros((steps, 2)), decimals)
         pieces = re.split(r"-?\d+\.\d+", probe)  # 2 * steps numbers between 2 * steps + 1 pieces
         self._fixed = [self.tokenize(piece) for piece in pieces]
         self._n_slots = len(pieces) + 2 * steps
@@ -64,12 +66,11 @@ class TrajectoryGrammar:
         return list(self._tokenizer(text, add_special_tokens=False)["input_ids"])
 
     def _build_number_trie(self) -> None:
-        decimals = 10**formatting.DECIMALS
         numbers = [
-            f"{sign}{integer}.{fraction:0{formatting.DECIMALS}d}"
+            f"{sign}{integer}.{fraction:0{self.decimals}d}"
             for sign in ("", "-")
             for integer in range(MAX_INTEGER + 1)
-            for fraction in range(decimals)
+            for fraction in range(10**self.decimals)
         ]
         for ids in self._tokenizer(numbers, add_special_tokens=False)["input_ids"]:
             node = 0
@@ -91,8 +92,8 @@ class TrajectoryGrammar:
         values = np.tile([[-12.34, 56.78]], (steps, 1)).ravel()
         ids = list(self._fixed[0])
         for index, value in enumerate(values):
-            ids += self.tokenize(formatting.number(value)) + self._fixed[index + 1]
-        expected = formatting.point_list(values.reshape(steps, 2))
+            ids += self.tokenize(formatting.number(value, self.decimals)) + self._fixed[index + 1]
+        expected = formatting.point_list(values.reshape(steps, 2), self.decimals)
         text = self._tokenizer.decode(ids)
         if text != expected:
             raise GptDriverError(

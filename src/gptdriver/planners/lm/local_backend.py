@@ -18,8 +18,9 @@ import time
 from collections.abc import Sequence
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import ChatPrompt, Completion
+from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer
+from gptdriver.planners.lm.backend import ChatPrompt, Completion
 from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, TrajectorySampling, decode
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 
@@ -37,6 +38,8 @@ class LocalBackend:
         freely until it ends its answer.
     max_new_tokens: the budget of free tokens per answer.
     sampling: sample the trajectory (the median of ``sampling.samples``); None: greedy.
+    decimals: of the trajectory's numbers, as the model was trained to write them
+        (``PromptConfig.decimals``).
     """
 
     def __init__(
@@ -49,6 +52,7 @@ class LocalBackend:
         constrained: bool = True,
         max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
         sampling: TrajectorySampling | None = None,
+        decimals: int = formatting.DECIMALS,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
@@ -63,6 +67,7 @@ class LocalBackend:
         self.constrained = constrained
         self.max_new_tokens = max_new_tokens
         self.sampling = sampling
+        self.decimals = decimals
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -73,7 +78,7 @@ class LocalBackend:
         if self._grammar is None:
             from gptdriver.planners.lm.constrained import TrajectoryGrammar
 
-            self._grammar = TrajectoryGrammar(self.tokenizer)
+            self._grammar = TrajectoryGrammar(self.tokenizer, decimals=self.decimals)
         return self._grammar
 
     def weights_changed(self) -> None:
@@ -119,7 +124,7 @@ class LocalBackend:
                     for index, samples in zip(batch, answers):
                         texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
                         completions[index] = Completion(
-                            text=texts[0] if len(texts) == 1 else median_answer(texts),
+                            text=texts[0] if len(texts) == 1 else median_answer(texts, self.decimals),
                             prompt_tokens=len(encoded[index]),
                             completion_tokens=_generated_tokens(samples),
                             latency_s=latency,

@@ -286,6 +286,7 @@ def load_language_planner(
         constrained=constrained,
         max_new_tokens=max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
         sampling=sampling,
+        decimals=encoder.config.decimals,
     )
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir

@@ -28,6 +28,7 @@ from gptdriver.dataset import even_spread, load_dataset, sample_scenes
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
+from gptdriver.language.formatting import DECIMAL_CHOICES, DECIMALS
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
@@ -38,12 +39,11 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets", "acceleration_hint",
+    "answer_offsets", "acceleration_hint", "decimals",
 )
-# What a run written before a setting existed trained with.
-_RESUME_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False}
-# Prompt settings that, unset, follow the run training starts from (else off).
-_INHERITED_PROMPT_KEYS = ("motion_hint", "answer_offsets", "acceleration_hint")
+# Prompt settings that, unset, follow the run training starts from, else take these values; they
+# are also what a run written before a setting existed trained with.
+_PROMPT_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -76,6 +76,8 @@ class TrainingConfig:
         ``init_from`` run was trained, else off (GPT-Driver's absolute waypoints).
     acceleration_hint: put the ego's constant-acceleration rollout in the prompt too; None: as the
         ``init_from`` run was trained, else off.
+    decimals: of every number in prompts and answers, 1 or 2; None: as the ``init_from`` run was
+        trained, else 2 (GPT-Driver's).
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     """
@@ -103,6 +105,7 @@ class TrainingConfig:
     motion_hint: bool | None = None
     answer_offsets: bool | None = None
     acceleration_hint: bool | None = None
+    decimals: int | None = None
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -124,6 +127,8 @@ class TrainingConfig:
         if self.eval_frames < 0 or self.evaluations < 1:
             raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
+        if self.decimals is not None and self.decimals not in DECIMAL_CHOICES:
+            raise GptDriverError(f"--decimals must be 1 or 2, got {self.decimals}")
         if self.init_from is not None and not self.is_embedded:
             raise GptDriverError("init_from continues an embedded run; an hf: model starts from its own weights")
 
@@ -150,8 +155,8 @@ class TrainingConfig:
             bf16 = torch.cuda.is_bf16_supported() if torch.cuda.is_available() else runs.cpu_has_fast_bf16()
         start_prompt = runs.read_run_config(self.init_from).prompt if self.init_from else {}
         inherited = {
-            key: bool(start_prompt.get(key)) if getattr(self, key) is None else getattr(self, key)
-            for key in _INHERITED_PROMPT_KEYS
+            key: start_prompt.get(key, default) if getattr(self, key) is None else getattr(self, key)
+            for key, default in _PROMPT_DEFAULTS.items()
         }
         return replace(
             self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16,
@@ -165,6 +170,7 @@ class TrainingConfig:
             motion_hint=bool(self.motion_hint),
             answer_offsets=bool(self.answer_offsets),
             acceleration_hint=bool(self.acceleration_hint),
+            decimals=self.decimals,
         )
 
     def to_dict(self) -> dict:
@@ -380,7 +386,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
             (run_dir / name).unlink(missing_ok=True)
         return
     mine = config.to_dict()
-    different = [key for key in _RESUME_KEYS if previous.training.get(key, _RESUME_DEFAULTS.get(key)) != mine[key]]
+    different = [key for key in _RESUME_KEYS if previous.training.get(key, _PROMPT_DEFAULTS.get(key)) != mine[key]]
     if different:
         changes = ", ".join(f"{k}: {previous.training.get(k)!r} -> {mine[k]!r}" for k in different)
         raise GptDriverError(
@@ -573,7 +579,10 @@ def _trainer(
                     from gptdriver.planners.lm.planner import LanguageModelPlanner
 
                     unwrapped = self.accelerator.unwrap_model(self.model)
-                    backend = LocalBackend(unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget)
+                    backend = LocalBackend(
+                        unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget,
+                        decimals=encoder.config.decimals,
+                    )
                     planner = LanguageModelPlanner(backend, encoder, reasoning=config.reasoning)
                 extra = {"eval_l2": validation_l2(planner, l2_frames)}
                 self.log(extra)

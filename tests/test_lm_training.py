@@ -102,6 +102,8 @@ def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
     out = tmp_path / "run"
     stopped = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3, max_minutes=1e-6))
     assert stopped.metrics["stopped_by_time_limit"] and stopped.metrics["steps"] < 6
+    # Evaluated where it stopped, though evaluations are due every 2 steps.
+    assert stopped.metrics["steps"] % 2 and "eval_loss" in stopped.metrics
     assert read_run_config(out).status == "stopped"
     load_language_planner(out)  # a stopped run is usable
     resumed = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3))
@@ -148,6 +150,9 @@ def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, t
     assert fitted.metrics["steps"] == fitted.metrics["schedule_steps"] == 5
     assert not fitted.metrics["stopped_by_time_limit"] and read_run_config(out).status == "done"
     assert json.loads((out / "schedule.json").read_text()) == {"steps": 5, "warmup_steps": 1}
+    # Evaluations are due every 10 of the 30 planned steps; the fitted end is evaluated all the same.
+    assert [entry["step"] for entry in _trainer_log(out, 5) if "eval_loss" in entry] == [5]
+    assert fitted.metrics["eval_loss"] > 0
     rates = [entry["learning_rate"] for entry in _trainer_log(out, 5) if "learning_rate" in entry]
     # Each step's rate along a 5-step cosine: the last step is its smallest, where 30 steps would
     # still be near the peak.

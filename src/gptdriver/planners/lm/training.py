@@ -620,7 +620,9 @@ def _trainer(
     progress = _RichProgress(console, TrainerCallback, schedule)
     time_limit = None
     if config.max_minutes:
-        time_limit = _TimeLimit(config.max_minutes * 60, TrainerCallback, schedule if config.fit_to_time else None, run_dir)
+        time_limit = _TimeLimit(
+            config.max_minutes * 60, TrainerCallback, schedule if config.fit_to_time else None, run_dir, evaluate=has_val
+        )
     tensorboard = TensorBoardCallback()
     tensorboard.logging_dir = str(run_dir / runs.LOGS_DIR)
     trainer = SFTTrainer(
@@ -702,12 +704,23 @@ class _TimeLimit:
     """Ask the Trainer to save and stop once ``seconds`` of this invocation have passed.
 
     With a ``schedule`` to fit, each step also refits the schedule's end to the deadline from the
-    speed so far (evaluations included), and the run ends, finished, where its schedule does."""
+    speed so far (evaluations included), and the run ends, finished, where its schedule does.
+    With ``evaluate``, the step it stops at is evaluated too: evaluations are spaced on the steps
+    the run planned, so one fitted to a fraction of them might otherwise end without any, or with
+    a val loss from long before its last weights."""
 
-    def __init__(self, seconds: float, base, schedule: CosineSchedule | None = None, run_dir: Path | None = None):
+    def __init__(
+        self, seconds: float, base, schedule: CosineSchedule | None = None, run_dir: Path | None = None,
+        evaluate: bool = False,
+    ):
         self.seconds = seconds
         self.stopped = False
         outer = self
+
+        def stop(control) -> None:
+            control.should_training_stop = True
+            control.should_save = True
+            control.should_evaluate = control.should_evaluate or evaluate
 
         class Callback(base):
             def on_train_begin(self, args, state, control, **kwargs):
@@ -720,12 +733,10 @@ class _TimeLimit:
                     horizon = schedule.fit(state.global_step, done / max(elapsed, 1e-9), outer.seconds - elapsed)
                     schedule.horizon = _same_on_every_process(horizon)
                     if state.global_step >= schedule.horizon:
-                        control.should_training_stop = True
-                        control.should_save = True
+                        stop(control)
                         return
                 if elapsed > outer.seconds and state.global_step < state.max_steps:
-                    control.should_training_stop = True
-                    control.should_save = True
+                    stop(control)
                     outer.stopped = True
 
             def on_save(self, args, state, control, **kwargs):

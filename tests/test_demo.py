@@ -15,6 +15,7 @@ TINY = DemoPreset(
     train_epochs=1.0,
     max_val_frames=8,
     figures=2,
+    evaluations=1,
 )
 
 
@@ -44,6 +45,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     # Its schedule is fitted to the time limit, so training ends annealed, never cut off mid-way.
     training = json.loads((out / "demo.json").read_text())["training"]
     assert trained.training["fit_to_time"] and trained.status == "done"
+    assert trained.training["evaluations"] == TINY.evaluations
     assert training["steps"] == training["schedule_steps"] and not training["stopped_by_time_limit"]
 
     # A rerun reuses the data and predictions: the frames already planned are not planned again.
@@ -63,4 +65,5 @@ def test_presets_scale_up():
     quick, default = preset_named("quick"), preset_named("default")
     assert sum(quick.scenes.values()) < sum(default.scenes.values())
     assert quick.train_minutes < default.train_minutes
+    assert quick.evaluations < default.evaluations  # the quick minute and a half goes to training
     assert preset_named("quick", seed=3).seed == 3

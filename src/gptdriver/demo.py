@@ -36,7 +36,9 @@ class DemoPreset:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
     (None: the environment's default); the language model trains for at most ``train_minutes``,
     its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame with the
-    median of ``samples`` sampled trajectories (1: greedy)."""
+    median of ``samples`` sampled trajectories (1: greedy). It evaluates (val loss, and the L2 of
+    a few planned val frames) ``evaluations`` times while it trains: each costs seconds that the
+    quick preset's short budget would otherwise spend training."""
 
     name: str
     scenes: dict[str, int]
@@ -47,6 +49,7 @@ class DemoPreset:
     figures: int = 6
     seed: int = 0
     samples: int = 8
+    evaluations: int = 10
 
 
 PRESETS = {
@@ -58,6 +61,7 @@ PRESETS = {
         train_epochs=2.0,
         max_val_frames=96,
         figures=4,
+        evaluations=2,
     ),
     "default": DemoPreset(
         name="default",
@@ -208,6 +212,7 @@ def run_demo(
         fit_to_time=True,  # a schedule cut off by the time limit leaves the model worse than it started
         seed=preset.seed,
         init_from=start_from,
+        evaluations=preset.evaluations,
     )
 
     _stage(console, 2, "prompts and chain-of-thought labels")

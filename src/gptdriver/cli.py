@@ -838,7 +838,7 @@ def train(
     ),
     decimals: int | None = typer.Option(
         None, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 "
-        "(a quarter fewer answer tokens; not in the paper; default: as the starting run was trained, else 2)."
+        "(not in the paper; fewer tokens only with --number-split digits; default: as the starting run was trained, else 2)."
     ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),

@@ -4,8 +4,9 @@ GPT-Driver writes every coordinate with two decimals, so the model predicts metr
 as separate tokens ("23.17" -> "23" "." "17"). A point is ``(x,y)`` and a list of points is
 ``[(x1,y1), (x2,y2), ...]``; the parser reads this back (see :mod:`gptdriver.language.parser`).
 
-One decimal (``PromptConfig.decimals``, not in the paper) writes decimetres instead: a quarter
-fewer tokens per trajectory, at a rounding error of 5 cm.
+One decimal (``PromptConfig.decimals``, not in the paper) writes decimetres instead, at a rounding
+error of 5 cm. With a digit-level tokenizer that is a token fewer per number; with the paper's
+split ("23" "." "4") it is as many tokens, with ten choices for the decimal instead of a hundred.
 """
 
 from __future__ import annotations

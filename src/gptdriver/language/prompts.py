@@ -143,7 +143,8 @@ class PromptConfig:
         human future than the constant-velocity rollout, and where it does not (turns, stop-and-go)
         2x further, so the model learns which to follow. Off by default.
     decimals: how every number of the prompt and the answer is written: 2 (GPT-Driver's
-        centimetres) or 1 (decimetres, not in the paper: a quarter fewer answer tokens).
+        centimetres) or 1 (decimetres, not in the paper; a token fewer per number only with a
+        digit-level tokenizer).
     """
 
     perception_range_m: float = 20.0

@@ -21,3 +21,9 @@ class FrameError(GptDriverError, ValueError):
 
 class DatasetError(GptDriverError):
     """A dataset directory is missing, corrupt or incomplete."""
+
+
+def invalid_settings(what: str, exc) -> GptDriverError:
+    """A one-line error for a pydantic ``ValidationError`` of ``what``'s settings, naming each field."""
+    problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+    return GptDriverError(f"{what}: bad settings ({problems})")

@@ -34,7 +34,7 @@ from torch import nn
 
 from gptdriver import __version__
 from gptdriver.dataset.splits import assign_splits
-from gptdriver.errors import GptDriverError
+from gptdriver.errors import GptDriverError, invalid_settings
 from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.planners.baselines import timed_plans
@@ -136,8 +136,7 @@ class MLPPlanner(Planner):
         try:
             self.config = MLPConfig(**{"num_objects": self.default_objects, **settings})
         except ValidationError as exc:
-            problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
-            raise GptDriverError(f"{self.name}: bad settings ({problems})") from None
+            raise invalid_settings(self.name, exc) from None
         self._check_objects(self.config.num_objects)
         self.network: WaypointMLP | None = None
         self.training: TrainingSummary | None = None

@@ -208,3 +208,103 @@ def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, fr
     for bad in (dict(samples=0), dict(temperature=0.0)):
         with pytest.raises(GptDriverError):
             TrajectorySampling(**bad)
+
+
+# -- consistent numbers ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def paper_tokenizer(frames):
+    return train_tokenizer(corpus(frames), TokenizerConfig(number_split="paper", word_vocab_size=TINY_WORD_VOCAB))
+
+
+def _choice_probabilities(grammar, tokenizer, state, weights: dict[str, float]):
+    """Probabilities aligned with ``grammar.allowed(state)``: ``weights`` by token text, the rest tiny."""
+    allowed = grammar.allowed(state)
+    texts = [tokenizer.decode([t]) for t in allowed.tolist()]
+    p = np.array([weights.get(text, 1e-4) for text in texts])
+    return allowed, p / p.sum()
+
+
+def _token(tokenizer, text):
+    (token,) = ids_of(tokenizer, text)
+    return token
+
+
+def test_a_split_integer_keeps_the_decimals_near_the_boundary(paper_tokenizer):
+    grammar = TrajectoryGrammar(paper_tokenizer)
+    _, state = grammar.forced(grammar.start())  # at the first number: sign or integer
+    allowed, p = _choice_probabilities(grammar, paper_tokenizer, state, {"9": 0.72, "8": 0.26})
+    nine = _token(paper_tokenizer, "9")
+    window = grammar.split_window(state, allowed, p, nine)
+    assert window == pytest.approx((8.495, 9.495))
+    _, decimals_state = grammar.forced(grammar.advance(state, nine))
+    kept = sorted(paper_tokenizer.decode([t]) for t in grammar.allowed(decimals_state, window))
+    assert kept == [f"{d:02d}" for d in range(50)]
+    # Chosen the other way, "8" keeps the upper half: 8.50 .. 8.99.
+    eight = _token(paper_tokenizer, "8")
+    low = grammar.split_window(state, allowed, p, eight)
+    _, decimals_state = grammar.forced(grammar.advance(state, eight))
+    assert sorted(paper_tokenizer.decode([t]) for t in grammar.allowed(decimals_state, low)) == [f"{d}" for d in range(50, 100)]
+
+
+def test_a_split_between_plus_and_minus_zero_keeps_the_value_near_zero(paper_tokenizer):
+    grammar = TrajectoryGrammar(paper_tokenizer)
+    _, state = grammar.forced(grammar.start())
+    allowed, p = _choice_probabilities(grammar, paper_tokenizer, state, {"0": 0.55, "-": 0.4})
+    minus = _token(paper_tokenizer, "-")
+    window = grammar.split_window(state, allowed, p, minus)
+    assert window == pytest.approx((-0.5, 0.5))
+    _, integer_state = grammar.forced(grammar.advance(state, minus))
+    assert [paper_tokenizer.decode([t]) for t in grammar.allowed(integer_state, window)] == ["0"]
+
+
+@pytest.mark.parametrize(
+    "weights",
+    [
+        {"9": 0.95, "8": 0.04},  # the neighbour keeps too little
+        {"9": 0.6, "8": 0.2, "10": 0.15},  # both neighbours: wide, not leaning
+        {"9": 0.6, "3": 0.3},  # not adjacent
+    ],
+)
+def test_no_window_without_a_one_sided_split(paper_tokenizer, weights):
+    grammar = TrajectoryGrammar(paper_tokenizer)
+    _, state = grammar.forced(grammar.start())
+    allowed, p = _choice_probabilities(grammar, paper_tokenizer, state, weights)
+    assert grammar.split_window(state, allowed, p, _token(paper_tokenizer, "9")) is None
+
+
+def test_no_window_where_buckets_overlap(frames):
+    """With one token per digit, "1" starts 1.xx and 1x.xx alike: there is no boundary to keep to."""
+    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split="digits", word_vocab_size=TINY_WORD_VOCAB))
+    grammar = TrajectoryGrammar(tokenizer)
+    _, state = grammar.forced(grammar.start())
+    allowed, p = _choice_probabilities(grammar, tokenizer, state, {"1": 0.6, "2": 0.35})
+    assert grammar.split_window(state, allowed, p, _token(tokenizer, "1")) is None
+
+
+@pytest.mark.parametrize("samples", [1, 4])
+def test_decoding_with_consistent_numbers_writes_the_boundary_value(paper_tokenizer, frames, samples):
+    """A model whose decimals ignore its integer, as the embedded model's do: it prefers "8" to
+    "9" (about 2.7 to 1) and then "03" whatever came before. Plain decoding writes 8.03; consistent
+    numbers write 8.93, its best decimals near the 8/9 boundary the model leaned to."""
+    import torch
+
+    model = build_embedded_model(TINY_MODEL, paper_tokenizer, seed=0).eval()
+    bias = torch.zeros(model.config.vocab_size)
+    # "93" is an integer token too, but no neighbour of "8": it does not disturb the 8/9 split.
+    for text, value in {"8": 100.0, "9": 99.0, "03": 100.0, "93": 99.5}.items():
+        bias[_token(paper_tokenizer, text)] = value
+    model.lm_head.register_forward_hook(lambda module, inputs, output: output + bias)
+    prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:3]]
+    sampling = TrajectorySampling(samples, temperature=0.05) if samples > 1 else None
+
+    def trajectories(consistent):
+        backend = LocalBackend(model, paper_tokenizer, sampling=sampling, consistent_numbers=consistent)
+        return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)], backend.stats
+
+    plain, plain_stats = trajectories(False)
+    consistent, stats = trajectories(True)
+    assert all(np.allclose(t, 8.03) for t in plain) and plain_stats.windowed_numbers == 0, plain
+    assert all(np.allclose(t, 8.93) for t in consistent), consistent
+    assert stats.windowed_numbers == 12 * len(prompts) * samples

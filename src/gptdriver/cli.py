@@ -151,6 +151,46 @@ def simulate(
     )
 
 
+@app.command()
+def kinematics(
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write (atomically)."),
+    frames: int = typer.Option(5000, "--frames", help="Frames to write; each is its own scene."),
+    seed: int = typer.Option(0, "--seed", help="The same seed writes the same frames."),
+    max_speed: float = typer.Option(35.0, "--max-speed", help="Speeds are drawn uniformly in [0, this] m/s."),
+    min_acceleration: float = typer.Option(-5.0, "--min-acceleration", help="Hardest braking drawn, m/s^2."),
+    max_acceleration: float = typer.Option(3.0, "--max-acceleration", help="Hardest acceleration drawn, m/s^2."),
+    max_yaw_rate: float = typer.Option(
+        0.5, "--max-yaw-rate", help="Largest |yaw rate| drawn, rad/s; capped so lateral acceleration stays under 4 m/s^2."
+    ),
+    straight_fraction: float = typer.Option(0.5, "--straight-fraction", help="Share of frames with yaw rate 0."),
+    val_fraction: float = typer.Option(0.05, "--val-fraction", help="Share of frames in the val split."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
+) -> None:
+    """Write synthetic kinematics frames for numeracy pretraining: an ego alone on an empty road.
+
+    Each ego keeps a constant acceleration and yaw rate from 2 s before the frame to 3 s after it,
+    so its future follows exactly from the ego state in the prompt: the frames teach the model the
+    arithmetic of a rollout and nothing else. Merge them into a corpus and train on both:
+
+    gptdriver kinematics --frames 5000 --out data/kinematics
+    gptdriver merge data/highway data/kinematics --out data/mixed
+    """
+    from gptdriver.sources.kinematics import KinematicsConfig, write_kinematics_dataset
+
+    config = KinematicsConfig.from_options(
+        frames=frames,
+        seed=seed,
+        max_speed=max_speed,
+        min_acceleration=min_acceleration,
+        max_acceleration=max_acceleration,
+        max_yaw_rate=max_yaw_rate,
+        straight_fraction=straight_fraction,
+        val_fraction=val_fraction,
+    )
+    write_kinematics_dataset(config, out, overwrite=overwrite)
+    console.print(f"wrote {frames} kinematics frames to {out}", highlight=False)
+
+
 # ---------------------------------------------------------------------------------------------
 # Import: recorded driving (NGSIM through CommonRoad)
 # ---------------------------------------------------------------------------------------------
@@ -922,6 +962,11 @@ def plan(
     reasoning: bool | None = typer.Option(None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as the run was trained)."),
     batch_size: int = typer.Option(32, "--batch-size", min=1, help="Frames decoded together."),
     constrained: bool = typer.Option(True, "--constrained/--no-constrained", help="Force the trajectory's format, so every answer parses."),
+    consistent_numbers: bool = typer.Option(
+        True, "--consistent-numbers/--no-consistent-numbers",
+        help="Constrained decoding: where the model splits a number's integer between two neighbours (8 or 9), keep "
+        "its decimals near their boundary (9.01, not 9.97).",
+    ),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
     sample: int | None = typer.Option(
         None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
@@ -985,7 +1030,7 @@ def plan(
     else:
         planner = load_language_planner(
             model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
-            sampling=sampling,
+            sampling=sampling, consistent_numbers=consistent_numbers,
         )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
@@ -1004,6 +1049,7 @@ def plan(
     console.print(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
+        + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
         + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else ""),
         highlight=False,
         soft_wrap=True,

@@ -15,6 +15,15 @@ that format one token at a time:
 At a choice, :meth:`TrajectoryGrammar.allowed` gives the token ids the format permits; the decoder
 takes the best of them, so whatever the model's weights, the text parses.
 
+**Consistent numbers.** The model chooses a number's integer part before its decimals, and the
+embedded model's decimals barely depend on the integer it chose: they are a mixture over the
+integers it considered. Near an integer boundary this writes numbers the model never meant. With
+the true 8.98 it put 72 % on "9" and 26 % on "8", then wrote "97" after the "9": 9.97, a metre off,
+and the rest of the trajectory followed that first step. :meth:`TrajectoryGrammar.split_window`
+reads such a split: when an adjacent alternative keeps real probability, the value the model
+believes in lies near the boundary between the two, so the rest of the number is kept to the half
+of the chosen bucket that touches it (9.00 to 9.49 here).
+
 The pieces are tokenized one by one. With the embedded tokenizer, which never merges across them,
 that is exactly how the training text is tokenized; with another tokenizer the text is still the
 valid format, in possibly unusual tokens.
@@ -33,6 +42,11 @@ from gptdriver.language import formatting
 from gptdriver.language.reasoning import TRAJECTORY_HEADER
 
 MAX_INTEGER = 99  # |coordinate| < 100 m: the parser's limit
+# A split between adjacent buckets (see split_window): the neighbour keeps at least this share of
+# the probability, and several times what the bucket's other neighbour keeps, so the belief leans
+# one way rather than being merely wide.
+MIN_SPLIT_PROBABILITY = 0.1
+ONE_SIDED_RATIO = 3.0
 
 
 @dataclass(frozen=True)
@@ -56,8 +70,10 @@ class TrajectoryGrammar:
         self._n_slots = len(pieces) + 2 * steps
         self._children: list[dict[int, int]] = [{}]
         self._leaf: list[bool] = [False]
+        self._span: list[list[float]] = [[np.inf, -np.inf]]  # per node: the least and greatest number below it
         self._build_number_trie()
         self._allowed: dict = {}  # trie node -> (K,) tensor of its children's token ids
+        self._child_spans: dict = {}  # trie node -> (K,) lows and highs of its children, as allowed() orders them
         self.header_ids = self.tokenize(TRAJECTORY_HEADER + "\n")  # written after the reasoning
         self.newline_ids = self.tokenize("\n")
         self._check_round_trip(steps)
@@ -72,7 +88,8 @@ class TrajectoryGrammar:
             for integer in range(MAX_INTEGER + 1)
             for fraction in range(10**self.decimals)
         ]
-        for ids in self._tokenizer(numbers, add_special_tokens=False)["input_ids"]:
+        for text, ids in zip(numbers, self._tokenizer(numbers, add_special_tokens=False)["input_ids"]):
+            value = float(text)
             node = 0
             for token in ids:
                 child = self._children[node].get(token)
@@ -81,7 +98,10 @@ class TrajectoryGrammar:
                     self._children[node][token] = child
                     self._children.append({})
                     self._leaf.append(False)
+                    self._span.append([np.inf, -np.inf])
                 node = child
+                span = self._span[node]
+                span[0], span[1] = min(span[0], value), max(span[1], value)
             self._leaf[node] = True
         if any(leaf and children for leaf, children in zip(self._leaf, self._children)):
             raise GptDriverError("the tokenizer writes one number as the start of another; cannot constrain decoding")
@@ -132,15 +152,64 @@ class TrajectoryGrammar:
                 break
         return tokens, GrammarState(slot, node)
 
-    def allowed(self, state: GrammarState):
-        """(K,) int64 tensor of the token ids the format permits at a choice."""
+    def allowed(self, state: GrammarState, window: tuple[float, float] | None = None):
+        """(K,) int64 tensor of the token ids the format permits at a choice; with ``window``
+        (from :meth:`split_window`), only those that can still end inside it (all, if none can)."""
         import torch
 
         ids = self._allowed.get(state.node)
         if ids is None:
             ids = torch.tensor(sorted(self._children[state.node]), dtype=torch.long)
             self._allowed[state.node] = ids
-        return ids
+        if window is None:
+            return ids
+        lows, highs = self._spans(state.node)
+        inside = (lows <= window[1]) & (highs >= window[0])
+        return ids[torch.from_numpy(inside)] if inside.any() else ids
+
+    def _spans(self, node: int) -> tuple[np.ndarray, np.ndarray]:
+        spans = self._child_spans.get(node)
+        if spans is None:
+            children = self._children[node]
+            spans = np.array([self._span[children[token]] for token in sorted(children)]).T
+            self._child_spans[node] = spans
+        return spans[0], spans[1]
+
+    def split_window(self, state: GrammarState, allowed, probabilities, token: int) -> tuple[float, float] | None:
+        """The values the rest of this number must keep to, after ``token`` was chosen at ``state``
+        from ``allowed`` with the model's ``probabilities`` (aligned with ``allowed``); None when
+        the choice was not a one-sided split between adjacent buckets.
+
+        Buckets are the value ranges below each choice ("9": 9.00 to 9.99, "-": every negative
+        number). Where they overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx) there are no
+        adjacent buckets and no window. The window is centred on the boundary between the chosen
+        bucket and its neighbour, as wide as the narrower of the two: "9" against "8" gives
+        [8.495, 9.495], "0" against "-" gives [-0.5, 0.5].
+        """
+        all_ids = self.allowed(state)
+        lows, highs = self._spans(state.node)
+        # ``allowed`` is a subset of the node's children in the same (sorted) order.
+        keep = np.isin(all_ids.numpy(), allowed.numpy())
+        lows, highs = lows[keep], highs[keep]
+        probabilities = np.asarray(probabilities, dtype=np.float64)
+        order = np.argsort(lows, kind="stable")
+        lows, highs, probabilities = lows[order], highs[order], probabilities[order]
+        if np.any(highs[:-1] > lows[1:]):
+            return None
+        chosen = int(np.flatnonzero(allowed.numpy()[order] == token)[0])
+        sides = [k for k in (chosen - 1, chosen + 1) if 0 <= k < len(order)]
+        if not sides:
+            return None
+        neighbour = max(sides, key=lambda k: probabilities[k])
+        other = max((probabilities[k] for k in sides if k != neighbour), default=0.0)
+        lean = probabilities[neighbour]
+        if lean < MIN_SPLIT_PROBABILITY or lean < ONE_SIDED_RATIO * other:
+            return None
+        lower, upper = sorted((chosen, neighbour))
+        boundary = (highs[lower] + lows[upper]) / 2
+        step = 10.0**-self.decimals
+        half = min(highs[k] - lows[k] + step for k in (chosen, neighbour)) / 2
+        return boundary - half, boundary + half
 
     def advance(self, state: GrammarState, token: int) -> GrammarState:
         """The state after choosing ``token`` (one of :meth:`allowed`); KeyError otherwise."""

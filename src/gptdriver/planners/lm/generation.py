@@ -42,15 +42,17 @@ _SPARE_POSITIONS = 128  # room a KV buffer keeps for the tokens still to come
 @dataclass
 class DecodeStats:
     """What a decode cost: model calls (forward passes, prefill included), tokens fed through the
-    model, tokens chosen by a model call and tokens the format forced without one."""
+    model, tokens chosen by a model call and tokens the format forced without one; and how many
+    numbers consistent-number decoding kept to a window (see ``TrajectoryGrammar.split_window``)."""
 
     model_calls: int = 0
     fed_tokens: int = 0
     chosen_tokens: int = 0
     forced_tokens: int = 0
+    windowed_numbers: int = 0
 
     def add(self, other: "DecodeStats") -> None:
-        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens"):
+        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -99,6 +101,8 @@ class _Row:
     free_tokens: int = 0
     generator: object | None = None  # torch.Generator of a sampled trajectory; None: greedy
     forked: bool = False
+    window: tuple[float, float] | None = None  # values the number at ``window_slot`` must keep to
+    window_slot: int = -1
 
 
 def new_cache(model):
@@ -208,6 +212,7 @@ def decode(
     prefix: list[int] | None = None,
     prefix_cache: PrefixCache | None = None,
     sampling: TrajectorySampling | None = None,
+    consistent_numbers: bool = True,
 ) -> tuple[list[list[int]], DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
@@ -218,14 +223,18 @@ def decode(
         without reasoning the answer starts with the trajectory list).
     max_new_tokens: the budget of free tokens per row.
     prefix: token ids every prompt starts with, whose cache ``prefix_cache`` holds.
+    consistent_numbers: keep a number whose integer the model split between two neighbours to the
+        values near their boundary (see :mod:`gptdriver.planners.lm.constrained`).
     """
     import torch
 
     with torch.inference_mode():
-        return _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling)
+        return _decode(
+            model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers
+        )
 
 
-def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling):
+def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers):
     import torch
 
     if sampling is not None and grammar is None:
@@ -275,7 +284,7 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
             else:
                 group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
                 for member in group:
-                    _constrained_step(rows[member], logits[j], grammar, stats, sampling)
+                    _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers)
             for member in group:
                 if rows[member].mode != _DONE:
                     keep.append(j)
@@ -359,17 +368,28 @@ def _enter_grammar(row: _Row, header: list[int], grammar: TrajectoryGrammar, sta
     stats.forced_tokens += len(header) + len(forced)
 
 
-def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats, sampling) -> None:
-    allowed = grammar.allowed(row.state)
-    if row.generator is None:
-        choice = int(logits[allowed].argmax())
-    else:
-        import torch
+def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats, sampling, consistent: bool) -> None:
+    import torch
 
-        probabilities = torch.softmax(logits[allowed] / sampling.temperature, dim=-1)
+    window = row.window if row.window_slot == row.state.slot else None
+    allowed = grammar.allowed(row.state, window)
+    scores = logits[allowed]
+    if row.generator is None:
+        choice = int(scores.argmax())
+    else:
+        probabilities = torch.softmax(scores / sampling.temperature, dim=-1)
         choice = int(torch.multinomial(probabilities, 1, generator=row.generator))
     token = int(allowed[choice])
     stats.chosen_tokens += 1
+    if consistent:
+        split = grammar.split_window(row.state, allowed, torch.softmax(scores, dim=-1), token)
+        if split is not None:
+            if window is None:
+                stats.windowed_numbers += 1
+            else:  # a finer split within the same number narrows its window
+                low, high = max(window[0], split[0]), min(window[1], split[1])
+                split = (low, high) if low <= high else window
+            row.window, row.window_slot = split, row.state.slot
     forced, row.state = grammar.forced(grammar.advance(row.state, token))
     row.generated += [token, *forced]
     row.pending = [token, *forced]

@@ -40,6 +40,8 @@ class LocalBackend:
     sampling: sample the trajectory (the median of ``sampling.samples``); None: greedy.
     decimals: of the trajectory's numbers, as the model was trained to write them
         (``PromptConfig.decimals``).
+    consistent_numbers: with constrained decoding, keep a number whose integer the model split
+        between two neighbours near their boundary (see :mod:`~gptdriver.planners.lm.constrained`).
     """
 
     def __init__(
@@ -53,6 +55,7 @@ class LocalBackend:
         max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
         sampling: TrajectorySampling | None = None,
         decimals: int = formatting.DECIMALS,
+        consistent_numbers: bool = True,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
@@ -68,6 +71,7 @@ class LocalBackend:
         self.max_new_tokens = max_new_tokens
         self.sampling = sampling
         self.decimals = decimals
+        self.consistent_numbers = consistent_numbers
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -161,6 +165,7 @@ class LocalBackend:
             prefix=prefix,
             prefix_cache=self._prefix_cache,
             sampling=self.sampling,
+            consistent_numbers=self.consistent_numbers,
         )
         self.stats.add(stats)
         per_prompt = self.sampling.samples if self.sampling else 1

@@ -280,7 +280,16 @@ def test_no_window_where_buckets_overlap(frames):
     grammar = TrajectoryGrammar(tokenizer)
     _, state = grammar.forced(grammar.start())
     allowed, p = _choice_probabilities(grammar, tokenizer, state, {"1": 0.6, "2": 0.35})
-    assert grammar.split_window(state, allowed, p, _token(tokenizer, "1")) is None
+    one = _token(tokenizer, "1")
+    assert grammar.split_window(state, allowed, p, one) is None
+    # After that "1", "." (1.xx) and "0" (10.xx) are next to each other in order but do not touch.
+    after_one = grammar.advance(state, one)
+    allowed, p = _choice_probabilities(grammar, tokenizer, after_one, {".": 0.6, "0": 0.35})
+    assert grammar.split_window(after_one, allowed, p, _token(tokenizer, ".")) is None
+    # Its tenths do touch: 1.0x against 1.1x keeps the hundredths near 1.10.
+    _, tenths = grammar.forced(grammar.advance(after_one, _token(tokenizer, ".")))
+    allowed, p = _choice_probabilities(grammar, tokenizer, tenths, {"1": 0.6, "0": 0.35})
+    assert grammar.split_window(tenths, allowed, p, _token(tokenizer, "1")) == pytest.approx((1.045, 1.145))
 
 
 @pytest.mark.parametrize("samples", [1, 4])

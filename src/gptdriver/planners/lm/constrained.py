@@ -181,8 +181,9 @@ class TrajectoryGrammar:
         the choice was not a one-sided split between adjacent buckets.
 
         Buckets are the value ranges below each choice ("9": 9.00 to 9.99, "-": every negative
-        number). Where they overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx) there are no
-        adjacent buckets and no window. The window is centred on the boundary between the chosen
+        number). Where they overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx), or do not
+        touch (after that "1", "." leads to 1.xx and "0" to 10.xx), there is no boundary and no
+        window. The window is centred on the boundary between the chosen
         bucket and its neighbour, as wide as the narrower of the two: "9" against "8" gives
         [8.495, 9.495], "0" against "-" gives [-0.5, 0.5].
         """
@@ -206,8 +207,10 @@ class TrajectoryGrammar:
         if lean < MIN_SPLIT_PROBABILITY or lean < ONE_SIDED_RATIO * other:
             return None
         lower, upper = sorted((chosen, neighbour))
-        boundary = (highs[lower] + lows[upper]) / 2
         step = 10.0**-self.decimals
+        if lows[upper] - highs[lower] > 1.5 * step:  # next in order, but not touching: "1." and "10"
+            return None
+        boundary = (highs[lower] + lows[upper]) / 2
         half = min(highs[k] - lows[k] + step for k in (chosen, neighbour)) / 2
         return boundary - half, boundary + half
 

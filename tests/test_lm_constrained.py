@@ -190,6 +190,26 @@ def test_sampled_trajectories_share_the_greedy_reasoning_and_its_cache(model, to
     assert other_seed != sampled
 
 
+def test_sampled_reasoning_forks_after_the_prompt(model, tokenizer, frames):
+    grammar = TrajectoryGrammar(tokenizer)
+    prompts = [prompt_ids(tokenizer, chat_prompt(f.observation, ENCODER)) for f in frames[:3]]
+    options = dict(grammar=grammar, reasoning=True, max_new_tokens=10)
+    sampling = TrajectorySampling(samples=4, temperature=1.0, seed=7, reasoning=True)
+    sampled, stats = decode(model, tokenizer, prompts, sampling=sampling, **options)
+    assert len(sampled) == 4 * len(prompts)
+    texts = [tokenizer.decode(ids) for ids in sampled]
+    assert all(parse_output(text).ok for text in texts)
+    # Each sample writes its own reasoning: an untrained model at temperature 1 writes different ones.
+    for p in range(len(prompts)):
+        reasonings = {text.rpartition("Trajectory:")[0] for text in texts[4 * p : 4 * p + 4]}
+        assert len(reasonings) > 1
+    # The prompt is fed once and its cache copied, not fed four times.
+    _, replicated = decode(model, tokenizer, [p for p in prompts for _ in range(4)], **options)
+    assert stats.fed_tokens < replicated.fed_tokens
+    # Seeded by the prompt: one prompt alone samples the same answers.
+    assert decode(model, tokenizer, prompts[1:2], sampling=sampling, **options)[0] == sampled[4:8]
+
+
 def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, frames):
     from gptdriver.language.consensus import median_trajectory
 

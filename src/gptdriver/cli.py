@@ -974,6 +974,10 @@ def plan(
     max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Free-text budget per answer (default 384)."),
     samples: int = _SAMPLES,
     temperature: float = _TEMPERATURE,
+    sample_reasoning: bool = typer.Option(
+        False, "--sample-reasoning", help="With --samples: sample each answer's reasoning too, so samples may choose other "
+        "meta actions (default: one greedy reasoning that all sampled trajectories follow)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -1015,7 +1019,9 @@ def plan(
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
     from gptdriver.planners.lm.generation import sampling_for
 
-    sampling = sampling_for(samples, temperature, seed)
+    if sample_reasoning and samples == 1:
+        raise GptDriverError("--sample-reasoning needs --samples K with K > 1")
+    sampling = sampling_for(samples, temperature, seed, reasoning=sample_reasoning)
     backend = None
     if samples > 1 and model.startswith("openai:"):
         raise GptDriverError("--samples works with local models; openai: models decode on their server")
@@ -1050,7 +1056,8 @@ def plan(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
-        + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else ""),
+        + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else "")
+        + (" (reasoning sampled too)" if sample_reasoning else ""),
         highlight=False,
         soft_wrap=True,
     )

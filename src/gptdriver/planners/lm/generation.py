@@ -62,11 +62,14 @@ class TrajectorySampling:
 
     seed: with the prompt's token ids, seeds each sample's own generator, so a prompt's samples
     are the same whatever batch it is decoded in.
+    reasoning: sample the reasoning too, so each sample may pick another meta action; False keeps
+    one greedy reasoning that every sampled trajectory follows.
     """
 
     samples: int = 1
     temperature: float = 0.6  # stage-3 checkpoint, median of 8: 1.40 m avg L2 at 0.6, 1.47 m at 1.0
     seed: int = 0
+    reasoning: bool = False
 
     def __post_init__(self):
         if self.samples < 1:
@@ -82,10 +85,10 @@ class TrajectorySampling:
         return torch.Generator().manual_seed(seed)
 
 
-def sampling_for(samples: int, temperature: float = TrajectorySampling.temperature, seed: int = 0):
+def sampling_for(samples: int, temperature: float = TrajectorySampling.temperature, seed: int = 0, reasoning: bool = False):
     """What ``--samples K`` means: None (greedy decoding) for K = 1, else a
     :class:`TrajectorySampling`. The settings are checked either way."""
-    sampling = TrajectorySampling(samples, temperature, seed)
+    sampling = TrajectorySampling(samples, temperature, seed, reasoning)
     return sampling if samples > 1 else None
 
 
@@ -216,7 +219,8 @@ def decode(
 ) -> tuple[list[list[int]], DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
-    greedy reasoning and differ in their sampled trajectories. Sampling needs a grammar.
+    greedy reasoning and differ in their sampled trajectories (with ``sampling.reasoning``, they
+    fork after the prompt and sample the reasoning too). Sampling needs a grammar.
 
     grammar: constrain the trajectory (None: free text until end-of-sequence).
     reasoning: let the model write free text before the trajectory (only matters with a grammar;
@@ -279,8 +283,12 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
             row = rows[r]
             row.length += len(row.pending)
             if row.mode == _FREE:
-                _free_step(row, greedy[j], grammar, tokenizer, stop_ids, max_new_tokens, stats)
                 group = [r]
+                if sampling and sampling.reasoning:
+                    group = _fork(rows, r, prompts[row.prompt], sampling) if not row.forked else [r]
+                for member in group:
+                    token = greedy[j] if rows[member].generator is None else _sample(logits[j], rows[member], sampling)
+                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats)
             else:
                 group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
                 for member in group:
@@ -301,7 +309,8 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
 
 
 def _fork(rows: list[_Row], r: int, prompt: list[int], sampling: TrajectorySampling) -> list[int]:
-    """Split row ``r``, about to choose its first number, into ``sampling.samples`` rows (appended
+    """Split row ``r``, about to choose its first sampled token (the trajectory's first number, or
+    with ``sampling.reasoning`` the answer's first token), into ``sampling.samples`` rows (appended
     to ``rows``), each with its own generator. Returns their indices, ``r`` first."""
     row = rows[r]
     row.forked, row.generator = True, sampling.generator(prompt, 0)
@@ -312,6 +321,14 @@ def _fork(rows: list[_Row], r: int, prompt: list[int], sampling: TrajectorySampl
         rows.append(clone)
         group.append(len(rows) - 1)
     return group
+
+
+def _sample(scores, row: _Row, sampling: TrajectorySampling) -> int:
+    """Draw an index of ``scores`` (logits) at the sampling temperature, with the row's generator."""
+    import torch
+
+    probabilities = torch.softmax(scores / sampling.temperature, dim=-1)
+    return int(torch.multinomial(probabilities, 1, generator=row.generator))
 
 
 def _stop_ids(model, tokenizer) -> set[int]:
@@ -374,11 +391,7 @@ def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: Deco
     window = row.window if row.window_slot == row.state.slot else None
     allowed = grammar.allowed(row.state, window)
     scores = logits[allowed]
-    if row.generator is None:
-        choice = int(scores.argmax())
-    else:
-        probabilities = torch.softmax(scores / sampling.temperature, dim=-1)
-        choice = int(torch.multinomial(probabilities, 1, generator=row.generator))
+    choice = int(scores.argmax()) if row.generator is None else _sample(scores, row, sampling)
     token = int(allowed[choice])
     stats.chosen_tokens += 1
     if consistent:

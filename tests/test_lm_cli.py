@@ -67,6 +67,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{run}", "--samples", "4", "--no-constrained"], "need constrained decoding"),
         (["plan", "--model", "{run}", "--samples", "4", "--temperature", "0"], "temperature must be positive"),
         (["plan", "--model", "openai:gpt-4o", "--samples", "4"], "--samples works with local models"),
+        (["plan", "--model", "{run}", "--sample-reasoning"], "--sample-reasoning needs --samples"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
         (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
@@ -120,6 +121,19 @@ def test_plan_samples_writes_the_median_of_sampled_trajectories(run_dir, data, t
     assert all(median[t].valid and median[t].meta_action == plain[t].meta_action for t in plain)  # one greedy reasoning
     assert any(not np.allclose(median[t].trajectory, plain[t].trajectory) for t in plain)
     assert all(np.allclose(median[t].trajectory, repeat[t].trajectory) for t in plain)  # seeded, whatever the batch
+
+
+def test_plan_reports_consistent_numbers_and_samples_reasoning_on_request(run_dir, data, tmp_path, capsys):
+    common = ["plan", "--model", str(run_dir), "--data", str(data), "--limit", "3"]
+    assert main([*common, "--out", str(tmp_path / "on.jsonl")]) == 0
+    assert "numbers kept near a boundary" in capsys.readouterr().out
+    assert main([*common, "--out", str(tmp_path / "off.jsonl"), "--no-consistent-numbers"]) == 0
+    assert "near a boundary" not in capsys.readouterr().out
+    sampled = tmp_path / "sampled.jsonl"
+    assert main([*common, "--out", str(sampled), "--samples", "4", "--temperature", "2", "--sample-reasoning"]) == 0
+    assert "reasoning sampled too" in capsys.readouterr().out
+    # This run answers without reasoning; test_lm_constrained checks that sampled reasonings differ.
+    assert len(read_predictions(sampled)) == 3 and all(p.valid for p in read_predictions(sampled).values())
 
 
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):

@@ -183,9 +183,9 @@ class TrajectoryGrammar:
         Buckets are the value ranges below each choice ("9": 9.00 to 9.99, "-": every negative
         number). Where they overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx), or do not
         touch (after that "1", "." leads to 1.xx and "0" to 10.xx), there is no boundary and no
-        window. The window is centred on the boundary between the chosen
-        bucket and its neighbour, as wide as the narrower of the two: "9" against "8" gives
-        [8.495, 9.495], "0" against "-" gives [-0.5, 0.5].
+        window. The window is centred on the boundary between the chosen bucket and its
+        neighbour, as wide as the narrower of the two: "9" against "8" gives [8.495, 9.495], "0"
+        against "-" gives [-0.5, 0.5].
         """
         all_ids = self.allowed(state)
         lows, highs = self._spans(state.node)

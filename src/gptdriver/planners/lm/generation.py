@@ -283,9 +283,8 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
             row = rows[r]
             row.length += len(row.pending)
             if row.mode == _FREE:
-                group = [r]
-                if sampling and sampling.reasoning:
-                    group = _fork(rows, r, prompts[row.prompt], sampling) if not row.forked else [r]
+                fork = sampling is not None and sampling.reasoning and not row.forked
+                group = _fork(rows, r, prompts[row.prompt], sampling) if fork else [r]
                 for member in group:
                     token = greedy[j] if rows[member].generator is None else _sample(logits[j], rows[member], sampling)
                     _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats)

@@ -123,10 +123,16 @@ def test_plan_samples_writes_the_median_of_sampled_trajectories(run_dir, data, t
     assert all(np.allclose(median[t].trajectory, repeat[t].trajectory) for t in plain)  # seeded, whatever the batch
 
 
-def test_plan_reports_consistent_numbers_and_samples_reasoning_on_request(run_dir, data, tmp_path, capsys):
+def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_dir, data, tmp_path, capsys):
     common = ["plan", "--model", str(run_dir), "--data", str(data), "--limit", "3"]
     assert main([*common, "--out", str(tmp_path / "on.jsonl")]) == 0
-    assert "numbers kept near a boundary" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "numbers kept near a boundary" in out and "numbers at the median" in out
+    assert main([*common, "--out", str(tmp_path / "mode.jsonl"), "--mode-numbers"]) == 0
+    assert "numbers at the median" not in capsys.readouterr().out
+    median, mode = (read_predictions(tmp_path / name) for name in ("on.jsonl", "mode.jsonl"))
+    # This barely trained model's beliefs are wide: its medians and modes part somewhere.
+    assert any(not np.allclose(median[t].trajectory, mode[t].trajectory) for t in median)
     assert main([*common, "--out", str(tmp_path / "off.jsonl"), "--no-consistent-numbers"]) == 0
     assert "near a boundary" not in capsys.readouterr().out
     sampled = tmp_path / "sampled.jsonl"

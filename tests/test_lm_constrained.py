@@ -329,7 +329,8 @@ def test_decoding_with_consistent_numbers_writes_the_boundary_value(paper_tokeni
     sampling = TrajectorySampling(samples, temperature=0.05) if samples > 1 else None
 
     def trajectories(consistent):
-        backend = LocalBackend(model, paper_tokenizer, sampling=sampling, consistent_numbers=consistent)
+        # Mode numbers: "93" holds 30 % above "9", so a median would look past the 8/9 split.
+        backend = LocalBackend(model, paper_tokenizer, sampling=sampling, consistent_numbers=consistent, median_numbers=False)
         return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)], backend.stats
 
     plain, plain_stats = trajectories(False)
@@ -337,3 +338,60 @@ def test_decoding_with_consistent_numbers_writes_the_boundary_value(paper_tokeni
     assert all(np.allclose(t, 8.03) for t in plain) and plain_stats.windowed_numbers == 0, plain
     assert all(np.allclose(t, 8.93) for t in consistent), consistent
     assert stats.windowed_numbers == 12 * len(prompts) * samples
+
+
+@pytest.mark.parametrize(
+    ("weights", "median"),
+    [
+        ({"8": 0.4, "9": 0.3, "12": 0.3}, "9"),  # the mode is 8; half the belief lies at 9 or below
+        ({"-": 0.45, "0": 0.1, "1": 0.45}, "0"),  # split between signs: the median is near zero
+        ({"3": 0.9, "4": 0.1}, "3"),  # a confident bucket is its own median
+    ],
+)
+def test_the_median_choice_is_the_bucket_where_half_the_belief_is_reached(paper_tokenizer, weights, median):
+    grammar = TrajectoryGrammar(paper_tokenizer)
+    _, state = grammar.forced(grammar.start())
+    allowed, p = _choice_probabilities(grammar, paper_tokenizer, state, weights)
+    assert int(allowed[grammar.median_choice(state, allowed, p)]) == _token(paper_tokenizer, median)
+
+
+def test_the_median_choice_orders_negative_buckets_by_value(paper_tokenizer):
+    """After "-", "-5" (-5.99 .. -5.00) comes before "-2": the median of -5 (0.3), -3 (0.3) and
+    -2 (0.4) is -3, though a token-id order would put them otherwise."""
+    grammar = TrajectoryGrammar(paper_tokenizer)
+    _, state = grammar.forced(grammar.start())
+    _, negative = grammar.forced(grammar.advance(state, _token(paper_tokenizer, "-")))
+    allowed, p = _choice_probabilities(grammar, paper_tokenizer, negative, {"5": 0.3, "3": 0.3, "2": 0.4})
+    assert int(allowed[grammar.median_choice(negative, allowed, p)]) == _token(paper_tokenizer, "3")
+
+
+def test_no_median_choice_where_buckets_overlap(frames):
+    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split="digits", word_vocab_size=TINY_WORD_VOCAB))
+    grammar = TrajectoryGrammar(tokenizer)
+    _, state = grammar.forced(grammar.start())
+    allowed, p = _choice_probabilities(grammar, tokenizer, state, {"1": 0.6, "2": 0.35})
+    assert grammar.median_choice(state, allowed, p) is None
+
+
+def test_median_numbers_write_the_median_of_a_wide_belief(paper_tokenizer, frames):
+    """A model that puts 40 % on "8", 30 % on "9" and 30 % on "12", then "03": its most likely
+    integer is 8, but half its belief lies at 9 or above. Mode decoding writes 8.03, median
+    decoding 9.03; sampled rows are left to their draws."""
+    import torch
+
+    model = build_embedded_model(TINY_MODEL, paper_tokenizer, seed=0).eval()
+    bias = torch.zeros(model.config.vocab_size)
+    for text, value in {"8": 100.0, "9": 100 + np.log(0.75), "12": 100 + np.log(0.75), "03": 101.0}.items():
+        bias[_token(paper_tokenizer, text)] = value
+    model.lm_head.register_forward_hook(lambda module, inputs, output: output + bias)
+    prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:3]]
+
+    def trajectories(median, sampling=None):
+        backend = LocalBackend(model, paper_tokenizer, consistent_numbers=False, median_numbers=median, sampling=sampling)
+        return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)]
+
+    assert all(np.allclose(t, 8.03) for t in trajectories(False))
+    assert all(np.allclose(t, 9.03) for t in trajectories(True))
+    # Sampled rows keep to their draws: the same seeds give the same samples either way.
+    sampling = TrajectorySampling(4, temperature=1.0)
+    assert np.array_equal(np.stack(trajectories(True, sampling)), np.stack(trajectories(False, sampling)))

@@ -967,6 +967,11 @@ def plan(
         help="Constrained decoding: where the model splits a number's integer between two neighbours (8 or 9), keep "
         "its decimals near their boundary (9.01, not 9.97).",
     ),
+    median_numbers: bool = typer.Option(
+        True, "--median-numbers/--mode-numbers",
+        help="Greedy constrained decoding: write each part of a number (sign, integer, decimals) at the median of the "
+        "model's belief over its values, not at its most likely token (with 40 % on 8, 30 % on 9 and 30 % on 12: 9).",
+    ),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
     sample: int | None = typer.Option(
         None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
@@ -991,10 +996,10 @@ def plan(
     models, a ledger of tokens and cost sits beside the predictions (OUT.ledger.jsonl), so a rerun
     never pays twice for a frame.
 
-    Batched greedy decoding with a KV cache, the trajectory constrained to its format. With
-    --samples K the reasoning is written once and the trajectory sampled K times from the same
-    cache; the answer keeps their median, which scores better than greedy (K times the trajectory's
-    decoding cost). Each frame's record holds the trajectory (null and the reason when the answer
+    Batched greedy decoding with a KV cache, the trajectory constrained to its format and each of
+    its numbers written at the median of the model's belief. With --samples K the reasoning is
+    written once and the trajectory sampled K times from the same cache; the answer keeps their
+    median (K times the trajectory's decoding cost; on the shipped checkpoint it scores as greedy does). Each frame's record holds the trajectory (null and the reason when the answer
     did not parse), the text, token counts and latency.
 
     Example: gptdriver plan --model runs/lm --data runs/highway --split val --out runs/lm-val.jsonl
@@ -1036,7 +1041,7 @@ def plan(
     else:
         planner = load_language_planner(
             model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
-            sampling=sampling, consistent_numbers=consistent_numbers,
+            sampling=sampling, consistent_numbers=consistent_numbers, median_numbers=median_numbers,
         )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
@@ -1056,6 +1061,7 @@ def plan(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
+        + (", numbers at the median of the model's belief" if backend is None and constrained and median_numbers and samples == 1 else "")
         + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else "")
         + (" (reasoning sampled too)" if sample_reasoning else ""),
         highlight=False,

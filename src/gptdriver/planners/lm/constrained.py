@@ -24,6 +24,14 @@ reads such a split: when an adjacent alternative keeps real probability, the val
 believes in lies near the boundary between the two, so the rest of the number is kept to the half
 of the chosen bucket that touches it (9.00 to 9.49 here).
 
+**Median numbers.** Greedy decoding takes the most likely token at each choice: the mode of the
+model's belief, where the planner is scored on distance, which the median of that belief serves
+better. The buckets of a choice have a value order ("-" below "0" below "1" ... below "99"; "00"
+below "01" ... for the decimals), so :meth:`TrajectoryGrammar.median_choice` takes the bucket where
+their cumulative probability reaches one half: with 40 % on "8", 30 % on "9" and 30 % on "12", it
+writes 9, not 8. On all 2,745 val frames of the corpus this took the shipped checkpoint from
+1.31 m to 1.28 m average L2 (a scene bootstrap puts the gain between 0.01 and 0.05 m).
+
 The pieces are tokenized one by one. With the embedded tokenizer, which never merges across them,
 that is exactly how the training text is tokenized; with another tokenizer the text is still the
 valid format, in possibly unusual tokens.
@@ -175,6 +183,23 @@ class TrajectoryGrammar:
             self._child_spans[node] = spans
         return spans[0], spans[1]
 
+    def median_choice(self, state: GrammarState, allowed, probabilities) -> int | None:
+        """The index into ``allowed`` of the bucket holding the median of the model's belief: the
+        first, in value order, where the cumulative probability reaches one half. None where the
+        buckets overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx), so have no order."""
+        lows, highs = self._allowed_spans(state, allowed)
+        order = np.argsort(lows, kind="stable")
+        if np.any(highs[order][:-1] > lows[order][1:]):
+            return None
+        cumulative = np.cumsum(np.asarray(probabilities, dtype=np.float64)[order])
+        return int(order[min(np.searchsorted(cumulative, 0.5 * cumulative[-1]), len(order) - 1)])
+
+    def _allowed_spans(self, state: GrammarState, allowed) -> tuple[np.ndarray, np.ndarray]:
+        """The value spans of the children ``allowed`` (a subset of :meth:`allowed`, same order)."""
+        lows, highs = self._spans(state.node)
+        keep = np.isin(self.allowed(state).numpy(), allowed.numpy())
+        return lows[keep], highs[keep]
+
     def split_window(self, state: GrammarState, allowed, probabilities, token: int) -> tuple[float, float] | None:
         """The values the rest of this number must keep to, after ``token`` was chosen at ``state``
         from ``allowed`` with the model's ``probabilities`` (aligned with ``allowed``); None when
@@ -187,11 +212,7 @@ class TrajectoryGrammar:
         neighbour, as wide as the narrower of the two: "9" against "8" gives [8.495, 9.495], "0"
         against "-" gives [-0.5, 0.5].
         """
-        all_ids = self.allowed(state)
-        lows, highs = self._spans(state.node)
-        # ``allowed`` is a subset of the node's children in the same (sorted) order.
-        keep = np.isin(all_ids.numpy(), allowed.numpy())
-        lows, highs = lows[keep], highs[keep]
+        lows, highs = self._allowed_spans(state, allowed)
         probabilities = np.asarray(probabilities, dtype=np.float64)
         order = np.argsort(lows, kind="stable")
         lows, highs, probabilities = lows[order], highs[order], probabilities[order]

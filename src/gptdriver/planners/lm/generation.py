@@ -216,6 +216,7 @@ def decode(
     prefix_cache: PrefixCache | None = None,
     sampling: TrajectorySampling | None = None,
     consistent_numbers: bool = True,
+    median_numbers: bool = True,
 ) -> tuple[list[list[int]], DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
@@ -229,16 +230,21 @@ def decode(
     prefix: token ids every prompt starts with, whose cache ``prefix_cache`` holds.
     consistent_numbers: keep a number whose integer the model split between two neighbours to the
         values near their boundary (see :mod:`gptdriver.planners.lm.constrained`).
+    median_numbers: greedy rows choose each part of a number at the median of the model's belief
+        over its values, not at its most likely token (see :mod:`gptdriver.planners.lm.constrained`).
     """
     import torch
 
     with torch.inference_mode():
         return _decode(
-            model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers
+            model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling,
+            consistent_numbers, median_numbers,
         )
 
 
-def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers):
+def _decode(
+    model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers
+):
     import torch
 
     if sampling is not None and grammar is None:
@@ -291,7 +297,7 @@ def _decode(model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefi
             else:
                 group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
                 for member in group:
-                    _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers)
+                    _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers, median_numbers)
             for member in group:
                 if rows[member].mode != _DONE:
                     keep.append(j)
@@ -384,13 +390,19 @@ def _enter_grammar(row: _Row, header: list[int], grammar: TrajectoryGrammar, sta
     stats.forced_tokens += len(header) + len(forced)
 
 
-def _constrained_step(row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats, sampling, consistent: bool) -> None:
+def _constrained_step(
+    row: _Row, logits, grammar: TrajectoryGrammar, stats: DecodeStats, sampling, consistent: bool, median: bool
+) -> None:
     import torch
 
     window = row.window if row.window_slot == row.state.slot else None
     allowed = grammar.allowed(row.state, window)
     scores = logits[allowed]
-    choice = int(scores.argmax()) if row.generator is None else _sample(scores, row, sampling)
+    if row.generator is not None:
+        choice = _sample(scores, row, sampling)
+    else:
+        choice = grammar.median_choice(row.state, allowed, torch.softmax(scores, dim=-1)) if median else None
+        choice = int(scores.argmax()) if choice is None else choice
     token = int(allowed[choice])
     stats.chosen_tokens += 1
     if consistent:

@@ -42,6 +42,8 @@ class LocalBackend:
         (``PromptConfig.decimals``).
     consistent_numbers: with constrained decoding, keep a number whose integer the model split
         between two neighbours near their boundary (see :mod:`~gptdriver.planners.lm.constrained`).
+    median_numbers: with greedy constrained decoding, write each part of a number at the median of
+        the model's belief over its values rather than at its most likely token.
     """
 
     def __init__(
@@ -56,6 +58,7 @@ class LocalBackend:
         sampling: TrajectorySampling | None = None,
         decimals: int = formatting.DECIMALS,
         consistent_numbers: bool = True,
+        median_numbers: bool = True,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
@@ -72,6 +75,7 @@ class LocalBackend:
         self.sampling = sampling
         self.decimals = decimals
         self.consistent_numbers = consistent_numbers
+        self.median_numbers = median_numbers
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -166,6 +170,7 @@ class LocalBackend:
             prefix_cache=self._prefix_cache,
             sampling=self.sampling,
             consistent_numbers=self.consistent_numbers,
+            median_numbers=self.median_numbers,
         )
         self.stats.add(stats)
         per_prompt = self.sampling.samples if self.sampling else 1

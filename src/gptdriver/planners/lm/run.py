@@ -257,6 +257,7 @@ def load_language_planner(
     dtype: str = "auto",
     sampling=None,
     consistent_numbers: bool = True,
+    median_numbers: bool = True,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
     ``hf:PATH`` or ``embedded`` (see the module docstring).
@@ -264,7 +265,7 @@ def load_language_planner(
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
     sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` (the median of
     sampled trajectories); None decodes greedily.
-    consistent_numbers: see :class:`~gptdriver.planners.lm.local_backend.LocalBackend`.
+    consistent_numbers, median_numbers: see :class:`~gptdriver.planners.lm.local_backend.LocalBackend`.
     device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
     makes it fast), ``float32`` or ``bfloat16``.
     """
@@ -290,6 +291,7 @@ def load_language_planner(
         sampling=sampling,
         decimals=encoder.config.decimals,
         consistent_numbers=consistent_numbers,
+        median_numbers=median_numbers,
     )
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir

@@ -24,9 +24,9 @@ reads such a split: when an adjacent alternative keeps real probability, the val
 believes in lies near the boundary between the two, so the rest of the number is kept to the half
 of the chosen bucket that touches it (9.00 to 9.49 here).
 
-**Median numbers.** Greedy decoding takes the most likely token at each choice: the mode of the
-model's belief, where the planner is scored on distance, which the median of that belief serves
-better. The buckets of a choice have a value order ("-" below "0" below "1" ... below "99"; "00"
+**Median numbers.** Greedy decoding takes the most likely token at each choice, the mode of the
+model's belief. The planner is scored on distance, and what minimises the expected distance to a
+belief is its median, not its mode. The buckets of a choice have a value order ("-" below "0" below "1" ... below "99"; "00"
 below "01" ... for the decimals), so :meth:`TrajectoryGrammar.median_choice` takes the bucket where
 their cumulative probability reaches one half: with 40 % on "8", 30 % on "9" and 30 % on "12", it
 writes 9, not 8. On all 2,745 val frames of the corpus this took the shipped checkpoint from

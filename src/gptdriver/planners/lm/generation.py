@@ -398,15 +398,16 @@ def _constrained_step(
     window = row.window if row.window_slot == row.state.slot else None
     allowed = grammar.allowed(row.state, window)
     scores = logits[allowed]
+    probabilities = torch.softmax(scores, dim=-1)
     if row.generator is not None:
         choice = _sample(scores, row, sampling)
     else:
-        choice = grammar.median_choice(row.state, allowed, torch.softmax(scores, dim=-1)) if median else None
+        choice = grammar.median_choice(row.state, allowed, probabilities) if median else None
         choice = int(scores.argmax()) if choice is None else choice
     token = int(allowed[choice])
     stats.chosen_tokens += 1
     if consistent:
-        split = grammar.split_window(row.state, allowed, torch.softmax(scores, dim=-1), token)
+        split = grammar.split_window(row.state, allowed, probabilities, token)
         if split is not None:
             if window is None:
                 stats.windowed_numbers += 1

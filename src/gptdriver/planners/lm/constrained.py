@@ -26,9 +26,10 @@ of the chosen bucket that touches it (9.00 to 9.49 here).
 
 **Median numbers.** Greedy decoding takes the most likely token at each choice, the mode of the
 model's belief. The planner is scored on distance, and what minimises the expected distance to a
-belief is its median, not its mode. The buckets of a choice have a value order ("-" below "0" below "1" ... below "99"; "00"
-below "01" ... for the decimals), so :meth:`TrajectoryGrammar.median_choice` takes the bucket where
-their cumulative probability reaches one half: with 40 % on "8", 30 % on "9" and 30 % on "12", it
+belief is its median, not its mode. The buckets of a choice have a value order ("-" below "0"
+below "1" ... below "99"; "00" below "01" ... for the decimals), so
+:meth:`TrajectoryGrammar.median_choice` takes the bucket where their cumulative probability
+reaches one half: with 40 % on "8", 30 % on "9" and 30 % on "12", it
 writes 9, not 8. On all 2,745 val frames of the corpus this took the shipped checkpoint from
 1.31 m to 1.28 m average L2 (a scene bootstrap puts the gain between 0.01 and 0.05 m).
 
@@ -187,18 +188,24 @@ class TrajectoryGrammar:
         """The index into ``allowed`` of the bucket holding the median of the model's belief: the
         first, in value order, where the cumulative probability reaches one half. None where the
         buckets overlap (a digit tokenizer's "1" starts 1.xx and 1x.xx), so have no order."""
-        lows, highs = self._allowed_spans(state, allowed)
-        order = np.argsort(lows, kind="stable")
-        if np.any(highs[order][:-1] > lows[order][1:]):
+        ordered = self._value_order(state, allowed)
+        if ordered is None:
             return None
+        order, _, _ = ordered
         cumulative = np.cumsum(np.asarray(probabilities, dtype=np.float64)[order])
         return int(order[min(np.searchsorted(cumulative, 0.5 * cumulative[-1]), len(order) - 1)])
 
-    def _allowed_spans(self, state: GrammarState, allowed) -> tuple[np.ndarray, np.ndarray]:
-        """The value spans of the children ``allowed`` (a subset of :meth:`allowed`, same order)."""
+    def _value_order(self, state: GrammarState, allowed) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The buckets ``allowed`` (a subset of :meth:`allowed`, same order) in value order: the
+        indices into ``allowed`` that sort them, and their lows and highs in that order. None where
+        buckets overlap, so have no order."""
         lows, highs = self._spans(state.node)
         keep = np.isin(self.allowed(state).numpy(), allowed.numpy())
-        return lows[keep], highs[keep]
+        order = np.argsort(lows[keep], kind="stable")
+        lows, highs = lows[keep][order], highs[keep][order]
+        if np.any(highs[:-1] > lows[1:]):
+            return None
+        return order, lows, highs
 
     def split_window(self, state: GrammarState, allowed, probabilities, token: int) -> tuple[float, float] | None:
         """The values the rest of this number must keep to, after ``token`` was chosen at ``state``
@@ -212,12 +219,11 @@ class TrajectoryGrammar:
         neighbour, as wide as the narrower of the two: "9" against "8" gives [8.495, 9.495], "0"
         against "-" gives [-0.5, 0.5].
         """
-        lows, highs = self._allowed_spans(state, allowed)
-        probabilities = np.asarray(probabilities, dtype=np.float64)
-        order = np.argsort(lows, kind="stable")
-        lows, highs, probabilities = lows[order], highs[order], probabilities[order]
-        if np.any(highs[:-1] > lows[1:]):
+        ordered = self._value_order(state, allowed)
+        if ordered is None:
             return None
+        order, lows, highs = ordered
+        probabilities = np.asarray(probabilities, dtype=np.float64)[order]
         chosen = int(np.flatnonzero(allowed.numpy()[order] == token)[0])
         sides = [k for k in (chosen - 1, chosen + 1) if 0 <= k < len(order)]
         if not sides:

@@ -68,6 +68,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "{run}", "--samples", "4", "--temperature", "0"], "temperature must be positive"),
         (["plan", "--model", "openai:gpt-4o", "--samples", "4"], "--samples works with local models"),
         (["plan", "--model", "{run}", "--sample-reasoning"], "--sample-reasoning needs --samples"),
+        (["plan", "--model", "{run}", "--samples", "2", "--sample-reasoning", "--weigh-meta-actions"], "choose one"),
         (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
         (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
@@ -140,6 +141,22 @@ def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_d
     assert "reasoning sampled too" in capsys.readouterr().out
     # This run answers without reasoning; test_lm_constrained checks that sampled reasonings differ.
     assert len(read_predictions(sampled)) == 3 and all(p.valid for p in read_predictions(sampled).values())
+
+
+def test_plan_weighs_the_meta_actions_of_the_shipped_checkpoint_unless_told_not_to(data, tmp_path, capsys):
+    """The shipped checkpoint reasons, so its answers weigh the likely meta actions by default."""
+    common = ["plan", "--model", "embedded", "--data", str(data), "--limit", "6", "--threads", "1"]
+    assert main([*common, "--out", str(tmp_path / "weighed.jsonl")]) == 0
+    counted = re.search(r"(\d+) answers weighed over several meta actions", capsys.readouterr().out)
+    assert counted and int(counted.group(1)) >= 1
+    assert main([*common, "--out", str(tmp_path / "greedy.jsonl"), "--greedy-meta-action"]) == 0
+    assert "answers weighed" not in capsys.readouterr().out
+    weighed, greedy = (read_predictions(tmp_path / name) for name in ("weighed.jsonl", "greedy.jsonl"))
+    assert all(p.valid for p in weighed.values()) and weighed.keys() == greedy.keys()
+    assert any(not np.allclose(weighed[t].trajectory, greedy[t].trajectory) for t in weighed)
+    # Sampling the reasoning turns weighing off by itself (the two are alternatives).
+    assert main([*common, "--out", str(tmp_path / "sampled.jsonl"), "--samples", "2", "--sample-reasoning"]) == 0
+    assert "answers weighed" not in capsys.readouterr().out
 
 
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):

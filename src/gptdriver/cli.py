@@ -972,6 +972,12 @@ def plan(
         help="Greedy constrained decoding: write each part of a number (sign, integer, decimals) at the median of the "
         "model's belief over its values, not at its most likely token (with 40 % on 8, 30 % on 9 and 30 % on 12: 9).",
     ),
+    weigh_meta_actions: bool | None = typer.Option(
+        None, "--weigh-meta-actions/--greedy-meta-action",
+        help="Constrained decoding with reasoning: after the thoughts, score every meta action, write a trajectory after "
+        "each likely one and answer their mean weighted by the model's belief (the text names the most likely); "
+        "--greedy-meta-action follows the greedy one alone. Default: weigh, unless --sample-reasoning.",
+    ),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
     sample: int | None = typer.Option(
         None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
@@ -997,7 +1003,10 @@ def plan(
     never pays twice for a frame.
 
     Batched greedy decoding with a KV cache, the trajectory constrained to its format and each of
-    its numbers written at the median of the model's belief. With --samples K the reasoning is
+    its numbers written at the median of the model's belief. After the greedy thoughts, every meta
+    action is scored, a trajectory written after each likely one, and the answer is their mean
+    weighted by the model's belief (about 3x greedy's time; --greedy-meta-action follows the
+    greedy meta action alone). With --samples K the reasoning is
     written once and the trajectory sampled K times from the same cache; the answer keeps their
     median (K times the trajectory's decoding cost; on the shipped checkpoint it scores as greedy does). Each frame's record holds the trajectory (null and the reason when the answer
     did not parse), the text, token counts and latency.
@@ -1042,6 +1051,7 @@ def plan(
         planner = load_language_planner(
             model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
             sampling=sampling, consistent_numbers=consistent_numbers, median_numbers=median_numbers,
+            weigh_meta_actions=weigh_meta_actions,
         )
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
@@ -1061,6 +1071,10 @@ def plan(
         f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
+        + (
+            f", {planner.backend.stats.weighed_answers} answers weighed over several meta actions"
+            if backend is None and planner.backend.weigh_meta_actions and planner.reasoning and constrained else ""
+        )
         + (", numbers at the median of the model's belief" if backend is None and constrained and median_numbers and samples == 1 else "")
         + (f", median of {samples} sampled trajectories at temperature {temperature}" if samples > 1 else "")
         + (" (reasoning sampled too)" if sample_reasoning else ""),

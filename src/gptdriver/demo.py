@@ -35,8 +35,9 @@ LM_NAME = "gpt-driver"
 class DemoPreset:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
     (None: the environment's default); the language model trains for at most ``train_minutes``,
-    its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame with the
-    median of ``samples`` sampled trajectories (1: greedy). It evaluates (val loss, and the L2 of
+    its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame by weighing
+    its likely meta actions, each followed by the median of ``samples`` sampled trajectories (1:
+    greedy). It evaluates (val loss, and the L2 of
     a few planned val frames) ``evaluations`` times while it trains: each costs seconds that the
     quick preset's short budget would otherwise spend training."""
 
@@ -277,6 +278,7 @@ def preset_named(name: str, **overrides) -> DemoPreset:
 
 
 def _decoding_note(preset: DemoPreset) -> str:
+    weighing = f"; {LM_NAME} weighs its likely meta actions"
     if preset.samples == 1:
-        return f"; {LM_NAME} decodes greedily"
-    return f"; {LM_NAME} writes the median of {preset.samples} sampled trajectories"
+        return f"{weighing}, each followed greedily"
+    return f"{weighing}, each followed by the median of {preset.samples} sampled trajectories"

@@ -94,6 +94,15 @@ class MetaAction:
         return None if speed is SpeedAction.STOP else MetaAction(speed, behaviour)
 
 
+def every_meta_action() -> tuple[MetaAction, ...]:
+    """Every meta action the rules can give: STOP, then each behaviour with each moving speed
+    (31 in all)."""
+    moving = [speed for speed in SpeedAction if speed is not SpeedAction.STOP]
+    return (MetaAction(SpeedAction.STOP, None),) + tuple(
+        MetaAction(speed, behaviour) for speed in moving for behaviour in Behaviour
+    )
+
+
 def classify_meta_action(
     history: np.ndarray, future: np.ndarray, config: MetaActionConfig | None = None
 ) -> MetaAction:

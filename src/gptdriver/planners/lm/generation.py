@@ -43,16 +43,18 @@ _SPARE_POSITIONS = 128  # room a KV buffer keeps for the tokens still to come
 class DecodeStats:
     """What a decode cost: model calls (forward passes, prefill included), tokens fed through the
     model, tokens chosen by a model call and tokens the format forced without one; and how many
-    numbers consistent-number decoding kept to a window (see ``TrajectoryGrammar.split_window``)."""
+    numbers consistent-number decoding kept to a window (see ``TrajectoryGrammar.split_window``),
+    and how many answers weighed more than one meta action (see :mod:`~gptdriver.planners.lm.meta_mixture`)."""
 
     model_calls: int = 0
     fed_tokens: int = 0
     chosen_tokens: int = 0
     forced_tokens: int = 0
     windowed_numbers: int = 0
+    weighed_answers: int = 0
 
     def add(self, other: "DecodeStats") -> None:
-        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers"):
+        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers", "weighed_answers"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -217,6 +219,7 @@ def decode(
     sampling: TrajectorySampling | None = None,
     consistent_numbers: bool = True,
     median_numbers: bool = True,
+    stop_texts: tuple[str, ...] = (),
 ) -> tuple[list[list[int]], DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
@@ -232,23 +235,28 @@ def decode(
         values near their boundary (see :mod:`gptdriver.planners.lm.constrained`).
     median_numbers: greedy rows choose each part of a number at the median of the model's belief
         over its values, not at its most likely token (see :mod:`gptdriver.planners.lm.constrained`).
+    stop_texts: without a grammar, a row also ends once its text holds one of these (the answer
+        may run a few characters past it, within the token that completed it).
     """
     import torch
 
     with torch.inference_mode():
         return _decode(
             model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling,
-            consistent_numbers, median_numbers,
+            consistent_numbers, median_numbers, stop_texts,
         )
 
 
 def _decode(
-    model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers
+    model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers,
+    stop_texts,
 ):
     import torch
 
     if sampling is not None and grammar is None:
         raise GptDriverError("sampled trajectories need constrained decoding")
+    if stop_texts and grammar is not None:
+        raise GptDriverError("stop texts end free-text decoding; with a grammar the trajectory header ends the free text")
     stats = DecodeStats()
     stop_ids = _stop_ids(model, tokenizer)
     # Role and padding tokens never belong inside an answer.
@@ -293,7 +301,7 @@ def _decode(
                 group = _fork(rows, r, prompts[row.prompt], sampling) if fork else [r]
                 for member in group:
                     token = greedy[j] if rows[member].generator is None else _sample(logits[j], rows[member], sampling)
-                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats)
+                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts)
             else:
                 group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
                 for member in group:
@@ -363,7 +371,9 @@ def _chunk(rows: list[_Row], pad_id: int, device):
     return ids.to(device), mask.to(device), positions.to(device)
 
 
-def _free_step(row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats) -> None:
+def _free_step(
+    row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats, stop_texts: tuple[str, ...] = ()
+) -> None:
     stats.chosen_tokens += 1
     if token in stop_ids or row.free_tokens >= max_new_tokens:
         if grammar is None:
@@ -377,6 +387,10 @@ def _free_step(row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_toke
     row.generated.append(token)
     row.free_tokens += 1
     row.pending = [token]
+    # Every token holds at least a character, so a stop text lies within its length in tokens.
+    if any(stop in tokenizer.decode(row.generated[-len(stop) - 1 :]) for stop in stop_texts):
+        row.mode = _DONE
+        return
     if grammar is not None and tokenizer.decode(row.generated[-_HEADER_TAIL_TOKENS:]).endswith(TRAJECTORY_HEADER):
         row.pending = []
         _enter_grammar(row, grammar.newline_ids, grammar, stats, first=[token])

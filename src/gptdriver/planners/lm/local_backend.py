@@ -10,6 +10,10 @@ keeps its greedy reasoning and writes the coordinate-wise median of K sampled tr
 model's per-token choices are a mode, not an estimate of where the car will be, and a median of
 samples is a better estimate (on the shipped checkpoint, 16 samples at temperature 0.6 cut the
 average L2 by a tenth; see the checkpoint's README).
+
+With ``weigh_meta_actions`` (the default), an answer's greedy thoughts are followed by every likely
+meta action in turn, and the answer writes the mean of their trajectories weighted by the model's
+belief in each (:mod:`gptdriver.planners.lm.meta_mixture`).
 """
 
 from __future__ import annotations
@@ -20,9 +24,12 @@ from collections.abc import Sequence
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer
+from gptdriver.language.parser import parse_output
+from gptdriver.language.reasoning import TRAJECTORY_HEADER
+from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
 from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, TrajectorySampling, decode
-from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
+from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids, text_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 TRAJECTORY_ROOM = 128  # positions kept for the constrained header and trajectory (at most ~100 tokens)
@@ -44,6 +51,9 @@ class LocalBackend:
         between two neighbours near their boundary (see :mod:`~gptdriver.planners.lm.constrained`).
     median_numbers: with greedy constrained decoding, write each part of a number at the median of
         the model's belief over its values rather than at its most likely token.
+    weigh_meta_actions: with constrained decoding and reasoning, write the mean of the trajectories
+        after each likely meta action, weighted by the model's belief in it (the text keeps the most
+        likely one); False follows the greedy meta action alone.
     """
 
     def __init__(
@@ -59,6 +69,7 @@ class LocalBackend:
         decimals: int = formatting.DECIMALS,
         consistent_numbers: bool = True,
         median_numbers: bool = True,
+        weigh_meta_actions: bool = True,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
@@ -66,6 +77,11 @@ class LocalBackend:
             raise GptDriverError(f"max new tokens must be at least 1, got {max_new_tokens}")
         if sampling is not None and not constrained:
             raise GptDriverError("sampled trajectories need constrained decoding")
+        if weigh_meta_actions and sampling is not None and sampling.reasoning:
+            raise GptDriverError(
+                "sampled reasoning and weighed meta actions both span the meta actions; choose one "
+                "(weighing is on by default: turn it off to sample the reasoning)"
+            )
         self.name = name
         self.model = model
         self.tokenizer = tokenizer
@@ -76,6 +92,7 @@ class LocalBackend:
         self.decimals = decimals
         self.consistent_numbers = consistent_numbers
         self.median_numbers = median_numbers
+        self.weigh_meta_actions = weigh_meta_actions
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -127,15 +144,11 @@ class LocalBackend:
                     batch = runnable[start : start + self.batch_size]
                     started = time.perf_counter()
                     budget = min(budgets[i] for i in batch)
-                    answers = self._decode([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
+                    answers = self._answers([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
                     latency = (time.perf_counter() - started) / len(batch)
-                    for index, samples in zip(batch, answers):
-                        texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
+                    for index, (text, generated) in zip(batch, answers):
                         completions[index] = Completion(
-                            text=texts[0] if len(texts) == 1 else median_answer(texts, self.decimals),
-                            prompt_tokens=len(encoded[index]),
-                            completion_tokens=_generated_tokens(samples),
-                            latency_s=latency,
+                            text=text, prompt_tokens=len(encoded[index]), completion_tokens=generated, latency_s=latency
                         )
         finally:
             self.model.train(was_training)
@@ -149,32 +162,90 @@ class LocalBackend:
         room = limit - prompt_tokens - (TRAJECTORY_ROOM if self.constrained else 0)
         return min(self.max_new_tokens, room)
 
-    def _decode(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[list[list[int]]]:
-        """Per prompt of the batch, its answers' token ids (one, or one per sample)."""
-        prefix = None
-        if len(set(systems)) == 1:
-            candidate = self._prefixes.get(systems[0])
-            if candidate is None:
-                candidate = self._prefixes[systems[0]] = shared_prefix_ids(self.tokenizer, systems[0])
-            # Every prompt must start with it and keep at least one token of its own.
-            if candidate and all(len(ids) > len(candidate) and ids[: len(candidate)] == candidate for ids in batch):
-                prefix = candidate
+    def _answers(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[tuple[str, int]]:
+        """Per prompt of the batch, its answer's text and the tokens the decoder wrote for it."""
+        prefix = self._shared_prefix(batch, systems)
+        if self.weigh_meta_actions and reasoning and self.constrained:
+            return self._weighed_answers(batch, prefix, budget)
+        return [self._joined(samples) for samples in self._decode(batch, prefix, reasoning, budget)]
+
+    def _shared_prefix(self, batch: list[list[int]], systems: list[str]) -> list[int] | None:
+        """The prompt prefix the whole batch shares (its system turn), if any: its KV cache is reused."""
+        if len(set(systems)) != 1:
+            return None
+        candidate = self._prefixes.get(systems[0])
+        if candidate is None:
+            candidate = self._prefixes[systems[0]] = shared_prefix_ids(self.tokenizer, systems[0])
+        # Every prompt must start with it and keep at least one token of its own.
+        if candidate and all(len(ids) > len(candidate) and ids[: len(candidate)] == candidate for ids in batch):
+            return candidate
+        return None
+
+    def _decode(
+        self, batch: list[list[int]], prefix, reasoning: bool, budget: int, free_text_until: tuple[str, ...] = ()
+    ) -> list[list[list[int]]]:
+        """Per prompt of the batch, its answers' token ids (one, or one per sample).
+        free_text_until: write free text greedily until one of these texts instead (no trajectory)."""
+        free = bool(free_text_until)
         answers, stats = decode(
             self.model,
             self.tokenizer,
             batch,
-            grammar=self.grammar if self.constrained else None,
+            grammar=self.grammar if self.constrained and not free else None,
             reasoning=reasoning,
             max_new_tokens=budget,
             prefix=prefix,
             prefix_cache=self._prefix_cache,
-            sampling=self.sampling,
+            sampling=None if free else self.sampling,
             consistent_numbers=self.consistent_numbers,
             median_numbers=self.median_numbers,
+            stop_texts=free_text_until,
         )
         self.stats.add(stats)
-        per_prompt = self.sampling.samples if self.sampling else 1
+        per_prompt = self.sampling.samples if self.sampling and not free else 1
         return [answers[i : i + per_prompt] for i in range(0, len(answers), per_prompt)]
+
+    def _joined(self, samples: list[list[int]]) -> tuple[str, int]:
+        """One answer from its samples' token ids (the median trajectory of several), with the
+        tokens written."""
+        texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
+        return (texts[0] if len(texts) == 1 else median_answer(texts, self.decimals)), _generated_tokens(samples)
+
+    def _weighed_answers(self, batch: list[list[int]], prefix, budget: int) -> list[tuple[str, int]]:
+        """Answers whose trajectory is the belief-weighted mean over the likely meta actions (see
+        :mod:`~gptdriver.planners.lm.meta_mixture`): the thoughts greedily up to ``Meta Action:``,
+        every meta action scored, then one trajectory decoded after each likely one."""
+        thoughts = [ids for [ids] in self._decode(batch, prefix, True, budget, free_text_until=(meta_mixture.META_LINE, TRAJECTORY_HEADER))]
+        answers: list[tuple[str, int] | None] = [None] * len(batch)
+        jobs = []  # (prompt, thoughts, action, weight, continued prompt)
+        heads = [meta_mixture.answer_head(self.tokenizer.decode(ids, skip_special_tokens=True)) for ids in thoughts]
+        # A head is None where the model ended (or ran out of budget) before any meta action.
+        plain = [i for i, head in enumerate(heads) if head is None]
+        weighed = [i for i, head in enumerate(heads) if head is not None]
+        beliefs = meta_mixture.meta_action_beliefs(
+            self.model, self.tokenizer, [batch[i] for i in weighed], [heads[i] for i in weighed], prefix or (), self._prefix_cache
+        ) if weighed else []
+        for index, belief in zip(weighed, beliefs):
+            likely = belief.likely()
+            self.stats.weighed_answers += len(likely) > 1
+            for action, weight in likely:
+                continued = text_ids(self.tokenizer, meta_mixture.continued_answer(heads[index], action))
+                jobs.append((index, heads[index], action, weight, batch[index] + continued + self.grammar.newline_ids))
+        if plain:
+            for index, samples in zip(plain, self._decode([batch[i] for i in plain], prefix, True, budget)):
+                answers[index] = self._joined(samples)
+        if jobs:
+            trajectories = self._decode([job[-1] for job in jobs], prefix, False, budget)
+            by_prompt: dict[int, list] = {}
+            for (index, head, action, weight, continued), samples in zip(jobs, trajectories):
+                text, generated = self._joined(samples)
+                by_prompt.setdefault(index, []).append((head, action, weight, parse_output(text).trajectory, generated))
+            for index, parts in by_prompt.items():
+                head, best = parts[0][0], parts[0][1]
+                mixed = meta_mixture.mixed_trajectory([p[3] for p in parts], [p[2] for p in parts])
+                text = meta_mixture.continued_answer(head, best) + "\n" + formatting.point_list(mixed, self.decimals)
+                answers[index] = (text, len(thoughts[index]) + sum(p[4] for p in parts))
+        return answers
 
 
 def _generated_tokens(samples: list[list[int]]) -> int:

@@ -258,6 +258,7 @@ def load_language_planner(
     sampling=None,
     consistent_numbers: bool = True,
     median_numbers: bool = True,
+    weigh_meta_actions: bool | None = None,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
     ``hf:PATH`` or ``embedded`` (see the module docstring).
@@ -265,7 +266,9 @@ def load_language_planner(
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
     sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` (the median of
     sampled trajectories); None decodes greedily.
-    consistent_numbers, median_numbers: see :class:`~gptdriver.planners.lm.local_backend.LocalBackend`.
+    consistent_numbers, median_numbers, weigh_meta_actions: see
+    :class:`~gptdriver.planners.lm.local_backend.LocalBackend`; weigh_meta_actions None weighs them
+    unless the sampling samples the reasoning (the two are alternatives).
     device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
     makes it fast), ``float32`` or ``bfloat16``.
     """
@@ -292,6 +295,7 @@ def load_language_planner(
         decimals=encoder.config.decimals,
         consistent_numbers=consistent_numbers,
         median_numbers=median_numbers,
+        weigh_meta_actions=not (sampling is not None and sampling.reasoning) if weigh_meta_actions is None else weigh_meta_actions,
     )
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir

@@ -48,7 +48,12 @@ def prompt_ids(tokenizer, prompt: ChatPrompt) -> list[int]:
 
 def answer_ids(tokenizer, text: str) -> list[int]:
     """The answer's tokens and the end-of-sequence token."""
-    return list(tokenizer(text, add_special_tokens=False)["input_ids"]) + [tokenizer.eos_token_id]
+    return text_ids(tokenizer, text) + [tokenizer.eos_token_id]
+
+
+def text_ids(tokenizer, text: str) -> list[int]:
+    """The tokens of (part of) an answer, tokenized whole as training tokenizes it, nothing added."""
+    return list(tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
 def shared_prefix_ids(tokenizer, system: str) -> list[int]:

@@ -1,0 +1,92 @@
+"""What weighing the meta actions costs and buys, against following the greedy meta action.
+
+The same model plans the same frames twice in this process:
+
+* greedy meta action (``plan --greedy-meta-action``): one answer, its trajectory after the meta
+  action greedy decoding chose;
+* weighed (the default): the thoughts up to ``Meta Action:``, every meta action scored, a
+  trajectory after each likely one, and their belief-weighted mean.
+
+It prints plans/s of each and their ratio, the time the weighed run spent scoring meta actions,
+how many answers mixed several, and the average L2 (UniAD convention: the errors at 1, 2 and 3 s
+averaged) with the shares of frames it improved and worsened.
+
+    .venv/bin/python benchmarks/bench_meta_mixture.py --data corpus/all --frames 128 --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; an even spread of its val split is planned")
+    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
+    parser.add_argument("--frames", type=int, default=128)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+
+    import torch
+    from transformers.utils import logging as hf_logging
+
+    from gptdriver.dataset import even_spread, load_dataset
+    from gptdriver.planners.lm import meta_mixture
+    from gptdriver.planners.lm.run import load_language_planner
+
+    hf_logging.disable_progress_bar()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    frames = even_spread(load_dataset(args.data).split("val"), args.frames)
+    observations = [f.observation for f in frames]
+    truth = np.stack([f.truth.future for f in frames])
+    planner = load_language_planner(args.run, dtype="float32")
+    backend = planner.backend
+    print(f"{args.run}: {len(frames)} val frames of {args.data}, torch threads {torch.get_num_threads()}")
+
+    scoring = {"seconds": 0.0}
+    score = meta_mixture.meta_action_beliefs
+
+    def timed_score(*a, **k):
+        started = time.perf_counter()
+        try:
+            return score(*a, **k)
+        finally:
+            scoring["seconds"] += time.perf_counter() - started
+
+    meta_mixture.meta_action_beliefs = timed_score
+
+    def plan(weigh: bool) -> tuple[np.ndarray, float]:
+        backend.weigh_meta_actions = weigh
+        started = time.perf_counter()
+        plans = planner.plan(observations)
+        seconds = time.perf_counter() - started
+        return np.stack([p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]), seconds
+
+    plan(False)  # warm-up: the shared prefix cache, the allocator
+    greedy, greedy_s = plan(False)
+    before = backend.stats.weighed_answers
+    scoring["seconds"] = 0.0
+    weighed, weighed_s = plan(True)
+    mixed = backend.stats.weighed_answers - before
+
+    def errors(trajectories) -> np.ndarray:
+        return np.linalg.norm(trajectories - truth, axis=-1)[:, [1, 3, 5]].mean(axis=1)  # (N,)
+
+    n = len(frames)
+    print("way                   plans/s   avg L2 (m)")
+    print(f"greedy meta action    {n / greedy_s:7.2f}   {errors(greedy).mean():.3f}")
+    print(f"weighed meta actions  {n / weighed_s:7.2f}   {errors(weighed).mean():.3f}")
+    print(
+        f"weighed costs {weighed_s / greedy_s:.1f}x greedy's time, {scoring['seconds']:.1f} s of it scoring meta actions; "
+        f"{mixed} of {n} answers mixed several; better on {np.mean(errors(weighed) < errors(greedy)):.0%} of frames, "
+        f"worse on {np.mean(errors(weighed) > errors(greedy)):.0%}"
+    )
+
+
+if __name__ == "__main__":
+    main()

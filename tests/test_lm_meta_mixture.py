@@ -1,0 +1,205 @@
+"""Weighing the meta actions: the belief over every meta action, and answers that mix their trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
+
+from gptdriver.errors import GptDriverError
+from gptdriver.language import formatting
+from gptdriver.language.meta_action import MetaAction, classify_meta_action, every_meta_action
+from gptdriver.language.parser import parse_output
+from gptdriver.planners.lm import meta_mixture
+from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.planners.lm.embedded import build_embedded_model
+from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, decode
+from gptdriver.planners.lm.local_backend import LocalBackend
+from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
+from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+THOUGHTS = (
+    "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"
+)
+FORWARD, LEFT = "MOVE FORWARD WITH A CONSTANT SPEED", "TURN LEFT WITH A CONSTANT SPEED"
+
+
+def scripted_answer(action: str, value: float) -> str:
+    return meta_mixture.continued_answer(THOUGHTS, action) + "\n" + formatting.point_list(np.full((6, 2), value))
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    texts = corpus(varied_frames(10, seed=3)) + [scripted_answer(FORWARD, 1.0), scripted_answer(LEFT, 3.0)]
+    return train_tokenizer(texts, TokenizerConfig(number_split="paper", word_vocab_size=TINY_WORD_VOCAB))
+
+
+@pytest.fixture(scope="module")
+def untrained(tokenizer):
+    return build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
+
+
+PROMPTS = [ChatPrompt(system="You drive.", user="Plan the next 3 seconds."), ChatPrompt(system="You drive.", user="Plan.")]
+
+
+@pytest.fixture(scope="module")
+def two_minded(tokenizer):
+    """A tiny model fitted to answer each prompt with the same thoughts, then MOVE FORWARD (3 of
+    5 answers) followed by waypoints at 1.00, or TURN LEFT (2 of 5) followed by waypoints at 3.00."""
+    import torch
+
+    model = build_embedded_model(TINY_MODEL, tokenizer, seed=1)
+    answers = [scripted_answer(FORWARD, 1.0)] * 3 + [scripted_answer(LEFT, 3.0)] * 2
+    rows = []
+    for prompt in PROMPTS:
+        ids = prompt_ids(tokenizer, prompt)
+        for answer in answers:
+            target = answer_ids(tokenizer, answer)
+            rows.append((ids + target, [-100] * len(ids) + target))
+    width = max(len(ids) for ids, _ in rows)
+    pad = tokenizer.pad_token_id
+    input_ids = torch.tensor([ids + [pad] * (width - len(ids)) for ids, _ in rows])
+    labels = torch.tensor([labels + [-100] * (width - len(labels)) for _, labels in rows])
+    mask = (torch.arange(width)[None, :] < torch.tensor([len(ids) for ids, _ in rows])[:, None]).long()
+    torch.manual_seed(0)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    for _ in range(300):
+        loss = model(input_ids=input_ids, attention_mask=mask, labels=labels).loss
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return model.eval()
+
+
+def test_every_meta_action_is_distinct_readable_and_covers_the_rules():
+    actions = every_meta_action()
+    texts = [a.text for a in actions]
+    assert len(texts) == len(set(texts)) == 31
+    assert all(MetaAction.from_text(text) == action for text, action in zip(texts, actions))
+    rng = np.random.default_rng(0)
+    history = np.column_stack([np.zeros(5), np.linspace(-8.0, 0.0, 5)])  # 4 m per 0.5 s
+    for _ in range(200):
+        future = np.cumsum(rng.uniform([-3, -1], [3, 9], size=(6, 2)), axis=0)
+        assert classify_meta_action(history, future) in actions
+
+
+@pytest.mark.parametrize(
+    ("probabilities", "expected"),
+    [
+        ([0.6, 0.3, 0.1], [(0, 0.6), (1, 0.3), (2, 0.1)]),
+        ([0.5, 0.46, 0.04], [(0, 0.5 / 0.96), (1, 0.46 / 0.96)]),  # below 5 %: left out, the rest renormalised
+        ([0.02, 0.03, 0.95], [(2, 1.0)]),
+        ([0.3, 0.3, 0.4], [(2, 0.4), (0, 0.3), (1, 0.3)]),  # best first; ties keep their order
+    ],
+)
+def test_the_likely_actions_are_the_best_ones_renormalised(probabilities, expected):
+    belief = meta_mixture.MetaActionBelief(("a", "b", "c"), np.array(probabilities))
+    likely = belief.likely()
+    assert [action for action, _ in likely] == ["abc"[i] for i, _ in expected]
+    assert [weight for _, weight in likely] == pytest.approx([w for _, w in expected])
+
+
+def test_the_likely_actions_keep_at_most_max_actions_and_always_the_best():
+    belief = meta_mixture.MetaActionBelief(tuple("abcdef"), np.full(6, 1 / 6))
+    assert [a for a, _ in belief.likely(max_actions=4)] == list("abcd")
+    assert belief.likely(min_weight=0.5) == [("a", 1.0)]  # nothing reaches 50 %: the best alone
+
+
+def test_an_answer_head_is_its_thoughts_and_continues_into_a_parseable_answer():
+    text = scripted_answer(LEFT, 2.5)
+    head = meta_mixture.answer_head(text)
+    assert head == THOUGHTS
+    parsed = parse_output(meta_mixture.continued_answer(head, FORWARD) + "\n" + formatting.point_list(np.ones((6, 2))))
+    assert parsed.meta_action == FORWARD and np.allclose(parsed.trajectory, 1.0)
+    assert meta_mixture.answer_head("Trajectory:\n[(0.00,1.00)]") is None
+
+
+def test_the_mixed_trajectory_is_the_weighted_mean():
+    mixed = meta_mixture.mixed_trajectory([np.zeros((6, 2)), np.full((6, 2), 10.0)], [0.7, 0.3])
+    assert mixed.shape == (6, 2) and np.allclose(mixed, 3.0)
+
+
+def _brute_force_belief(model, tokenizer, prompt, head):
+    """Each meta action's probability from full forward passes, no cache, no padding."""
+    import torch
+
+    actions = [a.text for a in every_meta_action()]
+    sequences = [prompt + text_ids(tokenizer, meta_mixture.continued_answer(head, action)) for action in actions]
+    shared = min(next((i for i, (a, b) in enumerate(zip(sequences[0], s)) if a != b), len(s)) for s in sequences[1:])
+    scores = []
+    with torch.inference_mode():
+        for sequence in sequences:
+            logits = model(input_ids=torch.tensor([sequence])).logits[0].log_softmax(-1)
+            scores.append(sum(float(logits[i - 1, sequence[i]]) for i in range(shared, len(sequence))))
+    probabilities = np.exp(np.array(scores) - max(scores))
+    return probabilities / probabilities.sum()
+
+
+@pytest.mark.parametrize("group_positions", [None, 1])
+@pytest.mark.parametrize("with_prefix", [False, True])
+def test_the_belief_matches_scoring_each_meta_action_on_its_own(untrained, tokenizer, monkeypatch, group_positions, with_prefix):
+    """Prompts of different lengths, batched and padded, from the shared prefix's cache or not, in
+    one group or one prompt per group: the same probabilities as full passes one sequence at a time."""
+    if group_positions is not None:
+        monkeypatch.setattr(meta_mixture, "SCORED_POSITIONS", group_positions)
+    prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
+    heads = [THOUGHTS, "Thoughts:\n - Notable Objects from Perception: car at (1.00,9.00)\n"]
+    prefix = shared_prefix_ids(tokenizer, PROMPTS[0].system) if with_prefix else ()
+    beliefs = meta_mixture.meta_action_beliefs(untrained, tokenizer, prompts, heads, prefix, PrefixCache() if with_prefix else None)
+    assert [b.actions for b in beliefs] == [tuple(a.text for a in every_meta_action())] * 2
+    for belief, prompt, head in zip(beliefs, prompts, heads):
+        assert belief.probabilities.sum() == pytest.approx(1.0)
+        assert belief.probabilities == pytest.approx(_brute_force_belief(untrained, tokenizer, prompt, head), abs=1e-5)
+
+
+def test_the_two_minded_model_believes_what_it_was_fitted_to(two_minded, tokenizer):
+    (belief,) = meta_mixture.meta_action_beliefs(two_minded, tokenizer, [prompt_ids(tokenizer, PROMPTS[0])], [THOUGHTS])
+    p = dict(zip(belief.actions, belief.probabilities))
+    assert p[FORWARD] == pytest.approx(0.6, abs=0.1) and p[LEFT] == pytest.approx(0.4, abs=0.1)
+    assert [action for action, _ in belief.likely()] == [FORWARD, LEFT]
+
+
+def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
+    prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
+    answers, _ = decode(two_minded, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
+    for ids in answers:
+        assert tokenizer.decode(ids, skip_special_tokens=True).rstrip() == THOUGHTS + "Meta Action:"
+    with pytest.raises(GptDriverError, match="stop texts"):
+        backend = LocalBackend(two_minded, tokenizer)
+        decode(two_minded, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=9, stop_texts=("x",))
+
+
+def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, tokenizer):
+    """Greedy follows MOVE FORWARD and writes 1.00 everywhere; weighing the meta actions writes
+    about 0.6 x 1.00 + 0.4 x 3.00, exactly the belief's mean of the two trajectories, and the text
+    still names the most likely action."""
+    weighed_backend = LocalBackend(two_minded, tokenizer)
+    weighed = weighed_backend.complete(PROMPTS)
+    greedy = LocalBackend(two_minded, tokenizer, weigh_meta_actions=False).complete(PROMPTS)
+    assert weighed_backend.stats.weighed_answers == len(PROMPTS)
+    for prompt, weighed_answer, greedy_answer in zip(PROMPTS, weighed, greedy):
+        assert greedy_answer.text == scripted_answer(FORWARD, 1.0)
+        parsed = parse_output(weighed_answer.text)
+        assert parsed.ok and parsed.meta_action == FORWARD
+        (belief,) = meta_mixture.meta_action_beliefs(two_minded, tokenizer, [prompt_ids(tokenizer, prompt)], [THOUGHTS])
+        expected = sum(w * (1.0 if action == FORWARD else 3.0) for action, w in belief.likely())
+        assert 1.4 < expected < 2.2
+        assert np.allclose(parsed.trajectory, expected, atol=0.006)  # written with two decimals
+        assert weighed_answer.completion_tokens > greedy_answer.completion_tokens  # two trajectories written
+
+
+def test_answers_without_a_meta_action_are_decoded_as_before(untrained, tokenizer):
+    """An untrained model never writes "Meta Action:": weighing changes nothing for it."""
+    weighed_backend = LocalBackend(untrained, tokenizer, max_new_tokens=24)
+    weighed = weighed_backend.complete(PROMPTS)
+    plain = LocalBackend(untrained, tokenizer, max_new_tokens=24, weigh_meta_actions=False).complete(PROMPTS)
+    assert [c.text for c in weighed] == [c.text for c in plain]
+    assert weighed_backend.stats.weighed_answers == 0
+    assert all(parse_output(c.text).ok for c in weighed)
+
+
+def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
+    with pytest.raises(GptDriverError, match="choose one"):
+        LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True))
+    LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)

@@ -49,7 +49,7 @@ class DemoPreset:
     max_val_frames: int | None
     figures: int = 6
     seed: int = 0
-    samples: int = 8
+    samples: int = 4
     evaluations: int = 10
 
 

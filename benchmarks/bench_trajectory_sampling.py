@@ -19,36 +19,25 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
+from planning_setup import add_planning_options, planning_setup
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; an even spread of its val split is planned")
-    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
-    parser.add_argument("--frames", type=int, default=64)
+    add_planning_options(parser, frames=64)
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--temperature", type=float, default=0.6)
-    parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
 
     import torch
-    from transformers.utils import logging as hf_logging
 
-    from gptdriver.dataset import even_spread, load_dataset
     from gptdriver.language.consensus import median_trajectory
     from gptdriver.planners.lm.generation import TrajectorySampling
-    from gptdriver.planners.lm.run import load_language_planner
 
-    hf_logging.disable_progress_bar()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    frames = even_spread(load_dataset(args.data).split("val"), args.frames)
-    observations = [f.observation for f in frames]
-    truth = np.stack([f.truth.future for f in frames])
-    planner = load_language_planner(args.run, dtype="float32")
+    setup = planning_setup(args)
+    frames, observations, truth, planner = setup.frames, setup.observations, setup.truth, setup.planner
     backend = planner.backend
     print(f"{args.run}: {len(frames)} val frames of {args.data}, {args.samples} samples at temperature "
           f"{args.temperature}, torch threads {torch.get_num_threads()}")

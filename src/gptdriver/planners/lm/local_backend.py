@@ -217,7 +217,6 @@ class LocalBackend:
         every meta action scored, then one trajectory decoded after each likely one."""
         thoughts = [ids for [ids] in self._decode(batch, prefix, True, budget, free_text_until=(meta_mixture.META_LINE, TRAJECTORY_HEADER))]
         answers: list[tuple[str, int] | None] = [None] * len(batch)
-        jobs = []  # (prompt, thoughts, action, weight, continued prompt)
         heads = [meta_mixture.answer_head(self.tokenizer.decode(ids, skip_special_tokens=True)) for ids in thoughts]
         # A head is None where the model ended (or ran out of budget) before any meta action.
         plain = [i for i, head in enumerate(heads) if head is None]
@@ -225,26 +224,28 @@ class LocalBackend:
         beliefs = meta_mixture.meta_action_beliefs(
             self.model, self.tokenizer, [batch[i] for i in weighed], [heads[i] for i in weighed], prefix or (), self._prefix_cache
         ) if weighed else []
+        jobs = []  # (prompt index, action, weight), each prompt's best action first
         for index, belief in zip(weighed, beliefs):
             likely = belief.likely()
             self.stats.weighed_answers += len(likely) > 1
-            for action, weight in likely:
-                continued = text_ids(self.tokenizer, meta_mixture.continued_answer(heads[index], action))
-                jobs.append((index, heads[index], action, weight, batch[index] + continued + self.grammar.newline_ids))
+            jobs += [(index, action, weight) for action, weight in likely]
         if plain:
             for index, samples in zip(plain, self._decode([batch[i] for i in plain], prefix, True, budget)):
                 answers[index] = self._joined(samples)
         if jobs:
-            trajectories = self._decode([job[-1] for job in jobs], prefix, False, budget)
-            by_prompt: dict[int, list] = {}
-            for (index, head, action, weight, continued), samples in zip(jobs, trajectories):
+            continued = [
+                batch[i] + text_ids(self.tokenizer, meta_mixture.continued_answer(heads[i], action)) + self.grammar.newline_ids
+                for i, action, _ in jobs
+            ]
+            parts: dict[int, list] = {}  # per prompt: (action, weight, trajectory, tokens written)
+            for (index, action, weight), samples in zip(jobs, self._decode(continued, prefix, False, budget)):
                 text, generated = self._joined(samples)
-                by_prompt.setdefault(index, []).append((head, action, weight, parse_output(text).trajectory, generated))
-            for index, parts in by_prompt.items():
-                head, best = parts[0][0], parts[0][1]
-                mixed = meta_mixture.mixed_trajectory([p[3] for p in parts], [p[2] for p in parts])
-                text = meta_mixture.continued_answer(head, best) + "\n" + formatting.point_list(mixed, self.decimals)
-                answers[index] = (text, len(thoughts[index]) + sum(p[4] for p in parts))
+                parts.setdefault(index, []).append((action, weight, parse_output(text).trajectory, generated))
+            for index, kept in parts.items():
+                actions, weights, trajectories, generated = zip(*kept)
+                mixed = meta_mixture.mixed_trajectory(trajectories, weights)
+                text = meta_mixture.continued_answer(heads[index], actions[0]) + "\n" + formatting.point_list(mixed, self.decimals)
+                answers[index] = (text, len(thoughts[index]) + sum(generated))
         return answers
 
 

@@ -7,6 +7,7 @@ through that real local model.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -185,6 +186,10 @@ def test_fit_to_time_reaches_each_training_and_older_studies_still_compare():
     fitted = with_language_model(max_minutes_per_run=5.0, fit_to_time=True)
     assert "fit_to_time" not in plain.settings()["language_model"]  # as studies recorded it before the option
     assert fitted.settings()["language_model"]["fit_to_time"] is True  # so the two refuse to mix
+    assert "meta_action_weight" not in plain.settings()["language_model"]
+    heavy = replace(tiny_language_model(), reasoning=True, meta_action_weight=5.0)
+    weighted = baselines_only(fractions=(0.5, 1.0), language_model=heavy, max_minutes_per_run=5.0)
+    assert weighted.settings()["language_model"]["meta_action_weight"] == 5.0
     training = fitted.training_config()
     assert training.fit_to_time and training.max_minutes == 5.0
 

@@ -880,6 +880,10 @@ def train(
         None, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 "
         "(not in the paper; fewer tokens only with --number-split digits; default: as the starting run was trained, else 2)."
     ),
+    meta_action_weight: float = typer.Option(
+        1.0, "--meta-action-weight", help="Weigh the meta action's tokens this many times the other answer tokens in "
+        "the train loss (not in the paper; the validation loss stays unweighted)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -934,6 +938,7 @@ def train(
         answer_offsets=answer_offsets,
         acceleration_hint=acceleration_hint,
         decimals=decimals,
+        meta_action_weight=meta_action_weight,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics

@@ -118,9 +118,10 @@ class FewShotConfig:
         """What the numbers depend on: a rerun with other values would mix incomparable cells."""
         training = None
         if self.language_model is not None:
-            training = {k: v for k, v in self.training_config().to_dict().items() if k != "max_minutes"}
-            if not training["fit_to_time"]:  # so a study made before the option existed still resumes
-                del training["fit_to_time"]
+            training = {
+                k: v for k, v in self.training_config().to_dict().items()
+                if k != "max_minutes" and not (k in _LATER_TRAINING_OPTIONS and v == _LATER_TRAINING_OPTIONS[k])
+            }
         return {
             "seed": self.seed,
             "convention": self.convention,
@@ -131,6 +132,11 @@ class FewShotConfig:
             # Greedy decoding records nothing, so a study made before sampling existed still resumes.
             **({"samples": self.samples, "temperature": self.temperature} if self.samples > 1 else {}),
         }
+
+
+# Training options added after studies were first recorded, with the value they had before: left
+# out of the settings at that value, so a study made before the option existed still resumes.
+_LATER_TRAINING_OPTIONS = {"fit_to_time": False, "meta_action_weight": 1.0}
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 Each train frame becomes GPT-Driver's prompt and its target answer (reasoning and the human
 trajectory, :func:`gptdriver.language.chat.build_chat`). The loss is the language-modelling loss on
-the answer's tokens only: prompt tokens are labelled -100. Training runs on the Hugging Face
+the answer's tokens only: prompt tokens are labelled -100 (``meta_action_weight`` can weigh the
+meta action's tokens above the rest). Training runs on the Hugging Face
 ``Trainer``, so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
 
 The run directory (:mod:`gptdriver.planners.lm.run`) gets checkpoints as training goes; a rerun
@@ -30,6 +31,7 @@ from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
 from gptdriver.language.formatting import DECIMAL_CHOICES, DECIMALS
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.reasoning import META_ACTION_PREFIX
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
 from gptdriver.planners.lm.templates import answer_ids, ensure_chat_template, prompt_ids
@@ -39,11 +41,13 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets", "acceleration_hint", "decimals",
+    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
 _PROMPT_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS}
+# Training settings that runs written before they existed trained with.
+_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "meta_action_weight": 1.0}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -80,6 +84,8 @@ class TrainingConfig:
         trained, else 2 (GPT-Driver's).
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
+    meta_action_weight: the train loss's weight on the meta action's tokens (``Meta Action: ...``),
+        the other answer tokens weighing 1. The validation loss stays unweighted, so runs compare.
     """
 
     model: str = runs.EMBEDDED
@@ -106,6 +112,7 @@ class TrainingConfig:
     answer_offsets: bool | None = None
     acceleration_hint: bool | None = None
     decimals: int | None = None
+    meta_action_weight: float = 1.0
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -129,6 +136,10 @@ class TrainingConfig:
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
         if self.decimals is not None and self.decimals not in DECIMAL_CHOICES:
             raise GptDriverError(f"--decimals must be 1 or 2, got {self.decimals}")
+        if not self.meta_action_weight > 0:
+            raise GptDriverError(f"--meta-action-weight must be positive, got {self.meta_action_weight}")
+        if self.meta_action_weight != 1.0 and not self.reasoning:
+            raise GptDriverError("--meta-action-weight weighs the meta action, which --no-reasoning answers lack")
         if self.init_from is not None and not self.is_embedded:
             raise GptDriverError("init_from continues an embedded run; an hf: model starts from its own weights")
 
@@ -179,16 +190,49 @@ class TrainingConfig:
 
 @dataclass
 class Features:
-    """One tokenized example: prompt + answer ids, and labels masking the prompt."""
+    """One tokenized example: prompt + answer ids, labels masking the prompt, and (weighted
+    examples only) each token's loss weight."""
 
     input_ids: list[int]
     labels: list[int]
+    loss_weights: list[float] | None = None
 
 
-def tokenize_example(tokenizer, example: ChatExample) -> Features:
+def tokenize_example(tokenizer, example: ChatExample, meta_action_weight: float = 1.0) -> Features:
     prompt = prompt_ids(tokenizer, example.prompt())
     answer = answer_ids(tokenizer, example.assistant)
-    return Features(input_ids=prompt + answer, labels=[IGNORE_INDEX] * len(prompt) + answer)
+    features = Features(input_ids=prompt + answer, labels=[IGNORE_INDEX] * len(prompt) + answer)
+    if meta_action_weight != 1.0:
+        answer_weights = meta_action_token_weights(tokenizer, example.assistant, meta_action_weight)
+        features.loss_weights = [0.0] * len(prompt) + answer_weights + [1.0]  # the end-of-sequence token
+    return features
+
+
+def meta_action_token_weights(tokenizer, answer: str, weight: float) -> list[float]:
+    """Per token of ``answer`` (tokenized as :func:`answer_ids` does, without its end token): ``weight``
+    for the tokens of its ``Meta Action: ...`` line (the newline left out), 1 for the others."""
+    encoded = tokenizer(answer, add_special_tokens=False, return_offsets_mapping=True)
+    start = answer.find(META_ACTION_PREFIX)
+    if start < 0:
+        raise GptDriverError(f"a target answer has no {META_ACTION_PREFIX.strip()!r} line to weigh: {answer[:80]!r}")
+    end = answer.find("\n", start)
+    end = len(answer) if end < 0 else end
+    # A token weighs as the meta action when its characters overlap the line's.
+    return [weight if a < end and b > start else 1.0 for a, b in encoded["offset_mapping"]]
+
+
+def weighted_token_loss(logits, labels, weights, num_items_in_batch=None):
+    """The causal-LM cross entropy with per-token weights: (B, T, V) logits, (B, T) labels (-100 skipped)
+    and weights, each position predicting the next one's label. Summed with the weights and divided by
+    the labelled tokens (``num_items_in_batch``, the Trainer's count over accumulated batches and
+    devices, when given), so weights of 1 give the Trainer's own loss."""
+    import torch.nn.functional as F
+
+    logits = logits[:, :-1].float()
+    labels, weights = labels[:, 1:], weights[:, 1:].to(logits.dtype)
+    losses = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=IGNORE_INDEX, reduction="none")
+    count = num_items_in_batch if num_items_in_batch is not None else (labels != IGNORE_INDEX).sum()
+    return (losses * weights.reshape(-1)).sum() / count
 
 
 class ExampleDataset:
@@ -202,11 +246,14 @@ class ExampleDataset:
 
     def __getitem__(self, index: int) -> dict:
         item = self.features[index]
-        return {"input_ids": item.input_ids, "labels": item.labels}
+        row = {"input_ids": item.input_ids, "labels": item.labels}
+        if item.loss_weights is not None:
+            row["loss_weights"] = item.loss_weights
+        return row
 
 
 def collate(pad_id: int):
-    """Right-pad a batch; padding gets attention 0 and label -100."""
+    """Right-pad a batch; padding gets attention 0, label -100 and loss weight 0."""
 
     def collate_batch(items: list[dict]) -> dict:
         import torch
@@ -215,12 +262,19 @@ def collate(pad_id: int):
         ids = torch.full((len(items), width), pad_id, dtype=torch.long)
         labels = torch.full((len(items), width), IGNORE_INDEX, dtype=torch.long)
         mask = torch.zeros((len(items), width), dtype=torch.long)
+        weighted = items[0].get("loss_weights") is not None
+        weights = torch.zeros((len(items), width), dtype=torch.float32) if weighted else None
         for row, item in enumerate(items):
             n = len(item["input_ids"])
             ids[row, :n] = torch.tensor(item["input_ids"])
             labels[row, :n] = torch.tensor(item["labels"])
             mask[row, :n] = 1
-        return {"input_ids": ids, "labels": labels, "attention_mask": mask}
+            if weighted:
+                weights[row, :n] = torch.tensor(item["loss_weights"])
+        batch = {"input_ids": ids, "labels": labels, "attention_mask": mask}
+        if weighted:
+            batch["loss_weights"] = weights
+        return batch
 
     return collate_batch
 
@@ -298,7 +352,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
 
     model = _model(config, tokenizer)
     limit = getattr(model.config, "max_position_embeddings", None)
-    train_features = _features(tokenizer, train_examples, limit)
+    train_features = _features(tokenizer, train_examples, limit, config.meta_action_weight)
     val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -386,7 +440,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
             (run_dir / name).unlink(missing_ok=True)
         return
     mine = config.to_dict()
-    different = [key for key in _RESUME_KEYS if previous.training.get(key, _PROMPT_DEFAULTS.get(key)) != mine[key]]
+    different = [key for key in _RESUME_KEYS if previous.training.get(key, _SETTING_DEFAULTS.get(key)) != mine[key]]
     if different:
         changes = ", ".join(f"{k}: {previous.training.get(k)!r} -> {mine[k]!r}" for k in different)
         raise GptDriverError(
@@ -438,8 +492,10 @@ def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExa
     return tokenizer
 
 
-def _features(tokenizer, examples: Sequence[ChatExample], max_positions: int | None) -> list[Features]:
-    features = [tokenize_example(tokenizer, example) for example in examples]
+def _features(
+    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, meta_action_weight: float = 1.0
+) -> list[Features]:
+    features = [tokenize_example(tokenizer, example, meta_action_weight) for example in examples]
     if max_positions is not None:
         too_long = [f for f in features if len(f.input_ids) > max_positions]
         if too_long:
@@ -562,6 +618,17 @@ def _trainer(
                 schedule.start(num_training_steps)
                 self.lr_scheduler = LambdaLR(optimizer or self.optimizer, lambda step: schedule.factor(step))
             return self.lr_scheduler
+
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            weights = inputs.pop("loss_weights", None)
+            if weights is None:  # unweighted (and the validation loss): the Trainer's own loss
+                return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+            labels = inputs.pop("labels")
+            outputs = model(**inputs)
+            loss = weighted_token_loss(outputs.logits, labels, weights, num_items_in_batch)
+            if self.args.average_tokens_across_devices and num_items_in_batch is not None:
+                loss = loss * self.accelerator.num_processes  # as the Trainer scales its own loss
+            return (loss, outputs) if return_outputs else loss
 
         def evaluate(self, *args, **kwargs):
             started = time.perf_counter()

@@ -85,6 +85,15 @@ def test_icl_resumes_skipping_planned_frames(tmp_path, data):
     assert any("planned 2 frames, 2 done before" in line for line in lines)
     with pytest.raises(GptDriverError, match=r"other settings \(k: 1 -> 2\)"):
         run_icl(data, out, ICLConfig(model="fake", k=2, limit=4), planner=icl_planner)
+    # Plans made before local planners weighed their meta actions do not mix with new ones.
+    settings_file = out / "experiment.json"
+    record = json.loads(settings_file.read_text())
+    assert record["settings"]["meta_actions"] == "weighed"
+    del record["settings"]["meta_actions"]
+    settings_file.write_text(json.dumps(record))
+    with pytest.raises(GptDriverError, match=r"other settings \(meta_actions: None -> 'weighed'\)"):
+        run_icl(data, out, config, planner=icl_planner)
+    assert ICLConfig(model="openai:gpt-4o", k=1).settings()["meta_actions"] is None  # as recorded before
 
 
 def test_embedded_model_gets_a_warning_in_console_and_report(tmp_path, data):

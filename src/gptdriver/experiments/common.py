@@ -27,6 +27,11 @@ SETTINGS_FILE = "experiment.json"
 RUNS_DIR = "runs"
 
 
+# Recorded in an experiment's settings where local planners weigh their meta actions
+# (:mod:`gptdriver.planners.lm.meta_mixture`), so that plans made before they did do not mix in.
+WEIGHED = "weighed"
+
+
 def check_settings(out: Path, experiment: str, settings: Mapping, has_results: Callable[[], bool]) -> None:
     """Record ``settings`` in ``out``; on a rerun, refuse settings that differ from those of the
     results already there. ``has_results`` says whether any are (without, the new settings replace

@@ -34,7 +34,7 @@ from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_datase
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
-from gptdriver.experiments.common import CellStore, check_settings, fraction_key, fraction_label, progress_counter
+from gptdriver.experiments.common import WEIGHED, CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.planners.lm.training import TrainingConfig
@@ -129,6 +129,9 @@ class FewShotConfig:
             "language_model": training,
             "mlp_epochs": self.mlp_epochs,
             "max_new_tokens": self.max_new_tokens,
+            # Local planners weigh the meta actions of answers with reasoning; a study planned before
+            # they did (greedy meta action, no key) refuses to mix its cells with new ones.
+            **({"meta_actions": WEIGHED} if training is not None and training["reasoning"] else {}),
             # Greedy decoding records nothing, so a study made before sampling existed still resumes.
             **({"samples": self.samples, "temperature": self.temperature} if self.samples > 1 else {}),
         }

@@ -28,7 +28,7 @@ from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import EvaluationResult, evaluate_plans
 from gptdriver.evaluation.metrics import HORIZON_KEYS
 from gptdriver.evaluation.predictions import read_predictions
-from gptdriver.experiments.common import check_settings, file_name, progress_counter
+from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.reports.report import write_json, write_report
@@ -95,6 +95,8 @@ class ICLConfig:
             "max_new_tokens": self.max_new_tokens,
             "convention": self.convention,
             "collision": self.collision,
+            # Local models weigh their meta actions; plans made before they did refuse to mix.
+            "meta_actions": None if self.model.startswith(OPENAI_PREFIX) else WEIGHED,
         }
 
 

@@ -79,6 +79,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["train", "--fit-to-time", "--out", "{tmp}/r"], "give --max-minutes too"),
         (["train", "--meta-action-weight", "0", "--out", "{tmp}/r"], "--meta-action-weight must be positive"),
         (["train", "--meta-action-weight", "3", "--no-reasoning", "--out", "{tmp}/r"], "--no-reasoning answers lack"),
+        (["train", "--number-loss", "-1", "--out", "{tmp}/r"], "--number-loss must be 0 or more"),
     ],
 )
 def test_user_mistakes_exit_1_with_one_line(arguments, message, run_dir, data, tmp_path, capsys):

@@ -120,28 +120,32 @@ def test_the_weighted_loss_is_the_trainers_at_weight_1_and_scales_the_meta_actio
                           weighted_token_loss(logits, batch["labels"], weights) * (batch["labels"][:, 1:] != IGNORE_INDEX).sum())
 
 
-def test_training_with_a_meta_action_weight_trains_other_weights_and_records_it(data, tmp_path):
+@pytest.mark.parametrize("setting, plain_value, heavy_value", [("meta_action_weight", 1.0, 5.0), ("number_loss_weight", 0.0, 5.0)])
+def test_a_train_loss_option_trains_other_weights_records_it_and_leaves_the_validation_loss(
+    setting, plain_value, heavy_value, data, tmp_path
+):
     import torch
     from transformers import AutoModelForCausalLM
 
-    def trained_weights(name: str, weight: float, **changes):
-        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, meta_action_weight=weight, **changes)
+    def trained_weights(name: str, value: float, **changes):
+        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, **{setting: value}, **changes)
         result = train_language_model(data, tmp_path / name, config)
         return result, AutoModelForCausalLM.from_pretrained(tmp_path / name / "model").state_dict()
 
-    _, plain = trained_weights("plain", 1.0)
-    _, plain_again = trained_weights("plain-again", 1.0)
-    heavy_run, heavy = trained_weights("heavy", 5.0)
-    assert all(torch.equal(plain[k], plain_again[k]) for k in plain)  # seeded: only the weight differs below
+    _, plain = trained_weights("plain", plain_value)
+    _, plain_again = trained_weights("plain-again", plain_value)
+    heavy_run, heavy = trained_weights("heavy", heavy_value)
+    assert all(torch.equal(plain[k], plain_again[k]) for k in plain)  # seeded: only the option differs below
     assert any(not torch.allclose(plain[k], heavy[k]) for k in plain)
-    assert read_run_config(heavy_run.run_dir).training["meta_action_weight"] == 5.0
+    assert read_run_config(heavy_run.run_dir).training[setting] == heavy_value
 
-    # With a negligible learning rate both end with the same model, and the validation loss,
-    # unweighted, scores them alike (weighted, the heavy run's would be higher).
-    still_plain, _ = trained_weights("still-plain", 1.0, learning_rate=1e-12)
-    still_heavy, _ = trained_weights("still-heavy", 5.0, learning_rate=1e-12)
+    # With a negligible learning rate both end with the same model, and the validation loss, the
+    # plain cross entropy, scores them alike (the train loss, weighted or with the number loss added,
+    # is higher).
+    still_plain, _ = trained_weights("still-plain", plain_value, learning_rate=1e-12)
+    still_heavy, _ = trained_weights("still-heavy", heavy_value, learning_rate=1e-12)
     assert still_heavy.metrics["eval_loss"] == pytest.approx(still_plain.metrics["eval_loss"], rel=1e-5)
-    assert still_heavy.metrics["train_loss"] > still_plain.metrics["train_loss"] * 1.05  # the train loss is weighted
+    assert still_heavy.metrics["train_loss"] > still_plain.metrics["train_loss"] * 1.05
 
 
 def test_train_save_load_plan_evaluate(trained, data):
@@ -283,6 +287,8 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
         train_language_model(data, out, replace(TINY, reasoning=True, decimals=1))
     with pytest.raises(GptDriverError, match="other settings.*meta_action_weight"):
         train_language_model(data, out, replace(TINY, reasoning=True, meta_action_weight=3.0))
+    with pytest.raises(GptDriverError, match="other settings.*number_loss_weight"):
+        train_language_model(data, out, replace(TINY, reasoning=True, number_loss_weight=1.0))
 
 
 def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
@@ -291,7 +297,7 @@ def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path)
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     old = runs.read_run_config(out)
-    for key in ("motion_hint", "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight"):
+    for key in ("motion_hint", "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight"):
         del old.training[key]  # as older gptdrivers wrote it
     runs.write_run_config(out, old)
     resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
@@ -327,6 +333,8 @@ def test_bad_training_inputs_are_user_errors(data, tmp_path):
         TrainingConfig(model="gpt2")
     with pytest.raises(GptDriverError, match="fraction"):
         TrainingConfig(fraction=0)
+    with pytest.raises(GptDriverError, match="--number-loss must be 0 or more"):
+        TrainingConfig(number_loss_weight=-0.5)
     not_a_run = tmp_path / "taken"
     not_a_run.mkdir()
     (not_a_run / "notes.txt").write_text("mine")

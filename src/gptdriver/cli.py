@@ -884,6 +884,11 @@ def train(
         1.0, "--meta-action-weight", help="Weigh the meta action's tokens this many times the other answer tokens in "
         "the train loss (not in the paper; the validation loss stays unweighted)."
     ),
+    number_loss: float = typer.Option(
+        0.0, "--number-loss", help="Add this weight times a regression loss on the trajectory's number tokens: the "
+        "Huber loss, in metres, of each number token's expected value under the model's belief against the truth "
+        "(not in the paper; 0: cross entropy alone; the validation loss stays the cross entropy)."
+    ),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
     system: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
@@ -939,6 +944,7 @@ def train(
         acceleration_hint=acceleration_hint,
         decimals=decimals,
         meta_action_weight=meta_action_weight,
+        number_loss_weight=number_loss,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics

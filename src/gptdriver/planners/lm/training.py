@@ -3,7 +3,8 @@
 Each train frame becomes GPT-Driver's prompt and its target answer (reasoning and the human
 trajectory, :func:`gptdriver.language.chat.build_chat`). The loss is the language-modelling loss on
 the answer's tokens only: prompt tokens are labelled -100 (``meta_action_weight`` can weigh the
-meta action's tokens above the rest). Training runs on the Hugging Face
+meta action's tokens above the rest, and ``number_loss_weight`` adds a regression loss on the
+trajectory's numbers, :mod:`~gptdriver.planners.lm.number_loss`). Training runs on the Hugging Face
 ``Trainer``, so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
 
 The run directory (:mod:`gptdriver.planners.lm.run`) gets checkpoints as training goes; a rerun
@@ -34,6 +35,7 @@ from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.reasoning import META_ACTION_PREFIX
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
+from gptdriver.planners.lm.number_loss import NumberVocabulary, number_targets, number_token_loss
 from gptdriver.planners.lm.templates import answer_ids, ensure_chat_template, prompt_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 
@@ -41,13 +43,13 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight",
+    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
 _PROMPT_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS}
 # Training settings that runs written before they existed trained with.
-_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "meta_action_weight": 1.0}
+_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "meta_action_weight": 1.0, "number_loss_weight": 0.0}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -86,6 +88,9 @@ class TrainingConfig:
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     meta_action_weight: the train loss's weight on the meta action's tokens (``Meta Action: ...``),
         the other answer tokens weighing 1. The validation loss stays unweighted, so runs compare.
+    number_loss_weight: the weight of the trajectory numbers' regression loss
+        (:mod:`~gptdriver.planners.lm.number_loss`) added to the train loss; 0: cross entropy alone.
+        The validation loss stays the cross entropy alone.
     """
 
     model: str = runs.EMBEDDED
@@ -113,6 +118,7 @@ class TrainingConfig:
     acceleration_hint: bool | None = None
     decimals: int | None = None
     meta_action_weight: float = 1.0
+    number_loss_weight: float = 0.0
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
@@ -140,6 +146,8 @@ class TrainingConfig:
             raise GptDriverError(f"--meta-action-weight must be positive, got {self.meta_action_weight}")
         if self.meta_action_weight != 1.0 and not self.reasoning:
             raise GptDriverError("--meta-action-weight weighs the meta action, which --no-reasoning answers lack")
+        if not self.number_loss_weight >= 0:
+            raise GptDriverError(f"--number-loss must be 0 or more, got {self.number_loss_weight}")
         if self.init_from is not None and not self.is_embedded:
             raise GptDriverError("init_from continues an embedded run; an hf: model starts from its own weights")
 
@@ -191,20 +199,30 @@ class TrainingConfig:
 @dataclass
 class Features:
     """One tokenized example: prompt + answer ids, labels masking the prompt, and (weighted
-    examples only) each token's loss weight."""
+    examples only) each token's loss weight; with a number loss, each token's candidate class and
+    scale (:func:`~gptdriver.planners.lm.number_loss.number_targets`; -1 and 0: not a number)."""
 
     input_ids: list[int]
     labels: list[int]
     loss_weights: list[float] | None = None
+    number_classes: list[int] | None = None
+    number_scales: list[float] | None = None
 
 
-def tokenize_example(tokenizer, example: ChatExample, meta_action_weight: float = 1.0) -> Features:
+def tokenize_example(
+    tokenizer, example: ChatExample, meta_action_weight: float = 1.0, numbers: NumberVocabulary | None = None
+) -> Features:
+    """numbers: the tokenizer's digit tokens, to score the trajectory's numbers; None: no number loss."""
     prompt = prompt_ids(tokenizer, example.prompt())
     answer = answer_ids(tokenizer, example.assistant)
     features = Features(input_ids=prompt + answer, labels=[IGNORE_INDEX] * len(prompt) + answer)
     if meta_action_weight != 1.0:
         answer_weights = meta_action_token_weights(tokenizer, example.assistant, meta_action_weight)
         features.loss_weights = [0.0] * len(prompt) + answer_weights + [1.0]  # the end-of-sequence token
+    if numbers is not None:
+        classes, scales = number_targets(tokenizer, example.assistant, numbers)
+        features.number_classes = [-1] * len(prompt) + classes + [-1]
+        features.number_scales = [0.0] * len(prompt) + scales + [0.0]
     return features
 
 
@@ -223,16 +241,18 @@ def meta_action_token_weights(tokenizer, answer: str, weight: float) -> list[flo
 
 def weighted_token_loss(logits, labels, weights, num_items_in_batch=None):
     """The causal-LM cross entropy with per-token weights: (B, T, V) logits, (B, T) labels (-100 skipped)
-    and weights, each position predicting the next one's label. Summed with the weights and divided by
-    the labelled tokens (``num_items_in_batch``, the Trainer's count over accumulated batches and
-    devices, when given), so weights of 1 give the Trainer's own loss."""
+    and weights (None: all 1), each position predicting the next one's label. Summed with the weights
+    and divided by the labelled tokens (``num_items_in_batch``, the Trainer's count over accumulated
+    batches and devices, when given), so weights of 1 give the Trainer's own loss."""
     import torch.nn.functional as F
 
     logits = logits[:, :-1].float()
-    labels, weights = labels[:, 1:], weights[:, 1:].to(logits.dtype)
+    labels = labels[:, 1:]
     losses = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=IGNORE_INDEX, reduction="none")
+    if weights is not None:
+        losses = losses * weights[:, 1:].to(logits.dtype).reshape(-1)
     count = num_items_in_batch if num_items_in_batch is not None else (labels != IGNORE_INDEX).sum()
-    return (losses * weights.reshape(-1)).sum() / count
+    return losses.sum() / count
 
 
 class ExampleDataset:
@@ -247,34 +267,35 @@ class ExampleDataset:
     def __getitem__(self, index: int) -> dict:
         item = self.features[index]
         row = {"input_ids": item.input_ids, "labels": item.labels}
-        if item.loss_weights is not None:
-            row["loss_weights"] = item.loss_weights
+        row.update({name: getattr(item, name) for name in _OPTIONAL_COLUMNS if getattr(item, name) is not None})
         return row
 
 
+# Per-token columns of Features some examples carry, with their padding and dtype: padding is never scored.
+_OPTIONAL_COLUMNS = {"loss_weights": (0.0, "float32"), "number_classes": (-1, "long"), "number_scales": (0.0, "float32")}
+
+
 def collate(pad_id: int):
-    """Right-pad a batch; padding gets attention 0, label -100 and loss weight 0."""
+    """Right-pad a batch; padding gets attention 0, label -100, loss weight 0 and no number class."""
 
     def collate_batch(items: list[dict]) -> dict:
         import torch
 
         width = max(len(item["input_ids"]) for item in items)
-        ids = torch.full((len(items), width), pad_id, dtype=torch.long)
-        labels = torch.full((len(items), width), IGNORE_INDEX, dtype=torch.long)
-        mask = torch.zeros((len(items), width), dtype=torch.long)
-        weighted = items[0].get("loss_weights") is not None
-        weights = torch.zeros((len(items), width), dtype=torch.float32) if weighted else None
+        columns = {
+            "input_ids": torch.full((len(items), width), pad_id, dtype=torch.long),
+            "labels": torch.full((len(items), width), IGNORE_INDEX, dtype=torch.long),
+            "attention_mask": torch.zeros((len(items), width), dtype=torch.long),
+        }
+        for name, (padding, dtype) in _OPTIONAL_COLUMNS.items():
+            if items[0].get(name) is not None:
+                columns[name] = torch.full((len(items), width), padding, dtype=getattr(torch, dtype))
         for row, item in enumerate(items):
             n = len(item["input_ids"])
-            ids[row, :n] = torch.tensor(item["input_ids"])
-            labels[row, :n] = torch.tensor(item["labels"])
-            mask[row, :n] = 1
-            if weighted:
-                weights[row, :n] = torch.tensor(item["loss_weights"])
-        batch = {"input_ids": ids, "labels": labels, "attention_mask": mask}
-        if weighted:
-            batch["loss_weights"] = weights
-        return batch
+            columns["attention_mask"][row, :n] = 1
+            for name in columns.keys() - {"attention_mask"}:
+                columns[name][row, :n] = torch.tensor(item[name])
+        return columns
 
     return collate_batch
 
@@ -352,7 +373,8 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
 
     model = _model(config, tokenizer)
     limit = getattr(model.config, "max_position_embeddings", None)
-    train_features = _features(tokenizer, train_examples, limit, config.meta_action_weight)
+    numbers = NumberVocabulary.of(tokenizer) if config.number_loss_weight > 0 else None
+    train_features = _features(tokenizer, train_examples, limit, config.meta_action_weight, numbers)
     val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -361,7 +383,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     trainer, schedule, time_limit = _trainer(
         model, tokenizer, encoder, config, run_dir, train_features, val_loss_features,
         _spread(val_frames, config.eval_frames), _spread(val_examples, config.eval_frames), console,
-        fitted=_fitted_schedule(run_dir) if checkpoint else None,
+        fitted=_fitted_schedule(run_dir) if checkpoint else None, numbers=numbers,
     )
     # A finished run has nothing left to train (the Trainer would take one step more).
     if checkpoint is not None and _step(checkpoint) >= _planned_steps(trainer) and (run_dir / runs.METRICS_FILE).exists():
@@ -493,9 +515,10 @@ def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExa
 
 
 def _features(
-    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, meta_action_weight: float = 1.0
+    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, meta_action_weight: float = 1.0,
+    numbers: NumberVocabulary | None = None,
 ) -> list[Features]:
-    features = [tokenize_example(tokenizer, example, meta_action_weight) for example in examples]
+    features = [tokenize_example(tokenizer, example, meta_action_weight, numbers) for example in examples]
     if max_positions is not None:
         too_long = [f for f in features if len(f.input_ids) > max_positions]
         if too_long:
@@ -590,10 +613,11 @@ def _save_model(trainer, tokenizer, run_dir: Path) -> None:
 
 def _trainer(
     model, tokenizer, encoder, config, run_dir, train_features, val_features, l2_frames, l2_examples, console,
-    fitted=None,
+    fitted=None, numbers: NumberVocabulary | None = None,
 ):
     """The Trainer, its learning-rate schedule and its time limit (None without ``max_minutes``).
-    fitted: the schedule an earlier invocation of this run fitted to its time (resuming)."""
+    fitted: the schedule an earlier invocation of this run fitted to its time (resuming).
+    numbers: the tokenizer's digit tokens, where the train loss scores the trajectory's numbers."""
     import torch
     from transformers import Trainer, TrainerCallback, TrainingArguments
     from transformers.integrations import TensorBoardCallback
@@ -621,11 +645,16 @@ def _trainer(
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
             weights = inputs.pop("loss_weights", None)
-            if weights is None:  # unweighted (and the validation loss): the Trainer's own loss
+            classes, scales = inputs.pop("number_classes", None), inputs.pop("number_scales", None)
+            if weights is None and classes is None:  # plain (and the validation loss): the Trainer's own loss
                 return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
             labels = inputs.pop("labels")
             outputs = model(**inputs)
             loss = weighted_token_loss(outputs.logits, labels, weights, num_items_in_batch)
+            if classes is not None:
+                loss = loss + config.number_loss_weight * number_token_loss(
+                    outputs.logits, labels, classes, scales, numbers, num_items_in_batch
+                )
             if self.args.average_tokens_across_devices and num_items_in_batch is not None:
                 loss = loss * self.accelerator.num_processes  # as the Trainer scales its own loss
             return (loss, outputs) if return_outputs else loss

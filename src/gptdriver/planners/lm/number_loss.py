@@ -24,7 +24,7 @@ Hugging Face ones alike; a sign is not a digit and is left to the cross entropy.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,6 +47,7 @@ class NumberVocabulary:
 
     values: np.ndarray
     candidates: np.ndarray
+    _on_device: dict = field(default_factory=dict, compare=False, repr=False)  # device -> (values, candidates)
 
     @classmethod
     def of(cls, tokenizer) -> "NumberVocabulary":
@@ -63,6 +64,18 @@ class NumberVocabulary:
         if not candidates.any():
             raise GptDriverError("--number-loss: the tokenizer has no digit tokens to score")
         return cls(values=values, candidates=candidates)
+
+    def tensors(self, device):
+        """``values`` (float32) and ``candidates`` as torch tensors on ``device``, made once per device:
+        the loss runs every training step."""
+        if device not in self._on_device:
+            import torch
+
+            self._on_device[device] = (
+                torch.as_tensor(self.values, dtype=torch.float32, device=device),
+                torch.as_tensor(self.candidates, device=device),
+            )
+        return self._on_device[device]
 
 
 def number_targets(tokenizer, answer: str, vocabulary: NumberVocabulary) -> tuple[list[int], list[float]]:
@@ -110,8 +123,7 @@ def number_token_loss(logits, labels, classes, scales, vocabulary: NumberVocabul
     import torch.nn.functional as F
 
     logits, labels, classes, scales = logits[:, :-1], labels[:, 1:], classes[:, 1:], scales[:, 1:]
-    values = torch.as_tensor(vocabulary.values, dtype=torch.float32, device=logits.device)
-    candidates = torch.as_tensor(vocabulary.candidates, device=logits.device)
+    values, candidates = vocabulary.tensors(logits.device)
     total = logits.new_zeros((), dtype=torch.float32)
     for candidate_class in range(candidates.shape[0]):
         where = classes == candidate_class

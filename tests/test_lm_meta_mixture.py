@@ -14,7 +14,8 @@ from gptdriver.language.parser import parse_output
 from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.backend import ChatPrompt
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, decode
+from gptdriver.planners.lm import generation
+from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, TrajectorySampling, WeighedAnswer, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
@@ -136,28 +137,93 @@ def _brute_force_belief(model, tokenizer, prompt, head):
     return probabilities / probabilities.sum()
 
 
-@pytest.mark.parametrize("group_positions", [None, 1])
+def test_the_action_tree_spells_every_continuation_once(tokenizer):
+    prompt = prompt_ids(tokenizer, PROMPTS[0])
+    tree = meta_mixture.action_tree(tokenizer, prompt, THOUGHTS)
+    assert tree.actions == tuple(a.text for a in every_meta_action())
+    tails = [sequence[tree.start :] for sequence in tree.sequences]
+    assert all(sequence[: tree.start] == tree.sequences[0][: tree.start] for sequence in tree.sequences)
+    assert len(set(tails)) == len(tails) and all(tails)
+    assert len(tree.tokens) < sum(map(len, tails))  # shared prefixes are nodes once
+    assert all(parent < node for node, parent in enumerate(tree.parents))
+    for a, tail in enumerate(tails):
+        path = np.flatnonzero(tree.paths[a])
+        assert tree.tokens[path].tolist() == list(tail)
+        assert tree.depths[path].tolist() == list(range(len(tail)))
+        assert all(tree.parents[n] == (path[i - 1] if i else -1) for i, n in enumerate(path))
+
+
+def _weighed(model, tokenizer, prompts, prefix=None, **options):
+    backend = LocalBackend(model, tokenizer)
+    answers, _ = decode(
+        model, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=200, prefix=prefix,
+        prefix_cache=PrefixCache() if prefix else None, weighing=MetaActionWeighing(), **options,
+    )
+    return answers
+
+
+@pytest.mark.parametrize("scored_logits", [None, 1])
 @pytest.mark.parametrize("with_prefix", [False, True])
-def test_the_belief_matches_scoring_each_meta_action_on_its_own(untrained, tokenizer, monkeypatch, group_positions, with_prefix):
-    """Prompts of different lengths, batched and padded, from the shared prefix's cache or not, in
-    one group or one prompt per group: the same probabilities as full passes one sequence at a time."""
-    if group_positions is not None:
-        monkeypatch.setattr(meta_mixture, "SCORED_POSITIONS", group_positions)
+def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, tokenizer, monkeypatch, scored_logits, with_prefix):
+    """Prompts of different lengths, batched and padded, from the shared prefix's cache or not, all
+    trees in one call or one per call: the belief read off the trie over each answer's own cache is
+    the one of full passes, one whole sequence at a time."""
+    if scored_logits is not None:
+        monkeypatch.setattr(generation, "_SCORED_LOGITS", scored_logits)
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
-    heads = [THOUGHTS, "Thoughts:\n - Notable Objects from Perception: car at (1.00,9.00)\n"]
-    prefix = shared_prefix_ids(tokenizer, PROMPTS[0].system) if with_prefix else ()
-    beliefs = meta_mixture.meta_action_beliefs(untrained, tokenizer, prompts, heads, prefix, PrefixCache() if with_prefix else None)
-    assert [b.actions for b in beliefs] == [tuple(a.text for a in every_meta_action())] * 2
-    for belief, prompt, head in zip(beliefs, prompts, heads):
-        assert belief.probabilities.sum() == pytest.approx(1.0)
-        assert belief.probabilities == pytest.approx(_brute_force_belief(untrained, tokenizer, prompt, head), abs=1e-5)
+    prefix = shared_prefix_ids(tokenizer, PROMPTS[0].system) if with_prefix else None
+    answers = _weighed(two_minded, tokenizer, prompts, prefix)
+    for answer, prompt in zip(answers, prompts):
+        assert isinstance(answer, WeighedAnswer)
+        head = meta_mixture.answer_head(tokenizer.decode(answer.thoughts, skip_special_tokens=True))
+        assert head == THOUGHTS
+        assert answer.belief.actions == tuple(a.text for a in every_meta_action())
+        assert answer.belief.probabilities.sum() == pytest.approx(1.0)
+        assert answer.belief.probabilities == pytest.approx(_brute_force_belief(two_minded, tokenizer, prompt, head), abs=1e-5)
+        assert [(a, pytest.approx(w)) for a, w, _ in answer.branches] == answer.belief.likely()
 
 
 def test_the_two_minded_model_believes_what_it_was_fitted_to(two_minded, tokenizer):
-    (belief,) = meta_mixture.meta_action_beliefs(two_minded, tokenizer, [prompt_ids(tokenizer, PROMPTS[0])], [THOUGHTS])
-    p = dict(zip(belief.actions, belief.probabilities))
+    (answer,) = _weighed(two_minded, tokenizer, [prompt_ids(tokenizer, PROMPTS[0])])
+    p = dict(zip(answer.belief.actions, answer.belief.probabilities))
     assert p[FORWARD] == pytest.approx(0.6, abs=0.1) and p[LEFT] == pytest.approx(0.4, abs=0.1)
-    assert [action for action, _ in belief.likely()] == [FORWARD, LEFT]
+    assert [action for action, _, _ in answer.branches] == [FORWARD, LEFT]
+    for action, _, (trajectory,) in answer.branches:  # each branch writes its own action's trajectory
+        value = 1.0 if action == FORWARD else 3.0
+        assert np.allclose(parse_output(tokenizer.decode(trajectory, skip_special_tokens=True)).trajectory, value)
+
+
+def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
+    """Weighed answers the slow way, as the decoder wrote them before it reused each answer's cache:
+    the thoughts decoded up to "Meta Action:", every meta action scored by full passes, and one
+    trajectory decoded from scratch after each likely one, from the whole re-tokenized text."""
+    backend = LocalBackend(model, tokenizer, sampling=sampling)
+    thoughts, _ = decode(model, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
+    texts = []
+    for prompt, ids in zip(prompts, thoughts):
+        head = meta_mixture.answer_head(tokenizer.decode(ids, skip_special_tokens=True))
+        actions = [a.text for a in every_meta_action()]
+        belief = meta_mixture.MetaActionBelief(tuple(actions), _brute_force_belief(model, tokenizer, prompt, head))
+        likely = belief.likely()
+        continued = [prompt + text_ids(tokenizer, meta_mixture.continued_answer(head, a)) + backend.grammar.newline_ids for a, _ in likely]
+        decoded, _ = decode(model, tokenizer, continued, grammar=backend.grammar, reasoning=False, max_new_tokens=200, sampling=sampling)
+        per_action = len(decoded) // len(likely)
+        trajectories = [
+            parse_output(backend._joined(decoded[i : i + per_action])[0]).trajectory for i in range(0, len(decoded), per_action)
+        ]
+        mixed = meta_mixture.mixed_trajectory(trajectories, [w for _, w in likely])
+        texts.append(meta_mixture.continued_answer(head, likely[0][0]) + "\n" + formatting.point_list(mixed))
+    return texts
+
+
+@pytest.mark.parametrize("samples", [1, 3])
+def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, tokenizer, samples):
+    """Reusing the thoughts' cache for the scoring and the trajectories changes no answer, greedy or
+    sampled (each branch's samples are seeded by the same token ids)."""
+    sampling = TrajectorySampling(samples, temperature=1.0, seed=5) if samples > 1 else None
+    completions = LocalBackend(two_minded, tokenizer, sampling=sampling).complete(PROMPTS)
+    prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
+    assert [c.text for c in completions] == _reference_weighed_answers(two_minded, tokenizer, prompts, sampling)
 
 
 def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
@@ -182,7 +248,9 @@ def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, t
         assert greedy_answer.text == scripted_answer(FORWARD, 1.0)
         parsed = parse_output(weighed_answer.text)
         assert parsed.ok and parsed.meta_action == FORWARD
-        (belief,) = meta_mixture.meta_action_beliefs(two_minded, tokenizer, [prompt_ids(tokenizer, prompt)], [THOUGHTS])
+        belief = meta_mixture.MetaActionBelief(
+            tuple(a.text for a in every_meta_action()), _brute_force_belief(two_minded, tokenizer, prompt_ids(tokenizer, prompt), THOUGHTS)
+        )
         expected = sum(w * (1.0 if action == FORWARD else 3.0) for action, w in belief.likely())
         assert 1.4 < expected < 2.2
         assert np.allclose(parsed.trajectory, expected, atol=0.006)  # written with two decimals

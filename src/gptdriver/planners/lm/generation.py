@@ -32,11 +32,16 @@ from dataclasses import dataclass, field, replace
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.reasoning import TRAJECTORY_HEADER
+from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.constrained import GrammarState, TrajectoryGrammar
+from gptdriver.planners.lm.meta_mixture import ActionTree, MetaActionBelief
 
-_FREE, _CONSTRAINED, _DONE = range(3)
+_FREE, _CONSTRAINED, _WAITING, _DONE = range(4)
 _HEADER_TAIL_TOKENS = 8  # enough tokens to hold "Trajectory:" however it was cut
 _SPARE_POSITIONS = 128  # room a KV buffer keeps for the tokens still to come
+# Logits kept by a call that scores meta-action trees (rows x tree tokens x vocabulary; about
+# 256 MB): with a large vocabulary, fewer trees are scored per call.
+_SCORED_LOGITS = 1 << 26
 
 
 @dataclass
@@ -108,6 +113,9 @@ class _Row:
     forked: bool = False
     window: tuple[float, float] | None = None  # values the number at ``window_slot`` must keep to
     window_slot: int = -1
+    seed_ids: list[int] = field(default_factory=list)  # the token ids that seed its samples
+    branch: int = 0  # weighed answers: which likely meta action the row follows
+    tree: ActionTree | None = None  # weighed answers: the meta-action tree the next call scores
 
 
 def new_cache(model):
@@ -206,6 +214,31 @@ class PrefixCache:
         return copied
 
 
+@dataclass
+class WeighedAnswer:
+    """One prompt's answer decoded with weighed meta actions (see
+    :mod:`~gptdriver.planners.lm.meta_mixture`).
+
+    thoughts: the free tokens written, through the one that completed ``Meta Action:``.
+    belief: the model's belief over every meta action after them.
+    branches: per likely meta action, best first: its text, its renormalised weight and its
+        samples' trajectory tokens (one sample when greedy).
+    """
+
+    thoughts: list[int]
+    belief: MetaActionBelief
+    branches: list[tuple[str, float, list[list[int]]]]
+
+
+@dataclass(frozen=True)
+class MetaActionWeighing:
+    """Decode weighed meta actions: after the greedy thoughts, score every meta action and decode
+    a trajectory after each likely one (:meth:`~gptdriver.planners.lm.meta_mixture.MetaActionBelief.likely`)."""
+
+    min_weight: float = meta_mixture.MIN_WEIGHT
+    max_actions: int = meta_mixture.MAX_ACTIONS
+
+
 def decode(
     model,
     tokenizer,
@@ -220,7 +253,8 @@ def decode(
     consistent_numbers: bool = True,
     median_numbers: bool = True,
     stop_texts: tuple[str, ...] = (),
-) -> tuple[list[list[int]], DecodeStats]:
+    weighing: MetaActionWeighing | None = None,
+) -> tuple[list, DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
     greedy reasoning and differ in their sampled trajectories (with ``sampling.reasoning``, they
@@ -237,19 +271,25 @@ def decode(
         over its values, not at its most likely token (see :mod:`gptdriver.planners.lm.constrained`).
     stop_texts: without a grammar, a row also ends once its text holds one of these (the answer
         may run a few characters past it, within the token that completed it).
+    weighing: with a grammar and reasoning, a row that writes ``Meta Action:`` is scored on every
+        meta action in one forward pass over its cache, and forks into a trajectory after each
+        likely one; its entry in the answers is then a :class:`WeighedAnswer` instead of token ids.
+        Rows that never write a meta action are decoded as without it.
     """
     import torch
 
+    if weighing is not None and (grammar is None or not reasoning or (sampling is not None and sampling.reasoning)):
+        raise GptDriverError("weighed meta actions need constrained decoding with greedy reasoning")
     with torch.inference_mode():
         return _decode(
             model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling,
-            consistent_numbers, median_numbers, stop_texts,
+            consistent_numbers, median_numbers, stop_texts, weighing,
         )
 
 
 def _decode(
     model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers,
-    stop_texts,
+    stop_texts, weighing,
 ):
     import torch
 
@@ -261,7 +301,7 @@ def _decode(
     stop_ids = _stop_ids(model, tokenizer)
     # Role and padding tokens never belong inside an answer.
     banned = torch.tensor(sorted(set(tokenizer.all_special_ids) - stop_ids), dtype=torch.long)
-    rows = [_Row(prompt=i) for i in range(len(prompts))]
+    rows = [_Row(prompt=i, seed_ids=ids) for i, ids in enumerate(prompts)]
     if grammar is not None and not reasoning:
         for row in rows:
             forced, row.state = grammar.forced(grammar.start())
@@ -276,56 +316,181 @@ def _decode(
     mask = torch.ones((len(rows), start), dtype=torch.long, device=device)
     active = list(range(len(rows)))
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+    weighed: dict[int, WeighedAnswer] = {}  # per prompt whose meta actions were weighed
+    stop_texts = (meta_mixture.META_LINE,) if weighing is not None else stop_texts
+    vocabulary = model.get_output_embeddings().weight.shape[0]
 
     while True:
-        chunk_ids, chunk_mask, positions = _chunk([rows[r] for r in active], pad_id, device)
+        trees = _plant_trees(rows, active, prompts, mask, tokenizer, vocabulary) if weighing is not None else {}
+        batch_rows = [rows[r] for r in active]
+        chunk_ids, chunk_mask, positions = _chunk(batch_rows, pad_id, device)
+        # A call that scores trees keeps the logits of every tree node; its mask says which
+        # earlier tokens each node sees (its own branch), the others' are causal as usual.
+        keep_logits = max((len(row.pending) for row in batch_rows if row.tree is not None), default=1)
+        attention = _tree_mask(batch_rows, mask, chunk_mask) if trees else None
         mask = torch.cat([mask, chunk_mask], dim=1)
         logits = model(
             input_ids=chunk_ids,
-            attention_mask=mask,
+            attention_mask=mask if attention is None else attention,
             position_ids=positions,
             cache=cache,
             use_cache=True,
-            logits_to_keep=1,
-        ).logits[:, -1, :].float().cpu()
+            logits_to_keep=keep_logits,
+        ).logits.float().cpu()
+        width = chunk_ids.shape[1]
+        all_logits, logits = logits, logits[:, -1, :]
         logits[:, banned] = -float("inf")
         stats.model_calls += 1
         stats.fed_tokens += int(chunk_mask.sum())
         greedy = logits.argmax(dim=-1).tolist()
-        keep, still_active = [], []  # per surviving row: its batch position (repeated for forks), its index
+        keep, still_active, hidden = [], [], []  # per surviving row: its batch position, its index, cache columns it must not see
         for j, r in enumerate(active):
             row = rows[r]
             row.length += len(row.pending)
-            if row.mode == _FREE:
+            if row.tree is not None:
+                group, hide = _weigh(rows, r, all_logits[j], width, mask.shape[1] - width, weighing, grammar, weighed, stats)
+            elif row.mode == _WAITING:
+                group, hide = [r], [[]]
+            elif row.mode == _FREE:
                 fork = sampling is not None and sampling.reasoning and not row.forked
-                group = _fork(rows, r, prompts[row.prompt], sampling) if fork else [r]
+                group = _fork(rows, r, sampling) if fork else [r]
+                hide = [[]] * len(group)
                 for member in group:
                     token = greedy[j] if rows[member].generator is None else _sample(logits[j], rows[member], sampling)
-                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts)
+                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)
             else:
-                group = _fork(rows, r, prompts[row.prompt], sampling) if sampling and not row.forked else [r]
+                group = _fork(rows, r, sampling) if sampling and not row.forked else [r]
+                hide = [[]] * len(group)
                 for member in group:
                     _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers, median_numbers)
-            for member in group:
+            for member, columns in zip(group, hide):
                 if rows[member].mode != _DONE:
                     keep.append(j)
                     still_active.append(member)
+                    hidden.append(columns)
         if not keep:
             break
         if keep != list(range(len(active))):
             index = torch.tensor(keep, dtype=torch.long, device=device)
             cache.batch_select_indices(index)  # drops finished rows, copies forked ones
             mask = mask[index]
+        for i, columns in enumerate(hidden):
+            if columns:
+                mask[i, columns] = 0
         active = still_active
-    rows.sort(key=lambda row: (row.prompt, row.sample))
-    return [row.generated for row in rows], stats
+    rows.sort(key=lambda row: (row.prompt, row.branch, row.sample))
+    if weighing is None:
+        return [row.generated for row in rows], stats
+    answers: list = []
+    for prompt in range(len(prompts)):
+        own = [row for row in rows if row.prompt == prompt]
+        if prompt not in weighed:
+            answers.append([row.generated for row in own])
+            continue
+        answer = weighed[prompt]
+        answer.branches = [
+            (action, weight, [row.generated for row in own if row.branch == branch])
+            for branch, (action, weight, _) in enumerate(answer.branches)
+        ]
+        answers.append(answer)
+    return answers, stats
 
 
-def _fork(rows: list[_Row], r: int, prompt: list[int], sampling: TrajectorySampling) -> list[int]:
+def _plant_trees(rows: list[_Row], active: list[int], prompts, mask, tokenizer, vocabulary: int) -> dict[int, object]:
+    """Give the rows waiting to be weighed their meta-action trees, once no row writes free text
+    any more (so one call scores them all), as many as the logits budget allows. Each tree's row
+    drops the cached tokens its tree does not share (where the tokens the model wrote differ from
+    the answer's own tokenization) and feeds the tree as its next chunk."""
+    if any(rows[r].mode == _FREE for r in active):
+        return {}
+    trees = {}
+    for j, r in enumerate(active):
+        row = rows[r]
+        if row.mode != _WAITING:
+            continue
+        head = meta_mixture.answer_head(tokenizer.decode(row.generated, skip_special_tokens=True))
+        tree = meta_mixture.action_tree(tokenizer, prompts[row.prompt], head)
+        cached = list(prompts[row.prompt]) + row.generated[:-1]  # the last token written was never fed
+        reused = min(tree.start - 1, next((i for i, (a, b) in enumerate(zip(cached, tree.sequences[0])) if a != b), len(cached)))
+        width = tree.start - reused + len(tree.tokens)
+        if trees and (len(trees) + 1) * width * vocabulary > _SCORED_LOGITS:
+            break  # the rest are scored in the next call
+        # The cache holds the row's real tokens in position order: keep the first ``reused``.
+        real = mask[j].cumsum(0)
+        mask[j] = mask[j] * (real <= reused)
+        row.length = reused
+        row.pending = list(tree.sequences[0][reused : tree.start]) + tree.tokens.tolist()
+        row.tree = tree
+        trees[r] = tree
+    return trees
+
+
+def _tree_mask(rows: list[_Row], mask, chunk_mask):
+    """(rows, 1, width, cached + width) boolean attention of a call in which some rows feed
+    meta-action trees: every token sees the row's cached tokens and, within the chunk, itself and
+    its ancestors (the tokens before it for a plain chunk; the shared part and its branch for a tree)."""
+    import torch
+
+    batch, width = chunk_mask.shape
+    within = torch.zeros((batch, width, width), dtype=torch.bool)
+    causal = torch.ones((width, width), dtype=torch.bool).tril()
+    for i, row in enumerate(rows):
+        n = len(row.pending)
+        within[i] = causal & chunk_mask[i].bool().cpu()[None, :]
+        if row.tree is not None:
+            tree, shared = row.tree, n - len(row.tree.tokens)
+            sees = torch.zeros((n, n), dtype=torch.bool)
+            sees[:, :shared] = causal[:n, :shared]
+            sees[shared:, :shared] = True
+            for node, parent in enumerate(tree.parents.tolist()):
+                at = shared + node
+                sees[at, shared:] = sees[shared + parent, shared:] if parent >= 0 else False
+                sees[at, at] = True
+            within[i, width - n :, width - n :] = sees
+        within[i].fill_diagonal_(True)  # padding sees itself: no query attends to nothing
+    cached = mask.bool()[:, None, :].expand(batch, width, mask.shape[1]).cpu()
+    return torch.cat([cached, within], dim=2)[:, None].to(mask.device)
+
+
+def _weigh(rows, r, logits, width, cached, weighing, grammar, weighed, stats) -> tuple[list[int], list[list[int]]]:
+    """Read row ``r``'s meta-action belief off its tree's logits (kept for the chunk's last
+    columns), record it, and turn the row into one constrained row per likely meta action (appended
+    to ``rows``, ``r`` first), each right after its action's ``Trajectory:``. Returns their indices
+    and, per fork, the cache columns (of the others' branches) it must not see."""
+    row, tree = rows[r], rows[r].tree
+    log_probabilities = logits.log_softmax(-1).numpy()
+    nodes = len(tree.tokens)
+    kept = log_probabilities.shape[0]
+    belief = tree.belief(log_probabilities[kept - nodes - 1], log_probabilities[kept - nodes :])
+    likely = belief.likely(weighing.min_weight, weighing.max_actions)
+    stats.weighed_answers += len(likely) > 1
+    weighed[row.prompt] = WeighedAnswer(thoughts=row.generated, belief=belief, branches=[(a, w, []) for a, w in likely])
+    first_node = cached + width - nodes  # the cache column of the tree's first node
+    group, hide = [], []
+    for branch, (action, _) in enumerate(likely):
+        a = tree.actions.index(action)
+        fork = row if branch == 0 else replace(row, generated=[], pending=[])
+        fork.tree, fork.branch = None, branch
+        forced, fork.state = grammar.forced(grammar.start())
+        fork.generated = list(forced)
+        fork.pending = grammar.newline_ids + forced
+        fork.length = len(tree.sequences[a])
+        fork.seed_ids = list(tree.sequences[a]) + grammar.newline_ids
+        fork.mode = _CONSTRAINED
+        stats.forced_tokens += len(forced)
+        if branch:
+            rows.append(fork)
+        group.append(r if branch == 0 else len(rows) - 1)
+        hide.append([first_node + n for n in range(nodes) if not tree.paths[a, n]])
+    return group, hide
+
+
+def _fork(rows: list[_Row], r: int, sampling: TrajectorySampling) -> list[int]:
     """Split row ``r``, about to choose its first sampled token (the trajectory's first number, or
     with ``sampling.reasoning`` the answer's first token), into ``sampling.samples`` rows (appended
     to ``rows``), each with its own generator. Returns their indices, ``r`` first."""
     row = rows[r]
+    prompt = row.seed_ids
     row.forked, row.generator = True, sampling.generator(prompt, 0)
     group = [r]
     for sample in range(1, sampling.samples):
@@ -368,11 +533,13 @@ def _chunk(rows: list[_Row], pad_id: int, device):
         mask[i, width - n :] = 1
         positions[i, :] = row.length
         positions[i, width - n :] = torch.arange(row.length, row.length + n)
+        if row.tree is not None:  # a tree's nodes sit at their depth after the shared part
+            positions[i, width - len(row.tree.tokens) :] = torch.from_numpy(row.tree.start + row.tree.depths)
     return ids.to(device), mask.to(device), positions.to(device)
 
 
 def _free_step(
-    row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats, stop_texts: tuple[str, ...] = ()
+    row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats, stop_texts: tuple[str, ...], weighing
 ) -> None:
     stats.chosen_tokens += 1
     if token in stop_ids or row.free_tokens >= max_new_tokens:
@@ -389,7 +556,8 @@ def _free_step(
     row.pending = [token]
     # Every token holds at least a character, so a stop text lies within its length in tokens.
     if any(stop in tokenizer.decode(row.generated[-len(stop) - 1 :]) for stop in stop_texts):
-        row.mode = _DONE
+        # Weighed: the row waits for its meta actions to be scored (its last token is fed with them).
+        row.mode, row.pending = (_WAITING, []) if weighing is not None else (_DONE, row.pending)
         return
     if grammar is not None and tokenizer.decode(row.generated[-_HEADER_TAIL_TOKENS:]).endswith(TRAJECTORY_HEADER):
         row.pending = []

@@ -25,11 +25,17 @@ from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer
 from gptdriver.language.parser import parse_output
-from gptdriver.language.reasoning import TRAJECTORY_HEADER
 from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
-from gptdriver.planners.lm.generation import DecodeStats, PrefixCache, TrajectorySampling, decode
-from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids, text_ids
+from gptdriver.planners.lm.generation import (
+    DecodeStats,
+    MetaActionWeighing,
+    PrefixCache,
+    TrajectorySampling,
+    WeighedAnswer,
+    decode,
+)
+from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 TRAJECTORY_ROOM = 128  # positions kept for the constrained header and trajectory (at most ~100 tokens)
@@ -164,10 +170,26 @@ class LocalBackend:
 
     def _answers(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[tuple[str, int]]:
         """Per prompt of the batch, its answer's text and the tokens the decoder wrote for it."""
-        prefix = self._shared_prefix(batch, systems)
-        if self.weigh_meta_actions and reasoning and self.constrained:
-            return self._weighed_answers(batch, prefix, budget)
-        return [self._joined(samples) for samples in self._decode(batch, prefix, reasoning, budget)]
+        weighing = MetaActionWeighing() if self.weigh_meta_actions and reasoning and self.constrained else None
+        answers, stats = decode(
+            self.model,
+            self.tokenizer,
+            batch,
+            grammar=self.grammar if self.constrained else None,
+            reasoning=reasoning,
+            max_new_tokens=budget,
+            prefix=self._shared_prefix(batch, systems),
+            prefix_cache=self._prefix_cache,
+            sampling=self.sampling,
+            consistent_numbers=self.consistent_numbers,
+            median_numbers=self.median_numbers,
+            weighing=weighing,
+        )
+        self.stats.add(stats)
+        if weighing is None:
+            per_prompt = self.sampling.samples if self.sampling else 1
+            answers = [answers[i : i + per_prompt] for i in range(0, len(answers), per_prompt)]
+        return [self._weighed(answer) if isinstance(answer, WeighedAnswer) else self._joined(answer) for answer in answers]
 
     def _shared_prefix(self, batch: list[list[int]], systems: list[str]) -> list[int] | None:
         """The prompt prefix the whole batch shares (its system turn), if any: its KV cache is reused."""
@@ -181,72 +203,24 @@ class LocalBackend:
             return candidate
         return None
 
-    def _decode(
-        self, batch: list[list[int]], prefix, reasoning: bool, budget: int, free_text_until: tuple[str, ...] = ()
-    ) -> list[list[list[int]]]:
-        """Per prompt of the batch, its answers' token ids (one, or one per sample).
-        free_text_until: write free text greedily until one of these texts instead (no trajectory)."""
-        free = bool(free_text_until)
-        answers, stats = decode(
-            self.model,
-            self.tokenizer,
-            batch,
-            grammar=self.grammar if self.constrained and not free else None,
-            reasoning=reasoning,
-            max_new_tokens=budget,
-            prefix=prefix,
-            prefix_cache=self._prefix_cache,
-            sampling=None if free else self.sampling,
-            consistent_numbers=self.consistent_numbers,
-            median_numbers=self.median_numbers,
-            stop_texts=free_text_until,
-        )
-        self.stats.add(stats)
-        per_prompt = self.sampling.samples if self.sampling and not free else 1
-        return [answers[i : i + per_prompt] for i in range(0, len(answers), per_prompt)]
-
     def _joined(self, samples: list[list[int]]) -> tuple[str, int]:
         """One answer from its samples' token ids (the median trajectory of several), with the
         tokens written."""
         texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
         return (texts[0] if len(texts) == 1 else median_answer(texts, self.decimals)), _generated_tokens(samples)
 
-    def _weighed_answers(self, batch: list[list[int]], prefix, budget: int) -> list[tuple[str, int]]:
-        """Answers whose trajectory is the belief-weighted mean over the likely meta actions (see
-        :mod:`~gptdriver.planners.lm.meta_mixture`): the thoughts greedily up to ``Meta Action:``,
-        every meta action scored, then one trajectory decoded after each likely one."""
-        thoughts = [ids for [ids] in self._decode(batch, prefix, True, budget, free_text_until=(meta_mixture.META_LINE, TRAJECTORY_HEADER))]
-        answers: list[tuple[str, int] | None] = [None] * len(batch)
-        heads = [meta_mixture.answer_head(self.tokenizer.decode(ids, skip_special_tokens=True)) for ids in thoughts]
-        # A head is None where the model ended (or ran out of budget) before any meta action.
-        plain = [i for i, head in enumerate(heads) if head is None]
-        weighed = [i for i, head in enumerate(heads) if head is not None]
-        beliefs = meta_mixture.meta_action_beliefs(
-            self.model, self.tokenizer, [batch[i] for i in weighed], [heads[i] for i in weighed], prefix or (), self._prefix_cache
-        ) if weighed else []
-        jobs = []  # (prompt index, action, weight), each prompt's best action first
-        for index, belief in zip(weighed, beliefs):
-            likely = belief.likely()
-            self.stats.weighed_answers += len(likely) > 1
-            jobs += [(index, action, weight) for action, weight in likely]
-        if plain:
-            for index, samples in zip(plain, self._decode([batch[i] for i in plain], prefix, True, budget)):
-                answers[index] = self._joined(samples)
-        if jobs:
-            continued = [
-                batch[i] + text_ids(self.tokenizer, meta_mixture.continued_answer(heads[i], action)) + self.grammar.newline_ids
-                for i, action, _ in jobs
-            ]
-            parts: dict[int, list] = {}  # per prompt: (action, weight, trajectory, tokens written)
-            for (index, action, weight), samples in zip(jobs, self._decode(continued, prefix, False, budget)):
-                text, generated = self._joined(samples)
-                parts.setdefault(index, []).append((action, weight, parse_output(text).trajectory, generated))
-            for index, kept in parts.items():
-                actions, weights, trajectories, generated = zip(*kept)
-                mixed = meta_mixture.mixed_trajectory(trajectories, weights)
-                text = meta_mixture.continued_answer(heads[index], actions[0]) + "\n" + formatting.point_list(mixed, self.decimals)
-                answers[index] = (text, len(thoughts[index]) + sum(generated))
-        return answers
+    def _weighed(self, answer: WeighedAnswer) -> tuple[str, int]:
+        """The answer whose trajectory is the belief-weighted mean of its branches' trajectories
+        (see :mod:`~gptdriver.planners.lm.meta_mixture`); its text names the most likely action."""
+        head = meta_mixture.answer_head(self.tokenizer.decode(answer.thoughts, skip_special_tokens=True))
+        trajectories, written = [], len(answer.thoughts)
+        for _, _, samples in answer.branches:
+            text, generated = self._joined(samples)
+            trajectories.append(parse_output(text).trajectory)
+            written += generated
+        mixed = meta_mixture.mixed_trajectory(trajectories, [weight for _, weight, _ in answer.branches])
+        action = answer.branches[0][0]
+        return meta_mixture.continued_answer(head, action) + "\n" + formatting.point_list(mixed, self.decimals), written
 
 
 def _generated_tokens(samples: list[list[int]]) -> int:

@@ -7,12 +7,13 @@ the shipped checkpoint the greedy meta action differed from the rule label on a 
 frames, and those frames carried two thirds of the error; with the label's reasoning forced in
 (an oracle), the same model scored 0.96 m against 1.27 m.
 
-So, after the greedy thoughts, :func:`meta_action_beliefs` scores every meta action the rules can
-write (:func:`~gptdriver.language.meta_action.every_meta_action`) as the continuation of
-``Meta Action:``; the decoder writes a trajectory after each likely one (:meth:`MetaActionBelief.likely`);
-and the answer is their mean weighted by the belief (:func:`mixed_trajectory`). Distance rewards
-the middle of a belief, as with median numbers. Across meta actions the weighted mean scored
-1.12 m on 256 val frames where the weighted coordinate median scored 1.17 and greedy 1.22.
+So the decoder (:mod:`~gptdriver.planners.lm.generation`, with a ``MetaActionWeighing``) writes
+the greedy thoughts up to ``Meta Action:``, then scores every meta action the rules can write
+(:func:`~gptdriver.language.meta_action.every_meta_action`) as their continuation in one forward
+pass over the answer's own KV cache, the continuations laid out as a trie (:func:`action_tree`);
+each likely action (:meth:`MetaActionBelief.likely`) forks the answer's cache into a trajectory
+after it, and the answer is their mean weighted by the belief (:func:`mixed_trajectory`). Distance
+rewards the middle of a belief, as with median numbers (see docs/results.md for what it measured).
 """
 
 from __future__ import annotations
@@ -30,9 +31,6 @@ META_LINE = META_ACTION_PREFIX.rstrip()  # "Meta Action:"; the space may belong 
 # one costs a trajectory's decoding. 1 % and up to 8 actions scored as 5 % and 4 (1.12 m, 256 frames).
 MIN_WEIGHT = 0.05
 MAX_ACTIONS = 4
-# Scoring copies each prompt's KV cache once per meta action; prompts are scored in groups of at
-# most this many cached positions (about 0.5 GB for the embedded model), so memory stays bounded.
-SCORED_POSITIONS = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -66,84 +64,71 @@ def continued_answer(head: str, action: str) -> str:
     return f"{head}{META_ACTION_PREFIX}{action}\n{TRAJECTORY_HEADER}"
 
 
-def meta_action_beliefs(
-    model, tokenizer, prompts: list[list[int]], heads: list[str], prefix: Sequence[int] = (), prefix_cache=None
-) -> list[MetaActionBelief]:
-    """Per prompt (token ids up to the answer) and its answer's thoughts ``head``, the belief over
-    every meta action as their continuation, scored through the ``Trajectory:`` header (so each
-    action's end counts too). Two forward passes for the batch: the part each prompt's 31
-    continuations share, left-padded, then the continuations together from copies of its cache.
+@dataclass(frozen=True)
+class ActionTree:
+    """Every meta action's continuation of one answer, as a trie of token ids: the decoder scores
+    all of them in one forward pass over the answer's KV cache, each shared prefix computed once
+    (the 31 continuations hold about 280 tokens; their trie about 80).
 
-    prefix: token ids every prompt starts with, whose cache ``prefix_cache`` holds.
+    sequences: per action, the whole sequence it scores: prompt, thoughts, ``Meta Action:``, the
+        action, ``Trajectory:`` (tokenized as training tokenizes the answer).
+    start: how many leading tokens all sequences share; the trie holds the rest.
+    tokens, parents, depths: (N,) the trie's nodes breadth first: token id, parent node (-1: the
+        node follows the shared part) and depth (0: the first token after the shared part).
+    paths: (A, N) 1 where a node lies on an action's continuation.
     """
+
+    actions: tuple[str, ...]
+    sequences: tuple[tuple[int, ...], ...]
+    start: int
+    tokens: np.ndarray
+    parents: np.ndarray
+    depths: np.ndarray
+    paths: np.ndarray
+
+    def belief(self, last_shared, nodes) -> MetaActionBelief:
+        """The belief from log-probabilities: ``last_shared`` (V,) after the shared part's last
+        token, ``nodes`` (N, V) after each node."""
+        after = np.concatenate([np.asarray(last_shared)[None], np.asarray(nodes)])  # row 0: the shared part
+        scores = self.paths @ after[self.parents + 1, self.tokens]
+        probabilities = np.exp(scores - scores.max())
+        return MetaActionBelief(self.actions, probabilities / probabilities.sum())
+
+
+def action_tree(tokenizer, prompt: Sequence[int], head: str) -> ActionTree:
+    """The trie of every meta action's continuation of an answer whose thoughts are ``head``,
+    after the prompt's token ids ``prompt``."""
     from gptdriver.planners.lm.templates import text_ids
 
     actions = tuple(action.text for action in every_meta_action())
-    per_prompt = [[prompt + text_ids(tokenizer, continued_answer(head, action)) for action in actions] for prompt, head in zip(prompts, heads)]
-    longest = max((len(sequence) for sequences in per_prompt for sequence in sequences), default=1)
-    group = max(1, SCORED_POSITIONS // (len(actions) * longest))
-    beliefs = []
-    for start in range(0, len(per_prompt), group):
-        scores = _continuation_scores(model, tokenizer, per_prompt[start : start + group], prefix, prefix_cache)
-        for row in scores:
-            probabilities = np.exp(row - row.max())
-            beliefs.append(MetaActionBelief(actions, probabilities / probabilities.sum()))
-    return beliefs
-
-
-def _continuation_scores(model, tokenizer, per_prompt: list[list[list[int]]], prefix, prefix_cache) -> np.ndarray:
-    """(prompts, continuations) log-probabilities of each prompt's token sequences after the part
-    they share."""
-    import torch
-
-    from gptdriver.planners.lm.generation import new_cache
-
-    count = len(per_prompt[0])  # continuations per prompt
-    shared = [_common_length(sequences) for sequences in per_prompt]
-    start = len(prefix) if prefix and prefix_cache is not None and min(shared) > len(prefix) else 0
-    rows, device = len(per_prompt), model.device
-    cache = prefix_cache.get(model, list(prefix), rows) if start else new_cache(model)
-    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
-    # The shared parts, left-padded so each row's last real token is in the last column.
-    width = max(shared) - start
-    ids = torch.full((rows, width), pad, dtype=torch.long)
-    mask = torch.zeros((rows, start + width), dtype=torch.long)
-    mask[:, :start] = 1
-    positions = torch.zeros((rows, width), dtype=torch.long)
-    for row, (sequences, length) in enumerate(zip(per_prompt, shared)):
-        n = length - start
-        ids[row, width - n :] = torch.tensor(sequences[0][start:length])
-        mask[row, start + width - n :] = 1
-        positions[row, width - n :] = torch.arange(start, length)
-    with torch.inference_mode():
-        first = model(
-            input_ids=ids.to(device), attention_mask=mask.to(device), position_ids=positions.to(device),
-            cache=cache, use_cache=True, logits_to_keep=1,
-        ).logits[:, -1].float().log_softmax(-1).cpu()
-        # Then every continuation, right-padded after its prompt's cache rows.
-        tails = [sequence[length:] for sequences, length in zip(per_prompt, shared) for sequence in sequences]
-        tail_width = max(map(len, tails))
-        tail_ids = torch.full((len(tails), tail_width), pad, dtype=torch.long)
-        tail_mask = torch.zeros((len(tails), tail_width), dtype=torch.long)
-        tail_positions = torch.zeros((len(tails), tail_width), dtype=torch.long)
-        for row, tail in enumerate(tails):
-            tail_ids[row, : len(tail)] = torch.tensor(tail)
-            tail_mask[row, : len(tail)] = 1
-            length = shared[row // count]
-            tail_positions[row] = torch.arange(length, length + tail_width)
-        cache.batch_repeat_interleave(count)
-        logits = model(
-            input_ids=tail_ids.to(device),
-            attention_mask=torch.cat([mask.repeat_interleave(count, dim=0), tail_mask], dim=1).to(device),
-            position_ids=tail_positions.to(device),
-            cache=cache,
-            use_cache=True,
-        ).logits.float().log_softmax(-1).cpu()
-    scores = np.empty((rows, count))
-    for row, tail in enumerate(tails):
-        picked = logits[row, torch.arange(len(tail) - 1), torch.tensor(tail[1:], dtype=torch.long)]
-        scores[row // count, row % count] = float(first[row // count, tail[0]]) + float(picked.sum())
-    return scores
+    sequences = tuple(tuple(prompt) + tuple(text_ids(tokenizer, continued_answer(head, action))) for action in actions)
+    start = _common_length(sequences)
+    children: dict[tuple[int, int], int] = {}  # (parent node, token) -> node
+    tokens, parents, depths = [], [], []
+    paths = np.zeros((len(actions), sum(len(s) - start for s in sequences)), dtype=np.float64)
+    # Breadth first: depth by depth over every sequence, so a node's parent comes before it.
+    ends = [-1] * len(sequences)
+    for depth in range(max(len(s) for s in sequences) - start):
+        for a, sequence in enumerate(sequences):
+            if start + depth >= len(sequence):
+                continue
+            key = (ends[a], sequence[start + depth])
+            if key not in children:
+                children[key] = len(tokens)
+                tokens.append(key[1])
+                parents.append(key[0])
+                depths.append(depth)
+            ends[a] = children[key]
+            paths[a, ends[a]] = 1.0
+    return ActionTree(
+        actions=actions,
+        sequences=sequences,
+        start=start,
+        tokens=np.array(tokens, dtype=np.int64),
+        parents=np.array(parents, dtype=np.int64),
+        depths=np.array(depths, dtype=np.int64),
+        paths=paths[:, : len(tokens)],
+    )
 
 
 def mixed_trajectory(trajectories: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray:
@@ -152,7 +137,7 @@ def mixed_trajectory(trajectories: Sequence[np.ndarray], weights: Sequence[float
     return np.tensordot(np.asarray(weights, dtype=np.float64), stacked, axes=1)
 
 
-def _common_length(sequences: list[list[int]]) -> int:
+def _common_length(sequences: Sequence[Sequence[int]]) -> int:
     """Length of the prefix all sequences share (each keeps at least one token of its own)."""
     first, length = sequences[0], min(map(len, sequences)) - 1
     for other in sequences[1:]:

@@ -1002,7 +1002,14 @@ def plan(
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."),
     dtype: str = typer.Option("auto", "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."),
-    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="CPU threads for torch while decoding, per worker (default: one for small models such "
+        "as the embedded one, whose operations are too small to split; torch's choice for larger ones)."
+    ),
+    workers: int | None = typer.Option(
+        None, "--workers", min=1, help="Local models on a CPU: planning processes, each with its own copy of the model, each "
+        "decoding whole batches (default: one per CPU core, when there are at least that many batches)."
+    ),
     base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
     concurrency: int | None = typer.Option(None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."),
 ) -> None:
@@ -1051,6 +1058,8 @@ def plan(
     backend = None
     if samples > 1 and model.startswith("openai:"):
         raise GptDriverError("--samples works with local models; openai: models decode on their server")
+    if workers is not None and workers > 1 and model.startswith("openai:"):
+        raise GptDriverError("--workers is for local models; openai: models take --concurrency")
     if model.startswith("openai:"):
         from gptdriver.planners.lm.openai_backend import backend_from_spec
         from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -1060,23 +1069,41 @@ def plan(
         )
         planner = LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
     else:
-        planner = load_language_planner(
-            model, batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
+        options = dict(
+            batch_size=batch_size, constrained=constrained, reasoning=reasoning, max_new_tokens=max_new_tokens, dtype=dtype,
             sampling=sampling, consistent_numbers=consistent_numbers, median_numbers=median_numbers,
-            weigh_meta_actions=weigh_meta_actions,
+            weigh_meta_actions=weigh_meta_actions, threads=threads,
         )
+        planner = load_language_planner(model, **options)  # here too: it checks the model and names its settings
+    pool = None
+    if backend is None:
+        from gptdriver.planners.workers import PlannerPool, default_workers
+
+        workers = workers or default_workers(planner.backend.model.device.type, len(frames), batch_size)
+        if workers > 1:
+            from gptdriver.planners.lm.run import language_planner_loader
+
+            pool = PlannerPool(language_planner_loader(model, **options), workers, threads=planner.backend.threads or 1)
     counts = {"valid": 0, "planned": 0}
     started = time.perf_counter()
-    with Progress(console=err_console) as progress:
-        task = progress.add_task("planning", total=len(frames))
+    try:
+        with Progress(console=err_console) as progress:
+            task = progress.add_task("planning", total=len(frames))
 
-        def on_batch(plans):
-            counts["planned"] += len(plans)
-            counts["valid"] += sum(p.valid for p in plans)
-            progress.advance(task, len(plans))
+            def on_batch(plans):
+                counts["planned"] += len(plans)
+                counts["valid"] += sum(p.valid for p in plans)
+                progress.advance(task, len(plans))
 
-        progress.advance(task, 0)
-        planned, skipped = plan_to_file(planner, frames, out, batch_size=batch_size, on_batch=on_batch)
+            progress.advance(task, 0)
+            planned, skipped = plan_to_file(
+                pool or planner, frames, out, batch_size=batch_size * (pool.workers if pool else 1), on_batch=on_batch
+            )
+    finally:
+        if pool is not None:
+            pool.close()
+    if pool is not None:
+        planner.backend.stats = pool.stats
     seconds = time.perf_counter() - started
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
     console.print(

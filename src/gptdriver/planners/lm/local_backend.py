@@ -38,6 +38,9 @@ from gptdriver.planners.lm.generation import (
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
+# Below this size a model's operations are too small to split over CPU threads: decoding runs on
+# one (see gptdriver.planners.workers for why, and for using the other cores).
+SMALL_MODEL_PARAMETERS = 50_000_000
 TRAJECTORY_ROOM = 128  # positions kept for the constrained header and trajectory (at most ~100 tokens)
 
 
@@ -60,6 +63,8 @@ class LocalBackend:
     weigh_meta_actions: with constrained decoding and reasoning, write the mean of the trajectories
         after each likely meta action, weighted by the model's belief in it (the text keeps the most
         likely one); False follows the greedy meta action alone.
+    threads: torch CPU threads while decoding; None: one for models under
+        ``SMALL_MODEL_PARAMETERS``, torch's setting for larger ones (and on GPUs).
     """
 
     def __init__(
@@ -76,11 +81,14 @@ class LocalBackend:
         consistent_numbers: bool = True,
         median_numbers: bool = True,
         weigh_meta_actions: bool = True,
+        threads: int | None = None,
     ):
         if batch_size < 1:
             raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
         if max_new_tokens < 1:
             raise GptDriverError(f"max new tokens must be at least 1, got {max_new_tokens}")
+        if threads is not None and threads < 1:
+            raise GptDriverError(f"threads must be at least 1, got {threads}")
         if sampling is not None and not constrained:
             raise GptDriverError("sampled trajectories need constrained decoding")
         if weigh_meta_actions and sampling is not None and sampling.reasoning:
@@ -99,6 +107,9 @@ class LocalBackend:
         self.consistent_numbers = consistent_numbers
         self.median_numbers = median_numbers
         self.weigh_meta_actions = weigh_meta_actions
+        self.threads = threads
+        if threads is None and model.device.type == "cpu" and sum(p.numel() for p in model.parameters()) < SMALL_MODEL_PARAMETERS:
+            self.threads = 1
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
         self._prefix_cache = PrefixCache()
@@ -144,6 +155,9 @@ class LocalBackend:
         runnable.sort(key=lambda i: len(encoded[i]))
         was_training = self.model.training
         self.model.eval()
+        threads = torch.get_num_threads()
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
                 for start in range(0, len(runnable), self.batch_size):
@@ -158,6 +172,7 @@ class LocalBackend:
                         )
         finally:
             self.model.train(was_training)
+            torch.set_num_threads(threads)
         return completions
 
     def _budget(self, prompt_tokens: int) -> int:

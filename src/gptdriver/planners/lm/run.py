@@ -259,6 +259,7 @@ def load_language_planner(
     consistent_numbers: bool = True,
     median_numbers: bool = True,
     weigh_meta_actions: bool | None = None,
+    threads: int | None = None,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
     ``hf:PATH`` or ``embedded`` (see the module docstring).
@@ -269,6 +270,7 @@ def load_language_planner(
     consistent_numbers, median_numbers, weigh_meta_actions: see
     :class:`~gptdriver.planners.lm.local_backend.LocalBackend`; weigh_meta_actions None weighs them
     unless the sampling samples the reasoning (the two are alternatives).
+    threads: torch CPU threads while decoding (see :class:`~gptdriver.planners.lm.local_backend.LocalBackend`).
     device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
     makes it fast), ``float32`` or ``bfloat16``.
     """
@@ -296,7 +298,23 @@ def load_language_planner(
         consistent_numbers=consistent_numbers,
         median_numbers=median_numbers,
         weigh_meta_actions=not (sampling is not None and sampling.reasoning) if weigh_meta_actions is None else weigh_meta_actions,
+        threads=threads,
     )
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir
     )
+
+
+def language_planner_loader(spec: str | Path, **options):
+    """A picklable function that loads :func:`load_language_planner` ``(spec, **options)``
+    quietly: what a planning worker process calls (see :mod:`gptdriver.planners.workers`)."""
+    from functools import partial
+
+    return partial(_load_quietly, spec, options)
+
+
+def _load_quietly(spec, options):
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()  # one bar per worker would garble the planning bar
+    return load_language_planner(spec, **options)

@@ -1,0 +1,134 @@
+"""Planning in several processes at once: one planner per worker, one torch thread each.
+
+A small model decoding on a CPU runs thousands of tiny operations per answer. Split over two
+OpenMP threads, each operation waits for both threads to meet, and on a machine with anything
+else running one of them is often descheduled: batched decoding with two threads then ran at a
+seventh of one thread's speed, while large prefill matrices still gained (see docs/speed.md). So
+each worker decodes with one thread, and the cores are used by running one worker per core.
+
+:class:`PlannerPool` is itself a :class:`~gptdriver.planners.base.Planner`: each ``plan`` call
+splits its observations into contiguous shards, one per worker, and returns the plans in the
+order given, so whoever writes them (``plan``'s resumable predictions file) sees no difference.
+Workers die with the pool's process, however it ends (Linux: the parent-death signal).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import Observation
+from gptdriver.planners.base import Plan, Planner
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+BATCHES_PER_WORKER = 4  # a worker's start (imports, the model) costs about as much as planning a few batches
+
+
+def default_workers(device: str, frames: int, batch_size: int) -> int:
+    """One worker per core on a CPU, but only as many as have ``BATCHES_PER_WORKER`` batches each
+    to plan; one on a GPU."""
+    if device != "cpu":
+        return 1
+    return max(1, min(available_cores(), frames // (batch_size * BATCHES_PER_WORKER)))
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to end this process when its parent dies (Linux; elsewhere nothing)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the request took effect
+        os._exit(1)
+
+
+_planner: Planner | None = None  # the worker process's own planner
+
+
+def _start_worker(load: Callable[[], Planner], threads: int) -> None:
+    import torch
+
+    die_with_parent()
+    torch.set_num_threads(threads)
+    global _planner
+    _planner = load()
+
+
+def _backend_stats():
+    """The worker planner's decoding counters, where it keeps them (language-model planners)."""
+    return getattr(getattr(_planner, "backend", None), "stats", None)
+
+
+def _plan_shard(observations: list[Observation]):
+    """The shard's plans, and the decoding counters they cost (or None)."""
+    stats = _backend_stats()
+    if stats is not None:
+        _planner.backend.stats = type(stats)()
+    return _planner.plan(observations), _backend_stats()
+
+
+class PlannerPool(Planner):
+    """Plans with ``workers`` processes, each holding the planner ``load()`` returns (``load``
+    must be picklable: a module-level function or a ``functools.partial`` of one).
+
+    threads: torch threads per worker.
+    Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, load: Callable[[], Planner], workers: int, *, threads: int = 1, name: str | None = None):
+        if workers < 1:
+            raise GptDriverError(f"workers must be at least 1, got {workers}")
+        if threads < 1:
+            raise GptDriverError(f"threads per worker must be at least 1, got {threads}")
+        self.workers = workers
+        self.name = name or "planner-pool"
+        self.stats = None  # the workers' decoding counters, summed, where their planners keep them
+        # spawn: fresh interpreters, so no torch thread pool or highway-env state is inherited.
+        self._pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker, initargs=(load, threads)
+        )
+
+    def plan(self, observations: Sequence[Observation]) -> list[Plan]:
+        observations = list(observations)
+        if not observations:
+            return []
+        size = -(-len(observations) // self.workers)  # ceiling: every worker but the last gets as many
+        shards = [observations[i : i + size] for i in range(0, len(observations), size)]
+        plans: list[Plan] = []
+        try:
+            for shard_plans, stats in self._pool.map(_plan_shard, shards):
+                plans += shard_plans
+                if stats is not None:
+                    self.stats = self.stats or type(stats)()
+                    self.stats.add(stats)
+        except BrokenProcessPool:
+            raise GptDriverError(
+                "a planning worker died (out of memory, killed, or its planner failed to load); rerun with --workers 1 to see why"
+            ) from None
+        return plans
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "PlannerPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,156 @@
+"""Planning in worker processes: the same plans in the same order, workers that die with their
+parent, and local decoding on one thread for small models."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from functools import partial
+
+import numpy as np
+import pytest
+from lm_support import TINY_MODEL, corpus, varied_frames, write_varied_dataset
+
+from gptdriver.cli import main
+from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.predictions import read_predictions
+from gptdriver.planners.registry import make_planner
+from gptdriver.planners.workers import PlannerPool, default_workers
+
+
+def test_a_pool_plans_what_one_planner_plans_in_the_same_order():
+    observations = [frame.observation for frame in varied_frames(7, seed=2)]
+    expected = make_planner("constant-velocity").plan(observations)
+    with PlannerPool(partial(make_planner, "constant-velocity"), workers=3) as pool:
+        plans = pool.plan(observations)
+        assert pool.plan([]) == []
+    assert [p.token for p in plans] == [o.token for o in observations]
+    for plan, reference in zip(plans, expected):
+        assert np.array_equal(plan.trajectory, reference.trajectory)
+
+
+def test_pool_settings_are_checked():
+    with pytest.raises(GptDriverError, match="workers must be at least 1"):
+        PlannerPool(partial(make_planner, "constant-velocity"), workers=0)
+    with pytest.raises(GptDriverError, match="threads per worker"):
+        PlannerPool(partial(make_planner, "constant-velocity"), workers=1, threads=0)
+
+
+def _no_such_planner():
+    raise GptDriverError("cannot load")
+
+
+def test_a_worker_that_cannot_load_its_planner_is_a_one_line_error():
+    with PlannerPool(_no_such_planner, workers=1) as pool, pytest.raises(GptDriverError, match="rerun with --workers 1"):
+        pool.plan([varied_frames(1)[0].observation])
+
+
+def test_workers_are_one_per_core_with_enough_batches_and_one_on_a_gpu(monkeypatch):
+    from gptdriver.planners import workers
+
+    monkeypatch.setattr(workers, "available_cores", lambda: 2)
+    assert default_workers("cpu", 2 * 4 * 32, 32) == 2
+    assert default_workers("cpu", 10_000, 32) == 2
+    assert default_workers("cpu", 4 * 32, 32) == 1  # too few batches to pay for a second worker's start
+    assert default_workers("cuda", 10_000, 32) == 1
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM])
+def test_workers_die_with_their_parent(signal_number, tmp_path):
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from functools import partial
+        from gptdriver.planners.registry import make_planner
+        from gptdriver.planners.workers import PlannerPool
+        from gptdriver.testing import make_frame
+
+        pool = PlannerPool(partial(make_planner, "constant-velocity"), workers=2)
+        pool.plan([make_frame(token=str(i)).observation for i in range(4)])
+        print(" ".join(str(pid) for pid in pool._pool._processes), flush=True)
+        time.sleep(600)
+        """
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        children = [int(pid) for pid in parent.stdout.readline().split()]
+        assert len(children) == 2 and all(_alive(pid) for pid in children)
+        parent.send_signal(signal_number)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(pid) for pid in children)
+    finally:
+        parent.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().split(")")[-1].split()[0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_varied_dataset(tmp_path_factory.mktemp("workers-data") / "data", count=24)
+
+
+@pytest.fixture(scope="module")
+def run_dir(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("workers-run") / "run"
+    assert main(["train", "--data", str(data), "--out", str(out), "--from-scratch", "--size", "tiny", "--epochs", "1", "--batch-size", "8"]) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_dir, data, tmp_path, capsys):
+    one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
+    common = ["plan", "--model", str(run_dir), "--data", str(data), "--batch-size", "2", "--max-new-tokens", "16"]
+    assert main(common + ["--out", str(one), "--workers", "1"]) == 0
+    assert main(common + ["--out", str(two), "--workers", "2", "--limit", "3"]) == 0
+    assert main(common + ["--out", str(two), "--workers", "2"]) == 0
+    assert "3 already in" in capsys.readouterr().out
+    first, second = read_predictions(one), read_predictions(two)
+    assert list(first) == list(second)
+    assert [p.text for p in first.values()] == [p.text for p in second.values()]
+
+
+def test_workers_are_for_local_models(data, tmp_path, capsys):
+    arguments = ["plan", "--model", "openai:gpt-4o-mini", "--data", str(data), "--out", str(tmp_path / "p.jsonl"), "--workers", "2"]
+    assert main(arguments) == 1
+    err = capsys.readouterr().err
+    assert "--workers is for local models" in err and "Traceback" not in err
+
+
+def test_small_models_decode_on_one_thread_and_leave_torch_as_it_was():
+    import torch
+
+    from gptdriver.planners.lm.backend import ChatPrompt
+    from gptdriver.planners.lm.embedded import build_embedded_model
+    from gptdriver.planners.lm.local_backend import LocalBackend
+    from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+    tokenizer = train_tokenizer(corpus(varied_frames(6)), TokenizerConfig(word_vocab_size=320))
+    model = build_embedded_model(TINY_MODEL, tokenizer).eval()
+    seen = []
+    model.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        LocalBackend(model, tokenizer, max_new_tokens=4).complete([ChatPrompt(system="s", user="u")])
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+        seen.clear()
+        LocalBackend(model, tokenizer, max_new_tokens=4, threads=2).complete([ChatPrompt(system="s", user="u")])
+        assert set(seen) == {2}
+        with pytest.raises(GptDriverError, match="threads must be at least 1"):
+            LocalBackend(model, tokenizer, threads=0)
+    finally:
+        torch.set_num_threads(before)

@@ -349,7 +349,7 @@ def _decode(
             row.length += len(row.pending)
             if row.tree is not None:
                 group, hide = _weigh(rows, r, all_logits[j], width, mask.shape[1] - width, weighing, grammar, weighed, stats)
-            elif row.mode == _WAITING:
+            elif row.mode in (_WAITING, _DONE):  # riding along: fed nothing
                 group, hide = [r], [[]]
             elif row.mode == _FREE:
                 fork = sampling is not None and sampling.reasoning and not row.forked
@@ -364,12 +364,19 @@ def _decode(
                 for member in group:
                     _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers, median_numbers)
             for member, columns in zip(group, hide):
-                if rows[member].mode != _DONE:
-                    keep.append(j)
-                    still_active.append(member)
-                    hidden.append(columns)
-        if not keep:
+                keep.append(j)
+                still_active.append(member)
+                hidden.append(columns)
+        finished = [i for i, r in enumerate(still_active) if rows[r].mode == _DONE]
+        if len(finished) == len(still_active):
             break
+        # Dropping rows copies the whole cache; a finished row that rides along costs a row of
+        # attention per call. So finished rows leave only once they are a quarter of the batch.
+        if 4 * len(finished) >= len(still_active):
+            gone = set(finished)
+            keep = [j for i, j in enumerate(keep) if i not in gone]
+            still_active = [r for i, r in enumerate(still_active) if i not in gone]
+            hidden = [columns for i, columns in enumerate(hidden) if i not in gone]
         if keep != list(range(len(active))):
             index = torch.tensor(keep, dtype=torch.long, device=device)
             cache.batch_select_indices(index)  # drops finished rows, copies forked ones

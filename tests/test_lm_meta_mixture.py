@@ -48,9 +48,28 @@ PROMPTS = [ChatPrompt(system="You drive.", user="Plan the next 3 seconds."), Cha
 def two_minded(tokenizer):
     """A tiny model fitted to answer each prompt with the same thoughts, then MOVE FORWARD (3 of
     5 answers) followed by waypoints at 1.00, or TURN LEFT (2 of 5) followed by waypoints at 3.00."""
+    return _fit_two_minded(build_embedded_model(TINY_MODEL, tokenizer, seed=1), tokenizer)
+
+
+@pytest.fixture(scope="module")
+def two_minded_hf(tokenizer):
+    """The same answers fitted by a Hugging Face Llama of another shape, as ``hf:PATH`` loads one:
+    grouped-query attention (one key-value head for two query heads), untied embeddings."""
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    config = LlamaConfig(
+        vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+        num_key_value_heads=1, max_position_embeddings=1024, pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id, tie_word_embeddings=False,
+    )
+    torch.manual_seed(2)
+    return _fit_two_minded(LlamaForCausalLM(config), tokenizer)
+
+
+def _fit_two_minded(model, tokenizer):
     import torch
 
-    model = build_embedded_model(TINY_MODEL, tokenizer, seed=1)
     answers = [scripted_answer(FORWARD, 1.0)] * 3 + [scripted_answer(LEFT, 3.0)] * 2
     rows = []
     for prompt in PROMPTS:
@@ -217,13 +236,18 @@ def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
 
 
 @pytest.mark.parametrize("samples", [1, 3])
-def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, tokenizer, samples):
+@pytest.mark.parametrize("which", ["embedded", "hf"])
+def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minded_hf, tokenizer, samples, which):
     """Reusing the thoughts' cache for the scoring and the trajectories changes no answer, greedy or
-    sampled (each branch's samples are seeded by the same token ids)."""
+    sampled (each branch's samples are seeded by the same token ids), for the embedded model and a
+    Hugging Face model of another shape."""
+    model = two_minded if which == "embedded" else two_minded_hf
     sampling = TrajectorySampling(samples, temperature=1.0, seed=5) if samples > 1 else None
-    completions = LocalBackend(two_minded, tokenizer, sampling=sampling).complete(PROMPTS)
+    backend = LocalBackend(model, tokenizer, sampling=sampling)
+    completions = backend.complete(PROMPTS)
+    assert backend.stats.weighed_answers == len(PROMPTS)
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
-    assert [c.text for c in completions] == _reference_weighed_answers(two_minded, tokenizer, prompts, sampling)
+    assert [c.text for c in completions] == _reference_weighed_answers(model, tokenizer, prompts, sampling)
 
 
 def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):

@@ -1023,7 +1023,7 @@ def plan(
     Batched greedy decoding with a KV cache, the trajectory constrained to its format and each of
     its numbers written at the median of the model's belief. After the greedy thoughts, every meta
     action is scored, a trajectory written after each likely one, and the answer is their mean
-    weighted by the model's belief (about 4x greedy's time; --greedy-meta-action follows the
+    weighted by the model's belief (about 1.7x greedy's time; --greedy-meta-action follows the
     greedy meta action alone). With --samples K the reasoning is written once and the trajectory
     sampled K times from the same cache; the answer keeps their median (K times the trajectory's
     decoding cost; on the shipped checkpoint it scores as greedy does). Each frame's record holds

@@ -47,6 +47,7 @@ def dataset_info(path: str | Path) -> dict:
     summary["meta_actions"] = meta_action_counts(frames)
     summary["path"] = str(dataset.path)
     summary["source_manifest"] = dataset.manifest.get("source")
+    summary["map_note"] = dataset.manifest.get("map")
     return summary
 
 
@@ -55,6 +56,13 @@ def render_info(summary: dict, console: Console) -> None:
         f"[bold]{summary['path']}[/bold]: {summary['frames']} frames in {summary['scenes']} scenes "
         f"(source {summary['source_manifest']}), {summary['ego_crashes']} ego-crash frames"
     )
+    if "frames_with_map" in summary:
+        console.print(
+            f"map: {summary['frames_with_map']} of {summary['frames']} frames have one; "
+            f"{summary['map_skipped_lanes']} lanes skipped for bad geometry, "
+            f"{summary['map_route_dead_ends']} routes end at a lane without successor"
+            + ("" if summary["frames_with_map"] else f" ({summary.get('map_note') or 'the source gave no map'})")
+        )
     n = summary["neighbours_within_30m"]
     console.print(f"neighbours within 30 m per frame: mean {n['mean']}, median {n['median']}, max {n['max']}")
     for key in ("splits", "sources", "commands", "meta_actions", "categories"):

@@ -3,6 +3,10 @@
 Nested arrays are stored flattened in list columns (row-major), with their shapes fixed by the
 Frame: e.g. ``object_boxes`` holds N x 7 numbers for a frame with N objects. Loading slices one
 flat numpy buffer per column, so a 10,000-frame dataset loads in a few seconds.
+
+Schema 2 adds the map (``map_*`` columns, null in a frame without one): per lane its id, width,
+number of centreline points and successor ids, all lanes' points flattened in one column, the
+route's lane ids and the map's bad-geometry counts. Schema 1 datasets load with no map.
 """
 
 from __future__ import annotations
@@ -23,8 +27,10 @@ from gptdriver.frames.types import (
     Observation,
     PerceivedObjects,
 )
+from gptdriver.frames.roadmap import Lane, RoadMap
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMA_VERSIONS = (1, 2)  # a schema 1 dataset has no map columns
 
 # Per-object list columns and the shape of one object's values.
 _OBJECT_COLUMNS: dict[str, tuple[int, ...]] = {
@@ -59,7 +65,34 @@ SCHEMA = pa.schema(
         ("object_categories", pa.list_(pa.string())),
     ]
     + [(name, pa.list_(pa.bool_() if name in _BOOL_OBJECT_COLUMNS else pa.float64())) for name in _OBJECT_COLUMNS]
+    + [
+        ("map_lane_ids", pa.list_(pa.string())),
+        ("map_lane_widths", pa.list_(pa.float64())),
+        ("map_lane_sizes", pa.list_(pa.int32())),  # centreline points per lane
+        ("map_lane_points", pa.list_(pa.float64())),  # every lane's (P, 2) points, flattened in order
+        ("map_lane_successors", pa.list_(pa.list_(pa.string()))),
+        ("map_route", pa.list_(pa.string())),
+        ("map_skipped_lanes", pa.int32()),
+        ("map_route_dead_end", pa.bool_()),
+    ]
 )
+MAP_COLUMNS = [name for name in SCHEMA.names if name.startswith("map_")]
+
+
+def _map_row(road_map: RoadMap | None) -> dict:
+    if road_map is None:
+        return {name: None for name in MAP_COLUMNS}
+    lanes = road_map.lanes
+    return {
+        "map_lane_ids": [lane.lane_id for lane in lanes],
+        "map_lane_widths": [lane.width for lane in lanes],
+        "map_lane_sizes": [len(lane.centreline) for lane in lanes],
+        "map_lane_points": np.concatenate([lane.centreline.ravel() for lane in lanes]) if lanes else [],
+        "map_lane_successors": [list(lane.successors) for lane in lanes],
+        "map_route": list(road_map.route),
+        "map_skipped_lanes": road_map.skipped_lanes,
+        "map_route_dead_end": road_map.route_dead_end,
+    }
 
 
 def frames_to_table(frames: Sequence[Frame]) -> pa.Table:
@@ -91,6 +124,7 @@ def frames_to_table(frames: Sequence[Frame]) -> pa.Table:
             "object_future": truth.object_future.ravel(),
             "object_future_mask": truth.object_future_mask.ravel(),
             "object_future_yaw": truth.object_future_yaw.ravel(),
+            **_map_row(obs.road_map),
         }
         for name, value in row.items():
             columns[name].append(value)
@@ -128,9 +162,12 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
 
     ``where`` names the file in error messages.
     """
-    missing = [name for name in SCHEMA.names if name not in table.column_names]
+    missing = [name for name in SCHEMA.names if name not in table.column_names and name not in MAP_COLUMNS]
     if missing:
         raise DatasetError(f"{where}: missing columns {missing}; not a gptdriver dataset of schema {SCHEMA_VERSION}")
+    for name in MAP_COLUMNS:  # schema 1: no map in any frame
+        if name not in table.column_names:
+            table = table.append_column(SCHEMA.field(name), pa.nulls(table.num_rows, SCHEMA.field(name).type))
     table = _conform(table.select(SCHEMA.names), where)
     n = table.num_rows
     scalars = {
@@ -164,6 +201,7 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
             raise DatasetError(f"{where}: column {name!r} has the wrong number of values")
         fixed_arrays[name] = values.reshape((n, *shape))
     object_arrays = {name: _flat(table, name, bool if name in _BOOL_OBJECT_COLUMNS else np.float64) for name in _OBJECT_COLUMNS}
+    road_maps = _road_maps(table, where, scalars["token"])
 
     frames = []
     for i in range(n):
@@ -204,6 +242,7 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
                 predicted_mask=per_object["object_predicted_mask"],
             ),
             command=command,
+            road_map=road_maps[i],
         )
         truth = GroundTruth(
             future=fixed_arrays["future"][i],
@@ -218,3 +257,35 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
         except GptDriverError as exc:
             raise DatasetError(f"{where}: {exc}") from None
     return frames
+
+
+def _road_maps(table: pa.Table, where: str, tokens: list[str]) -> list[RoadMap | None]:
+    """The map of every row (None where its ``map_lane_ids`` is null), not yet validated."""
+    columns = {name: table.column(name).to_pylist() for name in MAP_COLUMNS if name != "map_lane_points"}
+    points = table.column("map_lane_points").combine_chunks()
+    values = points.values.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
+    offsets = points.offsets.to_numpy()
+    maps: list[RoadMap | None] = []
+    for i, token in enumerate(tokens):
+        ids = columns["map_lane_ids"][i]
+        if ids is None:
+            maps.append(None)
+            continue
+        widths, sizes, successors = (columns[name][i] or [] for name in ("map_lane_widths", "map_lane_sizes", "map_lane_successors"))
+        flat = values[offsets[i] : offsets[i + 1]]
+        if not len(ids) == len(widths) == len(sizes) == len(successors) or flat.size != 2 * sum(sizes):
+            raise DatasetError(f"{where}: frame {token!r}, map columns disagree on the number of lanes or points")
+        ends = np.cumsum([0, *sizes])
+        lanes = tuple(
+            Lane(lane_id, flat[2 * a : 2 * b].reshape(-1, 2), width, tuple(following or ()))
+            for lane_id, width, a, b, following in zip(ids, widths, ends[:-1], ends[1:], successors)
+        )
+        maps.append(
+            RoadMap(
+                lanes=lanes,
+                route=tuple(columns["map_route"][i] or ()),
+                skipped_lanes=columns["map_skipped_lanes"][i] or 0,
+                route_dead_end=bool(columns["map_route_dead_end"][i]),
+            )
+        )
+    return maps

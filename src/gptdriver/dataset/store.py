@@ -27,7 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gptdriver import __version__
-from gptdriver.dataset.schema import SCHEMA_VERSION, frames_to_table, table_to_frames
+from gptdriver.dataset.schema import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, frames_to_table, table_to_frames
 from gptdriver.dataset.splits import assign_splits
 from gptdriver.errors import DatasetError
 from gptdriver.frames.types import Frame
@@ -70,6 +70,9 @@ def describe(frames: Sequence[Frame], splits: dict[str, list[str]]) -> dict:
         "sources": dict(sorted(Counter(f.source for f in frames).items())),
         "categories": dict(sorted(Counter(c for f in frames for c in f.objects.categories).items())),
         "ego_crashes": sum(1 for f in frames if f.truth.ego_crashed),
+        "frames_with_map": sum(1 for f in frames if f.observation.road_map is not None),
+        "map_skipped_lanes": sum(f.observation.road_map.skipped_lanes for f in frames if f.observation.road_map),
+        "map_route_dead_ends": sum(1 for f in frames if f.observation.road_map and f.observation.road_map.route_dead_end),
     }
 
 
@@ -148,8 +151,9 @@ def read_manifest(path: str | Path) -> dict:
     if not isinstance(manifest, dict):
         raise DatasetError(f"{manifest_path}: expected a JSON object, found {type(manifest).__name__}")
     version = manifest.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise DatasetError(f"{manifest_path}: schema version {version!r}, this gptdriver reads {SCHEMA_VERSION}")
+    if version not in READABLE_SCHEMA_VERSIONS:
+        readable = ", ".join(map(str, READABLE_SCHEMA_VERSIONS))
+        raise DatasetError(f"{manifest_path}: schema version {version!r}, this gptdriver reads {readable}")
     return manifest
 
 

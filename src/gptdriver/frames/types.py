@@ -7,7 +7,8 @@ vehicle driving the same way as the ego has yaw = pi/2.
 A Frame is split in two on purpose:
 
 * :class:`Observation` is what a planner may see: ego state and history, the perceived objects
-  with their *predicted* futures, and the mission command.
+  with their *predicted* futures, the mission command and, where the source has one, the map
+  (:class:`~gptdriver.frames.roadmap.RoadMap`: nearby lanes and the route).
 * :class:`GroundTruth` is what only training and evaluation may see: the human future and the
   objects' *ground-truth* futures.
 
@@ -23,6 +24,7 @@ import numpy as np
 
 from gptdriver.errors import FrameError
 from gptdriver.frames.categories import is_known
+from gptdriver.frames.roadmap import RoadMap
 
 FUTURE_STEPS = 6  # 3 s at 2 Hz
 HISTORY_STEPS = 4  # 2 s at 2 Hz, before the current step
@@ -161,7 +163,10 @@ class PerceivedObjects:
 
 @dataclass(frozen=True)
 class Observation:
-    """Everything a planner may see at one planning moment."""
+    """Everything a planner may see at one planning moment.
+
+    road_map: the lanes near the ego and the route, ego frame; None where the source has no map.
+    """
 
     token: str
     scene_id: str
@@ -170,6 +175,7 @@ class Observation:
     ego: EgoState
     objects: PerceivedObjects
     command: Command
+    road_map: RoadMap | None = None
 
     def validated(self) -> "Observation":
         token = self.token
@@ -189,6 +195,7 @@ class Observation:
             ego=self.ego.validated(token),
             objects=self.objects.validated(token),
             command=command,
+            road_map=None if self.road_map is None else self.road_map.validated(token),
         )
 
 

@@ -109,6 +109,9 @@ class CacheImportSummary:
     notes: list[str] = field(default_factory=list)
 
 
+NO_MAP = "none: GPT-Driver's cache holds no map"
+
+
 def import_gptdriver_cache(
     pkl: str | Path,
     split_file: str | Path,
@@ -160,6 +163,7 @@ def import_gptdriver_cache(
         config={"pkl": str(pkl), "split": str(split_file), "scene_map": None if scene_map is None else str(scene_map)},
         splits=scene_splits,
         overwrite=overwrite,
+        extra={"map": NO_MAP},
     )
     not_in_split = sum(1 for token in cache if token not in split_of)
     notes = []

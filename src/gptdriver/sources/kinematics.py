@@ -182,6 +182,9 @@ def kinematics_frames(config: KinematicsConfig) -> list[Frame]:
     return frames
 
 
+NO_MAP = "none: kinematics frames are drawn motion states with no road"
+
+
 def write_kinematics_dataset(config: KinematicsConfig, out: str | Path, *, overwrite: bool = False) -> Path:
     """Write the config's frames as a dataset directory (atomically); returns its path."""
     return write_dataset(
@@ -192,6 +195,7 @@ def write_kinematics_dataset(config: KinematicsConfig, out: str | Path, *, overw
         seed=config.seed,
         val_fraction=config.val_fraction,
         overwrite=overwrite,
+        extra={"map": NO_MAP},
     )
 
 

@@ -18,6 +18,7 @@ from gptdriver.frames.types import (
     Observation,
     PerceivedObjects,
 )
+from gptdriver.frames.roadmap import Lane, RoadMap
 
 
 def straight_history(speed: float, acceleration: float = 0.0) -> np.ndarray:
@@ -25,6 +26,16 @@ def straight_history(speed: float, acceleration: float = 0.0) -> np.ndarray:
     with constant ``acceleration`` m/s^2."""
     times = STEP_SECONDS * np.arange(-HISTORY_STEPS, 1)
     return np.column_stack([np.zeros(HISTORY_STEPS + 1), speed * times + 0.5 * acceleration * times**2])
+
+
+def straight_road_map(lanes: int = 3, width: float = 4.0, ego_lane: int = 1, length: float = 100.0) -> RoadMap:
+    """A straight road along +y of ``lanes`` lanes numbered from the left, from 20 m behind the ego
+    to ``length`` ahead, the ego on the centreline of ``ego_lane``; the route is that lane."""
+    lanes_ = tuple(
+        Lane(f"lane-{k}", np.array([[(k - ego_lane) * width, -20.0], [(k - ego_lane) * width, length]]), width)
+        for k in range(lanes)
+    )
+    return RoadMap(lanes=lanes_, route=(f"lane-{ego_lane}",))
 
 
 def make_frame(
@@ -37,6 +48,7 @@ def make_frame(
     acceleration: float = 0.0,
     source: str = "test",
     timestamp: float = 0.0,
+    road_map: RoadMap | None = None,
 ) -> Frame:
     """A validated Frame. The ego drives along +y at ``speed``; by default its future continues so.
 
@@ -44,6 +56,7 @@ def make_frame(
     optionally ``velocity`` (m/s, default (0, 0)), ``size`` (length, width; default 4.5 x 1.9),
     ``yaw`` (default pi/2, aligned with the ego), ``future`` (6, 2) ground truth (default: constant
     velocity), ``predicted`` (6, 2) (default: the ground truth) and ``predicted_mask`` (6,).
+    ``road_map``: the observation's map (see :func:`straight_road_map`), none by default.
     """
     if future is None:
         future = np.column_stack([np.zeros(FUTURE_STEPS), speed * FUTURE_TIMES + 0.5 * acceleration * FUTURE_TIMES**2])
@@ -88,6 +101,7 @@ def make_frame(
             predicted_mask=np.array(predicted_masks).reshape(n, FUTURE_STEPS),
         ),
         command=Command(command),
+        road_map=road_map,
     )
     truth = GroundTruth(
         future=future,

@@ -26,6 +26,7 @@ from gptdriver.frames.geometry import (
     world_to_ego,
     world_vectors_to_ego,
 )
+from gptdriver.frames.lane_graph import road_map_at
 from gptdriver.frames.prediction import NoisyGroundTruthPrediction, PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
@@ -131,6 +132,16 @@ def _perceived(log: VehicleLog, step: int, object_range_m: float):
     return index, ids, tuple(info.category for info in infos), boxes, velocities
 
 
+def _road_map(log: VehicleLog, step: int, command: Command):
+    """The ego-frame map at ``step`` from the log's lane graph, routed by ``command``; None
+    without a graph."""
+    if log.lane_graph is None:
+        return None
+    now = log.samples[step]
+    ego = now.index_of(log.ego_id)
+    return road_map_at(log.lane_graph, now.positions[ego], float(now.headings[ego]), now.lanes[ego], command)
+
+
 def _observation(log, step, ego, categories, boxes, velocities, predicted, predicted_mask, command, source) -> Observation:
     return Observation(
         token=frame_token(log.scene_id, step),
@@ -146,6 +157,7 @@ def _observation(log, step, ego, categories, boxes, velocities, predicted, predi
             predicted_mask=predicted_mask,
         ),
         command=command,
+        road_map=_road_map(log, step, command),
     )
 
 

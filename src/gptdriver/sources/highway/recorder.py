@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gptdriver.frames.geometry import y_down_to_y_up
+from gptdriver.frames.lane_graph import LaneGraph
 
 if TYPE_CHECKING:
     from highway_env.vehicle.kinematics import Vehicle
@@ -70,12 +71,14 @@ class VehicleInfo:
 
 @dataclass
 class VehicleLog:
-    """The samples of one scene, 0.5 s apart, and the static facts of each vehicle seen."""
+    """The samples of one scene, 0.5 s apart, the static facts of each vehicle seen, and the road's
+    lanes (y-up world; None for a log made without a road)."""
 
     scene_id: str
     ego_id: int
     samples: list[VehicleSample] = field(default_factory=list)
     vehicles: dict[int, VehicleInfo] = field(default_factory=dict)
+    lane_graph: LaneGraph | None = None
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -109,7 +112,13 @@ class VehicleRecorder:
         return self._ids[key]
 
     def record(self, road, time: float) -> VehicleSample:
-        """Snapshot every vehicle on ``road`` (the ego first) and append the sample to the log."""
+        """Snapshot every vehicle on ``road`` (the ego first) and append the sample to the log.
+
+        The first call also reads the road's lanes (the network does not change in an episode)."""
+        if self.log.lane_graph is None:
+            from gptdriver.sources.highway.lanes import highway_lane_graph
+
+            self.log.lane_graph = highway_lane_graph(road.network)
         vehicles = [self._ego] + [v for v in road.vehicles if v is not self._ego]
         ids = np.array([self._id_of(v) for v in vehicles], dtype=np.int64)
         for vehicle, vehicle_id in zip(vehicles, ids):

@@ -1,0 +1,172 @@
+"""A source's whole road network in its world frame, and the ego-frame :class:`RoadMap` cut from it.
+
+Sources (highway-env's road network, a CommonRoad lanelet network) turn their lanes into a
+:class:`LaneGraph` once per scene: world centrelines (y-up, metres), widths and successor links.
+:func:`road_map_at` then makes the map a planner sees at one moment: the lanes within
+``MAP_RADIUS_M`` of the ego, moved into the ego frame, cropped and simplified, and the route from the
+ego's current lane through the successors that agree with the mission command.
+
+Bad geometry never raises: a lane with fewer than two points, zero length or non-finite values is
+left out and counted (``LaneGraph.skipped`` when the graph is built, ``RoadMap.skipped_lanes`` per
+map).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from gptdriver.frames.geometry import wrap_angle, world_to_ego
+from gptdriver.frames.roadmap import Lane, RoadMap
+from gptdriver.frames.types import Command
+
+MAP_RADIUS_M = 100.0  # lanes with a point this close to the ego are in its map
+ROUTE_LENGTH_M = 100.0  # the route is followed this far ahead of the ego (within the map)
+SIMPLIFY_TOLERANCE_M = 0.05  # Douglas-Peucker: a straight lane keeps only its two ends
+SUCCESSOR_GAP_M = 1.0  # a lane starting this close to another's end continues it
+
+
+@dataclass(frozen=True)
+class WorldLane:
+    """One lane of a source's network.
+
+    centreline: (P, 2), P >= 2, along the driving direction, y-up world, metres.
+    width: mean width, metres. successors: ids of the lanes continuing it.
+    """
+
+    lane_id: str
+    centreline: np.ndarray
+    width: float
+    successors: tuple[str, ...]
+
+    @property
+    def end_heading(self) -> float:
+        """World heading (CCW from +x) of the last segment."""
+        dx, dy = self.centreline[-1] - self.centreline[-2]
+        return float(np.arctan2(dy, dx))
+
+
+@dataclass(frozen=True)
+class LaneGraph:
+    """All the lanes of a scene's road, by id, and how many were dropped for bad geometry."""
+
+    lanes: dict[str, WorldLane]
+    skipped: int = 0
+
+    @staticmethod
+    def build(lanes: Iterable[tuple[str, np.ndarray, float, Iterable[str] | None]]) -> "LaneGraph":
+        """A graph from ``(lane_id, centreline (P, 2) y-up world, width, successors)``; where
+        successors is None they are found by geometry (lanes starting within 1 m of the end)."""
+        kept: dict[str, tuple[np.ndarray, float, tuple[str, ...] | None]] = {}
+        skipped = 0
+        for lane_id, points, width, successors in lanes:
+            points = _clean_polyline(points)
+            if points is None or not np.isfinite(width) or width <= 0:
+                skipped += 1
+                continue
+            kept[str(lane_id)] = (points, float(width), None if successors is None else tuple(map(str, successors)))
+        starts = {lane_id: points[0] for lane_id, (points, _, _) in kept.items()}
+        result = {}
+        for lane_id, (points, width, successors) in kept.items():
+            if successors is None:
+                successors = tuple(
+                    other
+                    for other, start in starts.items()
+                    if other != lane_id and np.linalg.norm(start - points[-1]) <= SUCCESSOR_GAP_M
+                )
+            result[lane_id] = WorldLane(lane_id, points, width, successors)
+        return LaneGraph(result, skipped)
+
+
+def _clean_polyline(points) -> np.ndarray | None:
+    """(P, 2) float points without repeated neighbours, or None if that leaves no line."""
+    try:
+        points = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if points.ndim != 2 or points.shape[1] != 2 or not np.all(np.isfinite(points)):
+        return None
+    if len(points):
+        step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        points = points[np.concatenate([[True], step > 1e-6])]
+    return points if len(points) >= 2 else None
+
+
+def _crop(points: np.ndarray, radius: float) -> np.ndarray | None:
+    """The stretch of an ego-frame polyline (P, 2) from its first to its last point within
+    ``radius`` of the ego, one point more either side so the crop reaches the circle; None if no
+    point is that close."""
+    inside = np.flatnonzero(np.hypot(points[:, 0], points[:, 1]) <= radius)
+    if inside.size == 0:
+        return None
+    return points[max(inside[0] - 1, 0) : inside[-1] + 2]
+
+
+def _simplified(points: np.ndarray) -> np.ndarray:
+    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), SIMPLIFY_TOLERANCE_M))
+
+
+def _turn(graph: LaneGraph, before: str, after: str) -> float:
+    """Heading change (radians, left positive) from the end of one lane to the end of the next."""
+    return float(wrap_angle(graph.lanes[after].end_heading - graph.lanes[before].end_heading))
+
+
+def choose_successor(graph: LaneGraph, lane_id: str, candidates: list[str], command: Command) -> str:
+    """The successor agreeing with the command: the most left-turning for LEFT, the most
+    right-turning for RIGHT, the straightest for FORWARD (ties: the first id in sorted order)."""
+    turns = {c: _turn(graph, lane_id, c) for c in sorted(candidates)}
+    if command is Command.LEFT:
+        return max(turns, key=lambda c: turns[c])
+    if command is Command.RIGHT:
+        return min(turns, key=lambda c: turns[c])
+    return min(turns, key=lambda c: abs(turns[c]))
+
+
+def road_map_at(
+    graph: LaneGraph,
+    ego_position: np.ndarray,
+    ego_heading: float,
+    current_lane: str | None,
+    command: Command,
+    radius: float = MAP_RADIUS_M,
+) -> RoadMap:
+    """The ego-frame map at one moment.
+
+    ego_position: (2,) y-up world; ego_heading: CCW from world +x; current_lane: the id of the lane
+    the ego is on (None or unknown: no route).
+    """
+    lanes: dict[str, Lane] = {}
+    skipped = graph.skipped
+    for lane_id, world in graph.lanes.items():
+        cropped = _crop(world_to_ego(world.centreline, ego_position, ego_heading), radius)
+        if cropped is None:
+            continue
+        cropped = _clean_polyline(cropped)
+        if cropped is None:
+            skipped += 1
+            continue
+        lanes[lane_id] = Lane(lane_id, _simplified(cropped), world.width, world.successors)
+
+    route: list[str] = []
+    dead_end = False
+    if current_lane in lanes:
+        route.append(current_lane)
+        first = shapely.LineString(lanes[current_lane].centreline)
+        ahead = first.length - first.project(shapely.Point(0.0, 0.0))
+        while ahead < ROUTE_LENGTH_M:
+            last = route[-1]
+            successors = [s for s in graph.lanes[last].successors if s in graph.lanes]
+            if not successors:
+                dead_end = True
+                break
+            candidates = [s for s in successors if s in lanes and s not in route]
+            if not candidates:
+                break  # the road goes on beyond the map (or loops back into the route)
+            route.append(choose_successor(graph, last, candidates, command))
+            ahead += lanes[route[-1]].length
+    # A dead end at the edge of the source's network is the map's end, not bad geometry; it is
+    # still recorded so that a route too short for a fast ego can be told apart.
+    return RoadMap(lanes=tuple(lanes.values()), route=tuple(route), skipped_lanes=skipped, route_dead_end=dead_end)

@@ -11,7 +11,8 @@ import pytest
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import STEP_SECONDS, Observation
 from gptdriver.planners.base import Planner
-from gptdriver.planners.baselines import ConstantAccelerationPlanner, ConstantVelocityPlanner
+from gptdriver.frames.roadmap import Lane, RoadMap
+from gptdriver.planners.baselines import ConstantAccelerationPlanner, ConstantVelocityPlanner, LaneVelocityPlanner
 from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES, ego_features, object_features
 from gptdriver.planners.registry import (
     baseline_names,
@@ -22,6 +23,7 @@ from gptdriver.planners.registry import (
     planner_spec,
 )
 from gptdriver.testing import make_frame
+from gptdriver.testing.factory import straight_road_map
 
 TIMES = STEP_SECONDS * np.arange(1, 7)
 
@@ -141,11 +143,37 @@ def test_object_features_sort_by_distance_mask_predictions_and_pad():
     assert object_features([make_frame().observation], k=2).sum() == 0.0
 
 
+def test_lane_velocity_follows_the_route_where_constant_velocity_runs_straight_on():
+    # The route bends: 20 m straight ahead, then a lane heading 45 degrees to the right.
+    bend = RoadMap(
+        lanes=(
+            Lane("a", np.array([[0.0, -10.0], [0.0, 20.0]]), 3.5, ("b",)),
+            Lane("b", np.array([[0.0, 20.0], [50.0, 70.0]]), 3.5),
+        ),
+        route=("a", "b"),
+    )
+    frames = [make_frame(token="bend", speed=10.0, road_map=bend), make_frame(token="straight", speed=10.0, road_map=straight_road_map())]
+    bent, straight = LaneVelocityPlanner().plan([f.observation for f in frames])
+    np.testing.assert_allclose(straight.trajectory, ConstantVelocityPlanner().plan([frames[1].observation])[0].trajectory)
+    # 30 m along the route: 20 m ahead, then 10 m along the 45 degree lane.
+    np.testing.assert_allclose(bent.trajectory[-1], [10 / np.sqrt(2), 20 + 10 / np.sqrt(2)])
+    np.testing.assert_allclose(np.linalg.norm(np.diff(bent.trajectory, axis=0), axis=1), 5.0)  # constant speed
+    assert bent.valid and straight.failure is None
+
+
+def test_lane_velocity_fails_frames_without_a_route_and_says_why():
+    no_map, no_route = LaneVelocityPlanner().plan(
+        [make_frame(token="a").observation, make_frame(token="b", road_map=RoadMap(lanes=straight_road_map().lanes)).observation]
+    )
+    assert (no_map.trajectory, no_map.failure) == (None, "no map")
+    assert (no_route.trajectory, no_route.failure) == (None, "no route in the map")
+
+
 # -- registry ------------------------------------------------------------------------------------
 
 
 def test_registry_names_and_makes_every_baseline():
-    assert baseline_names() == ["constant-velocity", "constant-acceleration", "ego-mlp", "object-mlp"]
+    assert baseline_names() == ["constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp"]
     assert set(baseline_names()) <= set(planner_names())
     for name in baseline_names():
         planner = make_planner(name)

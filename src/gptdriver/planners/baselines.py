@@ -1,8 +1,9 @@
-"""Analytic ego-status baselines: nothing to learn, and hard to beat in open loop.
+"""Analytic baselines: nothing to learn, and hard to beat in open loop.
 
 AD-MLP and "Is Ego Status All You Need?" showed that the ego's own motion predicts most of its
-next 3 s, so every comparison in gptdriver includes these. All waypoints are (6, 2) in the ego
-frame at t (x right, y forward, metres) at 0.5 s .. 3 s.
+next 3 s, so every comparison in gptdriver includes these. PDM (the nuPlan challenge's winner)
+added the map: follow the route's lane centreline at a speed (``lane-velocity``). All waypoints are
+(6, 2) in the ego frame at t (x right, y forward, metres) at 0.5 s .. 3 s.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gptdriver.frames.roadmap import route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, HISTORY_STEPS, STEP_SECONDS, Observation
 from gptdriver.planners.base import Plan, Planner
 
@@ -42,6 +44,33 @@ class ConstantVelocityPlanner(Planner):
         started = time.perf_counter()
         velocities = np.array([o.ego.velocity for o in observations]).reshape(-1, 2)  # (N, 2) m/s
         return timed_plans(observations, velocities[:, None, :] * FUTURE_TIMES[None, :, None], started)
+
+
+class LaneVelocityPlanner(Planner):
+    """Constant speed along the route's centreline (PDM's centreline idea, without its scoring):
+    waypoints at arc lengths s0 + |v| t, where s0 is the ego's nearest point on its current lane.
+
+    A frame whose observation has no map, or a map without a route (the ego on no known lane),
+    fails with that reason; evaluation then scores it with the declared fallback (constant
+    velocity) and counts it, so the two planners differ only where the map says something.
+    """
+
+    name = "lane-velocity"
+
+    def plan(self, observations: Sequence[Observation]) -> list[Plan]:
+        started = time.perf_counter()
+        rollouts = []
+        for observation in observations:
+            road_map = observation.road_map
+            speed = float(np.hypot(*observation.ego.velocity))
+            rollouts.append(None if road_map is None else route_rollout(road_map, speed, FUTURE_TIMES))
+        latency = (time.perf_counter() - started) / max(len(observations), 1)
+        return [
+            Plan(token=o.token, trajectory=r, latency_s=latency)
+            if r is not None
+            else Plan(token=o.token, trajectory=None, failure="no map" if o.road_map is None else "no route in the map", latency_s=latency)
+            for o, r in zip(observations, rollouts)
+        ]
 
 
 class ConstantAccelerationPlanner(Planner):

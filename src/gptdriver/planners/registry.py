@@ -114,6 +114,7 @@ def load_planner(directory: str | Path) -> Planner:
 
 register_planner("constant-velocity", "gptdriver.planners.baselines:ConstantVelocityPlanner", baseline=True)
 register_planner("constant-acceleration", "gptdriver.planners.baselines:ConstantAccelerationPlanner", baseline=True)
+register_planner("lane-velocity", "gptdriver.planners.baselines:LaneVelocityPlanner", baseline=True)
 register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=True, baseline=True)
 register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)
 register_planner("language-model", "gptdriver.planners.lm.planner:LanguageModelPlanner", trainable=True)

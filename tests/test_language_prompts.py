@@ -313,3 +313,36 @@ def test_one_decimal_writes_every_number_of_prompt_and_answer_in_decimetres():
     assert one.user.count("\n") == two.user.count("\n")
     with pytest.raises(GptDriverError, match="1 or 2 decimals"):
         PromptConfig(decimals=3)
+
+
+def test_a_frame_s_map_leaves_the_paper_prompt_byte_for_byte_unchanged(cache_frame):
+    from gptdriver.testing.factory import straight_road_map
+
+    mapped = replace(cache_frame.observation, road_map=straight_road_map())
+    encoder = PromptEncoder()
+    assert encoder.user_message(mapped) == EXPECTED_USER
+    assert encoder.system_message() == PromptEncoder(PromptConfig(map_section=False)).system_message()
+    assert "Map" not in encoder.system_message()
+
+
+def test_map_section_adds_the_route_rollout_and_adjacent_lanes_before_the_goal():
+    from gptdriver.frames.roadmap import Lane, RoadMap
+    from gptdriver.language.prompts import ADJACENT_LINE, MAP_SECTION, MISSION_GOAL_SECTION, ROUTE_LINE
+    from gptdriver.testing.factory import straight_road_map
+
+    observation = make_frame(speed=8.0, road_map=straight_road_map(lanes=3, width=4.0, ego_lane=1)).observation
+    plain = PromptEncoder(PromptConfig()).user_message(observation)
+    mapped = PromptEncoder(PromptConfig(map_section=True)).user_message(observation)
+    lines = mapped.splitlines()
+    start = lines.index(MAP_SECTION)
+    assert lines[start + 1] == ROUTE_LINE + " [(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]"
+    assert lines[start + 2] == ADJACENT_LINE + " [-4.00, 4.00]"
+    assert lines[start + 3].startswith(MISSION_GOAL_SECTION)
+    assert lines[:start] + lines[start + 3 :] == plain.splitlines()
+    assert "5. Map:" in PromptEncoder(PromptConfig(map_section=True)).system_message()
+    # Without a map, or a route, the section says so rather than inventing one.
+    bare = PromptEncoder(PromptConfig(map_section=True)).user_message(make_frame().observation)
+    assert f"{MAP_SECTION} unknown\n{MISSION_GOAL_SECTION}" in bare
+    lone = RoadMap(lanes=(Lane("a", np.array([[10.0, -5.0], [10.0, 50.0]]), 3.5),))
+    routeless = PromptEncoder(PromptConfig(map_section=True)).user_message(make_frame(road_map=lone).observation)
+    assert f"{ROUTE_LINE} unknown\n{ADJACENT_LINE} [10.00]\n" in routeless

@@ -543,6 +543,9 @@ _ANSWER_OFFSETS = typer.Option(
 _ACCELERATION_HINT = typer.Option(
     False, "--acceleration-hint", help="Add the ego's constant-acceleration rollout to the prompt too (not in the paper)."
 )
+_MAP = typer.Option(
+    False, "--map", help="Add the map section: the route's lane-following rollout and the adjacent lanes' offsets (not in the paper)."
+)
 _DECIMALS = typer.Option(
     2, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 (not in the paper)."
 )
@@ -568,6 +571,7 @@ def _prompt_encoder(
     answer_offsets: bool,
     acceleration_hint: bool,
     decimals: int,
+    map_section: bool,
 ):
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
@@ -581,6 +585,7 @@ def _prompt_encoder(
             answer_offsets=answer_offsets,
             acceleration_hint=acceleration_hint,
             decimals=decimals,
+            map_section=map_section,
         )
     )
 
@@ -607,6 +612,7 @@ def export(
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
+    map_section: bool = _MAP,
     price_per_million: float = typer.Option(
         8.0, "--price-per-million", help="USD per million training tokens, for the cost estimate (gpt-3.5-turbo: 8)."
     ),
@@ -626,7 +632,7 @@ def export(
         raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals,
+        acceleration_hint, decimals, map_section,
     )
     frames = training_frames(load_dataset(data), split, fraction, seed)
     if not frames:
@@ -670,6 +676,7 @@ def prompt(
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
+    map_section: bool = _MAP,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -680,7 +687,7 @@ def prompt(
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals,
+        acceleration_hint, decimals, map_section,
     )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
@@ -711,6 +718,7 @@ def tokens(
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
+    map_section: bool = _MAP,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -727,7 +735,7 @@ def tokens(
     frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals,
+        acceleration_hint, decimals, map_section,
     )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
@@ -758,6 +766,7 @@ def baseline(
     name: str = typer.Argument(
         ...,
         help="constant-velocity (v*t), constant-acceleration (from the ego history, never reversing), "
+        "lane-velocity (the current speed along the map's route centreline; frames without a map fail), "
         "ego-mlp (AD-MLP: ego history, state and command) or object-mlp (ego-mlp plus the 8 nearest "
         "objects and their predicted futures).",
     ),
@@ -880,6 +889,10 @@ def train(
         None, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 "
         "(not in the paper; fewer tokens only with --number-split digits; default: as the starting run was trained, else 2)."
     ),
+    map_section: bool | None = typer.Option(
+        None, "--map/--no-map", help="Put the map section (the route's lane-following rollout, the adjacent lanes' "
+        "offsets) in the prompt (not in the paper; default: as the starting run was trained, else off)."
+    ),
     meta_action_weight: float = typer.Option(
         1.0, "--meta-action-weight", help="Weigh the meta action's tokens this many times the other answer tokens in "
         "the train loss (not in the paper; the validation loss stays unweighted)."
@@ -943,6 +956,7 @@ def train(
         answer_offsets=answer_offsets,
         acceleration_hint=acceleration_hint,
         decimals=decimals,
+        map_section=map_section,
         meta_action_weight=meta_action_weight,
         number_loss_weight=number_loss,
     )
@@ -1126,6 +1140,7 @@ def finetune_openai_command(
     answer_offsets: bool = _ANSWER_OFFSETS,
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
+    map_section: bool = _MAP,
 ) -> None:
     """Fine-tune an OpenAI model on a dataset, as the paper did, and record the tuned model's id.
 
@@ -1140,7 +1155,7 @@ def finetune_openai_command(
 
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals,
+        acceleration_hint, decimals, map_section,
     )  # checks them
     prompt = {
         **asdict(encoder.config),
@@ -1236,7 +1251,7 @@ def closed_loop(
         "--planner",
         help="embedded (the packaged checkpoint), a language-model run (gptdriver train), hf:PATH, a saved "
         "planner directory (e.g. an ego-mlp from 'gptdriver baseline ego-mlp --save'), baseline:NAME "
-        "(baseline:constant-velocity, baseline:constant-acceleration) or idm (the IDM/MOBIL driver the data "
+        "(baseline:constant-velocity, baseline:constant-acceleration, baseline:lane-velocity) or idm (the IDM/MOBIL driver the data "
         "was made of, driving itself: the reference).",
     ),
     out: Path = typer.Option(..., "--out", help="Output directory; rerunning into it resumes the run."),

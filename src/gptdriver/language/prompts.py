@@ -21,6 +21,17 @@ user message describes one frame, in exactly the layout of GPT-Driver's data-gen
 Velocities are metres per 0.5 s (m/s x 0.5), acceleration the change of the step displacement over
 the last two history steps, the heading angular velocity rad/s, steering the curvature (1/m). Sources
 without a CAN bus show 0.00 for the CAN-bus fields, as the cache does.
+
+``PromptConfig(map_section=True)`` (``--map``, not in the paper) adds a short map section before the
+mission goal, in the same style::
+
+    Map:
+     - Route Lane-Following (next 3 seconds): [(0.00,4.20), ..., (0.90,25.10)]
+     - Adjacent Lanes (lateral offsets): [-3.50, 3.50]
+
+the 6 waypoints of driving at the current speed along the route's centreline, and the x offsets of
+the centrelines of the lanes beside the ego that run its way (negative: left). A frame without a
+map, or without a route, says ``unknown``.
 """
 
 from __future__ import annotations
@@ -34,7 +45,8 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import short_name
-from gptdriver.frames.types import STEP_SECONDS, Observation
+from gptdriver.frames.roadmap import adjacent_lane_offsets, route_rollout
+from gptdriver.frames.types import FUTURE_TIMES, STEP_SECONDS, Observation
 from gptdriver.language import formatting
 from gptdriver.language.kinematics import (
     constant_acceleration_rollout,
@@ -47,12 +59,16 @@ from gptdriver.language.visibility import prompt_object_mask
 SystemVariant = Literal["full", "short"]
 SYSTEM_VARIANTS: tuple[str, ...] = ("full", "short")
 
-# Section headers of the user message, in order (the token inspector splits on them).
+MAP_SECTION = "Map:"
+MISSION_GOAL_SECTION = "Mission Goal:"
+# Section headers of the user message, in order (the token inspector splits on them; the map
+# section is there only with --map).
 USER_SECTIONS: tuple[str, ...] = (
     "Perception and Prediction:",
     "Ego-States:",
     "Historical Trajectory (last 2 seconds):",
-    "Mission Goal:",
+    MAP_SECTION,
+    MISSION_GOAL_SECTION,
 )
 
 _ROLE = (
@@ -76,6 +92,11 @@ _INPUTS = (
     "speed and steering; velocities are metres per 0.5 seconds.\n"
     "3. Historical Trajectory: your path over the last 2 seconds, as 4 waypoints.\n"
     "4. Mission Goal: the direction of your route for the next 3 seconds (LEFT, RIGHT or FORWARD).\n"
+)
+
+_MAP_INPUT = (
+    "5. Map: where following your route's lane at your current speed takes you in 3 seconds, and the "
+    "lateral offsets of the lanes beside you (negative: left).\n"
 )
 
 _TASK_REASONING = (
@@ -145,6 +166,8 @@ class PromptConfig:
     decimals: how every number of the prompt and the answer is written: 2 (GPT-Driver's
         centimetres) or 1 (decimetres, not in the paper; a token fewer per number only with a
         digit-level tokenizer).
+    map_section: add the map section (the route's lane-following rollout and the adjacent lanes'
+        offsets; see the module docstring). Not in the paper; off by default.
     """
 
     perception_range_m: float = 20.0
@@ -155,6 +178,7 @@ class PromptConfig:
     answer_offsets: bool = False
     acceleration_hint: bool = False
     decimals: int = formatting.DECIMALS
+    map_section: bool = False
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -187,7 +211,8 @@ class PromptEncoder:
         unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
-        return _ROLE + _CONTEXT + _INPUTS.format(unknown_note=unknown_note) + task + output + offsets_note
+        inputs = _INPUTS.format(unknown_note=unknown_note) + (_MAP_INPUT if self.config.map_section else "")
+        return _ROLE + _CONTEXT + inputs + task + output + offsets_note
 
     def trajectory_origin(self, observation: Observation) -> np.ndarray | None:
         """(6, 2) ego frame, metres: what the answer's waypoints are offsets from, or None where
@@ -204,7 +229,8 @@ class PromptEncoder:
                 _history_section(observation, decimals),
                 _motion_hint_section(observation, decimals) if self.config.motion_hint else "",
                 _acceleration_hint_section(observation, decimals) if self.config.acceleration_hint else "",
-                f"{USER_SECTIONS[3]} {observation.command.value}\n",
+                map_section(observation, decimals) if self.config.map_section else "",
+                f"{MISSION_GOAL_SECTION} {observation.command.value}\n",
             ]
         )
 
@@ -262,6 +288,22 @@ ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
 def _acceleration_hint_section(observation: Observation, decimals: int) -> str:
     rollout = constant_acceleration_rollout(observation.ego)
     return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
+
+
+ROUTE_LINE = " - Route Lane-Following (next 3 seconds):"
+ADJACENT_LINE = " - Adjacent Lanes (lateral offsets):"
+
+
+def map_section(observation: Observation, decimals: int = formatting.DECIMALS) -> str:
+    """The ``--map`` section of one frame (see the module docstring)."""
+    road_map = observation.road_map
+    if road_map is None:
+        return f"{MAP_SECTION} unknown\n"
+    speed = float(np.hypot(*observation.ego.velocity))
+    rollout = route_rollout(road_map, speed, FUTURE_TIMES)
+    route = "unknown" if rollout is None else formatting.point_list(rollout, decimals)
+    offsets = ", ".join(formatting.number(x, decimals) for x in adjacent_lane_offsets(road_map))
+    return f"{MAP_SECTION}\n{ROUTE_LINE} {route}\n{ADJACENT_LINE} [{offsets}]\n"
 
 
 def _read_system_prompt(path: Path | None) -> str | None:

@@ -43,11 +43,13 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight",
+    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight", "map_section",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
-_PROMPT_DEFAULTS = {"motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS}
+_PROMPT_DEFAULTS = {
+    "motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS, "map_section": False,
+}
 # Training settings that runs written before they existed trained with.
 _SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "meta_action_weight": 1.0, "number_loss_weight": 0.0}
 
@@ -84,6 +86,8 @@ class TrainingConfig:
         ``init_from`` run was trained, else off.
     decimals: of every number in prompts and answers, 1 or 2; None: as the ``init_from`` run was
         trained, else 2 (GPT-Driver's).
+    map_section: put the map section (route lane-following rollout, adjacent lanes) in the prompt;
+        None: as the ``init_from`` run was trained, else off.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     meta_action_weight: the train loss's weight on the meta action's tokens (``Meta Action: ...``),
@@ -117,6 +121,7 @@ class TrainingConfig:
     answer_offsets: bool | None = None
     acceleration_hint: bool | None = None
     decimals: int | None = None
+    map_section: bool | None = None
     meta_action_weight: float = 1.0
     number_loss_weight: float = 0.0
 
@@ -190,6 +195,7 @@ class TrainingConfig:
             answer_offsets=bool(self.answer_offsets),
             acceleration_hint=bool(self.acceleration_hint),
             decimals=self.decimals,
+            map_section=bool(self.map_section),
         )
 
     def to_dict(self) -> dict:

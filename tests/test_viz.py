@@ -153,3 +153,25 @@ def test_viz_cli_missing_predictions_file(tmp_path, files, capsys):
     assert main(["viz", "--data", str(data), "--pred", str(tmp_path / "none.jsonl"), "--index", "0", "--out", str(tmp_path / "f.png")]) == 1
     assert "none.jsonl" in capsys.readouterr().err
     assert load_dataset(data).frames  # the dataset itself is fine
+
+
+def test_figure_draws_the_map_s_lanes_and_highlights_the_route(tmp_path):
+    from matplotlib.colors import to_rgb
+
+    from gptdriver.reports.reasoning_figure import ROUTE_COLOUR
+    from gptdriver.testing.factory import straight_road_map
+
+    # tab:cyan at alpha 0.35 over white: the route band.
+    band = 0.35 * np.array(to_rgb(ROUTE_COLOUR)) + 0.65
+
+    def band_pixels(path) -> int:
+        return int((np.abs(imread(path)[..., :3] - band).max(axis=2) < 0.04).sum())
+
+    mapped = make_frame(token="mapped", speed=6.0, road_map=straight_road_map())
+    bare = make_frame(token="bare", speed=6.0)
+    with_map = draw_reasoning_figure(mapped, None, tmp_path / "mapped.png")
+    without_map = draw_reasoning_figure(bare, None, tmp_path / "bare.png")
+    assert band_pixels(with_map) > 1000 and band_pixels(without_map) == 0
+    # The lane edges add dark grey lines to the picture.
+    grey = lambda path: int((np.abs(imread(path)[..., :3] - np.array(to_rgb("darkgray"))).max(axis=2) < 0.03).sum())  # noqa: E731
+    assert grey(with_map) > grey(without_map) + 500

@@ -65,18 +65,24 @@ class TrackedPlan:
         return float(slopes[max(index, 0)])
 
 
+def ego_to_world(points: np.ndarray, ego_position: np.ndarray, ego_heading: float) -> np.ndarray:
+    """Map points (K, 2), ego frame (x right, y forward), into highway-env's world frame (K, 2).
+
+    ego_position: (2,) world position; ego_heading: world heading (radians, from +x towards +y).
+    Because highway-env's y axis points down, the ego's right is (-sin h, cos h).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    forward = np.array([np.cos(ego_heading), np.sin(ego_heading)])
+    right = np.array([-np.sin(ego_heading), np.cos(ego_heading)])
+    return np.asarray(ego_position, dtype=np.float64) + points[:, :1] * right + points[:, 1:] * forward
+
+
 def plan_to_world(
     trajectory: np.ndarray, ego_position: np.ndarray, ego_heading: float, step_seconds: float = STEP_SECONDS
 ) -> TrackedPlan:
-    """Map a plan (K, 2), ego frame (x right, y forward), into highway-env's world frame.
-
-    ego_position: (2,) world position at plan time; ego_heading: world heading (radians, from +x
-    towards +y). Because highway-env's y axis points down, the ego's right is (-sin h, cos h).
-    """
-    trajectory = np.asarray(trajectory, dtype=np.float64)
-    forward = np.array([np.cos(ego_heading), np.sin(ego_heading)])
-    right = np.array([-np.sin(ego_heading), np.cos(ego_heading)])
-    world = np.asarray(ego_position, dtype=np.float64) + trajectory[:, :1] * right + trajectory[:, 1:] * forward
+    """Map a plan (K, 2), ego frame (x right, y forward), into highway-env's world frame (see
+    :func:`ego_to_world`), the ego position at plan time first."""
+    world = ego_to_world(trajectory, ego_position, ego_heading)
     points = np.vstack([np.asarray(ego_position, dtype=np.float64)[None, :], world])
     return TrackedPlan(points=points, times=step_seconds * np.arange(len(points)))
 

@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, plan_to_world
+from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, ego_to_world, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
@@ -312,6 +312,7 @@ def run_episode(
     total_steps = warmup_steps + int(round(settings.duration_s * settings.simulation_frequency))
 
     tracked: TrackedPlan | None = None
+    route_world: np.ndarray | None = None  # the last observation's route, for the film
     plan_step = warmup_steps
     ended = "duration"
     for step in range(total_steps + 1):
@@ -349,8 +350,12 @@ def run_episode(
                     trajectory = planning.plan(observation, elapsed_s, _ego_record(ego))
                     tracked = plan_to_world(trajectory, ego.position.copy(), float(ego.heading))
                     plan_step = step
+                    if film is not None and observation.road_map is not None and observation.road_map.route:
+                        route_world = ego_to_world(
+                            observation.road_map.route_centreline(), ego.position.copy(), float(ego.heading)
+                        )
         if film is not None:
-            film.maybe_capture(env, step, None if tracked is None else tracked.points[1:])
+            film.maybe_capture(env, step, None if tracked is None else tracked.points[1:], route_world)
         action = np.zeros(2)
         if tracked is not None:
             elapsed_in_plan = (step - plan_step) * dt

@@ -1,8 +1,9 @@
 """The paper's Fig. 4: one frame in bird's-eye view beside the model's reasoning.
 
-Left: the ego, the perceived objects as boxes with their predicted futures, the human trajectory
-and the planned one, with the objects the model called notable highlighted. Right: the model's
-thoughts and meta action as it wrote them.
+Left: the road where the frame has a map (lane edges, dashed centrelines, the route highlighted),
+the ego, the perceived objects as boxes with their predicted futures, the human trajectory and the
+planned one, with the objects the model called notable highlighted. Right: the model's thoughts and
+meta action as it wrote them.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from matplotlib.patches import Polygon
 
 from gptdriver.frames.categories import short_name
 from gptdriver.frames.geometry import box_corners
+from gptdriver.frames.roadmap import RoadMap
 from gptdriver.frames.types import Frame
 from gptdriver.planners.base import Plan
 
@@ -51,6 +53,24 @@ def notable_object_indices(frame: Frame, notable: list[str]) -> list[int]:
     return chosen
 
 
+ROUTE_COLOUR = "tab:cyan"
+
+
+def draw_lanes(axes, road_map: RoadMap | None) -> None:
+    """Draw a map's lanes under everything else: edges in grey, centrelines dashed, and the route's
+    centreline as a wide translucent band. Draws nothing for None."""
+    if road_map is None:
+        return
+    for lane in road_map.lanes:
+        for edge in lane.edges():
+            axes.plot(edge[:, 0], edge[:, 1], color="darkgray", lw=0.8, zorder=0.5)
+        axes.plot(lane.centreline[:, 0], lane.centreline[:, 1], color="lightgray", lw=0.6, ls="--", zorder=0.6)
+    route = road_map.route_centreline()
+    if len(route):
+        axes.plot(route[:, 0], route[:, 1], color=ROUTE_COLOUR, lw=6, alpha=0.35, solid_capstyle="round",
+                  label="route", zorder=0.7)
+
+
 def draw_reasoning_figure(
     frame: Frame, plan: Plan | None, out: str | Path, view_m: float = 40.0, note: str | None = None
 ) -> Path:
@@ -64,6 +84,7 @@ def draw_reasoning_figure(
     FigureCanvasAgg(fig)
     bev, text_panel = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.1]})
     notable = set(notable_object_indices(frame, plan.notable_objects)) if plan else set()
+    draw_lanes(bev, frame.observation.road_map)
 
     objects = frame.objects
     for index, corners in enumerate(box_corners(objects.boxes)):

@@ -173,7 +173,7 @@ def test_lane_velocity_fails_frames_without_a_route_and_says_why():
 
 
 def test_registry_names_and_makes_every_baseline():
-    assert baseline_names() == ["constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp"]
+    assert baseline_names() == ["constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp"]
     assert set(baseline_names()) <= set(planner_names())
     for name in baseline_names():
         planner = make_planner(name)
@@ -219,3 +219,15 @@ def test_load_planner_explains_bad_directories(tmp_path, setup, message):
     setup(directory)
     with pytest.raises(GptDriverError, match=message):
         load_planner(directory)
+
+
+def test_route_features_hold_the_rollout_and_the_nearest_lanes_or_zeros():
+    from gptdriver.planners.features import ROUTE_FEATURES, route_features
+
+    mapped = make_frame(speed=8.0, road_map=straight_road_map(lanes=4, width=4.0, ego_lane=1)).observation
+    features = route_features([mapped, make_frame().observation])
+    assert features.shape == (2, ROUTE_FEATURES)
+    np.testing.assert_allclose(features[0, :12].reshape(6, 2), np.column_stack([np.zeros(6), 8.0 * TIMES]))
+    # Flag; nearest left lane at -4 m; nearest right at +4 m (not the one at +8 m).
+    np.testing.assert_allclose(features[0, 12:], [1.0, -4.0, 1.0, 4.0, 1.0])
+    np.testing.assert_array_equal(features[1], 0.0)

@@ -287,3 +287,53 @@ def test_untrained_planner_and_too_few_frames_are_clear_errors():
     no_future = dataclasses.replace(no_future, truth=dataclasses.replace(no_future.truth, future_mask=np.zeros(6, bool)))
     with pytest.raises(GptDriverError, match="at least 2 training frames.*got 1"):
         planner.fit([make_frame(token="a"), no_future])
+
+
+def curving_road_frames(count: int, seed: int) -> list:
+    """Egos driving straight so far, on roads that curve ahead by a random amount either way; the
+    human future follows the lane. Only the map tells the curve (the command is FORWARD)."""
+    from gptdriver.frames.roadmap import Lane, RoadMap, route_rollout
+
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(count):
+        speed, bend = rng.uniform(5.0, 12.0), rng.uniform(-0.02, 0.02)
+        y = np.linspace(-20.0, 80.0, 60)
+        lane = Lane("lane", np.column_stack([bend * np.maximum(y, 0.0) ** 2, y]), 3.5)
+        road_map = RoadMap(lanes=(lane,), route=("lane",))
+        future = route_rollout(road_map, speed, TIMES)
+        frames.append(
+            make_frame(
+                token=f"{seed}-{i}", scene_id=f"{seed}-scene-{i // 4}", speed=speed, future=future,
+                command="FORWARD", road_map=road_map, objects=[{"xy": (-3.5, rng.uniform(-20, 40))}],
+            )
+        )
+    return frames
+
+
+def test_context_mlp_follows_the_road_that_object_mlp_cannot_see(tmp_path):
+    from gptdriver.planners.mlp import ContextMLPPlanner
+
+    train, test = curving_road_frames(240, seed=0), curving_road_frames(40, seed=1)
+    context = ContextMLPPlanner(seed=0, **SMALL).fit(train)
+    objects = ObjectMLPPlanner(seed=0, **SMALL).fit(train)
+    context_l2, object_l2 = mean_l2(trajectories(context, test), test), mean_l2(trajectories(objects, test), test)
+    assert context_l2 < 0.5 * object_l2, (context_l2, object_l2)
+    # It saves and loads like the other MLPs, and the loaded one plans the same.
+    loaded = load_planner(context.save_pretrained(tmp_path / "context"))
+    assert loaded.name == "context-mlp" and loaded.config.route
+    np.testing.assert_allclose(trajectories(loaded, test), trajectories(context, test), atol=1e-6)
+    # Without a map it still plans, reading the route as absent.
+    bare = [make_frame(token="bare", speed=8.0)]
+    assert np.all(np.isfinite(trajectories(context, bare)))
+
+
+def test_only_context_mlp_reads_the_route():
+    from gptdriver.planners.mlp import ContextMLPPlanner
+
+    with pytest.raises(GptDriverError, match="reads no map"):
+        EgoMLPPlanner(route=True)
+    with pytest.raises(GptDriverError, match="reads no map"):
+        ObjectMLPPlanner(route=True)
+    with pytest.raises(GptDriverError, match="route must be true"):
+        ContextMLPPlanner(route=False)

@@ -767,8 +767,9 @@ def baseline(
         ...,
         help="constant-velocity (v*t), constant-acceleration (from the ego history, never reversing), "
         "lane-velocity (the current speed along the map's route centreline; frames without a map fail), "
-        "ego-mlp (AD-MLP: ego history, state and command) or object-mlp (ego-mlp plus the 8 nearest "
-        "objects and their predicted futures).",
+        "ego-mlp (AD-MLP: ego history, state and command), object-mlp (ego-mlp plus the 8 nearest "
+        "objects and their predicted futures) or context-mlp (object-mlp plus the map's route: the lane-following "
+        "rollout and the nearest lanes' offsets).",
     ),
     data: Path = typer.Option(..., "--data", help="Dataset directory (made by simulate or import)."),
     out: Path = typer.Option(..., "--out", help="Predictions file to write (JSON lines, one plan per frame)."),

@@ -1,6 +1,6 @@
 """Fixed-size feature vectors from Observations, for the learned baselines.
 
-Two blocks, both in the ego frame at time t (x right, y forward, metres, seconds):
+Three blocks, all in the ego frame at time t (x right, y forward, metres, seconds):
 
 * :func:`ego_features` (N, EGO_FEATURES): AD-MLP's ego status. The past positions, velocity,
   acceleration, yaw rate, CAN speed and steering curvature (0 plus a presence flag where the source
@@ -9,6 +9,9 @@ Two blocks, both in the ego frame at time t (x right, y forward, metres, seconds
   first, each with its position, velocity, size, heading, occupancy class and *predicted* future
   (zeroed where the prediction mask is False, with the mask alongside); rows beyond the number of
   objects are all zero, their presence flag included.
+* :func:`route_features` (N, ROUTE_FEATURES): the map's route as the lane-following rollout (6
+  waypoints at the current speed along the route centreline) and the offsets of the nearest lanes
+  to the left and right, each with a presence flag (all zero where the frame has no map or route).
 
 Only Observations come in, so no ground truth can leak into a feature.
 """
@@ -20,7 +23,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
-from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, Command, Observation
+from gptdriver.frames.roadmap import adjacent_lane_offsets, route_rollout
+from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, HISTORY_STEPS, Command, Observation
 
 _COMMANDS = len(Command)
 _CLASSES = list(OccupancyClass)
@@ -30,6 +34,8 @@ _CLASSES = list(OccupancyClass)
 EGO_FEATURES = 2 * HISTORY_STEPS + 2 + 2 + 1 + 2 + 2 + _COMMANDS
 # position, velocity, length + width, cos/sin yaw, class one-hot, predicted future, its mask, present.
 OBJECT_FEATURES = 2 + 2 + 2 + 2 + len(_CLASSES) + 2 * FUTURE_STEPS + FUTURE_STEPS + 1
+# rollout + flag, nearest left lane offset + flag, nearest right lane offset + flag.
+ROUTE_FEATURES = 2 * FUTURE_STEPS + 1 + 2 + 2
 
 
 def ego_features(observations: Sequence[Observation]) -> np.ndarray:
@@ -81,3 +87,24 @@ def object_features(observations: Sequence[Observation], k: int) -> np.ndarray:
             axis=1,
         )
     return features
+
+
+def route_features(observations: Sequence[Observation]) -> np.ndarray:
+    """(N, ROUTE_FEATURES) float32 route features, one row per observation."""
+    rows = np.zeros((len(observations), ROUTE_FEATURES), dtype=np.float32)
+    for row, observation in zip(rows, observations):
+        road_map = observation.road_map
+        if road_map is None:
+            continue
+        rollout = route_rollout(road_map, float(np.hypot(*observation.ego.velocity)), FUTURE_TIMES)
+        if rollout is not None:
+            row[: 2 * FUTURE_STEPS] = rollout.ravel()
+            row[2 * FUTURE_STEPS] = 1.0
+        offsets = adjacent_lane_offsets(road_map)
+        left, right = offsets[offsets < 0], offsets[offsets > 0]
+        base = 2 * FUTURE_STEPS + 1
+        if left.size:
+            row[base : base + 2] = (left.max(), 1.0)
+        if right.size:
+            row[base + 2 : base + 4] = (right.min(), 1.0)
+    return rows

@@ -2,7 +2,9 @@
 
 * ``ego-mlp``: ego history, ego state and the one-hot command (:func:`~.features.ego_features`).
 * ``object-mlp``: the same plus the K nearest objects with their predicted futures
-  (:func:`~.features.object_features`). One small encoder, shared by all K objects, reads each
+  (:func:`~.features.object_features`).
+* ``context-mlp``: the object MLP plus the map's route (:func:`~.features.route_features`: the
+  lane-following rollout and the nearest lanes' offsets), joined to the ego features. One small encoder, shared by all K objects, reads each
   present object; their max-pool joins the ego features (a Deep Sets / PointNet-style set input).
   Sharing the weights is what lets it learn from little data: the flat concatenation of K object
   slots it replaced had K times the input weights, and on the 211 frames of ``demo --quick`` its
@@ -38,7 +40,14 @@ from gptdriver.errors import GptDriverError, invalid_settings
 from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.planners.baselines import timed_plans
-from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES, ego_features, object_features
+from gptdriver.planners.features import (
+    EGO_FEATURES,
+    OBJECT_FEATURES,
+    ROUTE_FEATURES,
+    ego_features,
+    object_features,
+    route_features,
+)
 from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
 
 WEIGHTS_FILE = "model.safetensors"
@@ -51,6 +60,7 @@ class MLPConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     num_objects: int = Field(0, ge=0, description="K nearest objects in the input; 0 for ego-mlp")
+    route: bool = Field(False, description="the map's route features in the input (context-mlp)")
     hidden_sizes: tuple[PositiveInt, ...] = (256, 256)
     object_width: PositiveInt = Field(64, description="object-mlp: width of the per-object encoder and its pool")
     dropout: float = Field(0.0, ge=0, lt=1, description="dropout after each hidden layer while training")
@@ -64,8 +74,13 @@ class MLPConfig(BaseModel):
     seed: int = 0
 
     @property
+    def context_dim(self) -> int:
+        """Features before the object rows: the ego's, then the route's where asked for."""
+        return EGO_FEATURES + (ROUTE_FEATURES if self.route else 0)
+
+    @property
     def input_dim(self) -> int:
-        return EGO_FEATURES + self.num_objects * OBJECT_FEATURES
+        return self.context_dim + self.num_objects * OBJECT_FEATURES
 
 
 class TrainingSummary(BaseModel):
@@ -84,27 +99,35 @@ class TrainingSummary(BaseModel):
 class WaypointMLP(nn.Module):
     """Raw features (B, input_dim) -> waypoints (B, 6, 2) in metres, normalisation included.
 
-    The input is ``ego_features`` followed by ``num_objects`` rows of ``object_features``
-    (flattened). Each object row goes through one shared encoder (two ReLU layers of
+    The input is ``context_dim`` features (``ego_features``, then ``route_features`` where the
+    planner reads the route) followed by ``num_objects`` rows of ``object_features`` (flattened).
+    The context goes to the waypoint layers as it is. Each object row goes through one shared encoder (two ReLU layers of
     ``object_width``); the encodings of the present objects are max-pooled, so the pool does not
     depend on the order or number of objects, and joined to the ego features for the waypoint
     layers. Absent rows pool as zeros, the ReLU's floor.
     """
 
     def __init__(
-        self, input_dim: int, hidden_sizes: Sequence[int], dropout: float = 0.0, num_objects: int = 0, object_width: int = 64
+        self,
+        input_dim: int,
+        hidden_sizes: Sequence[int],
+        dropout: float = 0.0,
+        num_objects: int = 0,
+        object_width: int = 64,
+        context_dim: int = EGO_FEATURES,
     ):
         super().__init__()
-        if input_dim != EGO_FEATURES + num_objects * OBJECT_FEATURES:
-            raise ValueError(f"input_dim {input_dim} does not hold ego features and {num_objects} objects")
+        if input_dim != context_dim + num_objects * OBJECT_FEATURES:
+            raise ValueError(f"input_dim {input_dim} does not hold {context_dim} context features and {num_objects} objects")
         self.num_objects = num_objects
+        self.context_dim = context_dim
         self.objects = (
             nn.Sequential(nn.Linear(OBJECT_FEATURES, object_width), nn.ReLU(), nn.Linear(object_width, object_width), nn.ReLU())
             if num_objects
             else None
         )
         layers: list[nn.Module] = []
-        width = EGO_FEATURES + (object_width if num_objects else 0)
+        width = context_dim + (object_width if num_objects else 0)
         for hidden in hidden_sizes:
             # Dropout always sits in the stack (p = 0 is the identity) so weight names never depend on it.
             layers += [nn.Linear(width, hidden), nn.ReLU(), nn.Dropout(dropout)]
@@ -118,10 +141,10 @@ class WaypointMLP(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         normalised = (features - self.feature_mean) / self.feature_std
-        inputs = normalised[:, :EGO_FEATURES]
+        inputs = normalised[:, : self.context_dim]
         if self.objects is not None:
-            rows = normalised[:, EGO_FEATURES:].view(-1, self.num_objects, OBJECT_FEATURES)
-            present = features[:, EGO_FEATURES:].view(-1, self.num_objects, OBJECT_FEATURES)[..., -1:] > 0.5
+            rows = normalised[:, self.context_dim :].view(-1, self.num_objects, OBJECT_FEATURES)
+            present = features[:, self.context_dim :].view(-1, self.num_objects, OBJECT_FEATURES)[..., -1:] > 0.5
             pooled = (self.objects(rows) * present).amax(dim=1)  # (B, object_width)
             inputs = torch.cat([inputs, pooled], dim=1)
         return (self.layers(inputs) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
@@ -131,10 +154,11 @@ class MLPPlanner(Planner):
     """Shared machinery of the MLP baselines; use :class:`EgoMLPPlanner` or :class:`ObjectMLPPlanner`."""
 
     default_objects = 0
+    default_route = False
 
     def __init__(self, **settings):
         try:
-            self.config = MLPConfig(**{"num_objects": self.default_objects, **settings})
+            self.config = MLPConfig(**{"num_objects": self.default_objects, "route": self.default_route, **settings})
         except ValidationError as exc:
             raise invalid_settings(self.name, exc) from None
         self._check_objects(self.config.num_objects)
@@ -149,6 +173,8 @@ class MLPPlanner(Planner):
     def features(self, observations: Sequence[Observation]) -> np.ndarray:
         """(N, input_dim) float32 network input."""
         blocks = [ego_features(observations)]
+        if self.config.route:
+            blocks.append(route_features(observations))
         if self.config.num_objects:
             blocks.append(object_features(observations, self.config.num_objects).reshape(len(observations), -1))
         return np.concatenate(blocks, axis=1)
@@ -164,7 +190,9 @@ class MLPPlanner(Planner):
 
     def _new_network(self) -> WaypointMLP:
         config = self.config
-        return WaypointMLP(config.input_dim, config.hidden_sizes, config.dropout, config.num_objects, config.object_width)
+        return WaypointMLP(
+            config.input_dim, config.hidden_sizes, config.dropout, config.num_objects, config.object_width, config.context_dim
+        )
 
     def _trained_network(self) -> WaypointMLP:
         if self.network is None:
@@ -317,6 +345,8 @@ class EgoMLPPlanner(MLPPlanner):
     def _check_objects(self, num_objects: int) -> None:
         if num_objects != 0:
             raise GptDriverError(f"{self.name} sees no objects (num_objects must be 0); use object-mlp")
+        if self.config.route:
+            raise GptDriverError(f"{self.name} reads no map (route must be false); use context-mlp")
 
 
 class ObjectMLPPlanner(MLPPlanner):
@@ -328,6 +358,18 @@ class ObjectMLPPlanner(MLPPlanner):
     def _check_objects(self, num_objects: int) -> None:
         if num_objects < 1:
             raise GptDriverError(f"{self.name} needs num_objects >= 1 (for none, use ego-mlp)")
+        if self.config.route != self.default_route:
+            raise GptDriverError(
+                f"{self.name} {'reads' if self.default_route else 'reads no'} map: route must be {str(self.default_route).lower()}"
+            )
+
+
+class ContextMLPPlanner(ObjectMLPPlanner):
+    """The object MLP plus the map's route: the lane-following rollout and the nearest lanes'
+    offsets. Frames without a map read zeros with the route's presence flag off."""
+
+    name = "context-mlp"
+    default_route = True
 
 
 # -- training helpers --------------------------------------------------------------------------
@@ -353,11 +395,12 @@ def fit_normalisation(network: WaypointMLP, features: torch.Tensor, targets: tor
     encoder reads every row (zero padding would drag the mean of a sparse slot to zero)."""
     mean, std = features.mean(dim=0), features.std(dim=0, unbiased=False)
     if network.num_objects:
-        rows = features[:, EGO_FEATURES:].reshape(-1, OBJECT_FEATURES)
+        start = network.context_dim
+        rows = features[:, start:].reshape(-1, OBJECT_FEATURES)
         present = rows[rows[:, -1] > 0.5]
         if len(present):
-            mean[EGO_FEATURES:] = present.mean(dim=0).repeat(network.num_objects)
-            std[EGO_FEATURES:] = present.std(dim=0, unbiased=False).repeat(network.num_objects)
+            mean[start:] = present.mean(dim=0).repeat(network.num_objects)
+            std[start:] = present.std(dim=0, unbiased=False).repeat(network.num_objects)
     network.feature_mean.copy_(mean)
     network.feature_std.copy_(_unit_where_constant(std))
     weights = masks[:, :, None].expand_as(targets).reshape(len(targets), -1)  # (N, 12)

@@ -117,4 +117,5 @@ register_planner("constant-acceleration", "gptdriver.planners.baselines:Constant
 register_planner("lane-velocity", "gptdriver.planners.baselines:LaneVelocityPlanner", baseline=True)
 register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=True, baseline=True)
 register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)
+register_planner("context-mlp", "gptdriver.planners.mlp:ContextMLPPlanner", trainable=True, baseline=True)
 register_planner("language-model", "gptdriver.planners.lm.planner:LanguageModelPlanner", trainable=True)

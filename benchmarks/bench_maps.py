@@ -1,0 +1,136 @@
+"""The map's worth in open loop: lane-velocity against constant velocity, and what the map costs.
+
+    .venv/bin/python benchmarks/bench_maps.py --data runs/maps/highway runs/maps/roundabout ...
+        [--split all] [--resamples 2000] [--seed 0] [--time-maps]
+
+For each dataset (one per environment), plans every frame of the split with constant velocity,
+constant acceleration and lane-velocity (no learning, so every frame can be scored) and prints the
+UniAD-convention L2 (m) and collision (%) averaged over 1/2/3 s, overall and for the turn commands,
+and the lane-velocity minus constant-velocity difference of average L2 with a 95 % interval from a
+paired bootstrap over scenes (frames of a scene are resampled together). Frames without a route
+count for lane-velocity with the declared fallback (constant velocity), as everywhere.
+
+It also prints the cost of the ``--map`` prompt section: the mean number of tokens it adds per
+frame with GPT-3.5's cl100k tokenizer and with the shipped embedded model's tokenizer.
+``--time-maps`` simulates one short scene per environment and times the map's construction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gptdriver.dataset import load_dataset
+from gptdriver.evaluation.evaluate import evaluate_plans
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.tokens import load_tokenizer
+from gptdriver.planners.base import Planner
+from gptdriver.planners.registry import make_planner
+
+PLANNERS = ("constant-velocity", "constant-acceleration", "lane-velocity")
+UNIAD_STEPS = [1, 3, 5]  # the waypoints at 1, 2 and 3 s
+EMBEDDED_TOKENIZER = Path(__file__).resolve().parents[1] / "src/gptdriver/checkpoints/embedded/model"
+
+
+def scene_bootstrap(values: np.ndarray, scenes: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
+    """95 % interval of the mean of per-frame ``values`` (F,) when whole scenes are resampled."""
+    names, index = np.unique(scenes, return_inverse=True)
+    sums = np.bincount(index, weights=values, minlength=len(names))
+    counts = np.bincount(index, minlength=len(names))
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(names), size=(resamples, len(names)))
+    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def token_cost(frames, tokenizers) -> dict[str, float]:
+    plain, mapped = PromptEncoder(PromptConfig()), PromptEncoder(PromptConfig(map_section=True))
+    costs = {}
+    for tokenizer in tokenizers:
+        added = [
+            len(tokenizer.encode(mapped.user_message(f.observation))) - len(tokenizer.encode(plain.user_message(f.observation)))
+            for f in frames
+        ]
+        system = len(tokenizer.encode(mapped.system_message())) - len(tokenizer.encode(plain.system_message()))
+        costs[tokenizer.name] = (float(np.mean(added)), system)
+    return costs
+
+
+def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizers) -> None:
+    dataset = load_dataset(path)
+    frames = [f for f in dataset.split(split) if f.truth.future_mask.all()]
+    with_route = sum(1 for f in frames if f.observation.road_map is not None and f.observation.road_map.route)
+    scenes = np.array([f.scene_id for f in frames])
+    print(f"\n{path}: {len(frames)} frames in {len(set(scenes))} scenes, {with_route} with a route")
+    per_frame_l2 = {}
+    for name in PLANNERS:
+        planner = make_planner(name)
+        plans = {p.token: p for p in planner.plan(Planner.observations(frames))}
+        result = evaluate_plans(frames, plans, convention="uniad")
+        per_frame_l2[name] = result.l2_steps[:, UNIAD_STEPS].mean(axis=1)
+        by_command = "  ".join(
+            f"{command} ({group.frames}) {group.l2['avg']:.2f} m / {group.collision['avg']:.2f} %"
+            for command, group in result.by_command.items()
+        )
+        print(
+            f"  {name:<22} L2 {result.l2['avg']:.3f} m  collision {result.collision['avg']:.2f} %  "
+            f"invalid {result.invalid}   by command: {by_command}"
+        )
+    difference = per_frame_l2["lane-velocity"] - per_frame_l2["constant-velocity"]
+    low, high = scene_bootstrap(difference, scenes, resamples, seed)
+    print(f"  lane-velocity - constant-velocity, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})")
+    for name, (user, system) in token_cost(frames, tokenizers).items():
+        print(f"  --map adds {user:.1f} user tokens per frame ({name}), {system} to the system message")
+
+
+def time_maps() -> None:
+    import gptdriver.sources.highway.convert as convert
+    from gptdriver.sources.highway.config import SimulationConfig
+    from gptdriver.sources.highway.simulate import simulate_scene
+
+    real = convert.road_map_at
+    spent = []
+
+    def timed(*args, **kwargs):
+        started = time.perf_counter()
+        result = real(*args, **kwargs)
+        spent.append(time.perf_counter() - started)
+        return result
+
+    convert.road_map_at = timed
+    print("\nmap construction per frame:")
+    for env in ("highway", "merge", "roundabout", "intersection"):
+        spent.clear()
+        started = time.perf_counter()
+        result = simulate_scene(SimulationConfig(env=env, scenes=1, duration=15.0).resolved(), 0)
+        total = time.perf_counter() - started
+        lanes = np.mean([len(f.observation.road_map.lanes) for f in result.frames])
+        points = np.mean([sum(len(lane.centreline) for lane in f.observation.road_map.lanes) for f in result.frames])
+        print(
+            f"  {env:<13} {1000 * np.mean(spent):.2f} ms per map ({len(spent)} maps, {100 * sum(spent) / total:.1f} % "
+            f"of the scene's simulation), {lanes:.1f} lanes and {points:.0f} points per map"
+        )
+    convert.road_map_at = real
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", nargs="+", default=[])
+    parser.add_argument("--split", default="all")
+    parser.add_argument("--resamples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--time-maps", action="store_true")
+    args = parser.parse_args()
+    tokenizers = [load_tokenizer("cl100k"), load_tokenizer(str(EMBEDDED_TOKENIZER))]
+    for path in args.data:
+        evaluate_dataset(path, args.split, args.resamples, args.seed, tokenizers)
+    if args.time_maps:
+        time_maps()
+
+
+if __name__ == "__main__":
+    main()

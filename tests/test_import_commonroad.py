@@ -58,8 +58,10 @@ def write_scenario(
     steps: int = STEPS,
     vehicles=VEHICLES,
     without_trajectory: bool = False,
+    lanelets=(),
 ) -> Path:
-    """Write a CommonRoad 2020a XML scenario; ``shift`` moves the world, ``drop_steps`` starts it later."""
+    """Write a CommonRoad 2020a XML scenario; ``shift`` moves the world, ``drop_steps`` starts it later,
+    ``lanelets`` (commonroad-io Lanelets) make its lanelet network."""
     logging.getLogger("commonroad").setLevel(logging.ERROR)
     from commonroad.common.common_scenario import Location, ScenarioID
     from commonroad.common.file_writer import CommonRoadFileWriter
@@ -80,6 +82,8 @@ def write_scenario(
             obstacle_behavior="T", prediction_id=1,
         ),
     )
+    for lanelet in lanelets:
+        scenario.add_objects(lanelet)
     for vehicle_id, (motion, length, width) in vehicles.items():
         states = []
         for step in range(steps - drop_steps):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -27,6 +28,10 @@ MAP_RADIUS_M = 100.0  # lanes with a point this close to the ego are in its map
 ROUTE_LENGTH_M = 100.0  # the route is followed this far ahead of the ego (within the map)
 SIMPLIFY_TOLERANCE_M = 0.05  # Douglas-Peucker: a straight lane keeps only its two ends
 SUCCESSOR_GAP_M = 1.0  # a lane starting this close to another's end continues it
+# A vehicle is on a lane whose centreline passes within half the lane's width plus this margin,
+# heading within CURRENT_LANE_MAX_HEADING_RAD of the lane there.
+CURRENT_LANE_MARGIN_M = 0.5
+CURRENT_LANE_MAX_HEADING_RAD = np.radians(45.0)
 
 
 @dataclass(frozen=True)
@@ -56,6 +61,11 @@ class LaneGraph:
     lanes: dict[str, WorldLane]
     skipped: int = 0
 
+    @cached_property
+    def _lines(self) -> np.ndarray:
+        """(L,) shapely centrelines in the order of ``lanes``, for nearest-lane queries."""
+        return np.array([shapely.LineString(lane.centreline) for lane in self.lanes.values()], dtype=object)
+
     @staticmethod
     def build(lanes: Iterable[tuple[str, np.ndarray, float, Iterable[str] | None]]) -> "LaneGraph":
         """A graph from ``(lane_id, centreline (P, 2) y-up world, width, successors)``; where
@@ -79,6 +89,31 @@ class LaneGraph:
                 )
             result[lane_id] = WorldLane(lane_id, points, width, successors)
         return LaneGraph(result, skipped)
+
+
+def current_lane(graph: LaneGraph, position: np.ndarray, heading: float) -> str | None:
+    """The id of the lane a vehicle at ``position`` (2,) y-up world, heading ``heading`` (CCW from
+    +x) is on, found by geometry: of the lanes whose centreline passes within half their width
+    (plus 0.5 m) and which head within 45 degrees of the vehicle there, the nearest, a lane the
+    vehicle is inside of before one it is at the very end of. None where no lane fits."""
+    if not graph.lanes:
+        return None
+    point = shapely.Point(float(position[0]), float(position[1]))
+    lanes = list(graph.lanes.values())
+    distances = shapely.distance(graph._lines, point)
+    best, best_key = None, None
+    for index in np.flatnonzero(distances <= np.array([lane.width for lane in lanes]) / 2 + CURRENT_LANE_MARGIN_M):
+        line = graph._lines[index]
+        along = line.project(point)
+        ahead = np.asarray(line.interpolate(min(along + 0.5, line.length)).coords[0])
+        behind = np.asarray(line.interpolate(max(along - 0.5, 0.0)).coords[0])
+        dx, dy = ahead - behind
+        if abs(float(wrap_angle(np.arctan2(dy, dx) - heading))) > CURRENT_LANE_MAX_HEADING_RAD:
+            continue
+        key = (float(distances[index]), along >= line.length - 1e-6)
+        if best_key is None or key < best_key:
+            best, best_key = lanes[index].lane_id, key
+    return best
 
 
 def _clean_polyline(points) -> np.ndarray | None:

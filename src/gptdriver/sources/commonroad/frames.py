@@ -9,7 +9,10 @@ Ego-frame geometry goes through :mod:`gptdriver.frames.geometry` (CommonRoad is 
 Kinematics use only the past: velocity from the displacement over the last 0.5 s (as VAD's
 converter does for nuScenes), acceleration from the change of recorded speed over 0.5 s and the
 centripetal term speed x yaw rate, yaw rate from the change of the unwrapped heading over 0.5 s.
-The recorded speed stands in for the CAN bus speed; recordings have no steering.
+The recorded speed stands in for the CAN bus speed; recordings have no steering. The map comes
+from the file's lanelet network: the ego's lanelet is found by geometry
+(:func:`~gptdriver.frames.lane_graph.current_lane`) and the route continues through successors by
+the command, as for every source.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.geometry import command_from_future, world_heading_to_ego, world_to_ego, world_vectors_to_ego
+from gptdriver.frames.lane_graph import current_lane, road_map_at
 from gptdriver.frames.prediction import PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
@@ -132,6 +136,11 @@ def build_frame(
         future_mask, world_heading_to_ego(np.nan_to_num(scenario.headings[future_cells]), heading), yaws[:, None]
     )
     predicted, predicted_mask = prediction.predict(centres, velocities, object_future, future_mask, rng)
+    command = command_from_future(future)
+    graph = scenario.lane_graph
+    road_map = None
+    if graph is not None:
+        road_map = road_map_at(graph, position, heading, current_lane(graph, position, heading), command)
 
     observation = Observation(
         token=frame_token(scenario, row, column),
@@ -146,7 +155,8 @@ def build_frame(
             predicted_future=predicted.reshape(-1, FUTURE_STEPS, 2),
             predicted_mask=predicted_mask.reshape(-1, FUTURE_STEPS),
         ),
-        command=command_from_future(future),
+        command=command,
+        road_map=road_map,
     )
     truth = GroundTruth(
         future=future,

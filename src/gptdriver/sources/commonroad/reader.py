@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.errors import GptDriverError
+from gptdriver.frames.lane_graph import LaneGraph
 
 SUFFIXES = (".xml", ".xml.gz")
 
@@ -58,6 +59,7 @@ class RecordedScenario:
     speeds: (M, T) m/s, NaN where not recorded.
     present: (M, T) bool, True where the vehicle is recorded.
     obstacles_without_trajectory: dynamic obstacles skipped for lack of a recorded trajectory.
+    lane_graph: the scenario's lanelet network (None: no lanelets in the file).
     """
 
     path: Path
@@ -74,6 +76,7 @@ class RecordedScenario:
     speeds: np.ndarray
     present: np.ndarray
     obstacles_without_trajectory: int = 0
+    lane_graph: LaneGraph | None = None
 
     @property
     def name(self) -> str:
@@ -217,4 +220,14 @@ def read_scenario(path: str | Path) -> RecordedScenario:
         speeds=speeds,
         present=present,
         obstacles_without_trajectory=skipped,
+        lane_graph=_lane_graph(scenario),
     )
+
+
+def _lane_graph(scenario) -> LaneGraph | None:
+    from gptdriver.sources.commonroad.lanes import commonroad_lane_graph
+
+    network = getattr(scenario, "lanelet_network", None)
+    if network is None or not network.lanelets:
+        return None
+    return commonroad_lane_graph(network)

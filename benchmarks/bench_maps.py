@@ -1,7 +1,7 @@
 """The map's worth in open loop: lane-velocity against constant velocity, and what the map costs.
 
     .venv/bin/python benchmarks/bench_maps.py --data runs/maps/highway runs/maps/roundabout ...
-        [--split all] [--resamples 2000] [--seed 0] [--time-maps]
+        [--split all] [--resamples 2000] [--seed 0] [--time-maps] [--learned runs/maps/all]
 
 For each dataset (one per environment), plans every frame of the split with constant velocity,
 constant acceleration and lane-velocity (no learning, so every frame can be scored) and prints the
@@ -9,6 +9,9 @@ UniAD-convention L2 (m) and collision (%) averaged over 1/2/3 s, overall and for
 and the lane-velocity minus constant-velocity difference of average L2 with a 95 % interval from a
 paired bootstrap over scenes (frames of a scene are resampled together). Frames without a route
 count for lane-velocity with the declared fallback (constant velocity), as everywhere.
+
+``--learned DIR`` trains ego-mlp, object-mlp and context-mlp on DIR's train split (e.g. the four
+environments merged) and compares them on its val split, per source, against the ego MLP.
 
 It also prints the cost of the ``--map`` prompt section: the mean number of tokens it adds per
 frame with GPT-3.5's cl100k tokenizer and with the shipped embedded model's tokenizer.
@@ -28,9 +31,10 @@ from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.tokens import load_tokenizer
 from gptdriver.planners.base import Planner
-from gptdriver.planners.registry import make_planner
+from gptdriver.planners.registry import fit_baseline, make_planner
 
 PLANNERS = ("constant-velocity", "constant-acceleration", "lane-velocity")
+LEARNED = ("ego-mlp", "object-mlp", "context-mlp")
 UNIAD_STEPS = [1, 3, 5]  # the waypoints at 1, 2 and 3 s
 EMBEDDED_TOKENIZER = Path(__file__).resolve().parents[1] / "src/gptdriver/checkpoints/embedded/model"
 
@@ -47,28 +51,26 @@ def scene_bootstrap(values: np.ndarray, scenes: np.ndarray, resamples: int, seed
     return float(low), float(high)
 
 
-def token_cost(frames, tokenizers) -> dict[str, float]:
+def token_cost(frames, tokenizers) -> dict[str, tuple[float, float, int]]:
+    """Per tokenizer: the mean user tokens without the map, the mean the map adds, and what it adds
+    to the (full) system message."""
     plain, mapped = PromptEncoder(PromptConfig()), PromptEncoder(PromptConfig(map_section=True))
     costs = {}
     for tokenizer in tokenizers:
-        added = [
-            len(tokenizer.encode(mapped.user_message(f.observation))) - len(tokenizer.encode(plain.user_message(f.observation)))
-            for f in frames
-        ]
+        without = np.array([len(tokenizer.encode(plain.user_message(f.observation))) for f in frames])
+        added = np.array([len(tokenizer.encode(mapped.user_message(f.observation))) for f in frames]) - without
         system = len(tokenizer.encode(mapped.system_message())) - len(tokenizer.encode(plain.system_message()))
-        costs[tokenizer.name] = (float(np.mean(added)), system)
+        name = "embedded" if Path(tokenizer.name).exists() else tokenizer.name
+        costs[name] = (float(without.mean()), float(added.mean()), system)
     return costs
 
 
-def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizers) -> None:
-    dataset = load_dataset(path)
-    frames = [f for f in dataset.split(split) if f.truth.future_mask.all()]
-    with_route = sum(1 for f in frames if f.observation.road_map is not None and f.observation.road_map.route)
+def compare(frames, planners: dict[str, Planner], reference: str, resamples: int, seed: int) -> None:
+    """Print each planner's UniAD L2 and collision on ``frames`` (overall and by command) and the
+    difference of each to ``reference`` in average L2 with its scene-bootstrap interval."""
     scenes = np.array([f.scene_id for f in frames])
-    print(f"\n{path}: {len(frames)} frames in {len(set(scenes))} scenes, {with_route} with a route")
     per_frame_l2 = {}
-    for name in PLANNERS:
-        planner = make_planner(name)
+    for name, planner in planners.items():
         plans = {p.token: p for p in planner.plan(Planner.observations(frames))}
         result = evaluate_plans(frames, plans, convention="uniad")
         per_frame_l2[name] = result.l2_steps[:, UNIAD_STEPS].mean(axis=1)
@@ -80,11 +82,40 @@ def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizer
             f"  {name:<22} L2 {result.l2['avg']:.3f} m  collision {result.collision['avg']:.2f} %  "
             f"invalid {result.invalid}   by command: {by_command}"
         )
-    difference = per_frame_l2["lane-velocity"] - per_frame_l2["constant-velocity"]
-    low, high = scene_bootstrap(difference, scenes, resamples, seed)
-    print(f"  lane-velocity - constant-velocity, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})")
-    for name, (user, system) in token_cost(frames, tokenizers).items():
-        print(f"  --map adds {user:.1f} user tokens per frame ({name}), {system} to the system message")
+    for name in planners:
+        if name == reference:
+            continue
+        difference = per_frame_l2[name] - per_frame_l2[reference]
+        low, high = scene_bootstrap(difference, scenes, resamples, seed)
+        print(f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})")
+
+
+def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizers) -> None:
+    dataset = load_dataset(path)
+    frames = [f for f in dataset.split(split) if f.truth.future_mask.all()]
+    with_route = sum(1 for f in frames if f.observation.road_map is not None and f.observation.road_map.route)
+    print(f"\n{path}: {len(frames)} frames in {len({f.scene_id for f in frames})} scenes, {with_route} with a route")
+    compare(frames, {name: make_planner(name) for name in PLANNERS}, "constant-velocity", resamples, seed)
+    for name, (without, added, system) in token_cost(frames, tokenizers).items():
+        print(
+            f"  --map adds {added:.1f} user tokens per frame to {without:.1f} ({name}), {system} to the full system message"
+        )
+
+
+def compare_learned(path: str, resamples: int, seed: int) -> None:
+    dataset = load_dataset(path)
+    train = dataset.split("train")
+    val = [f for f in dataset.split("val") if f.truth.future_mask.all()]
+    print(f"\n{path}: learned planners trained on {len(train)} train frames, compared on {len(val)} val frames")
+    planners = {"constant-velocity": make_planner("constant-velocity"), "lane-velocity": make_planner("lane-velocity")}
+    for name in LEARNED:
+        started = time.perf_counter()
+        planners[name] = fit_baseline(name, train, seed=seed)
+        print(f"  trained {name} in {time.perf_counter() - started:.1f} s")
+    for source in sorted({f.source for f in val}):
+        frames = [f for f in val if f.source == source]
+        print(f" {source}: {len(frames)} frames in {len({f.scene_id for f in frames})} scenes")
+        compare(frames, planners, "ego-mlp", resamples, seed)
 
 
 def time_maps() -> None:
@@ -124,10 +155,13 @@ def main() -> None:
     parser.add_argument("--resamples", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--time-maps", action="store_true")
+    parser.add_argument("--learned", default=None, help="a dataset to train and compare the MLPs on")
     args = parser.parse_args()
     tokenizers = [load_tokenizer("cl100k"), load_tokenizer(str(EMBEDDED_TOKENIZER))]
     for path in args.data:
         evaluate_dataset(path, args.split, args.resamples, args.seed, tokenizers)
+    if args.learned:
+        compare_learned(args.learned, args.resamples, args.seed)
     if args.time_maps:
         time_maps()
 

@@ -193,3 +193,11 @@ def test_an_unknown_schema_version_is_refused(tmp_path):
     (path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="schema version 3, this gptdriver reads 1, 2"):
         load_dataset(path)
+
+
+def test_nearest_adjacent_lanes_are_one_per_side_or_none():
+    from gptdriver.frames.roadmap import nearest_adjacent_lanes
+
+    assert nearest_adjacent_lanes(straight_road_map(lanes=4, width=4.0, ego_lane=1)) == (-4.0, 4.0)
+    assert nearest_adjacent_lanes(straight_road_map(lanes=3, width=4.0, ego_lane=0)) == (None, 4.0)
+    assert nearest_adjacent_lanes(straight_road_map(lanes=1, ego_lane=0)) == (None, None)

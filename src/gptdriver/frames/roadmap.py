@@ -10,7 +10,8 @@ belongs to the :class:`~gptdriver.frames.types.Observation`.
   the successors that agree with the command), and what was dropped making it.
 
 Geometry helpers that planners and prompts share live here too: :func:`route_rollout` (constant
-speed along the route centreline) and :func:`adjacent_lane_offsets`.
+speed along the route centreline), :func:`adjacent_lane_offsets` and
+:func:`nearest_adjacent_lanes`.
 """
 
 from __future__ import annotations
@@ -180,3 +181,11 @@ def adjacent_lane_offsets(road_map: RoadMap) -> np.ndarray:
         if not unique or offset - unique[-1] > _OFFSET_DEDUP_M:
             unique.append(offset)
     return np.array(unique)
+
+
+def nearest_adjacent_lanes(road_map: RoadMap) -> tuple[float | None, float | None]:
+    """The offsets (metres, ego frame) of the nearest adjacent lane to the left (negative) and to
+    the right (positive), each None where there is none (see :func:`adjacent_lane_offsets`)."""
+    offsets = adjacent_lane_offsets(road_map)
+    left, right = offsets[offsets < 0], offsets[offsets > 0]
+    return (float(left.max()) if left.size else None, float(right.min()) if right.size else None)

@@ -30,8 +30,8 @@ mission goal, in the same style::
      - Adjacent Lanes (lateral offsets): [-3.50, 3.50]
 
 the 6 waypoints of driving at the current speed along the route's centreline, and the x offsets of
-the centrelines of the lanes beside the ego that run its way (negative: left). A frame without a
-map, or without a route, says ``unknown``.
+the centrelines of the nearest lane on each side that runs the ego's way (negative: left; a side
+without one is left out). A frame without a map, or without a route, says ``unknown``.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import short_name
-from gptdriver.frames.roadmap import adjacent_lane_offsets, route_rollout
+from gptdriver.frames.roadmap import nearest_adjacent_lanes, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, STEP_SECONDS, Observation
 from gptdriver.language import formatting
 from gptdriver.language.kinematics import (
@@ -96,7 +96,7 @@ _INPUTS = (
 
 _MAP_INPUT = (
     "5. Map: where following your route's lane at your current speed takes you in 3 seconds, and the "
-    "lateral offsets of the lanes beside you (negative: left).\n"
+    "lateral offsets of the nearest lanes beside you (negative: left).\n"
 )
 
 _TASK_REASONING = (
@@ -302,7 +302,7 @@ def map_section(observation: Observation, decimals: int = formatting.DECIMALS) -
     speed = float(np.hypot(*observation.ego.velocity))
     rollout = route_rollout(road_map, speed, FUTURE_TIMES)
     route = "unknown" if rollout is None else formatting.point_list(rollout, decimals)
-    offsets = ", ".join(formatting.number(x, decimals) for x in adjacent_lane_offsets(road_map))
+    offsets = ", ".join(formatting.number(x, decimals) for x in nearest_adjacent_lanes(road_map) if x is not None)
     return f"{MAP_SECTION}\n{ROUTE_LINE} {route}\n{ADJACENT_LINE} [{offsets}]\n"
 
 

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
-from gptdriver.frames.roadmap import adjacent_lane_offsets, route_rollout
+from gptdriver.frames.roadmap import nearest_adjacent_lanes, route_rollout
 from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, HISTORY_STEPS, Command, Observation
 
 _COMMANDS = len(Command)
@@ -100,11 +100,10 @@ def route_features(observations: Sequence[Observation]) -> np.ndarray:
         if rollout is not None:
             row[: 2 * FUTURE_STEPS] = rollout.ravel()
             row[2 * FUTURE_STEPS] = 1.0
-        offsets = adjacent_lane_offsets(road_map)
-        left, right = offsets[offsets < 0], offsets[offsets > 0]
+        left, right = nearest_adjacent_lanes(road_map)
         base = 2 * FUTURE_STEPS + 1
-        if left.size:
-            row[base : base + 2] = (left.max(), 1.0)
-        if right.size:
-            row[base + 2 : base + 4] = (right.min(), 1.0)
+        if left is not None:
+            row[base : base + 2] = (left, 1.0)
+        if right is not None:
+            row[base + 2 : base + 4] = (right, 1.0)
     return rows

@@ -10,8 +10,9 @@ Three blocks, all in the ego frame at time t (x right, y forward, metres, second
   (zeroed where the prediction mask is False, with the mask alongside); rows beyond the number of
   objects are all zero, their presence flag included.
 * :func:`route_features` (N, ROUTE_FEATURES): the map's route as the lane-following rollout (6
-  waypoints at the current speed along the route centreline) and the offsets of the nearest lanes
-  to the left and right, each with a presence flag (all zero where the frame has no map or route).
+  waypoints at the current speed along the route centreline; the constant-velocity rollout, with
+  the route's presence flag off, where the frame has no map or route) and the offsets of the
+  nearest lanes to the left and right, each with a presence flag (zero where there is none).
 
 Only Observations come in, so no ground truth can leak into a feature.
 """
@@ -94,12 +95,12 @@ def route_features(observations: Sequence[Observation]) -> np.ndarray:
     rows = np.zeros((len(observations), ROUTE_FEATURES), dtype=np.float32)
     for row, observation in zip(rows, observations):
         road_map = observation.road_map
+        velocity = np.asarray(observation.ego.velocity)
+        rollout = None if road_map is None else route_rollout(road_map, float(np.hypot(*velocity)), FUTURE_TIMES)
+        row[: 2 * FUTURE_STEPS] = (velocity[None, :] * FUTURE_TIMES[:, None] if rollout is None else rollout).ravel()
+        row[2 * FUTURE_STEPS] = rollout is not None
         if road_map is None:
             continue
-        rollout = route_rollout(road_map, float(np.hypot(*observation.ego.velocity)), FUTURE_TIMES)
-        if rollout is not None:
-            row[: 2 * FUTURE_STEPS] = rollout.ravel()
-            row[2 * FUTURE_STEPS] = 1.0
         left, right = nearest_adjacent_lanes(road_map)
         base = 2 * FUTURE_STEPS + 1
         if left is not None:

@@ -4,7 +4,9 @@
 * ``object-mlp``: the same plus the K nearest objects with their predicted futures
   (:func:`~.features.object_features`).
 * ``context-mlp``: the object MLP plus the map's route (:func:`~.features.route_features`: the
-  lane-following rollout and the nearest lanes' offsets), joined to the ego features. One small encoder, shared by all K objects, reads each
+  lane-following rollout and the nearest lanes' offsets), joined to the ego features. It plans a
+  correction to the lane-following rollout (the constant-velocity one where a frame has no route),
+  so what it learns starts from PDM's prior rather than from nothing. One small encoder, shared by all K objects, reads each
   present object; their max-pool joins the ego features (a Deep Sets / PointNet-style set input).
   Sharing the weights is what lets it learn from little data: the flat concatenation of K object
   slots it replaced had K times the input weights, and on the 211 frames of ``demo --quick`` its
@@ -101,7 +103,9 @@ class WaypointMLP(nn.Module):
 
     The input is ``context_dim`` features (``ego_features``, then ``route_features`` where the
     planner reads the route) followed by ``num_objects`` rows of ``object_features`` (flattened).
-    The context goes to the waypoint layers as it is. Each object row goes through one shared encoder (two ReLU layers of
+    The context goes to the waypoint layers as it is. With ``residual`` the output is added to the
+    rollout that opens the route features (raw, metres), so the network learns a correction to it.
+    Each object row goes through one shared encoder (two ReLU layers of
     ``object_width``); the encodings of the present objects are max-pooled, so the pool does not
     depend on the order or number of objects, and joined to the ego features for the waypoint
     layers. Absent rows pool as zeros, the ReLU's floor.
@@ -115,12 +119,16 @@ class WaypointMLP(nn.Module):
         num_objects: int = 0,
         object_width: int = 64,
         context_dim: int = EGO_FEATURES,
+        residual: bool = False,
     ):
         super().__init__()
         if input_dim != context_dim + num_objects * OBJECT_FEATURES:
             raise ValueError(f"input_dim {input_dim} does not hold {context_dim} context features and {num_objects} objects")
+        if residual and context_dim < EGO_FEATURES + ROUTE_FEATURES:
+            raise ValueError("a residual network needs the route features")
         self.num_objects = num_objects
         self.context_dim = context_dim
+        self.residual = residual
         self.objects = (
             nn.Sequential(nn.Linear(OBJECT_FEATURES, object_width), nn.ReLU(), nn.Linear(object_width, object_width), nn.ReLU())
             if num_objects
@@ -147,7 +155,12 @@ class WaypointMLP(nn.Module):
             present = features[:, self.context_dim :].view(-1, self.num_objects, OBJECT_FEATURES)[..., -1:] > 0.5
             pooled = (self.objects(rows) * present).amax(dim=1)  # (B, object_width)
             inputs = torch.cat([inputs, pooled], dim=1)
-        return (self.layers(inputs) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
+        waypoints = (self.layers(inputs) * self.target_std + self.target_mean).view(-1, FUTURE_STEPS, 2)
+        return waypoints + self.base(features) if self.residual else waypoints
+
+    def base(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, 6, 2) the rollout a residual network corrects: the first 12 route features, raw."""
+        return features[:, EGO_FEATURES : EGO_FEATURES + 2 * FUTURE_STEPS].view(-1, FUTURE_STEPS, 2)
 
 
 class MLPPlanner(Planner):
@@ -191,7 +204,13 @@ class MLPPlanner(Planner):
     def _new_network(self) -> WaypointMLP:
         config = self.config
         return WaypointMLP(
-            config.input_dim, config.hidden_sizes, config.dropout, config.num_objects, config.object_width, config.context_dim
+            config.input_dim,
+            config.hidden_sizes,
+            config.dropout,
+            config.num_objects,
+            config.object_width,
+            config.context_dim,
+            residual=config.route,
         )
 
     def _trained_network(self) -> WaypointMLP:
@@ -389,7 +408,8 @@ def held_out_mask(frames: Sequence[Frame], fraction: float, seed: int) -> np.nda
 
 
 def fit_normalisation(network: WaypointMLP, features: torch.Tensor, targets: torch.Tensor, masks: torch.Tensor) -> None:
-    """Standardise inputs and outputs with training statistics; constant inputs keep scale 1.
+    """Standardise inputs and outputs (for a residual network, the corrections) with training
+    statistics; constant inputs keep scale 1.
 
     Object rows share one set of statistics, taken over the present objects only, because one
     encoder reads every row (zero padding would drag the mean of a sparse slot to zero)."""
@@ -403,6 +423,8 @@ def fit_normalisation(network: WaypointMLP, features: torch.Tensor, targets: tor
             std[start:] = present.std(dim=0, unbiased=False).repeat(network.num_objects)
     network.feature_mean.copy_(mean)
     network.feature_std.copy_(_unit_where_constant(std))
+    if network.residual:  # the network's own output is the correction to the rollout
+        targets = targets - network.base(features)
     weights = masks[:, :, None].expand_as(targets).reshape(len(targets), -1)  # (N, 12)
     flat = targets.reshape(len(targets), -1)
     count = weights.sum(dim=0).clamp(min=1.0)

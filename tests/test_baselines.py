@@ -221,7 +221,7 @@ def test_load_planner_explains_bad_directories(tmp_path, setup, message):
         load_planner(directory)
 
 
-def test_route_features_hold_the_rollout_and_the_nearest_lanes_or_zeros():
+def test_route_features_hold_the_rollout_and_the_nearest_lanes_or_constant_velocity():
     from gptdriver.planners.features import ROUTE_FEATURES, route_features
 
     mapped = make_frame(speed=8.0, road_map=straight_road_map(lanes=4, width=4.0, ego_lane=1)).observation
@@ -230,4 +230,6 @@ def test_route_features_hold_the_rollout_and_the_nearest_lanes_or_zeros():
     np.testing.assert_allclose(features[0, :12].reshape(6, 2), np.column_stack([np.zeros(6), 8.0 * TIMES]))
     # Flag; nearest left lane at -4 m; nearest right at +4 m (not the one at +8 m).
     np.testing.assert_allclose(features[0, 12:], [1.0, -4.0, 1.0, 4.0, 1.0])
-    np.testing.assert_array_equal(features[1], 0.0)
+    # No map: the constant-velocity rollout (5 m/s) with the route's flag off, no lanes.
+    np.testing.assert_allclose(features[1, :12].reshape(6, 2), np.column_stack([np.zeros(6), 5.0 * TIMES]))
+    np.testing.assert_array_equal(features[1, 12:], 0.0)

@@ -230,6 +230,6 @@ def test_route_features_hold_the_rollout_and_the_nearest_lanes_or_constant_veloc
     np.testing.assert_allclose(features[0, :12].reshape(6, 2), np.column_stack([np.zeros(6), 8.0 * TIMES]))
     # Flag; nearest left lane at -4 m; nearest right at +4 m (not the one at +8 m).
     np.testing.assert_allclose(features[0, 12:], [1.0, -4.0, 1.0, 4.0, 1.0])
-    # No map: the constant-velocity rollout (5 m/s) with the route's flag off, no lanes.
-    np.testing.assert_allclose(features[1, :12].reshape(6, 2), np.column_stack([np.zeros(6), 5.0 * TIMES]))
+    # No map: the constant-velocity rollout (10 m/s) with the route flag off, no lanes.
+    np.testing.assert_allclose(features[1, :12].reshape(6, 2), np.column_stack([np.zeros(6), 10.0 * TIMES]))
     np.testing.assert_array_equal(features[1, 12:], 0.0)

@@ -47,6 +47,8 @@ def test_import_keeps_frames_splits_and_occupancy_classes(tmp_path, cache, capsy
     assert "wrote 6 frames (train 4, val 2) in 6 scenes" in stdout and "1 tokens of the pickle are in no split" in stdout
     dataset = load_dataset(out)
     assert dataset.manifest["source"] == "gptdriver-cache"
+    assert dataset.manifest["map"] == "none: GPT-Driver's cache holds no map"
+    assert all(f.observation.road_map is None for f in dataset.frames)
     assert [f.token for f in dataset.split("val")] == ["tok4", "tok5"]
     assert {f.scene_id for f in dataset.frames} == {f.token for f in frames}  # each token its own scene
     imported = {f.token: f for f in dataset.frames}

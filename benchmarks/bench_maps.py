@@ -112,8 +112,9 @@ def compare_learned(path: str, resamples: int, seed: int) -> None:
         started = time.perf_counter()
         planners[name] = fit_baseline(name, train, seed=seed)
         print(f"  trained {name} in {time.perf_counter() - started:.1f} s")
-    for source in sorted({f.source for f in val}):
-        frames = [f for f in val if f.source == source]
+    sources = sorted({f.source for f in val})
+    for source in ["all", *sources] if len(sources) > 1 else sources:
+        frames = [f for f in val if source in ("all", f.source)]
         print(f" {source}: {len(frames)} frames in {len({f.scene_id for f in frames})} scenes")
         compare(frames, planners, "ego-mlp", resamples, seed)
 

@@ -7,10 +7,11 @@ Stages, each resumable (a rerun with the same ``--out`` skips or continues what 
 3. **train**: fine-tune the embedded language model (from the shipped checkpoint, unless
    ``--from-scratch``);
 4. **plan**: plan the val split with it;
-5. **baselines**: plan the same frames with constant velocity, constant acceleration, the ego MLP and
-   the object-aware MLP;
+5. **baselines**: plan the same frames with constant velocity, constant acceleration, lane-velocity
+   (the map's route centreline at the current speed), the ego MLP, the object-aware MLP and the
+   context MLP (objects plus the route);
 6. **report**: evaluate everything in the UniAD convention and write ``report.md``,
-   ``metrics.json``, the charts and a handful of reasoning figures.
+   ``metrics.json``, the charts and a handful of reasoning figures (with the road drawn).
 """
 
 from __future__ import annotations

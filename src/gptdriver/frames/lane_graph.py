@@ -202,6 +202,6 @@ def road_map_at(
                 break  # the road goes on beyond the map (or loops back into the route)
             route.append(choose_successor(graph, last, candidates, command))
             ahead += lanes[route[-1]].length
-    # A dead end at the edge of the source's network is the map's end, not bad geometry; it is
-    # still recorded so that a route too short for a fast ego can be told apart.
+    # A dead end is recorded, not skipped: at the edge of a source's network it is the road's end,
+    # elsewhere a missing link; either way the route is shorter than a fast ego's 3 s.
     return RoadMap(lanes=tuple(lanes.values()), route=tuple(route), skipped_lanes=skipped, route_dead_end=dead_end)

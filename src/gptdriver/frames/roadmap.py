@@ -91,7 +91,8 @@ class RoadMap:
     route: lane ids in driving order, first the ego's current lane; each next one a successor of the
         one before that agrees with the mission command. Empty when the ego is on no known lane.
     skipped_lanes: lanes dropped for bad geometry (fewer than two points, zero length, not finite).
-    route_dead_end: the route's last lane has no successor at all, though the map goes on.
+    route_dead_end: the route stopped at a lane with no successor before it reached 100 m ahead of
+        the ego (the end of the source's road network, or a missing link).
     """
 
     lanes: tuple[Lane, ...]

@@ -134,7 +134,7 @@ def test_episodes_are_deterministic_by_seed():
     first = run_episode(FEW_CARS, planner, seed=7)
     again = run_episode(FEW_CARS, planner, seed=7)
     other = run_episode(FEW_CARS, planner, seed=8)
-    timing = {"mean_plan_latency_s": None}  # wall time, the one thing that may differ
+    timing = {"mean_plan_latency_s": None, "p95_plan_latency_s": None}  # wall time, the one thing that may differ
     assert replace(first.metrics, **timing) == replace(again.metrics, **timing)
     assert [r["ego"] for r in first.steps] == [r["ego"] for r in again.steps]
     assert [r["ego"] for r in first.steps] != [r["ego"] for r in other.steps]

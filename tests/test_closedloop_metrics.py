@@ -110,5 +110,9 @@ def test_aggregate_over_episodes():
     assert totals["mean_speed"] == pytest.approx(15.0)
     assert totals["planner_failure_rate"] == pytest.approx(0.25)
     assert totals["mean_plan_latency_s"] == pytest.approx(0.2)
+    assert good.p95_plan_latency_s == pytest.approx(0.29)  # numpy's linear percentile of 0.1 and 0.3
+    slow = episode_metrics(straight_trace(np.full(11, 20.0)), seed=3, plans=2, plan_latencies=[0.1, 0.9])
+    assert aggregate_metrics([good, slow, crashed])["p95_plan_latency_s"] == pytest.approx(0.86)  # the worst episode's
+    assert crashed.p95_plan_latency_s is None
     with pytest.raises(ValueError):
         aggregate_metrics([])

@@ -68,7 +68,7 @@ def test_a_rerun_with_other_settings_is_refused(tmp_path):
 def test_parallel_workers_give_the_same_episodes(tmp_path):
     serial = run_closed_loop(CV, 2, tmp_path / "serial", show_progress=False)
     parallel = run_closed_loop(CV, 2, tmp_path / "parallel", workers=2, show_progress=False)
-    strip = lambda report: [{**e, "mean_plan_latency_s": None} for e in report["per_episode"]]  # noqa: E731
+    strip = lambda report: [{**e, "mean_plan_latency_s": None, "p95_plan_latency_s": None} for e in report["per_episode"]]  # noqa: E731
     assert strip(serial) == strip(parallel)
 
 

@@ -68,6 +68,7 @@ class EpisodeMetrics:
     plans: int
     planner_failures: int
     mean_plan_latency_s: float | None
+    p95_plan_latency_s: float | None = None  # None in episodes stored before it was recorded
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -137,6 +138,7 @@ def episode_metrics(
         plans=plans,
         planner_failures=planner_failures,
         mean_plan_latency_s=float(np.mean(plan_latencies)) if len(plan_latencies) else None,
+        p95_plan_latency_s=float(np.percentile(plan_latencies, 95)) if len(plan_latencies) else None,
     )
 
 
@@ -178,4 +180,6 @@ def aggregate_metrics(episodes: Sequence[EpisodeMetrics]) -> dict:
         "planner_failures": failures,
         "planner_failure_rate": failures / plans if plans else 0.0,
         "mean_plan_latency_s": _mean_of([e.mean_plan_latency_s for e in episodes]),
+        # Real time needs every episode within the replanning period: the worst episode's p95.
+        "p95_plan_latency_s": max((e.p95_plan_latency_s for e in episodes if e.p95_plan_latency_s is not None), default=None),
     }

@@ -103,8 +103,8 @@ def test_plan_to_file_resumes_after_a_kill_and_matches_an_uninterrupted_run(fram
         handle.write(json.dumps(first_of_next)[:25])
     backend = ScriptedBackend(frames, broken={"t4"})
     with pytest.warns(UserWarning, match="incomplete last line"):
-        planned, skipped = plan_to_file(LanguageModelPlanner(backend), frames, resumed, batch_size=3)
-    assert (planned, skipped) == (4, 3) and backend.calls == [3, 1]  # the same batches as the full run
+        outcome = plan_to_file(LanguageModelPlanner(backend), frames, resumed, batch_size=3)
+    assert (outcome.planned, outcome.skipped) == (4, 3) and backend.calls == [3, 1]  # the same batches as the full run
 
     def records(path):
         return [{k: v for k, v in json.loads(line).items() if k != "latency_s"} for line in path.read_text().splitlines()]
@@ -113,7 +113,25 @@ def test_plan_to_file_resumes_after_a_kill_and_matches_an_uninterrupted_run(fram
     plans = read_predictions(resumed)
     assert len(plans) == 7 and plans["t4"].trajectory is None and plans["t4"].failure == "wrong_count"
     # A run over a finished file plans nothing.
-    assert plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, resumed) == (0, 7)
+    outcome = plan_to_file(LanguageModelPlanner(ScriptedBackend(frames)), frames, resumed)
+    assert (outcome.planned, outcome.skipped, outcome.retried) == (0, 7, 0)
+
+
+def test_plan_to_file_retries_transport_failures_and_keeps_answer_failures(frames, tmp_path):
+    out = tmp_path / "p.jsonl"
+    first = plan_to_file(LanguageModelPlanner(ScriptedBackend(frames, broken={"t4"}, errors={"t2", "t5"})), frames, out)
+    assert sorted(p.token for p in first.transport_failures) == ["t2", "t5"]
+    assert read_predictions(out)["t2"].transport_failed and not read_predictions(out)["t4"].transport_failed
+
+    kept = ScriptedBackend(frames, broken={"t4"})
+    assert plan_to_file(LanguageModelPlanner(kept), frames, out, retry_failed=False).planned == 0 and kept.calls == []
+
+    backend = ScriptedBackend(frames, broken={"t4"})
+    again = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=3)
+    assert (again.planned, again.skipped, again.retried, again.transport_failures) == (2, 5, 2, [])
+    assert backend.calls == [2]  # only the two failed in transit; t4's unparseable answer is final
+    plans = read_predictions(out)
+    assert len(plans) == 7 and plans["t2"].valid and plans["t5"].valid and plans["t4"].failure == "wrong_count"
 
 
 def test_plan_to_file_refuses_a_directory(frames, tmp_path):

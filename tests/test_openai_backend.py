@@ -232,8 +232,8 @@ def test_a_planning_run_killed_midway_resumes_without_duplicates(served, tmp_pat
 
     frames = [make_frame(f"f{i:02d}", speed=1.0 + i) for i in range(n)]
     backend = OpenAIBackend("fake-model", base_url=url, ledger=ledger, max_concurrency=2)
-    planned, skipped = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=4)
-    assert (planned, skipped) == (n - planned_before, planned_before)
+    outcome = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=4)
+    assert (outcome.planned, outcome.skipped) == (n - planned_before, planned_before)
     plans = read_predictions(out)  # raises on a token written twice
     assert sorted(plans) == sorted(f.token for f in frames) and all(p.valid for p in plans.values())
     # Answers paid for before the kill are reused, not bought again...

@@ -1,6 +1,9 @@
 """``gptdriver plan --model openai:...`` against our own OpenAI-compatible server on loopback."""
 
+import functools
 import json
+
+import pytest
 
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
@@ -36,3 +39,78 @@ def test_plan_with_openai_needs_a_key(tmp_path, monkeypatch, capsys):
     data = write_dataset(tmp_path / "data", [make_frame()], source="test", splits={"train": [], "val": ["scene-0"]})
     assert main(["plan", "--model", "openai:gpt-4o-mini", "--data", str(data), "--out", str(tmp_path / "p.jsonl")]) == 1
     assert "OPENAI_API_KEY" in capsys.readouterr().err
+
+
+def _dead_base_url() -> str:
+    """A loopback URL where nothing listens (connections are refused at once)."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    return f"http://127.0.0.1:{port}/v1"
+
+
+@pytest.fixture()
+def quick_retries(monkeypatch):
+    """One retry after 1 ms, so a dead server fails a prompt in milliseconds."""
+    from gptdriver.planners.lm import openai_backend
+
+    monkeypatch.setattr(
+        openai_backend, "RetryPolicy", functools.partial(openai_backend.RetryPolicy, max_retries=1, base_delay_s=0.001)
+    )
+
+
+def _records(out):
+    return [json.loads(line) for line in out.read_text().splitlines()]
+
+
+def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp_path, monkeypatch, capsys, quick_retries):
+    monkeypatch.setenv("OPENAI_API_KEY", "x")
+    frames = [make_frame(f"f{i}", f"s{i}", speed=5.0 + i) for i in range(5)]
+    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(5)]})
+    out = tmp_path / "preds.jsonl"
+    common = ["plan", "--model", "openai:gptdriver", "--data", str(data), "--out", str(out), "--batch-size", "2"]
+
+    assert main(common + ["--base-url", _dead_base_url()]) == 1
+    err = capsys.readouterr().err
+    assert "5 of 5 frames" in err and "transport" in err and "rerunning" in err and "Traceback" not in err
+    records = _records(out)
+    assert len(records) == 5 and all(r["trajectory"] is None and r["failure"].startswith("backend_error:") for r in records)
+
+    # --keep-failed leaves them final: nothing is asked.
+    fake = FixedAnswerBackend()
+    with ServerThread(create_app(fake)) as server:
+        assert main(common + ["--base-url", server.base_url + "/v1", "--keep-failed"]) == 0
+        assert fake.prompts == []
+        # The default retries every one of them, once, and the file holds each frame once.
+        assert main(common + ["--base-url", server.base_url + "/v1"]) == 0
+        assert len(fake.prompts) == 5
+        assert "5 retried" in capsys.readouterr().out
+        records = _records(out)
+        assert sorted(r["token"] for r in records) == [f"f{i}" for i in range(5)]
+        assert all(r["trajectory"] is not None for r in records)
+        # Finished work is not redone.
+        assert main(common + ["--base-url", server.base_url + "/v1"]) == 0
+        assert len(fake.prompts) == 5
+
+
+class _UnparseableBackend(FixedAnswerBackend):
+    @staticmethod
+    def answer(reasoning: bool = True) -> str:
+        return "I would rather not drive today."
+
+
+def test_failures_of_the_models_answer_stay_final(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", "x")
+    frames = [make_frame(f"f{i}", f"s{i}") for i in range(3)]
+    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(3)]})
+    out = tmp_path / "preds.jsonl"
+    fake = _UnparseableBackend()
+    with ServerThread(create_app(fake)) as server:
+        argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data), "--out", str(out)]
+        assert main(argv) == 0  # answered: not a transport failure
+        assert all(r["trajectory"] is None and not r["failure"].startswith("backend_error") for r in _records(out))
+        asked = len(fake.prompts)
+        assert main(argv) == 0
+        assert len(fake.prompts) == asked

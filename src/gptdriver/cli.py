@@ -1005,13 +1005,19 @@ def plan(
     threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
     base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
     concurrency: int | None = typer.Option(None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."),
+    retry_failed: bool = typer.Option(
+        True, "--retry-failed/--keep-failed",
+        help="A rerun plans again the frames whose request failed in transit (network, HTTP 5xx, timeout, refused key); "
+        "--keep-failed leaves them as failures. Failures of the model's answer are always final.",
+    ),
 ) -> None:
     """Plan a split with a language model, resumably (a rerun skips frames already done).
 
     --model takes a run directory, hf:PATH, 'embedded', or openai:MODEL (the OpenAI API, or any
     OpenAI-compatible server with --base-url; the key comes from OPENAI_API_KEY). For openai:
     models, a ledger of tokens and cost sits beside the predictions (OUT.ledger.jsonl), so a rerun
-    never pays twice for a frame.
+    never pays twice for a frame. A request that failed in transit is stored as a failure, the
+    command exits 1 saying how many, and a rerun retries those frames.
 
     Batched greedy decoding with a KV cache, the trajectory constrained to its format and each of
     its numbers written at the median of the model's belief. After the greedy thoughts, every meta
@@ -1031,7 +1037,7 @@ def plan(
     from transformers.utils import logging as hf_logging
 
     from gptdriver.dataset import even_spread, load_dataset
-    from gptdriver.planners.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file, transport_failure_message
     from gptdriver.planners.lm.run import load_language_planner
 
     _torch_threads(threads)
@@ -1076,11 +1082,13 @@ def plan(
             progress.advance(task, len(plans))
 
         progress.advance(task, 0)
-        planned, skipped = plan_to_file(planner, frames, out, batch_size=batch_size, on_batch=on_batch)
+        outcome = plan_to_file(planner, frames, out, batch_size=batch_size, retry_failed=retry_failed, on_batch=on_batch)
     seconds = time.perf_counter() - started
+    planned = outcome.planned
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
+    retried = f" ({outcome.retried} retried after failing in transit)" if outcome.retried else ""
     console.print(
-        f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
+        f"planned {planned} frames{retried} ({counts['valid']} valid){rate}; {outcome.skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
         + (
@@ -1095,6 +1103,9 @@ def plan(
     )
     if backend is not None:
         console.print(backend.usage_summary().line(), highlight=False)
+    failed = transport_failure_message(outcome, f"the same 'gptdriver plan' command with --out {out}")
+    if failed:
+        raise GptDriverError(failed)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -151,10 +151,10 @@ def _plan_with_progress(planner, frames, path: Path, console: Console, label: st
 
     with _progress(console) as progress:
         task = progress.add_task(label, total=len(frames))
-        _, skipped = plan_to_file(
+        outcome = plan_to_file(
             planner, frames, path, batch_size=batch_size, on_batch=lambda plans: progress.advance(task, len(plans))
         )
-        progress.advance(task, skipped)
+        progress.advance(task, outcome.skipped)
 
 
 def _val_frames(dataset, preset: DemoPreset):

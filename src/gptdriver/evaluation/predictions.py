@@ -141,6 +141,39 @@ def write_predictions(path: str | Path, plans: Iterable[Plan], append: bool = Fa
     return count
 
 
+def remove_predictions(path: str | Path, tokens: set[str]) -> int:
+    """Remove the records of ``tokens`` from a JSON-lines predictions file; returns how many went.
+
+    For resuming: a frame whose request failed in transit is planned again, and a token may appear
+    only once. The file is rewritten beside itself, fsynced and renamed over the original, so a
+    kill at any moment leaves either the old file or the new one. Other lines are kept byte for byte.
+    """
+    path = Path(path)
+    if not tokens or not path.exists():
+        return 0
+    kept, removed = [], 0
+    for line in path.read_bytes().splitlines(keepends=True):
+        try:
+            token = json.loads(line).get("token") if line.strip() else None
+        except (ValueError, AttributeError):
+            token = None  # a torn or foreign line: kept, for read_predictions to judge
+        if token in tokens:
+            removed += 1
+        else:
+            kept.append(line)
+    if removed:
+        partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        try:
+            with open(partial, "wb") as handle:
+                handle.writelines(kept)
+                handle.flush()
+                os.fsync(handle.fileno())
+            partial.replace(path)
+        except OSError as exc:
+            raise PredictionFileError(f"cannot rewrite {path}: {exc.strerror or exc}") from None
+    return removed
+
+
 def _record_to_plan(record, where: str) -> Plan:
     if not isinstance(record, dict):
         raise PredictionFileError(f"{where}: expected a JSON object, got {type(record).__name__}")

@@ -186,11 +186,15 @@ def run_icl(
     results = {}
     for name, method, path in runs:
         with progress_counter(console, f"planning: {name}", len(frames)) as advance:
-            planned, skipped = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
+            outcome = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
         results[name] = evaluate_plans(frames, read_predictions(path), convention=config.convention, collision=config.collision)
         say(
-            f"{name}: planned {planned} frames, {skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
+            f"{name}: planned {outcome.planned} frames, {outcome.skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
             f"collision avg {results[name].collision['avg']:.2f} %, invalid {100 * results[name].invalid_share:.1f} %"
+            + (
+                f"; {len(outcome.transport_failures)} requests failed in transit (counted invalid; rerun to retry them)"
+                if outcome.transport_failures else ""
+            )
         )
 
     report = write_report(out, results, title="In-context learning against fine-tuning").markdown

@@ -14,6 +14,11 @@ import numpy as np
 
 from gptdriver.frames.types import Frame, Observation
 
+# A failure reason starting "backend_error:" means the request never got an answer (network, 5xx,
+# timeout, a refused key): the frame was not planned, so a resumed run asks again. Any other
+# failure is the model's answer (unparseable, wrong shape) and is final.
+TRANSPORT_FAILURE = "backend_error"
+
 
 @dataclass
 class Plan:
@@ -41,6 +46,11 @@ class Plan:
     @property
     def valid(self) -> bool:
         return self.trajectory is not None
+
+    @property
+    def transport_failed(self) -> bool:
+        """The request for this frame failed before any answer (see ``TRANSPORT_FAILURE``)."""
+        return self.trajectory is None and (self.failure or "").startswith(f"{TRANSPORT_FAILURE}:")
 
 
 class Planner(ABC):

@@ -19,10 +19,10 @@ from gptdriver.language.chat import chat_prompt
 from gptdriver.language.parser import parse_output
 from gptdriver.language.kinematics import constant_velocity_rollout
 from gptdriver.language.prompts import PromptEncoder
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import TRANSPORT_FAILURE, Plan, Planner
 from gptdriver.planners.lm.backend import TextBackend
 
-BACKEND_ERROR = "backend_error"
+BACKEND_ERROR = TRANSPORT_FAILURE  # a resumed run retries these frames
 
 
 class LanguageModelPlanner(Planner):

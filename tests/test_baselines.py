@@ -177,7 +177,7 @@ def test_fit_baseline_returns_analytic_planners_untrained_and_needs_frames_for_l
     [
         (lambda d: None, "no such model directory"),
         (lambda d: d.mkdir(), "no config.json"),
-        (lambda d: (d.mkdir(), (d / "config.json").write_text("{not json")), "corrupt JSON"),
+        (lambda d: (d.mkdir(), (d / "config.json").write_text("{not json")), "not valid JSON"),
         (lambda d: (d.mkdir(), (d / "config.json").write_text(json.dumps({"x": 1}))), "no 'planner' name"),
         (lambda d: (d.mkdir(), (d / "config.json").write_text(json.dumps({"planner": "nope"}))), "unknown planner"),
         (

@@ -252,7 +252,7 @@ def edit_config(directory, **changes):
     [
         (lambda d: (d / "model.safetensors").unlink(), "no model.safetensors"),
         (lambda d: (d / "model.safetensors").write_bytes(b"\x00garbage" * 10), "corrupt safetensors"),
-        (lambda d: (d / "config.json").write_text("[1, 2"), "corrupt JSON"),
+        (lambda d: (d / "config.json").write_text("[1, 2"), "not valid JSON"),
         (lambda d: edit_config(d, **{"config.hidden_sizes": [32]}), "weights do not match"),
         (lambda d: edit_config(d, **{"config.loss": "l3"}), "loss"),
         (lambda d: edit_config(d, format_version=99), "format version 99"),

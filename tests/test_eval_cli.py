@@ -86,7 +86,7 @@ def test_user_errors_are_one_line_and_exit_1(tmp_path, capsys, dataset):
     cases = [
         (["--data", tmp_path / "nowhere", "--pred", good], "no such dataset directory"),
         (["--data", data, "--pred", tmp_path / "none.jsonl"], "no such predictions file"),
-        (["--data", data, "--pred", bad], "line 1 (frame 'f3'): trajectory has shape (1, 2)"),
+        (["--data", data, "--pred", bad], "line 1 (frame 'f3'): field 'trajectory': List should have at least 6 items"),
         (["--data", data, "--pred", good, "--convention", "vad"], "unknown convention 'vad'"),
         (["--data", data, "--pred", good, "--collision", "pixels"], "unknown collision method 'pixels'"),
         (["--data", data, "--pred", good, "--split", "test"], "no split 'test'"),

@@ -84,13 +84,13 @@ def test_a_torn_final_line_is_reported_and_ignored(tmp_path):
         ("[1, 2]", "line 2: expected a JSON object"),
         ('{"trajectory": null}', "line 2: 'token' must be a non-empty string"),
         ('{"token": "x"}', r"line 2 \(frame 'x'\): no 'trajectory'"),
-        ('{"token": "x", "trajectory": [[1, 2], [3, 4]]}', r"frame 'x'\): trajectory has shape \(2, 2\), expected \(6, 2\)"),
-        ('{"token": "x", "trajectory": [[1, "a"], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', "trajectory is not numeric"),
-        ('{"token": "x", "trajectory": [[NaN, 1], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', "NaN or inf"),
-        ('{"token": "x", "trajectory": null, "failure": 3}', "'failure' must be a string"),
-        ('{"token": "x", "trajectory": null, "prompt_tokens": -1}', "'prompt_tokens' must be a non-negative integer"),
-        ('{"token": "x", "trajectory": null, "latency_s": "slow"}', "'latency_s' must be a non-negative number"),
-        ('{"token": "x", "trajectory": null, "notable_objects": "car"}', "'notable_objects' must be a list"),
+        ('{"token": "x", "trajectory": [[1, 2], [3, 4]]}', r"frame 'x'\): field 'trajectory': List should have at least 6 items"),
+        ('{"token": "x", "trajectory": [[1, "a"], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', r"field 'trajectory\[0\]\[1\]': Input should be a valid number"),
+        ('{"token": "x", "trajectory": [[NaN, 1], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', "NaN is not a JSON number"),
+        ('{"token": "x", "trajectory": null, "failure": 3}', "field 'failure': Input should be a valid string"),
+        ('{"token": "x", "trajectory": null, "prompt_tokens": -1}', "field 'prompt_tokens': Input should be greater than or equal to 0"),
+        ('{"token": "x", "trajectory": null, "latency_s": "slow"}', "field 'latency_s': Input should be a valid number"),
+        ('{"token": "x", "trajectory": null, "notable_objects": "car"}', "field 'notable_objects': Input should be a valid list"),
         ('{"token": "a", "trajectory": null}', "line 2: frame 'a' already predicted on line 1"),
     ],
 )
@@ -146,13 +146,22 @@ def test_gptdriver_pickle_round_trip(tmp_path):
     assert read_any_predictions(path).keys() == read.keys()
 
 
-def test_unusable_pickle_values_become_failed_plans(tmp_path):
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        (np.zeros((7, 2)), r"shape \(7, 2\)"),
+        ("garbage", "not numeric"),
+        (np.full((6, 2), np.inf), "NaN or inf"),
+        (np.ones((6, 2), dtype=bool), "not numeric"),
+        (np.full((6, 2), 1e300), "beyond 10000 m"),
+    ],
+)
+def test_unusable_pickle_values_are_errors_naming_the_token_as_in_jsonl(tmp_path, value, message):
     path = tmp_path / "out.pkl"
     with open(path, "wb") as handle:
-        pickle.dump({"a": np.zeros((6, 2)), "b": np.zeros((7, 2)), "c": "garbage", "d": np.full((6, 2), np.inf)}, handle)
-    plans = read_gptdriver_pickle(path)
-    assert plans["a"].valid and not any(plans[t].valid for t in "bcd")
-    assert "shape (7, 2)" in plans["b"].failure and "not numeric" in plans["c"].failure
+        pickle.dump({"a": np.zeros((6, 2)), "b": value}, handle)
+    with pytest.raises(PredictionFileError, match=f"out.pkl: frame 'b': .*{message}"):
+        read_gptdriver_pickle(path)
 
 
 def test_bad_pickles_are_clear_errors(tmp_path):

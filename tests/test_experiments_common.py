@@ -38,7 +38,7 @@ def test_settings_refuse_a_directory_that_is_no_experiment(tmp_path):
         check_settings(tmp_path / "file", "demo", {}, lambda: False)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "experiment.json").write_text("{not json")
-    with pytest.raises(GptDriverError, match="corrupt JSON"):
+    with pytest.raises(GptDriverError, match="not valid JSON"):
         check_settings(tmp_path / "bad", "demo", {}, lambda: False)
 
 

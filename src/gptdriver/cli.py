@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from gptdriver.errors import GptDriverError
+from gptdriver.errors import GptDriverError, GptDriverWarning
 
 try:  # typer >= 0.29 raises the usage errors of the click copy it bundles, not click's own.
     from typer._click.exceptions import ClickException
@@ -38,8 +39,31 @@ console = Console()
 err_console = Console(stderr=True)
 
 
+def _warn(text: str) -> None:
+    """A warning line in the CLI's style (on stderr, as errors are)."""
+    err_console.print(f"[yellow]warning:[/yellow] {escape(text)}", highlight=False, soft_wrap=True)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (also the console script's entry point)."""
+    """Run the CLI; returns the exit code (also the console script's entry point).
+
+    gptdriver's own warnings (:class:`~gptdriver.errors.GptDriverWarning`) print as one
+    ``warning:`` line each, every time; other libraries' warnings as Python shows them."""
+    with warnings.catch_warnings():
+        shown_by_python = warnings.showwarning
+
+        def show(message, category, *where) -> None:
+            if issubclass(category, GptDriverWarning):
+                _warn(str(message))
+            else:
+                shown_by_python(message, category, *where)
+
+        warnings.simplefilter("always", GptDriverWarning)
+        warnings.showwarning = show
+        return _run(argv)
+
+
+def _run(argv: list[str] | None) -> int:
     try:
         app(args=argv, prog_name="gptdriver", standalone_mode=False)
     except typer.Exit as exc:
@@ -362,18 +386,17 @@ _SNAP_HELP = (
 )
 
 
-def _load_plans(pred: Path):
-    """Predictions by suffix; a torn last line (an interrupted writer) is reported, not fatal."""
-    import warnings
+def _load_plans(pred: Path, frames) -> dict:
+    """Predictions by suffix (a torn last line, from an interrupted writer, is a warning), with a
+    warning when none of them is for one of ``frames``: then every frame counts invalid."""
+    from gptdriver.evaluation.predictions import read_any_predictions
 
-    from gptdriver.evaluation.predictions import TornLineWarning, read_any_predictions
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TornLineWarning)
-        plans = read_any_predictions(pred)
-    for warning in caught:
-        if issubclass(warning.category, TornLineWarning):
-            err_console.print(f"[yellow]warning:[/yellow] {escape(str(warning.message))}", highlight=False, soft_wrap=True)
+    plans = read_any_predictions(pred)
+    scored = {frame.token for frame in frames}
+    if not plans:
+        _warn(f"{pred}: holds no plans; all {len(scored)} frames count as invalid (missing)")
+    elif scored.isdisjoint(plans):
+        _warn(f"{pred}: none of its {len(plans)} plans is for one of the {len(scored)} frames; they all count as invalid (missing)")
     return plans
 
 
@@ -408,7 +431,7 @@ def _split_frames(data: Path, split: str, sample: int | None = None) -> _ScoredF
 def _evaluated(scored: _ScoredFrames, pred: Path, convention: str, collision: str, snap_small: float):
     from gptdriver.evaluation.evaluate import evaluate_plans
 
-    plans = {token: plan for token, plan in _load_plans(pred).items() if token not in scored.left_out}
+    plans = {token: plan for token, plan in _load_plans(pred, scored.frames).items() if token not in scored.left_out}
     result = evaluate_plans(scored.frames, plans, convention=convention, collision=collision, snap_below_m=snap_small)
     if result.frames == 0:
         raise GptDriverError("no frame of the split has a complete 6-step human future; there is nothing to score")
@@ -1487,7 +1510,7 @@ def viz(
     if sum(choice is not None for choice in (token, index, auto)) != 1:
         raise GptDriverError("give exactly one of --token, --index or --auto")
     dataset = load_dataset(data)
-    plans = _load_plans(pred)
+    plans = _load_plans(pred, dataset.frames)
     if auto is None:
         path = draw_one(dataset, plans, out, token=token, index=index, split=split, source=str(pred))
         _say(f"wrote {path}")

@@ -9,6 +9,11 @@ class GptDriverError(Exception):
     """A problem with the user's input, files or arguments, explained in the message."""
 
 
+class GptDriverWarning(UserWarning):
+    """Something the user should know that does not stop the command; the CLI prints it as one
+    ``warning:`` line."""
+
+
 class FrameError(GptDriverError, ValueError):
     """A Frame failed validation. The message names the frame token and the field."""
 

@@ -29,6 +29,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_episode
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
@@ -207,10 +208,10 @@ def _load_episode(out: Path, seed: int, need_gif: bool) -> tuple[EpisodeMetrics,
     if not path.is_file() or (need_gif and not _episode_path(out, seed, ".gif").is_file()):
         return None
     try:
-        record = json.loads(path.read_text())
+        record = safejson.read(path, "episode record")
         ended = record.pop("ended")
         return EpisodeMetrics(**record), ended
-    except (OSError, ValueError, TypeError, KeyError):
+    except (GptDriverError, AttributeError, TypeError, KeyError):
         return None  # a damaged record: run the episode again
 
 
@@ -218,10 +219,9 @@ def _check_run_file(out: Path, settings: RunSettings) -> None:
     path = out / RUN_FILE
     wanted = settings.to_json()
     if path.is_file():
-        try:
-            stored = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise GptDriverError(f"{path}: unreadable ({exc}); remove it or use another --out") from None
+        stored = safejson.read(path, "run file (remove it or use another --out)")
+        if not isinstance(stored, dict):
+            raise GptDriverError(f"{path}: expected a JSON object; remove it or use another --out")
         if stored != wanted:
             changed = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
             raise GptDriverError(

@@ -18,23 +18,49 @@ import os
 import shutil
 import sys
 import tempfile
+import warnings
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from pydantic import BaseModel, ConfigDict, Field, RootModel
 
 from gptdriver import __version__
 from gptdriver.dataset.schema import SCHEMA_VERSION, frames_to_table, table_to_frames
 from gptdriver.dataset.splits import assign_splits
-from gptdriver.errors import DatasetError
+from gptdriver.errors import DatasetError, GptDriverWarning
 from gptdriver.frames.types import Frame
+from gptdriver.safejson import read as read_json
+from gptdriver.safejson import validated
 
 FRAMES_FILE = "frames.parquet"
 MANIFEST_FILE = "manifest.json"
 SPLITS_FILE = "splits.json"
+
+
+class _ManifestCounts(BaseModel):
+    model_config = ConfigDict(strict=True, extra="allow")
+    frames: Annotated[int, Field(ge=0)] | None = None
+
+
+class _Manifest(BaseModel):
+    """The fields of ``manifest.json`` that gptdriver reads back (others are kept as written)."""
+
+    model_config = ConfigDict(strict=True, extra="allow")
+    schema_version: int
+    source: str | None = None
+    seed: int | None = None
+    counts: _ManifestCounts | None = None
+
+
+class _Splits(RootModel[dict[str, list[Annotated[str, Field(min_length=1)]]]]):
+    """``splits.json``: split name -> scene ids."""
+
+    model_config = ConfigDict(strict=True)
 
 
 @dataclass
@@ -139,18 +165,40 @@ def read_manifest(path: str | Path) -> dict:
     manifest_path = path / MANIFEST_FILE
     if not manifest_path.exists():
         raise DatasetError(f"{path}: no {MANIFEST_FILE}; not a dataset, or its write did not finish")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except OSError as exc:
-        raise DatasetError(f"{manifest_path}: unreadable ({exc.strerror or exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{manifest_path}: corrupt JSON ({exc})") from None
+    manifest = read_json(manifest_path, "manifest", error=DatasetError)
     if not isinstance(manifest, dict):
         raise DatasetError(f"{manifest_path}: expected a JSON object, found {type(manifest).__name__}")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(f"{manifest_path}: schema version {version!r}, this gptdriver reads {SCHEMA_VERSION}")
+    validated(_Manifest, manifest, str(manifest_path), error=DatasetError)
     return manifest
+
+
+def read_splits(path: str | Path, frames: Sequence[Frame]) -> dict[str, list[str]]:
+    """``splits.json`` of the dataset at ``path``, checked against its frames: a scene the file
+    names that has no frame, or one in two splits, is a warning (its frames would silently be in
+    no split, or in both)."""
+    splits_path = Path(path) / SPLITS_FILE
+    splits = validated(_Splits, read_json(splits_path, "splits file", error=DatasetError), str(splits_path), error=DatasetError).root
+    scenes = {frame.scene_id for frame in frames}
+    split_of: dict[str, str] = {}
+    for name, ids in splits.items():
+        unknown = sorted(set(ids) - scenes)
+        if unknown:
+            warnings.warn(GptDriverWarning(
+                f"{splits_path}: split {name!r} names {len(unknown)} scenes that have no frames, e.g. {unknown[0]!r}"
+            ), stacklevel=2)
+        for scene in set(ids) & scenes:
+            if split_of.setdefault(scene, name) != name:
+                warnings.warn(GptDriverWarning(
+                    f"{splits_path}: scene {scene!r} is in both split {split_of[scene]!r} and {name!r}"
+                ), stacklevel=2)
+    if splits and any(set(ids) - scenes for ids in splits.values()):
+        in_none = sum(1 for frame in frames if frame.scene_id not in split_of)
+        if in_none:
+            warnings.warn(GptDriverWarning(f"{splits_path}: {in_none} frames are in no split"), stacklevel=2)
+    return splits
 
 
 def load_dataset(path: str | Path) -> Dataset:
@@ -163,13 +211,8 @@ def load_dataset(path: str | Path) -> Dataset:
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
     frames = table_to_frames(table, where=str(frames_path))
-    try:
-        splits = json.loads((path / SPLITS_FILE).read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path / SPLITS_FILE}: unreadable ({exc})") from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
-        raise DatasetError(f"{path / SPLITS_FILE}: expected an object of scene-id lists")
-    expected = manifest.get("counts", {}).get("frames")
+    splits = read_splits(path, frames)
+    expected = (manifest.get("counts") or {}).get("frames")
     if expected is not None and expected != len(frames):
         raise DatasetError(f"{frames_path}: {len(frames)} frames, the manifest says {expected}")
     return Dataset(path=path, frames=frames, manifest=manifest, splits=splits)

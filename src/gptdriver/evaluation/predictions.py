@@ -21,43 +21,50 @@ GPT-Driver's own output is a pickle of ``{token: np.array((6, 2))}``; see
 from __future__ import annotations
 
 import json
-import math
 import os
 import pickle
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from gptdriver.errors import GptDriverError
+from gptdriver.errors import GptDriverError, GptDriverWarning
 from gptdriver.frames.types import FUTURE_STEPS
 from gptdriver.planners.base import Plan
+from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, validated
 from gptdriver.sources.gptdriver_cache import load_pickle
+
+# One record is a few kilobytes; a line of megabytes is not a prediction.
+LINE_LIMITS = JsonLimits(max_bytes=4 << 20, max_depth=8)
 
 
 class PredictionFileError(GptDriverError):
     """A predictions file is missing, malformed or holds a token twice."""
 
 
-class TornLineWarning(UserWarning):
+class TornLineWarning(GptDriverWarning):
     """The last line of a predictions file is incomplete: its writer was interrupted."""
 
 
-_OPTIONAL_STRINGS = ("text", "meta_action")
-_OPTIONAL_INTS = ("prompt_tokens", "completion_tokens")
-
-
 def trajectory_problem(trajectory) -> str | None:
-    """Why ``trajectory`` is not a (6, 2) array of finite numbers, or None when it is."""
+    """Why ``trajectory`` is not a (6, 2) array of finite numbers within the coordinate bound, or
+    None when it is. Booleans are not numbers here."""
     try:
-        array = np.asarray(trajectory, dtype=np.float64)
-    except (TypeError, ValueError):
+        array = np.asarray(trajectory)
+        if array.dtype.kind not in "iuf":
+            raise TypeError(array.dtype)
+        array = array.astype(np.float64)
+    except (TypeError, ValueError, OverflowError):
         return "trajectory is not numeric"
     if array.shape != (FUTURE_STEPS, 2):
         return f"trajectory has shape {array.shape}, expected ({FUTURE_STEPS}, 2)"
     if not np.all(np.isfinite(array)):
         return "trajectory contains NaN or inf"
+    if np.abs(array).max() > COORDINATE_BOUND_M:
+        return f"trajectory has coordinates beyond {COORDINATE_BOUND_M:g} m of the ego"
     return None
 
 
@@ -154,9 +161,10 @@ def remove_predictions(path: str | Path, tokens: set[str]) -> int:
     kept, removed = [], 0
     for line in path.read_bytes().splitlines(keepends=True):
         try:
-            token = json.loads(line).get("token") if line.strip() else None
-        except (ValueError, AttributeError):
-            token = None  # a torn or foreign line: kept, for read_predictions to judge
+            record = parse(line, str(path), limits=LINE_LIMITS) if line.strip() else None
+        except GptDriverError:
+            record = None  # a torn line: kept, for read_predictions to judge
+        token = record.get("token") if isinstance(record, dict) else None
         if token in tokens:
             removed += 1
         else:
@@ -174,6 +182,26 @@ def remove_predictions(path: str | Path, tokens: set[str]) -> int:
     return removed
 
 
+_Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
+_Count = Annotated[int, Field(ge=0)]
+
+
+class PredictionRecord(BaseModel):
+    """One line of a predictions file, as read (fields gptdriver does not know are ignored)."""
+
+    model_config = ConfigDict(strict=True, extra="ignore")
+
+    token: Annotated[str, Field(min_length=1)]
+    trajectory: Annotated[list[_Point], Field(min_length=FUTURE_STEPS, max_length=FUTURE_STEPS)] | None
+    failure: str | None = None
+    text: str | None = None
+    meta_action: str | None = None
+    notable_objects: list[str] | None = None
+    prompt_tokens: _Count | None = None
+    completion_tokens: _Count | None = None
+    latency_s: Annotated[FiniteNumber, Field(ge=0)] | None = None
+
+
 def _record_to_plan(record, where: str) -> Plan:
     if not isinstance(record, dict):
         raise PredictionFileError(f"{where}: expected a JSON object, got {type(record).__name__}")
@@ -183,43 +211,20 @@ def _record_to_plan(record, where: str) -> Plan:
     where = f"{where} (frame {token!r})"
     if "trajectory" not in record:
         raise PredictionFileError(f"{where}: no 'trajectory' (use null for a failed frame)")
-    trajectory = record["trajectory"]
-    failure = record.get("failure")
-    if failure is not None and not isinstance(failure, str):
-        raise PredictionFileError(f"{where}: 'failure' must be a string or null, got {failure!r}")
-    if trajectory is not None:
-        problem = trajectory_problem(trajectory)
-        if problem:
-            raise PredictionFileError(f"{where}: {problem}")
-        trajectory = np.asarray(trajectory, dtype=np.float64)
-    elif failure is None:
+    parsed = validated(PredictionRecord, record, where, error=PredictionFileError)
+    failure = parsed.failure
+    if parsed.trajectory is None and failure is None:
         failure = "no trajectory (no reason given)"
-    fields = {}
-    for key in _OPTIONAL_STRINGS:
-        value = record.get(key)
-        if value is not None and not isinstance(value, str):
-            raise PredictionFileError(f"{where}: {key!r} must be a string, got {type(value).__name__}")
-        fields[key] = value
-    for key in _OPTIONAL_INTS:
-        value = record.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-            raise PredictionFileError(f"{where}: {key!r} must be a non-negative integer, got {value!r}")
-        fields[key] = value
-    latency = record.get("latency_s")
-    if latency is not None and (
-        isinstance(latency, bool) or not isinstance(latency, (int, float)) or not math.isfinite(latency) or latency < 0
-    ):
-        raise PredictionFileError(f"{where}: 'latency_s' must be a non-negative number, got {latency!r}")
-    notable = record.get("notable_objects") or []
-    if not isinstance(notable, list) or not all(isinstance(n, str) for n in notable):
-        raise PredictionFileError(f"{where}: 'notable_objects' must be a list of strings")
     return Plan(
         token=token,
-        trajectory=trajectory,
+        trajectory=None if parsed.trajectory is None else np.asarray(parsed.trajectory, dtype=np.float64),
         failure=failure,
-        notable_objects=list(notable),
-        latency_s=None if latency is None else float(latency),
-        **fields,
+        text=parsed.text,
+        meta_action=parsed.meta_action,
+        notable_objects=list(parsed.notable_objects or []),
+        prompt_tokens=parsed.prompt_tokens,
+        completion_tokens=parsed.completion_tokens,
+        latency_s=parsed.latency_s,
     )
 
 
@@ -248,8 +253,8 @@ def read_predictions(path: str | Path) -> dict[str, Plan]:
             continue
         is_last = number == len(lines)
         try:
-            record = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            record = parse(raw, f"{path}, line {number}", limits=LINE_LIMITS, error=PredictionFileError)
+        except PredictionFileError:
             if is_last and torn_candidate:
                 warnings.warn(
                     TornLineWarning(
@@ -258,7 +263,7 @@ def read_predictions(path: str | Path) -> dict[str, Plan]:
                     stacklevel=2,
                 )
                 break
-            raise PredictionFileError(f"{path}, line {number}: not valid JSON ({exc})") from None
+            raise
         plan = _record_to_plan(record, f"{path}, line {number}")
         if plan.token in plans:
             raise PredictionFileError(
@@ -277,8 +282,9 @@ def read_predictions(path: str | Path) -> dict[str, Plan]:
 def read_gptdriver_pickle(path: str | Path) -> dict[str, Plan]:
     """Read GPT-Driver's output pickle (``{token: (6, 2) array}``) into ``{token: Plan}``.
 
-    A value that is not a (6, 2) array of finite numbers becomes a failed Plan saying why, so it is
-    counted as invalid rather than lost (GPT-Driver's own evaluation substitutes zeros for those).
+    A value that is not a (6, 2) array of finite numbers within the coordinate bound is an error
+    naming its token, as the same value in a JSON-lines file is: the format has no place for a
+    failure, so such a value is a broken file, not a failed plan.
     """
     path = Path(path)
     data = load_pickle(path, "GPT-Driver predictions pickle")
@@ -290,9 +296,8 @@ def read_gptdriver_pickle(path: str | Path) -> dict[str, Plan]:
             raise PredictionFileError(f"{path}: keys must be non-empty token strings, got {token!r}")
         problem = trajectory_problem(value)
         if problem:
-            plans[token] = Plan(token=token, trajectory=None, failure=f"unusable prediction: {problem}")
-        else:
-            plans[token] = Plan(token=token, trajectory=np.asarray(value, dtype=np.float64))
+            raise PredictionFileError(f"{path}: frame {token!r}: {problem}")
+        plans[token] = Plan(token=token, trajectory=np.asarray(value, dtype=np.float64))
     return plans
 
 

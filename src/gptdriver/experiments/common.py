@@ -20,6 +20,7 @@ import re
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.reports.report import write_json
 
@@ -39,10 +40,7 @@ def check_settings(out: Path, experiment: str, settings: Mapping, has_results: C
     path = out / SETTINGS_FILE
     record = {"experiment": experiment, "settings": json.loads(json.dumps(dict(settings)))}
     if path.exists():
-        try:
-            previous = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc}); delete it to start over") from None
+        previous = safejson.read(path, "experiment settings file (delete it to start over)")
         if not isinstance(previous, dict) or previous.get("experiment") != experiment:
             found = previous.get("experiment") if isinstance(previous, dict) else None
             raise GptDriverError(f"{out} holds a {found!r} experiment, not {experiment!r}; choose another --out")
@@ -99,10 +97,7 @@ class CellStore:
         path = self.result_path(*parts)
         if not path.exists():
             return None
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc}); delete it and rerun to redo the cell") from None
+        record = safejson.read(path, "cell record (delete it and rerun to redo the cell)")
         if not isinstance(record, dict):
             raise GptDriverError(f"{path}: expected a JSON object; delete it and rerun to redo the cell")
         return record

@@ -9,11 +9,11 @@ class's ``from_pretrained``.
 from __future__ import annotations
 
 import importlib
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.planners.base import Planner
@@ -92,12 +92,9 @@ def read_saved_config(directory: str | Path) -> dict:
     if not directory.is_dir():
         raise GptDriverError(f"{directory}: no such model directory")
     path = directory / CONFIG_FILE
-    try:
-        config = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise GptDriverError(f"{directory}: no {CONFIG_FILE}; not a saved planner, or its save did not finish") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc})") from None
+    if not path.exists():
+        raise GptDriverError(f"{directory}: no {CONFIG_FILE}; not a saved planner, or its save did not finish")
+    config = safejson.read(path, "planner config")
     if not isinstance(config, dict) or not isinstance(config.get("planner"), str):
         raise GptDriverError(f"{path}: no 'planner' name; not a saved gptdriver planner")
     return config

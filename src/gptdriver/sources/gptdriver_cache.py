@@ -18,7 +18,6 @@ containers, so a hostile file cannot run code.
 
 from __future__ import annotations
 
-import json
 import pickle
 import warnings
 from collections.abc import Mapping
@@ -27,6 +26,7 @@ from pathlib import Path
 
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.gptdriver_cache import frame_from_cache_entry
+from gptdriver.safejson import read as read_json
 
 SOURCE_NAME = "gptdriver-cache"
 
@@ -72,19 +72,10 @@ def load_pickle(path: str | Path, what: str = "pickle"):
         raise GptDriverError(f"{path}: corrupt or truncated {what} ({type(exc).__name__}: {exc})") from None
 
 
-def _read_json(path: Path, what: str):
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise GptDriverError(f"{path}: no such {what}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise GptDriverError(f"{path}: unreadable {what} ({exc})") from None
-
-
 def read_split_file(path: str | Path) -> dict[str, list[str]]:
     """``{"train": [tokens], "val": [tokens], ...}``; a token may belong to one split only."""
     path = Path(path)
-    splits = _read_json(path, "split file")
+    splits = read_json(path, "split file")
     if not isinstance(splits, dict) or not splits:
         raise GptDriverError(f"{path}: expected an object of split name -> list of tokens, like {{\"val\": [...]}}")
     seen: dict[str, str] = {}
@@ -180,7 +171,7 @@ def import_gptdriver_cache(
 def _scene_of(scene_map: str | Path, split_of: dict[str, str]) -> dict[str, str]:
     """Token -> scene from a JSON map; every imported token needs one and a scene keeps to one split."""
     scene_map = Path(scene_map)
-    mapping = _read_json(scene_map, "scene map")
+    mapping = read_json(scene_map, "scene map")
     if not isinstance(mapping, dict) or not all(isinstance(v, str) and v for v in mapping.values()):
         raise GptDriverError(f"{scene_map}: expected an object of token -> scene name")
     unmapped = [token for token in split_of if token not in mapping]

@@ -19,6 +19,7 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 
 
@@ -162,8 +163,8 @@ def read_ledger(path: str | Path) -> list[LedgerEntry]:
         if not line.strip():
             continue
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
+            record = safejson.parse(line, f"{path}:{number}")
+        except GptDriverError:
             continue
         try:
             entries.append(LedgerEntry(**record))

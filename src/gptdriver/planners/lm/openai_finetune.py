@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.openai_backend import redact, resolve_api_key
 
@@ -71,10 +72,10 @@ class JobRecord:
 
     @staticmethod
     def load(path: Path) -> "JobRecord":
+        record = safejson.read(path, "fine-tuning record (move it away to start afresh)")
         try:
-            record = json.loads(path.read_text(encoding="utf-8"))
             return JobRecord(**{**record, "settings": FinetuneSettings(**record["settings"])})
-        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        except (KeyError, TypeError) as exc:
             raise GptDriverError(f"{path}: not a fine-tuning record ({exc}); move it away to start afresh") from None
 
 

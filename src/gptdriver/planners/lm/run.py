@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from gptdriver import __version__
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
@@ -119,12 +120,9 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
     path = run_dir / CONFIG_FILE
     if not run_dir.is_dir():
         raise GptDriverError(f"{run_dir}: no such run directory")
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise GptDriverError(f"{run_dir}: no {CONFIG_FILE}; not a run directory made by 'gptdriver train'") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise GptDriverError(f"{path}: unreadable or corrupt JSON ({exc})") from None
+    if not path.exists():
+        raise GptDriverError(f"{run_dir}: no {CONFIG_FILE}; not a run directory made by 'gptdriver train'")
+    data = safejson.read(path, "run config")
     if not isinstance(data, dict) or data.get("planner") != PLANNER_NAME:
         raise GptDriverError(f"{path}: not a language-model run (planner is {data.get('planner')!r})")
     if data.get("format") != RUN_FORMAT:

@@ -17,10 +17,9 @@ number of episodes or workers. A rerun skips the episodes already stored and run
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import tempfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
+from gptdriver.workers import process_pool
 
 IDM_PLANNER = "idm"
 _UMASK = os.umask(0)
@@ -313,11 +313,8 @@ def run_closed_loop(
             for seed in todo:
                 finished(seed, _worker_episode(settings, seed, out, render_gif))
         elif todo:
-            # spawn: fresh interpreters, so no highway-env class state or torch threads leak in.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(settings,)
-            ) as pool:
+            # Fresh interpreters, so no highway-env class state or torch threads leak in.
+            with process_pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
                 futures = {pool.submit(_worker_episode, settings, seed, out, render_gif): seed for seed in todo}
                 try:
                     for future in as_completed(futures):

@@ -12,10 +12,8 @@ val. Otherwise a vehicle seen in two crops could train on one and be validated o
 from __future__ import annotations
 
 import hashlib
-import multiprocessing
 import time
 from collections import Counter, defaultdict
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,6 +29,7 @@ from gptdriver.sources.seeding import frame_rng
 from gptdriver.sources.commonroad.dedup import match_vehicles, select_frames
 from gptdriver.sources.commonroad.frames import SOURCE, build_frame, frame_columns, frame_token, steps_per_sample
 from gptdriver.sources.commonroad.reader import RecordedScenario, find_scenario_files, natural_key, read_scenario
+from gptdriver.workers import process_pool
 
 
 
@@ -97,9 +96,8 @@ def _read_all(files: list[Path], workers: int, progress: bool) -> list[RecordedS
                 scenarios.append(read_scenario(path))
                 bar.update(task, advance=1, name=path.name)
             return scenarios
-        # spawn: safe whatever the parent imported; each worker pays one commonroad import.
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(files)), mp_context=context) as pool:
+        # Spawned: safe whatever the parent imported; each worker pays one commonroad import.
+        with process_pool(min(workers, len(files))) as pool:
             scenarios = []
             for path, scenario in zip(files, pool.map(read_scenario, files)):
                 scenarios.append(scenario)

@@ -6,11 +6,10 @@ the dataset is the same byte for byte whatever the number of worker processes.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import shutil
 import tempfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Frame
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
+from gptdriver.workers import process_pool
 
 HARD_BRAKE_MPS2 = -2.0
 
@@ -145,9 +145,8 @@ def _run_scenes(config: SimulationConfig, workers: int, show_progress: bool) -> 
             for scene in range(config.scenes):
                 done(simulate_scene(config, scene))
         else:
-            # spawn: fresh interpreters, so no highway-env class state leaks in from the parent.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            # Fresh interpreters, so no highway-env class state leaks in; they die with this process.
+            with process_pool(workers) as pool:
                 futures = [pool.submit(simulate_scene, config, scene) for scene in range(config.scenes)]
                 try:
                     for future in as_completed(futures):

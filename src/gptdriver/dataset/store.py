@@ -34,6 +34,7 @@ from gptdriver.dataset.schema import SCHEMA_VERSION, frames_to_table, table_to_f
 from gptdriver.dataset.splits import assign_splits
 from gptdriver.errors import DatasetError, GptDriverWarning
 from gptdriver.frames.types import Frame
+from gptdriver.partials import partial_prefix, sweep_stale_partials
 from gptdriver.safejson import read as read_json
 from gptdriver.safejson import validated
 
@@ -123,6 +124,7 @@ def write_dataset(
         raise DatasetError(f"{path}: frame tokens must be unique; repeated: {repeated[:5]}")
     if path.exists() and not overwrite:
         raise DatasetError(f"{path} already exists; pass --overwrite to replace it")
+    sweep_stale_partials(path)
     if splits is None:
         splits = assign_splits((f.scene_id for f in frames), val_fraction=val_fraction, seed=seed or 0)
     manifest = {
@@ -137,7 +139,7 @@ def write_dataset(
     }
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+        staging = Path(tempfile.mkdtemp(prefix=partial_prefix(path), dir=path.parent))
     except OSError as exc:
         raise DatasetError(f"cannot write to {path.parent}: {exc.strerror or exc}") from None
     try:

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from gptdriver.errors import GptDriverError, GptDriverWarning
 from gptdriver.frames.types import FUTURE_STEPS
+from gptdriver.partials import partial_prefix
 from gptdriver.planners.base import Plan
 from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, validated
 from gptdriver.sources.gptdriver_cache import load_pickle
@@ -170,7 +171,7 @@ def remove_predictions(path: str | Path, tokens: set[str]) -> int:
         else:
             kept.append(line)
     if removed:
-        partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        partial = path.with_name(partial_prefix(path))
         try:
             with open(partial, "wb") as handle:
                 handle.writelines(kept)

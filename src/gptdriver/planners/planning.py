@@ -21,6 +21,7 @@ from pathlib import Path
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.predictions import TornLineWarning, read_predictions, remove_predictions, write_predictions
 from gptdriver.frames.types import Frame
+from gptdriver.partials import sweep_stale_partials
 from gptdriver.planners.base import Plan, Planner
 
 
@@ -69,6 +70,7 @@ def plan_to_file(
     if out.is_dir():
         raise GptDriverError(f"{out} is a directory; --out takes a .jsonl file")
     out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_partials(out)
     done = done_plans(out)
     wanted = {frame.token for frame in frames}
     retry = {token for token, plan in done.items() if retry_failed and plan.transport_failed and token in wanted}

@@ -1,7 +1,9 @@
 """Simulate highway-env scenes with a human-like ego and write them as a dataset.
 
 Each scene is independent: its seed is derived from the run's seed and the scene's index only, so
-the dataset is the same byte for byte whatever the number of worker processes.
+the dataset is the same byte for byte whatever the number of worker processes. Finished scenes
+are kept as they come (:class:`~gptdriver.dataset.scenes.SceneStore`), so a killed run resumes
+scene by scene and writes the dataset an uninterrupted run writes.
 """
 
 from __future__ import annotations
@@ -10,16 +12,18 @@ import os
 import shutil
 import tempfile
 from concurrent.futures import as_completed
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from gptdriver.dataset.scenes import SceneStore
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Frame
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
+from gptdriver.partials import sweep_stale_partials
 from gptdriver.workers import process_pool
 
 HARD_BRAKE_MPS2 = -2.0
@@ -124,7 +128,8 @@ def check_output(out: Path, overwrite: bool) -> None:
         raise DatasetError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
 
 
-def _run_scenes(config: SimulationConfig, workers: int, show_progress: bool) -> list[SceneResult]:
+def _run_scenes(config: SimulationConfig, workers: int, show_progress: bool, store: SceneStore) -> list[SceneResult]:
+    """Every scene's result: those ``store`` holds from a killed run, the others simulated (and stored)."""
     columns = (
         TextColumn(f"simulating {config.env}"),
         BarColumn(),
@@ -134,20 +139,29 @@ def _run_scenes(config: SimulationConfig, workers: int, show_progress: bool) -> 
         TimeRemainingColumn(),
     )
     results: dict[int, SceneResult] = {}
+    for scene, (frames, report) in store.finished().items():
+        try:
+            if scene < config.scenes:
+                results[scene] = SceneResult(scene=scene, frames=frames, **report)
+        except TypeError:
+            pass  # stored by another version of gptdriver: simulated again
+    todo = [scene for scene in range(config.scenes) if scene not in results]
     with Progress(*columns, console=Console(stderr=True), disable=not show_progress) as progress:
-        task = progress.add_task("scenes", total=config.scenes, frames=0)
+        task = progress.add_task("scenes", total=config.scenes, completed=len(results), frames=0)
 
         def done(result: SceneResult) -> None:
+            report = {k: v for k, v in asdict(result).items() if k not in ("scene", "frames")}
+            store.save(result.scene, result.frames, report)
             results[result.scene] = result
             progress.update(task, advance=1, frames=sum(len(r.frames) for r in results.values()))
 
-        if workers == 1:
-            for scene in range(config.scenes):
+        if workers == 1 or len(todo) <= 1:
+            for scene in todo:
                 done(simulate_scene(config, scene))
         else:
             # Fresh interpreters, so no highway-env class state leaks in; they die with this process.
-            with process_pool(workers) as pool:
-                futures = [pool.submit(simulate_scene, config, scene) for scene in range(config.scenes)]
+            with process_pool(min(workers, len(todo))) as pool:
+                futures = [pool.submit(simulate_scene, config, scene) for scene in todo]
                 try:
                     for future in as_completed(futures):
                         done(future.result())
@@ -197,9 +211,12 @@ def simulate_dataset(
     if not 0.0 <= val_fraction < 1.0:
         raise GptDriverError(f"--val-fraction must be in [0, 1), got {val_fraction}")
     out = Path(out)
+    sweep_stale_partials(out)
     check_output(out, overwrite)
 
-    results = _run_scenes(config, min(workers, config.scenes), show_progress)
+    # Scene i depends on the settings and i alone, so a rerun with more --scenes keeps the ones done.
+    store = SceneStore(out, {key: value for key, value in config.as_dict().items() if key != "scenes"})
+    results = _run_scenes(config, workers, show_progress, store)
     frames = [frame for result in results for frame in result.frames]
     if not frames:
         raise GptDriverError(
@@ -216,4 +233,5 @@ def simulate_dataset(
         overwrite=overwrite,
         extra={"simulation": summary},
     )
+    store.remove()
     return summary

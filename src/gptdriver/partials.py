@@ -1,0 +1,56 @@
+"""Partial outputs: how atomic writes name their work in progress, and how stale ones are swept.
+
+An output ``OUT`` is written beside itself first, as ``.OUT.partial-PID-...`` (a file or a
+directory), and renamed over ``OUT`` when complete; a replaced directory is moved aside as
+``.OUT.old-PID`` while the new one takes its place. A process killed in between leaves those
+behind. Commands that write ``OUT`` call :func:`sweep_stale_partials` when they start: it removes
+the partial and retired outputs of processes that are no longer running (and of unknown ones,
+written by older versions without a process id), and leaves a live writer's alone.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+from pathlib import Path
+
+
+def partial_prefix(target: str | Path) -> str:
+    """The name prefix of this process's partial outputs for ``target``."""
+    return f".{Path(target).name}.partial-{os.getpid()}-"
+
+
+def _writer_pid(name: str, marker: str) -> int | None:
+    pid = name.split(marker, 1)[1].split("-", 1)[0]
+    return int(pid) if pid.isdigit() else None
+
+
+def _running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
+
+
+def sweep_stale_partials(target: str | Path) -> list[Path]:
+    """Remove the partial and retired outputs of ``target`` left by processes no longer running;
+    returns what was removed."""
+    target = Path(target)
+    removed = []
+    for marker in (".partial-", ".old-"):
+        for entry in target.parent.glob(f".{glob.escape(target.name)}{marker}*"):
+            pid = _writer_pid(entry.name, f".{target.name}{marker}")
+            if pid is not None and _running(pid):
+                continue
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                entry.unlink(missing_ok=True)
+            removed.append(entry)
+    return removed

@@ -50,7 +50,7 @@ def main() -> None:
     args = parser.parse_args()
 
     if args.run is None:
-        app = create_app(FixedAnswerBackend(args.seconds_per_call, args.seconds_per_prompt), max_batch=args.max_batch)
+        app = create_app(FixedAnswerBackend(args.seconds_per_call, args.seconds_per_prompt), model_name="bench", max_batch=args.max_batch)
         served = f"test double ({args.seconds_per_call * 1e3:g} ms per call + {args.seconds_per_prompt * 1e3:g} ms per prompt)"
     else:
         from gptdriver.serving.runs import app_for_run

@@ -130,7 +130,7 @@ def test_client_errors_are_not_retried(served):
 
 
 def test_unreachable_server_fails_every_prompt_without_raising():
-    with ServerThread(create_app(FixedAnswerBackend())) as server:
+    with ServerThread(create_app(FixedAnswerBackend(), model_name="m")) as server:
         url = server.base_url + "/v1"
     # The server is stopped: its port refuses connections.
     client = OpenAIBackend("m", base_url=url, timeout=1.0, retry_policy=RetryPolicy(max_retries=1, base_delay_s=0.01))
@@ -141,7 +141,7 @@ def test_unreachable_server_fails_every_prompt_without_raising():
 @pytest.mark.parametrize("concurrency", [1, 4])
 def test_concurrent_requests_are_in_flight_together(concurrency):
     fake = FixedAnswerBackend(seconds_per_call=0.1)
-    app = create_app(fake, max_batch=8)
+    app = create_app(fake, model_name="fake-model", max_batch=8)
     with ServerThread(app) as server:
         backend(server, max_concurrency=concurrency).complete(prompts(8))
     sizes = app.state.batching.batch_sizes

@@ -19,7 +19,7 @@ def test_plan_through_an_openai_compatible_server_resumes_from_its_ledger(tmp_pa
     data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(6)]})
     out = tmp_path / "preds.jsonl"
     fake = FixedAnswerBackend()
-    with ServerThread(create_app(fake)) as server:
+    with ServerThread(create_app(fake, model_name="gptdriver")) as server:
         argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data),
                 "--out", str(out), "--batch-size", "4"]
         assert main(argv) == 0
@@ -80,7 +80,7 @@ def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp
 
     # --keep-failed leaves them final: nothing is asked.
     fake = FixedAnswerBackend()
-    with ServerThread(create_app(fake)) as server:
+    with ServerThread(create_app(fake, model_name="gptdriver")) as server:
         assert main(common + ["--base-url", server.base_url + "/v1", "--keep-failed"]) == 0
         assert fake.prompts == []
         # The default retries every one of them, once, and the file holds each frame once.
@@ -107,7 +107,7 @@ def test_failures_of_the_models_answer_stay_final(tmp_path, monkeypatch, capsys)
     data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(3)]})
     out = tmp_path / "preds.jsonl"
     fake = _UnparseableBackend()
-    with ServerThread(create_app(fake)) as server:
+    with ServerThread(create_app(fake, model_name="gptdriver")) as server:
         argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data), "--out", str(out)]
         assert main(argv) == 0  # answered: not a transport failure
         assert all(r["trajectory"] is None and not r["failure"].startswith("backend_error") for r in _records(out))

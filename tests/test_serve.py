@@ -43,7 +43,7 @@ def test_health_and_models(server):
 
 
 def test_the_openai_sdk_gets_a_chat_completion(server):
-    response = sdk(server).chat.completions.create(model="anything", messages=MESSAGES, max_tokens=300, temperature=0)
+    response = sdk(server).chat.completions.create(model="gptdriver-test", messages=MESSAGES, max_tokens=300, temperature=0)
     assert response.object == "chat.completion" and response.id.startswith("chatcmpl-") and response.created > 0
     assert response.model == "gptdriver-test"
     (choice,) = response.choices
@@ -55,7 +55,7 @@ def test_the_openai_sdk_gets_a_chat_completion(server):
 
 
 def test_reasoning_false_asks_for_the_trajectory_only(server):
-    response = sdk(server).chat.completions.create(model="m", messages=MESSAGES, extra_body={"reasoning": False})
+    response = sdk(server).chat.completions.create(model="gptdriver-test", messages=MESSAGES, extra_body={"reasoning": False})
     assert response.choices[0].message.content == FixedAnswerBackend.answer(reasoning=False)
 
 
@@ -65,7 +65,7 @@ def test_text_parts_and_several_messages_are_joined(server):
         {"role": "user", "content": "first"},
         {"role": "user", "content": "second"},
     ]
-    sdk(server).chat.completions.create(model="m", messages=messages)
+    sdk(server).chat.completions.create(model="gptdriver-test", messages=messages)
     assert server.fake.prompts == [ChatPrompt(system="You plan.", user="first\n\nsecond")]
 
 
@@ -76,22 +76,22 @@ def test_earlier_turns_become_in_context_exemplars(server):
         {"role": "assistant", "content": "answer a"},
         {"role": "user", "content": "frame b"},
     ]
-    sdk(server).chat.completions.create(model="m", messages=messages)
+    sdk(server).chat.completions.create(model="gptdriver-test", messages=messages)
     assert server.fake.prompts == [ChatPrompt(system="You plan.", user="frame b", exemplars=(("frame a", "answer a"),))]
 
 
 @pytest.mark.parametrize(
     "body, message",
     [
-        ({"model": "m", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]}, "last conversation message"),
-        ({"model": "m", "messages": [MESSAGES[0], {"role": "assistant", "content": "x"}, MESSAGES[1]]}, "messages[1]: an assistant"),
-        ({"model": "m", "messages": [*MESSAGES, {"role": "tool", "content": "x"}]}, "messages[2]: role 'tool'"),
-        ({"model": "m", "messages": [MESSAGES[0]]}, "last conversation message"),
-        ({"model": "m", "messages": []}, "messages"),
-        ({"model": "m"}, "messages: Field required"),
-        ({"model": "m", "messages": MESSAGES, "stream": True}, "streaming is not supported"),
-        ({"model": "m", "messages": MESSAGES, "n": 2}, "one choice per request"),
-        ({"model": "m", "messages": MESSAGES, "temperature": 5}, "temperature"),
+        ({"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]}, "last conversation message"),
+        ({"model": "gptdriver-test", "messages": [MESSAGES[0], {"role": "assistant", "content": "x"}, MESSAGES[1]]}, "messages[1]: an assistant"),
+        ({"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "tool", "content": "x"}]}, "messages[2]: role 'tool'"),
+        ({"model": "gptdriver-test", "messages": [MESSAGES[0]]}, "last conversation message"),
+        ({"model": "gptdriver-test", "messages": []}, "messages"),
+        ({"model": "gptdriver-test"}, "messages: Field required"),
+        ({"model": "gptdriver-test", "messages": MESSAGES, "stream": True}, "streaming is not supported"),
+        ({"model": "gptdriver-test", "messages": MESSAGES, "n": 2}, "one choice per request"),
+        ({"model": "gptdriver-test", "messages": MESSAGES, "temperature": 5}, "temperature"),
     ],
 )
 def test_bad_requests_get_openai_style_errors(server, body, message):
@@ -107,14 +107,14 @@ def test_a_failing_backend_is_a_500_with_its_reason():
         def complete(self, prompts, *, reasoning=True):
             return [c.__class__("", 0, 0, 0.0, error="out of memory") for c in super().complete(prompts)]
 
-    with ServerThread(create_app(FailingBackend())) as running:
+    with ServerThread(create_app(FailingBackend(), model_name="m")) as running:
         with pytest.raises(openai.InternalServerError, match="out of memory"):
             sdk(running).chat.completions.create(model="m", messages=MESSAGES)
 
 
 def test_concurrent_requests_are_batched():
     fake = FixedAnswerBackend(seconds_per_call=0.2)
-    app = create_app(fake, max_batch=8)
+    app = create_app(fake, model_name="m", max_batch=8)
     with ServerThread(app) as running:
         client = sdk(running)
         answers: list[str] = []
@@ -153,7 +153,7 @@ def test_the_batcher_keeps_reasoning_flags_apart_and_passes_errors_on():
 def test_faults_are_injected_in_order_then_the_server_is_healthy(server):
     server.faults.add(status(429, retry_after_s=2), status(503), malformed(), slow(0.3))
     url = server.base_url + "/v1/chat/completions"
-    body = {"model": "m", "messages": MESSAGES}
+    body = {"model": "gptdriver-test", "messages": MESSAGES}
     limited = httpx.post(url, json=body)
     assert limited.status_code == 429 and limited.headers["retry-after"] == "2"
     assert limited.json()["error"]["type"] == "rate_limit_error"

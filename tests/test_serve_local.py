@@ -69,7 +69,7 @@ def test_a_bad_observation_is_a_422_naming_the_field(server):
     assert response.status_code == 422 and "ego.history" in response.json()["error"]["message"]
     body["observation"]["command"] = "BACKWARDS"
     response = httpx.post(server.base_url + "/v1/plan", json=body, timeout=30)
-    assert response.status_code == 400 and "command" in response.json()["error"]["message"]
+    assert response.status_code == 422 and "command" in response.json()["error"]["message"]
 
 
 def test_planning_through_the_openai_backend_matches_planning_locally(server, local_planner):
@@ -171,3 +171,22 @@ def test_the_serve_command_serves_injects_faults_and_stops_on_ctrl_c(run_dir):
         if server.poll() is None:
             server.kill()
             server.communicate(timeout=10)
+
+
+def test_a_prompt_too_long_for_the_model_is_400_before_decoding(local_planner):
+    from gptdriver.planners.lm.templates import prompt_ids
+    from gptdriver.planners.lm.backend import ChatPrompt
+    from gptdriver.serving.context import local_prompt_budget
+
+    backend = local_planner.backend
+    budget = local_prompt_budget(backend)
+    assert budget is not None and budget.max_prompt_tokens == backend.max_positions() - 128 - 1
+    fitting = ChatPrompt(system="You plan.", user="car " * 5)
+    assert budget.problem(fitting) is None and budget.count_tokens(fitting) == len(prompt_ids(backend.tokenizer, fitting))
+    app = create_app(backend, model_name="tiny", prompt_budget=budget)
+    with ServerThread(app) as running:
+        for words in (budget.max_prompt_tokens, 1_000_000):  # just over, by count; far over, by size alone
+            body = {"model": "tiny", "messages": [{"role": "user", "content": "car " * words}]}
+            response = httpx.post(running.base_url + "/v1/chat/completions", json=body, timeout=60)
+            assert response.status_code == 400 and response.json()["error"]["code"] == "context_length_exceeded"
+        assert app.state.batching.batch_sizes == []  # the model was never asked

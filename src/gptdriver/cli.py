@@ -1219,6 +1219,11 @@ def serve(
     samples: int = _SAMPLES,
     temperature: float = _TEMPERATURE,
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so answers repeat)."),
+    api_key: str | None = typer.Option(
+        None, "--api-key", envvar="GPTDRIVER_API_KEY", show_default=False,
+        help="Require 'Authorization: Bearer KEY' on /v1/ requests (clients: OPENAI_API_KEY=KEY). Prefer the variable: "
+        "a command line is visible to other users.",
+    ),
 ) -> None:
     """Serve a language planner over HTTP: OpenAI-compatible /v1/chat/completions, /v1/plan, /health.
 
@@ -1231,12 +1236,16 @@ def serve(
     With --samples K every answer, chat or plan, carries the median of K sampled trajectories
     (as plan --samples does), at K times the trajectory's decoding cost; /health reports K.
 
+    Unknown models get 404 model_not_found and prompts too long for the model 400
+    context_length_exceeded, before any decoding; /docs states the limits on requests. Serving
+    beyond this machine (--host 0.0.0.0) without --api-key is warned about.
+
     Example: gptdriver serve --model runs/embedded-sft --port 8000
     Example: gptdriver serve --model embedded --samples 8
     """
     from gptdriver.serving.faults import FaultInjector
     from gptdriver.serving.runs import app_for_run
-    from gptdriver.serving.server import listen
+    from gptdriver.serving.server import is_loopback, listen
     from gptdriver.serving.server import serve as serve_app
 
     from gptdriver.planners.lm.generation import sampling_for
@@ -1244,10 +1253,14 @@ def serve(
     sampling = sampling_for(samples, temperature, seed)  # checks them before the model loads
     injector = FaultInjector.parse(faults) if faults else None
     listener = listen(host, port)
+    if not api_key and not is_loopback(host):
+        _warn(f"serving on {host} without --api-key: anyone who can reach this machine can use the model; "
+              "set GPTDRIVER_API_KEY to require a key")
     try:
         console.print(f"loading {model}", highlight=False, soft_wrap=True)
         app_ = app_for_run(
-            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, sampling=sampling
+            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, sampling=sampling,
+            api_key=api_key or None,
         )
         if injector is not None:
             err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")

@@ -6,7 +6,12 @@ takes an Observation as JSON and answers the planned trajectory. Both go through
 batches and the model is only ever called from one thread.
 
 Errors come back in OpenAI's shape, ``{"error": {"message", "type", "code"}}``, so clients show
-them as they would OpenAI's.
+them as they would OpenAI's, with OpenAI's and vLLM's codes: an unknown model is 404
+``model_not_found``, a prompt longer than the model takes is 400 ``context_length_exceeded``
+(found before any decoding), a missing or wrong key 401 ``invalid_api_key``. ``/v1/plan`` answers
+422 for an observation outside its bounds (coordinates within 10 km, at most ``MAX_OBJECTS``
+objects). Every request first passes :class:`~gptdriver.serving.guard.RequestGuard` (key, size,
+safe JSON).
 """
 
 from __future__ import annotations
@@ -25,9 +30,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from gptdriver.errors import FrameError
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.backend import TextBackend
+from gptdriver.safejson import COORDINATE_BOUND_M
 from gptdriver.serving.batching import BatchingBackend
+from gptdriver.serving.context import PromptBudget
 from gptdriver.serving.faults import FaultInjector
+from gptdriver.serving.guard import DEFAULT_MAX_BODY_BYTES, RequestGuard, error_body
 from gptdriver.serving.schemas import (
+    MAX_OBJECTS,
     AssistantMessage,
     ChatCompletionRequest,
     ChatCompletionResponse,
@@ -43,8 +52,17 @@ from gptdriver.serving.schemas import (
 PlannerFactory = Callable[[TextBackend], Planner]
 
 
-def _error(status_code: int, message: str, error_type: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    body = {"error": {"message": message, "type": error_type, "param": None, "code": status_code}}
+class _OpenAIError(Exception):
+    """An error answer with OpenAI's code string (``model_not_found``, ``context_length_exceeded``)."""
+
+    def __init__(self, status_code: int, message: str, code: str):
+        self.status_code, self.message, self.code = status_code, message, code
+
+
+def _error(
+    status_code: int, message: str, error_type: str, headers: dict[str, str] | None = None, code: str | int | None = None
+) -> JSONResponse:
+    body = error_body(message, error_type, status_code if code is None else code)
     return JSONResponse(body, status_code=status_code, headers=headers)
 
 
@@ -58,6 +76,9 @@ def create_app(
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
     samples: int = 1,
+    prompt_budget: PromptBudget | None = None,
+    api_key: str | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
 ) -> FastAPI:
     """The server for one backend.
 
@@ -68,6 +89,9 @@ def create_app(
         the served model was trained).
     faults: injected into ``/v1/`` requests, for testing clients; None (the default) injects none.
     samples: trajectories the backend samples per answer (1: greedy), reported by ``/health``.
+    prompt_budget: the longest prompt the backend takes (checked before batching); None: no limit.
+    api_key: the bearer token ``/v1/`` requests must carry; None serves everyone.
+    max_body_bytes: larger request bodies are refused with 413.
     """
     batching = BatchingBackend(backend, max_batch=max_batch, max_wait_s=batch_wait_s)
     planner = planner_factory(batching) if planner_factory is not None else None
@@ -81,9 +105,17 @@ def create_app(
 
     app = FastAPI(
         title="gptdriver planner",
-        description="GPT-Driver planning as a service: OpenAI-compatible chat completions and /v1/plan.",
+        description=(
+            "GPT-Driver planning as a service: OpenAI-compatible chat completions and /v1/plan. "
+            f"Limits: request bodies up to {max_body_bytes} bytes (413 beyond), JSON nested at most 16 deep; "
+            f"/v1/plan takes at most {MAX_OBJECTS} objects per observation and coordinates, speeds and sizes within "
+            f"{COORDINATE_BOUND_M:g} (metres, m/s) of the ego (422 beyond). An unknown model is 404 model_not_found, "
+            "a prompt too long for the model 400 context_length_exceeded"
+            + (", and /v1/ requests need 'Authorization: Bearer KEY' (401 otherwise)." if api_key else ".")
+        ),
         lifespan=lifespan,
     )
+    app.add_middleware(RequestGuard, api_key=api_key, max_body_bytes=max_body_bytes)
     app.state.batching = batching
     app.state.planner = planner
     app.state.faults = faults
@@ -93,12 +125,18 @@ def create_app(
         kind = "invalid_request_error" if exc.status_code < 500 else "server_error"
         return _error(exc.status_code, str(exc.detail), kind)
 
+    @app.exception_handler(_OpenAIError)
+    async def openai_error(_: Request, exc: _OpenAIError) -> JSONResponse:
+        return _error(exc.status_code, exc.message, "invalid_request_error", code=exc.code)
+
     @app.exception_handler(RequestValidationError)
-    async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         problems = "; ".join(
             f"{'.'.join(str(part) for part in error['loc'] if part != 'body')}: {error['msg']}" for error in exc.errors()
         )
-        return _error(400, problems or "invalid request body", "invalid_request_error")
+        # Chat requests answer as OpenAI does (400); an observation that is not one is unprocessable.
+        status = 422 if request.url.path == "/v1/plan" else 400
+        return _error(status, problems or "invalid request body", "invalid_request_error")
 
     if faults is not None:
 
@@ -127,6 +165,8 @@ def create_app(
 
     @app.post("/v1/chat/completions")
     def chat_completions(request: ChatCompletionRequest) -> ChatCompletionResponse:
+        if request.model != served_name:
+            raise _OpenAIError(404, f"The model '{request.model}' does not exist; this server serves '{served_name}'", "model_not_found")
         if request.stream:
             raise HTTPException(400, "stream: streaming is not supported by this server")
         if request.n != 1:
@@ -135,6 +175,9 @@ def create_app(
             prompt = request.chat_prompt()
         except ValueError as exc:
             raise HTTPException(400, str(exc)) from None
+        too_long = prompt_budget.problem(prompt) if prompt_budget is not None else None
+        if too_long:
+            raise _OpenAIError(400, too_long, "context_length_exceeded")
         reasoning = default_reasoning if request.reasoning is None else request.reasoning
         completion = batching.complete([prompt], reasoning=reasoning)[0]
         if completion.error is not None:

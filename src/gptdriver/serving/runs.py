@@ -18,6 +18,7 @@ def app_for_run(
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
     sampling=None,
+    api_key: str | None = None,
 ) -> FastAPI:
     """Load a language planner (a run directory, ``embedded`` or ``hf:PATH``) and serve it: chat
     completions through its backend, ``/v1/plan`` through the planner, both batched. Clients see
@@ -25,9 +26,11 @@ def app_for_run(
 
     sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling`; every answer then
     carries the median of its sampled trajectories. None decodes greedily.
+    api_key: the bearer token clients must send (None: none needed).
     """
     from gptdriver.planners.lm.planner import LanguageModelPlanner
     from gptdriver.planners.lm.run import load_language_planner
+    from gptdriver.serving.context import local_prompt_budget
 
     loaded = load_language_planner(spec, sampling=sampling)
 
@@ -46,4 +49,6 @@ def app_for_run(
         max_batch=max_batch,
         batch_wait_s=batch_wait_s,
         samples=sampling.samples if sampling is not None else 1,
+        prompt_budget=local_prompt_budget(loaded.backend),
+        api_key=api_key,
     )

@@ -7,7 +7,7 @@ are checked by ``Observation.validated`` (one source of truth), whose error name
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -15,6 +15,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from gptdriver.frames.types import FUTURE_STEPS, Command, EgoState, Observation, PerceivedObjects
 from gptdriver.planners.base import Plan
 from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.safejson import Coordinate
+
+# Objects one observation may hold: nuScenes frames hold up to ~100 within 50 m; a prompt of more
+# would not fit a model's context anyway.
+MAX_OBJECTS = 256
 
 # --- OpenAI chat completions ------------------------------------------------------------------
 
@@ -120,38 +125,49 @@ class ModelList(BaseModel):
 # --- /v1/plan ---------------------------------------------------------------------------------
 
 
+# Every number of an observation is a finite real within 10 km (m, m/s, m/s^2, rad/s alike), never a
+# boolean; rows are short lists and object lists hold at most MAX_OBJECTS, so no request is large.
+_Row = Annotated[list[Coordinate], Field(max_length=8)]
+
+
 class EgoStateModel(BaseModel):
     """The ego at time t, ego frame (x right, y forward, metres)."""
 
-    history: list[list[float]] = Field(description="(5, 2) positions at t-2 s .. t; the last row is (0, 0)")
-    velocity: list[float] = Field(description="(2,) vx, vy in m/s")
-    acceleration: list[float] = Field(description="(2,) ax, ay in m/s^2")
-    yaw_rate: float = Field(description="rad/s, counter-clockwise positive")
-    length: float
-    width: float
-    can_speed: float | None = None
-    steering_curvature: float | None = None
+    history: list[_Row] = Field(max_length=16, description="(5, 2) positions at t-2 s .. t; the last row is (0, 0)")
+    velocity: _Row = Field(description="(2,) vx, vy in m/s")
+    acceleration: _Row = Field(description="(2,) ax, ay in m/s^2")
+    yaw_rate: Coordinate = Field(description="rad/s, counter-clockwise positive")
+    length: Coordinate
+    width: Coordinate
+    can_speed: Coordinate | None = None
+    steering_curvature: Coordinate | None = None
 
 
 class PerceivedObjectsModel(BaseModel):
-    """N perceived objects, ego frame; empty lists for none."""
+    """N perceived objects (N at most MAX_OBJECTS), ego frame; empty lists for none."""
 
-    categories: list[str] = Field(default_factory=list, description="N category names (car, pedestrian, ...)")
-    boxes: list[list[float]] = Field(default_factory=list, description="(N, 7) x, y, z, length, width, height, yaw")
-    velocities: list[list[float]] = Field(default_factory=list, description="(N, 2) m/s")
-    predicted_future: list[list[list[float]]] = Field(
-        default_factory=list, description="(N, 6, 2) predicted positions at 0.5 s .. 3 s"
+    categories: list[Annotated[str, Field(max_length=64)]] = Field(
+        default_factory=list, max_length=MAX_OBJECTS, description="N category names (car, pedestrian, ...)"
     )
-    predicted_mask: list[list[bool]] = Field(default_factory=list, description="(N, 6) True where known")
+    boxes: list[_Row] = Field(
+        default_factory=list, max_length=MAX_OBJECTS, description="(N, 7) x, y, z, length, width, height, yaw"
+    )
+    velocities: list[_Row] = Field(default_factory=list, max_length=MAX_OBJECTS, description="(N, 2) m/s")
+    predicted_future: list[Annotated[list[_Row], Field(max_length=16)]] = Field(
+        default_factory=list, max_length=MAX_OBJECTS, description="(N, 6, 2) predicted positions at 0.5 s .. 3 s"
+    )
+    predicted_mask: list[Annotated[list[bool], Field(max_length=16)]] = Field(
+        default_factory=list, max_length=MAX_OBJECTS, description="(N, 6) True where known"
+    )
 
 
 class ObservationModel(BaseModel):
     """An :class:`~gptdriver.frames.types.Observation` as JSON."""
 
-    token: str
-    scene_id: str
-    source: str = "api"
-    timestamp: float = 0.0
+    token: Annotated[str, Field(max_length=256)]
+    scene_id: Annotated[str, Field(max_length=256)]
+    source: Annotated[str, Field(max_length=64)] = "api"
+    timestamp: Annotated[float, Field(allow_inf_nan=False)] = 0.0
     ego: EgoStateModel
     objects: PerceivedObjectsModel = Field(default_factory=PerceivedObjectsModel)
     command: Command

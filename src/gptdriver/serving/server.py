@@ -9,6 +9,7 @@ for tests, benchmarks and notebooks::
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 import threading
 import time
@@ -85,6 +86,16 @@ class ServerThread:
             self._thread.join(timeout=self.shutdown_timeout_s + 10)
         self._thread = None
         self.port = None
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` serves this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve anywhere
 
 
 def listen(host: str, port: int) -> socket.socket:

@@ -66,7 +66,7 @@ def _records(out):
 
 
 def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp_path, monkeypatch, capsys, quick_retries):
-    monkeypatch.setenv("OPENAI_API_KEY", "x")
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-key-1234")
     frames = [make_frame(f"f{i}", f"s{i}", speed=5.0 + i) for i in range(5)]
     data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(5)]})
     out = tmp_path / "preds.jsonl"
@@ -102,7 +102,7 @@ class _UnparseableBackend(FixedAnswerBackend):
 
 
 def test_failures_of_the_models_answer_stay_final(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("OPENAI_API_KEY", "x")
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-key-1234")
     frames = [make_frame(f"f{i}", f"s{i}") for i in range(3)]
     data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(3)]})
     out = tmp_path / "preds.jsonl"
@@ -114,3 +114,20 @@ def test_failures_of_the_models_answer_stay_final(tmp_path, monkeypatch, capsys)
         asked = len(fake.prompts)
         assert main(argv) == 0
         assert len(fake.prompts) == asked
+
+
+def test_a_prompt_too_long_for_the_served_model_is_final_not_a_transport_failure(tmp_path, monkeypatch):
+    from gptdriver.serving.context import PromptBudget
+
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-key-1234")
+    frames = [make_frame(f"f{i}", f"s{i}") for i in range(2)]
+    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": ["s0", "s1"]})
+    out = tmp_path / "preds.jsonl"
+    fake = FixedAnswerBackend()
+    tiny = PromptBudget(max_prompt_tokens=3, count_tokens=lambda prompt: len(prompt.user.split()))
+    with ServerThread(create_app(fake, model_name="gptdriver", prompt_budget=tiny)) as server:
+        argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data), "--out", str(out)]
+        assert main(argv) == 0
+        records = _records(out)
+        assert all(r["failure"].startswith("prompt_too_long:") and "maximum context length" in r["failure"] for r in records)
+        assert main(argv) == 0 and fake.prompts == []  # final: never asked again, never reached the model

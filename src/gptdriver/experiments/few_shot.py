@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_dataset
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
@@ -312,7 +313,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
         plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))
     metrics = _evaluated(val, read_predictions(predictions), config)
-    training_metrics = json.loads((run_dir / runs.METRICS_FILE).read_text())
+    training_metrics = safejson.read(run_dir / runs.METRICS_FILE, "training metrics file")
     complete = status == "done"
     return {
         "method": LANGUAGE_MODEL,

@@ -32,6 +32,11 @@ class ChatPrompt:
         return messages + [{"role": "user", "content": self.user}]
 
 
+# A Completion error starting with this is final: the prompt does not fit the model, and asking
+# again cannot help. Any other error is a request that failed on its way (see Plan.transport_failed).
+PROMPT_TOO_LONG = "prompt_too_long"
+
+
 @dataclass(frozen=True)
 class Completion:
     """The model's answer to one prompt, with what it cost."""

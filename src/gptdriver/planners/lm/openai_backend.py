@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import ChatPrompt, Completion, TextBackend
+from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, ChatPrompt, Completion, TextBackend
 from gptdriver.planners.lm.ledger import Ledger, LedgerEntry, LedgerSummary, Prices
 
 log = logging.getLogger(__name__)
@@ -290,6 +290,8 @@ class OpenAIBackend:
             return _Failure(f"connection error: {exc.__cause__ or exc}", retryable=True)
         except openai.APIStatusError as exc:
             status = exc.status_code
+            if getattr(exc, "code", None) == "context_length_exceeded":  # final: the prompt never fits
+                return _Failure(f"{PROMPT_TOO_LONG}: {exc.message}", retryable=False)
             retryable = status in (408, 409, 429) or status >= 500
             return _Failure(exc.message, retryable, _retry_after_seconds(exc.response.headers))
         except openai.APIResponseValidationError as exc:

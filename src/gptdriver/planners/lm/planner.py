@@ -20,7 +20,7 @@ from gptdriver.language.parser import parse_output
 from gptdriver.language.kinematics import constant_velocity_rollout
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import TRANSPORT_FAILURE, Plan, Planner
-from gptdriver.planners.lm.backend import TextBackend
+from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, TextBackend
 
 BACKEND_ERROR = TRANSPORT_FAILURE  # a resumed run retries these frames
 
@@ -64,7 +64,10 @@ class LanguageModelPlanner(Planner):
                 latency_s=completion.latency_s,
             )
             if completion.error is not None:
-                plans.append(Plan(trajectory=None, failure=f"{BACKEND_ERROR}: {completion.error}", **common))
+                # A prompt too long for the model is final; any other backend error is retried by a resumed run.
+                final = completion.error.startswith(PROMPT_TOO_LONG)
+                failure = completion.error if final else f"{BACKEND_ERROR}: {completion.error}"
+                plans.append(Plan(trajectory=None, failure=failure, **common))
                 continue
             parsed = parse_output(completion.text, strict=self.strict)
             trajectory = parsed.trajectory

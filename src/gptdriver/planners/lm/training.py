@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import even_spread, load_dataset, sample_scenes
+from gptdriver import safejson
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
@@ -391,7 +392,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
             done = runs.read_run_config(run_dir)
             done.status = "done"
             runs.write_run_config(run_dir, done)
-        metrics = json.loads((run_dir / runs.METRICS_FILE).read_text())
+        metrics = safejson.read(run_dir / runs.METRICS_FILE, "training metrics file")
         return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint))
     started = time.perf_counter()
     output = trainer.train(resume_from_checkpoint=str(checkpoint) if checkpoint else None)
@@ -581,8 +582,8 @@ def _last_checkpoint(directory: Path) -> Path | None:
 
 def _readable_json(path: Path) -> bool:
     try:
-        json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        safejson.read(path, "checkpoint state")
+    except GptDriverError:
         return False
     return True
 
@@ -789,7 +790,7 @@ _FITTED_SCHEDULE_FILE = "schedule.json"
 def _fitted_schedule(run_dir: Path) -> dict | None:
     """The schedule an earlier invocation fitted this run to (``CosineSchedule.to_dict``), if any."""
     path = run_dir / _FITTED_SCHEDULE_FILE
-    return json.loads(path.read_text()) if path.exists() else None
+    return safejson.read(path, "fitted schedule") if path.exists() else None
 
 
 def _clock() -> float:

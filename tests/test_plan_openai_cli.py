@@ -86,7 +86,7 @@ def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp
         # The default retries every one of them, once, and the file holds each frame once.
         assert main(common + ["--base-url", server.base_url + "/v1"]) == 0
         assert len(fake.prompts) == 5
-        assert "5 retried" in capsys.readouterr().out
+        assert "5 of them retried after failing in transit" in capsys.readouterr().out
         records = _records(out)
         assert sorted(r["token"] for r in records) == [f"f{i}" for i in range(5)]
         assert all(r["trajectory"] is not None for r in records)

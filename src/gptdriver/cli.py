@@ -1109,9 +1109,9 @@ def plan(
     seconds = time.perf_counter() - started
     planned = outcome.planned
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
-    retried = f" ({outcome.retried} retried after failing in transit)" if outcome.retried else ""
+    retried = f"; {outcome.retried} of them retried after failing in transit" if outcome.retried else ""
     console.print(
-        f"planned {planned} frames{retried} ({counts['valid']} valid){rate}; {outcome.skipped} already in {out}; "
+        f"planned {planned} frames ({counts['valid']} valid{retried}){rate}; {outcome.skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
         + (
@@ -1125,7 +1125,7 @@ def plan(
         soft_wrap=True,
     )
     if backend is not None:
-        console.print(backend.usage_summary().line(), highlight=False)
+        console.print(escape(backend.usage_summary().line()), highlight=False, soft_wrap=True)
     failed = transport_failure_message(outcome, f"the same 'gptdriver plan' command with --out {out}")
     if failed:
         raise GptDriverError(failed)

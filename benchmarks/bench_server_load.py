@@ -156,7 +156,7 @@ def main() -> None:
         model = "bench"
     else:
         app = app_for_run(args.run)
-        model = httpx_model_name(app)
+        model = app.state.model_name
     observation = ObservationModel.from_observation(make_frame(objects=[{"xy": (2.0, 12.0)}]).observation).model_dump(mode="json")
     cases = requests_of(model, observation)
     memory = {"before": rss_mb()}
@@ -183,13 +183,6 @@ def main() -> None:
     growth = 100 * (memory["end"] - memory["start"]) / memory["start"]
     print(f"RSS MB: before {memory['before']:.0f}, start {memory['start']:.0f}, middle {memory.get('middle', float('nan')):.0f}, "
           f"end {memory['end']:.0f} (growth start -> end {growth:+.1f} %)")
-
-
-def httpx_model_name(app) -> str:
-    """The model name the app serves (its /health)."""
-    from fastapi.testclient import TestClient
-
-    return TestClient(app).get("/health").json()["model"]
 
 
 if __name__ == "__main__":

@@ -117,6 +117,7 @@ def create_app(
     )
     app.add_middleware(RequestGuard, api_key=api_key, max_body_bytes=max_body_bytes)
     app.state.batching = batching
+    app.state.model_name = served_name
     app.state.planner = planner
     app.state.faults = faults
 

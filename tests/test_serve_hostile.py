@@ -9,6 +9,7 @@ import time
 import httpx
 import openai
 import pytest
+from hypothesis import HealthCheck, given, settings
 
 from gptdriver.cli import main
 from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -18,7 +19,7 @@ from gptdriver.serving.schemas import MAX_OBJECTS, ObservationModel
 from gptdriver.serving.server import ServerThread, is_loopback
 from gptdriver.testing import make_frame
 from gptdriver.testing.fake_backend import FixedAnswerBackend
-from hostile_json import MALFORMED_DOCUMENTS, WRONG_TOP_LEVEL
+from hostile_json import MALFORMED_DOCUMENTS, WRONG_TOP_LEVEL, hostile_json
 
 MODEL = "gptdriver-test"
 MESSAGES = [{"role": "system", "content": "You plan."}, {"role": "user", "content": "Mission Goal: FORWARD"}]
@@ -112,6 +113,14 @@ def test_hostile_json_bodies_are_client_errors_never_500(server, path, name):
     response = post(server, path, document)
     assert 400 <= response.status_code < 500 and response.status_code != 404, (response.status_code, response.text[:200])
     assert "error" in response.json()
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(document=hostile_json())
+def test_generated_hostile_bodies_never_get_a_5xx(server, document):
+    for path in ("/v1/chat/completions", "/v1/plan"):
+        response = post(server, path, document)
+        assert 400 <= response.status_code < 500, (path, document[:100], response.status_code, response.text[:200])
 
 
 BAD_OBSERVATIONS = {

@@ -50,15 +50,16 @@ def _simulate(monkeypatch, out, scenes, seed=0, kill_at=None):
     return scripted, summary
 
 
-def test_a_killed_simulate_resumes_scene_by_scene_and_writes_what_an_uninterrupted_run_writes(tmp_path, monkeypatch):
+@pytest.mark.parametrize("kill_at", range(5))
+def test_a_killed_simulate_resumes_scene_by_scene_and_writes_what_an_uninterrupted_run_writes(tmp_path, monkeypatch, kill_at):
     _, full_summary = _simulate(monkeypatch, tmp_path / "full", scenes=5)
 
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
-        _simulate(monkeypatch, out, scenes=5, kill_at=3)
+        _simulate(monkeypatch, out, scenes=5, kill_at=kill_at)
     assert not out.exists() and (tmp_path / ".resumed.scenes").is_dir()
     scripted, summary = _simulate(monkeypatch, out, scenes=5)
-    assert scripted.simulated == [3, 4]  # scenes 0-2 were kept, none redone
+    assert scripted.simulated == list(range(kill_at, 5))  # the scenes before were kept, none redone
     assert summary == full_summary
     full, resumed = pq.read_table(tmp_path / "full" / "frames.parquet"), pq.read_table(out / "frames.parquet")
     assert resumed.equals(full)  # 0 lost, 0 duplicated, same order

@@ -178,29 +178,31 @@ def read_manifest(path: str | Path) -> dict:
 
 
 def read_splits(path: str | Path, frames: Sequence[Frame]) -> dict[str, list[str]]:
-    """``splits.json`` of the dataset at ``path``, checked against its frames: a scene the file
-    names that has no frame, or one in two splits, is a warning (its frames would silently be in
-    no split, or in both)."""
+    """``splits.json`` of the dataset at ``path``, checked against its frames. A scene the file
+    names that has no frame (then some frames may silently be in no split: it says how many), or a
+    scene in two splits, is a warning."""
     splits_path = Path(path) / SPLITS_FILE
-    splits = validated(_Splits, read_json(splits_path, "splits file", error=DatasetError), str(splits_path), error=DatasetError).root
+    raw = read_json(splits_path, "splits file", error=DatasetError)
+    splits = validated(_Splits, raw, str(splits_path), error=DatasetError).root
     scenes = {frame.scene_id for frame in frames}
     split_of: dict[str, str] = {}
+    names_missing_scenes = False
     for name, ids in splits.items():
         unknown = sorted(set(ids) - scenes)
         if unknown:
-            warnings.warn(GptDriverWarning(
-                f"{splits_path}: split {name!r} names {len(unknown)} scenes that have no frames, e.g. {unknown[0]!r}"
-            ), stacklevel=2)
-        for scene in set(ids) & scenes:
+            names_missing_scenes = True
+            _warn(f"{splits_path}: split {name!r} names {len(unknown)} scenes that have no frames, e.g. {unknown[0]!r}")
+        for scene in sorted(set(ids) & scenes):
             if split_of.setdefault(scene, name) != name:
-                warnings.warn(GptDriverWarning(
-                    f"{splits_path}: scene {scene!r} is in both split {split_of[scene]!r} and {name!r}"
-                ), stacklevel=2)
-    if splits and any(set(ids) - scenes for ids in splits.values()):
-        in_none = sum(1 for frame in frames if frame.scene_id not in split_of)
-        if in_none:
-            warnings.warn(GptDriverWarning(f"{splits_path}: {in_none} frames are in no split"), stacklevel=2)
+                _warn(f"{splits_path}: scene {scene!r} is in both split {split_of[scene]!r} and {name!r}")
+    in_no_split = sum(1 for frame in frames if frame.scene_id not in split_of)
+    if names_missing_scenes and in_no_split:
+        _warn(f"{splits_path}: {in_no_split} frames are in no split")
     return splits
+
+
+def _warn(message: str) -> None:
+    warnings.warn(GptDriverWarning(message), stacklevel=3)
 
 
 def load_dataset(path: str | Path) -> Dataset:

@@ -34,7 +34,7 @@ from gptdriver.safejson import COORDINATE_BOUND_M
 from gptdriver.serving.batching import BatchingBackend
 from gptdriver.serving.context import PromptBudget
 from gptdriver.serving.faults import FaultInjector
-from gptdriver.serving.guard import DEFAULT_MAX_BODY_BYTES, RequestGuard, error_body
+from gptdriver.serving.guard import BODY_LIMITS, DEFAULT_MAX_BODY_BYTES, RequestGuard, error_body
 from gptdriver.serving.schemas import (
     MAX_OBJECTS,
     AssistantMessage,
@@ -107,7 +107,7 @@ def create_app(
         title="gptdriver planner",
         description=(
             "GPT-Driver planning as a service: OpenAI-compatible chat completions and /v1/plan. "
-            f"Limits: request bodies up to {max_body_bytes} bytes (413 beyond), JSON nested at most 16 deep; "
+            f"Limits: request bodies up to {max_body_bytes} bytes (413 beyond), JSON nested at most {BODY_LIMITS.max_depth} deep; "
             f"/v1/plan takes at most {MAX_OBJECTS} objects per observation and coordinates, speeds and sizes within "
             f"{COORDINATE_BOUND_M:g} (metres, m/s) of the ego (422 beyond). An unknown model is 404 model_not_found, "
             "a prompt too long for the model 400 context_length_exceeded"

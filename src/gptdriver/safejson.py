@@ -144,12 +144,22 @@ def field_path(location: tuple) -> str:
     return text or "value"
 
 
+_JSON_TYPES = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", int: "a number", float: "a number"}
+
+
+def _json_type(value: Any) -> str:
+    return "null" if value is None else _JSON_TYPES.get(type(value), type(value).__name__)
+
+
 def validation_problem(exc: ValidationError) -> str:
-    """The first problem of a pydantic error as ``field 'x': why`` (and how many more there are)."""
+    """The first problem of a pydantic error as ``field 'x': why, got ...`` (and how many more)."""
     problems = exc.errors(include_url=False)
     first = problems[0]
+    # pydantic names its model classes ("instance of _Manifest"); the user wrote JSON.
+    message = "Input should be a JSON object" if first["type"] in ("model_type", "dict_type") else first["msg"]
+    got = f", got {_json_type(first['input'])}" if first["type"].endswith("_type") and "input" in first else ""
     more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
-    return f"field {field_path(first['loc'])!r}: {first['msg']}{more}"
+    return f"field {field_path(first['loc'])!r}: {message}{got}{more}"
 
 
 def validated(

@@ -321,3 +321,10 @@ def test_ledger_lines_are_json(served, tmp_path):
     for line in path.read_text().splitlines():
         record = json.loads(line)
         assert set(record) >= {"model", "prompt_tokens", "completion_tokens", "cost_usd", "attempts", "error"}
+
+
+def test_a_short_key_is_redacted_only_where_it_stands_alone():
+    from gptdriver.planners.lm.openai_backend import redact
+
+    assert redact("maximum context; Bearer x", "x") == "maximum context; Bearer [redacted]"
+    assert redact("Bearer%20sk-abcdefgh1234 and sk-abcdefgh1234", "sk-abcdefgh1234") == "Bearer%20[redacted] and [redacted]"

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import random
+import re
 import threading
 import time
 from collections.abc import Coroutine, Sequence
@@ -97,8 +98,13 @@ def resolve_api_key(base_url: str | None) -> str:
 
 
 def redact(text: str, key: str) -> str:
-    """``text`` with the API key scrubbed out (error messages may quote request headers)."""
-    return text.replace(key, "[redacted]") if key and key != PLACEHOLDER_KEY else text
+    """``text`` with the API key scrubbed out (error messages may quote request headers). A short
+    key (a test's ``x``) goes only where it stands alone, so that it does not eat the x of every word."""
+    if not key or key == PLACEHOLDER_KEY:
+        return text
+    if len(key) >= 8:
+        return text.replace(key, "[redacted]")
+    return re.sub(rf"(?<![\w-]){re.escape(key)}(?![\w-])", "[redacted]", text)
 
 
 def prompt_key(model: str, prompt: ChatPrompt, reasoning: bool) -> str:

@@ -138,3 +138,17 @@ def test_simulate_killed_with_sigkill_resumes_to_the_uninterrupted_dataset(tmp_p
     assert np.array_equal(
         [f.truth.future for f in load_dataset(out).frames], [f.truth.future for f in load_dataset(tmp_path / "full").frames]
     )
+
+
+def test_stale_partials_inside_a_run_folder_are_swept(tmp_path):
+    from gptdriver.partials import sweep_stale_partials_in
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = [tmp_path / f".config.json.partial-{dead.pid}", tmp_path / f".episode-0001.json.partial-{dead.pid}-k2j3"]
+    kept = [tmp_path / f".metrics.json.partial-{os.getpid()}", tmp_path / "config.json", tmp_path / ".model.partial"]
+    for path in stale + kept:
+        path.write_text("{}")
+    assert sorted(sweep_stale_partials_in(tmp_path)) == sorted(stale)
+    assert all(path.exists() for path in kept) and not any(path.exists() for path in stale)
+    assert sweep_stale_partials_in(tmp_path / "missing") == []

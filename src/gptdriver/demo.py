@@ -26,6 +26,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import sweep_stale_partials_in
 
 ENVIRONMENTS = ("highway", "merge", "roundabout", "intersection")
 LM_NAME = "gpt-driver"
@@ -190,6 +191,7 @@ def run_demo(
 
     console = console or Console()
     out = Path(out)
+    sweep_stale_partials_in(out)
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     clock = time.perf_counter()

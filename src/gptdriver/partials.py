@@ -3,9 +3,10 @@
 An output ``OUT`` is written beside itself first, as ``.OUT.partial-PID-...`` (a file or a
 directory), and renamed over ``OUT`` when complete; a replaced directory is moved aside as
 ``.OUT.old-PID`` while the new one takes its place. A process killed in between leaves those
-behind. Commands that write ``OUT`` call :func:`sweep_stale_partials` when they start: it removes
-the partial and retired outputs of processes that are no longer running (and of unknown ones,
-written by older versions without a process id), and leaves a live writer's alone.
+behind. Commands that write ``OUT`` call :func:`sweep_stale_partials` when they start (and those
+that write into a folder, :func:`sweep_stale_partials_in`): it removes the partial and retired
+outputs of processes that are no longer running (and of unknown ones, written by older versions
+without a process id), and leaves a live writer's alone.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def partial_prefix(target: str | Path) -> str:
 
 
 def _writer_pid(name: str, marker: str) -> int | None:
-    pid = name.split(marker, 1)[1].split("-", 1)[0]
+    pid = name.rsplit(marker, 1)[1].split("-", 1)[0]
     return int(pid) if pid.isdigit() else None
 
 
@@ -38,19 +39,41 @@ def _running(pid: int) -> bool:
     return True
 
 
+_MARKERS = (".partial-", ".old-")
+
+
+def _remove_if_stale(entry: Path, marker: str) -> bool:
+    pid = _writer_pid(entry.name, marker)
+    if pid is not None and _running(pid):
+        return False
+    if entry.is_dir() and not entry.is_symlink():
+        shutil.rmtree(entry, ignore_errors=True)
+    else:
+        entry.unlink(missing_ok=True)
+    return True
+
+
 def sweep_stale_partials(target: str | Path) -> list[Path]:
     """Remove the partial and retired outputs of ``target`` left by processes no longer running;
     returns what was removed."""
     target = Path(target)
     removed = []
-    for marker in (".partial-", ".old-"):
+    for marker in _MARKERS:
         for entry in target.parent.glob(f".{glob.escape(target.name)}{marker}*"):
-            pid = _writer_pid(entry.name, f".{target.name}{marker}")
-            if pid is not None and _running(pid):
-                continue
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry, ignore_errors=True)
-            else:
-                entry.unlink(missing_ok=True)
+            if _remove_if_stale(entry, marker):
+                removed.append(entry)
+    return removed
+
+
+def sweep_stale_partials_in(directory: str | Path) -> list[Path]:
+    """The same for every output directly inside ``directory`` (a run or experiment folder, whose
+    records are each written atomically); returns what was removed."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    removed = []
+    for entry in directory.iterdir():
+        marker = next((m for m in _MARKERS if entry.name.startswith(".") and m in entry.name), None)
+        if marker is not None and _remove_if_stale(entry, marker):
             removed.append(entry)
     return removed

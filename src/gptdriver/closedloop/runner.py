@@ -30,6 +30,7 @@ from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_epi
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import partial_prefix, sweep_stale_partials_in
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.workers import process_pool
@@ -185,7 +186,7 @@ def _episode_path(out: Path, seed: int, suffix: str) -> Path:
 
 def _write_atomically(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    handle, temporary = tempfile.mkstemp(prefix=partial_prefix(path), dir=path.parent)
     with os.fdopen(handle, "w") as stream:
         stream.write(text)
     os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes files private; these are ordinary outputs
@@ -280,6 +281,7 @@ def run_closed_loop(
         check_planner_spec(settings.planner)
         check_sampling(settings.planner, sampling)
     out = Path(out)
+    sweep_stale_partials_in(out)
     _check_run_file(out, settings)
 
     seeds = episode_seeds(settings.seed, episodes)

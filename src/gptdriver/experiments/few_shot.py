@@ -37,6 +37,7 @@ from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
 from gptdriver.experiments.common import WEIGHED, CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.planners.registry import baseline_names, fit_baseline, planner_spec
@@ -180,6 +181,7 @@ def run_few_shot(
     from gptdriver.experiments.few_shot_report import write_few_shot_report
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     say = echo or (lambda line: None)
     dataset = load_dataset(data)
     train, val = dataset.split("train"), dataset.split("val")

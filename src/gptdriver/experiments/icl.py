@@ -31,6 +31,7 @@ from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
@@ -150,6 +151,7 @@ def run_icl(
     from gptdriver.planners.planning import plan_to_file
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     say = echo or (lambda line: None)
     dataset = load_dataset(data)
     frames = complete_future(dataset.split(config.split))[: config.limit]

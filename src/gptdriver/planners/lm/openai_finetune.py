@@ -21,6 +21,7 @@ from typing import Any
 
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.openai_backend import redact, resolve_api_key
 
 JOB_FILE = "openai_job.json"
@@ -119,6 +120,7 @@ def finetune_openai(
     import openai
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     key = resolve_api_key(base_url)
     run = _Run(out, _resume_or_start(out, settings, echo))
     # The SDK's own retries (with backoff) cover rate limits and server errors here.

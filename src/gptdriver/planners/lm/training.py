@@ -34,6 +34,7 @@ from gptdriver.language.chat import ChatExample, build_chat
 from gptdriver.language.formatting import DECIMAL_CHOICES, DECIMALS
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.reasoning import META_ACTION_PREFIX
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
 from gptdriver.planners.lm.number_loss import NumberVocabulary, number_targets, number_token_loss
@@ -367,6 +368,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     state = PartialState()
     with state.main_process_first():
         if state.is_main_process:
+            sweep_stale_partials_in(run_dir)
             _prepare_run_dir(run_dir, config, resume)
         tokenizer = _tokenizer(run_dir, config, train_examples, state.is_main_process)
     if state.is_main_process:

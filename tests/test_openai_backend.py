@@ -130,7 +130,7 @@ def test_client_errors_are_not_retried(served):
 
 
 def test_unreachable_server_fails_every_prompt_without_raising():
-    with ServerThread(create_app(FixedAnswerBackend())) as server:
+    with ServerThread(create_app(FixedAnswerBackend(), model_name="m")) as server:
         url = server.base_url + "/v1"
     # The server is stopped: its port refuses connections.
     client = OpenAIBackend("m", base_url=url, timeout=1.0, retry_policy=RetryPolicy(max_retries=1, base_delay_s=0.01))
@@ -141,7 +141,7 @@ def test_unreachable_server_fails_every_prompt_without_raising():
 @pytest.mark.parametrize("concurrency", [1, 4])
 def test_concurrent_requests_are_in_flight_together(concurrency):
     fake = FixedAnswerBackend(seconds_per_call=0.1)
-    app = create_app(fake, max_batch=8)
+    app = create_app(fake, model_name="fake-model", max_batch=8)
     with ServerThread(app) as server:
         backend(server, max_concurrency=concurrency).complete(prompts(8))
     sizes = app.state.batching.batch_sizes
@@ -232,8 +232,8 @@ def test_a_planning_run_killed_midway_resumes_without_duplicates(served, tmp_pat
 
     frames = [make_frame(f"f{i:02d}", speed=1.0 + i) for i in range(n)]
     backend = OpenAIBackend("fake-model", base_url=url, ledger=ledger, max_concurrency=2)
-    planned, skipped = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=4)
-    assert (planned, skipped) == (n - planned_before, planned_before)
+    outcome = plan_to_file(LanguageModelPlanner(backend), frames, out, batch_size=4)
+    assert (outcome.planned, outcome.skipped) == (n - planned_before, planned_before)
     plans = read_predictions(out)  # raises on a token written twice
     assert sorted(plans) == sorted(f.token for f in frames) and all(p.valid for p in plans.values())
     # Answers paid for before the kill are reused, not bought again...
@@ -321,3 +321,10 @@ def test_ledger_lines_are_json(served, tmp_path):
     for line in path.read_text().splitlines():
         record = json.loads(line)
         assert set(record) >= {"model", "prompt_tokens", "completion_tokens", "cost_usd", "attempts", "error"}
+
+
+def test_a_short_key_is_redacted_only_where_it_stands_alone():
+    from gptdriver.planners.lm.openai_backend import redact
+
+    assert redact("maximum context; Bearer x", "x") == "maximum context; Bearer [redacted]"
+    assert redact("Bearer%20sk-abcdefgh1234 and sk-abcdefgh1234", "sk-abcdefgh1234") == "Bearer%20[redacted] and [redacted]"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from gptdriver.errors import GptDriverError
+from gptdriver.errors import GptDriverError, GptDriverWarning
 
 try:  # typer >= 0.29 raises the usage errors of the click copy it bundles, not click's own.
     from typer._click.exceptions import ClickException
@@ -38,8 +39,31 @@ console = Console()
 err_console = Console(stderr=True)
 
 
+def _warn(text: str) -> None:
+    """A warning line in the CLI's style (on stderr, as errors are)."""
+    err_console.print(f"[yellow]warning:[/yellow] {escape(text)}", highlight=False, soft_wrap=True)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (also the console script's entry point)."""
+    """Run the CLI; returns the exit code (also the console script's entry point).
+
+    gptdriver's own warnings (:class:`~gptdriver.errors.GptDriverWarning`) print as one
+    ``warning:`` line each, every time; other libraries' warnings as Python shows them."""
+    with warnings.catch_warnings():
+        shown_by_python = warnings.showwarning
+
+        def show(message, category, *where) -> None:
+            if issubclass(category, GptDriverWarning):
+                _warn(str(message))
+            else:
+                shown_by_python(message, category, *where)
+
+        warnings.simplefilter("always", GptDriverWarning)
+        warnings.showwarning = show
+        return _run(argv)
+
+
+def _run(argv: list[str] | None) -> int:
     try:
         app(args=argv, prog_name="gptdriver", standalone_mode=False)
     except typer.Exit as exc:
@@ -362,18 +386,17 @@ _SNAP_HELP = (
 )
 
 
-def _load_plans(pred: Path):
-    """Predictions by suffix; a torn last line (an interrupted writer) is reported, not fatal."""
-    import warnings
+def _load_plans(pred: Path, frames) -> dict:
+    """Predictions by suffix (a torn last line, from an interrupted writer, is a warning), with a
+    warning when none of them is for one of ``frames``: then every frame counts invalid."""
+    from gptdriver.evaluation.predictions import read_any_predictions
 
-    from gptdriver.evaluation.predictions import TornLineWarning, read_any_predictions
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TornLineWarning)
-        plans = read_any_predictions(pred)
-    for warning in caught:
-        if issubclass(warning.category, TornLineWarning):
-            err_console.print(f"[yellow]warning:[/yellow] {escape(str(warning.message))}", highlight=False, soft_wrap=True)
+    plans = read_any_predictions(pred)
+    scored = {frame.token for frame in frames}
+    if not plans:
+        _warn(f"{pred}: holds no plans; all {len(scored)} frames count as invalid (missing)")
+    elif scored.isdisjoint(plans):
+        _warn(f"{pred}: none of its {len(plans)} plans is for one of the {len(scored)} frames; they all count as invalid (missing)")
     return plans
 
 
@@ -408,7 +431,7 @@ def _split_frames(data: Path, split: str, sample: int | None = None) -> _ScoredF
 def _evaluated(scored: _ScoredFrames, pred: Path, convention: str, collision: str, snap_small: float):
     from gptdriver.evaluation.evaluate import evaluate_plans
 
-    plans = {token: plan for token, plan in _load_plans(pred).items() if token not in scored.left_out}
+    plans = {token: plan for token, plan in _load_plans(pred, scored.frames).items() if token not in scored.left_out}
     result = evaluate_plans(scored.frames, plans, convention=convention, collision=collision, snap_below_m=snap_small)
     if result.frames == 0:
         raise GptDriverError("no frame of the split has a complete 6-step human future; there is nothing to score")
@@ -1027,13 +1050,19 @@ def plan(
     ),
     base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
     concurrency: int | None = typer.Option(None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."),
+    retry_failed: bool = typer.Option(
+        True, "--retry-failed/--keep-failed",
+        help="A rerun plans again the frames whose request failed in transit (network, HTTP 5xx, timeout, refused key); "
+        "--keep-failed leaves them as failures. Failures of the model's answer are always final.",
+    ),
 ) -> None:
     """Plan a split with a language model, resumably (a rerun skips frames already done).
 
     --model takes a run directory, hf:PATH, 'embedded', or openai:MODEL (the OpenAI API, or any
     OpenAI-compatible server with --base-url; the key comes from OPENAI_API_KEY). For openai:
     models, a ledger of tokens and cost sits beside the predictions (OUT.ledger.jsonl), so a rerun
-    never pays twice for a frame.
+    never pays twice for a frame. A request that failed in transit is stored as a failure, the
+    command exits 1 saying how many, and a rerun retries those frames.
 
     Batched greedy decoding with a KV cache, the trajectory constrained to its format and each of
     its numbers written at the median of the model's belief. After the greedy thoughts, every meta
@@ -1053,7 +1082,7 @@ def plan(
     from transformers.utils import logging as hf_logging
 
     from gptdriver.dataset import even_spread, load_dataset
-    from gptdriver.planners.planning import plan_to_file
+    from gptdriver.planners.planning import plan_to_file, transport_failure_message
     from gptdriver.planners.lm.run import load_language_planner
 
     _torch_threads(threads)
@@ -1111,8 +1140,9 @@ def plan(
                 progress.advance(task, len(plans))
 
             progress.advance(task, 0)
-            planned, skipped = plan_to_file(
-                pool or planner, frames, out, batch_size=batch_size * (pool.workers if pool else 1), on_batch=on_batch
+            outcome = plan_to_file(
+                pool or planner, frames, out, batch_size=batch_size * (pool.workers if pool else 1),
+                retry_failed=retry_failed, on_batch=on_batch,
             )
     finally:
         if pool is not None:
@@ -1120,9 +1150,11 @@ def plan(
     if pool is not None:
         planner.backend.stats = pool.stats
     seconds = time.perf_counter() - started
+    planned = outcome.planned
     rate = f", {planned / seconds:.1f} plans/s" if planned else ""
+    retried = f"; {outcome.retried} of them retried after failing in transit" if outcome.retried else ""
     console.print(
-        f"planned {planned} frames ({counts['valid']} valid){rate}; {skipped} already in {out}; "
+        f"planned {planned} frames ({counts['valid']} valid{retried}){rate}; {outcome.skipped} already in {out}; "
         f"reasoning {'on' if planner.reasoning else 'off'}, constrained {'on' if constrained and backend is None else 'off'}"
         + (f", {planner.backend.stats.windowed_numbers} numbers kept near a boundary" if backend is None and constrained and consistent_numbers else "")
         + (
@@ -1136,7 +1168,10 @@ def plan(
         soft_wrap=True,
     )
     if backend is not None:
-        console.print(backend.usage_summary().line(), highlight=False)
+        console.print(escape(backend.usage_summary().line()), highlight=False, soft_wrap=True)
+    failed = transport_failure_message(outcome, f"the same 'gptdriver plan' command with --out {out}")
+    if failed:
+        raise GptDriverError(failed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1228,6 +1263,11 @@ def serve(
     samples: int = _SAMPLES,
     temperature: float = _TEMPERATURE,
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled trajectories (with each prompt, so answers repeat)."),
+    api_key: str | None = typer.Option(
+        None, "--api-key", envvar="GPTDRIVER_API_KEY", show_default=False,
+        help="Require 'Authorization: Bearer KEY' on /v1/ requests (clients: OPENAI_API_KEY=KEY). Prefer the variable: "
+        "a command line is visible to other users.",
+    ),
 ) -> None:
     """Serve a language planner over HTTP: OpenAI-compatible /v1/chat/completions, /v1/plan, /health.
 
@@ -1240,12 +1280,16 @@ def serve(
     With --samples K every answer, chat or plan, carries the median of K sampled trajectories
     (as plan --samples does), at K times the trajectory's decoding cost; /health reports K.
 
+    Unknown models get 404 model_not_found and prompts too long for the model 400
+    context_length_exceeded, before any decoding; /docs states the limits on requests. Serving
+    beyond this machine (--host 0.0.0.0) without --api-key is warned about.
+
     Example: gptdriver serve --model runs/embedded-sft --port 8000
     Example: gptdriver serve --model embedded --samples 8
     """
     from gptdriver.serving.faults import FaultInjector
     from gptdriver.serving.runs import app_for_run
-    from gptdriver.serving.server import listen
+    from gptdriver.serving.server import is_loopback, listen
     from gptdriver.serving.server import serve as serve_app
 
     from gptdriver.planners.lm.generation import sampling_for
@@ -1253,10 +1297,14 @@ def serve(
     sampling = sampling_for(samples, temperature, seed)  # checks them before the model loads
     injector = FaultInjector.parse(faults) if faults else None
     listener = listen(host, port)
+    if not api_key and not is_loopback(host):
+        _warn(f"serving on {host} without --api-key: anyone who can reach this machine can use the model; "
+              "set GPTDRIVER_API_KEY to require a key")
     try:
         console.print(f"loading {model}", highlight=False, soft_wrap=True)
         app_ = app_for_run(
-            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, sampling=sampling
+            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, sampling=sampling,
+            api_key=api_key or None,
         )
         if injector is not None:
             err_console.print(f"[yellow]testing: injecting {injector.pending()} faults[/yellow]")
@@ -1519,7 +1567,7 @@ def viz(
     if sum(choice is not None for choice in (token, index, auto)) != 1:
         raise GptDriverError("give exactly one of --token, --index or --auto")
     dataset = load_dataset(data)
-    plans = _load_plans(pred)
+    plans = _load_plans(pred, dataset.frames)
     if auto is None:
         path = draw_one(dataset, plans, out, token=token, index=index, split=split, source=str(pred))
         _say(f"wrote {path}")

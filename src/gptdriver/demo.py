@@ -27,6 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import sweep_stale_partials_in
 
 ENVIRONMENTS = ("highway", "merge", "roundabout", "intersection")
 LM_NAME = "gpt-driver"
@@ -152,10 +153,10 @@ def _plan_with_progress(planner, frames, path: Path, console: Console, label: st
 
     with _progress(console) as progress:
         task = progress.add_task(label, total=len(frames))
-        _, skipped = plan_to_file(
+        outcome = plan_to_file(
             planner, frames, path, batch_size=batch_size, on_batch=lambda plans: progress.advance(task, len(plans))
         )
-        progress.advance(task, skipped)
+        progress.advance(task, outcome.skipped)
 
 
 def _val_frames(dataset, preset: DemoPreset):
@@ -191,6 +192,7 @@ def run_demo(
 
     console = console or Console()
     out = Path(out)
+    sweep_stale_partials_in(out)
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     clock = time.perf_counter()

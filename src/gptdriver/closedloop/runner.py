@@ -17,10 +17,9 @@ number of episodes or workers. A rerun skips the episodes already stored and run
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import tempfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,9 +28,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_episode
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import partial_prefix, sweep_stale_partials_in
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
+from gptdriver.workers import process_pool
 
 IDM_PLANNER = "idm"
 _UMASK = os.umask(0)
@@ -184,7 +186,7 @@ def _episode_path(out: Path, seed: int, suffix: str) -> Path:
 
 def _write_atomically(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    handle, temporary = tempfile.mkstemp(prefix=partial_prefix(path), dir=path.parent)
     with os.fdopen(handle, "w") as stream:
         stream.write(text)
     os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes files private; these are ordinary outputs
@@ -207,10 +209,10 @@ def _load_episode(out: Path, seed: int, need_gif: bool) -> tuple[EpisodeMetrics,
     if not path.is_file() or (need_gif and not _episode_path(out, seed, ".gif").is_file()):
         return None
     try:
-        record = json.loads(path.read_text())
+        record = safejson.read(path, "episode record")
         ended = record.pop("ended")
         return EpisodeMetrics(**record), ended
-    except (OSError, ValueError, TypeError, KeyError):
+    except (GptDriverError, AttributeError, TypeError, KeyError):
         return None  # a damaged record: run the episode again
 
 
@@ -218,10 +220,9 @@ def _check_run_file(out: Path, settings: RunSettings) -> None:
     path = out / RUN_FILE
     wanted = settings.to_json()
     if path.is_file():
-        try:
-            stored = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise GptDriverError(f"{path}: unreadable ({exc}); remove it or use another --out") from None
+        stored = safejson.read(path, "run file (remove it or use another --out)")
+        if not isinstance(stored, dict):
+            raise GptDriverError(f"{path}: expected a JSON object; remove it or use another --out")
         if stored != wanted:
             changed = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
             raise GptDriverError(
@@ -280,6 +281,7 @@ def run_closed_loop(
         check_planner_spec(settings.planner)
         check_sampling(settings.planner, sampling)
     out = Path(out)
+    sweep_stale_partials_in(out)
     _check_run_file(out, settings)
 
     seeds = episode_seeds(settings.seed, episodes)
@@ -313,11 +315,8 @@ def run_closed_loop(
             for seed in todo:
                 finished(seed, _worker_episode(settings, seed, out, render_gif))
         elif todo:
-            # spawn: fresh interpreters, so no highway-env class state or torch threads leak in.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(settings,)
-            ) as pool:
+            # Fresh interpreters, so no highway-env class state or torch threads leak in.
+            with process_pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
                 futures = {pool.submit(_worker_episode, settings, seed, out, render_gif): seed for seed in todo}
                 try:
                     for future in as_completed(futures):

@@ -31,11 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_dataset
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.predictions import read_predictions, write_predictions
 from gptdriver.experiments.common import WEIGHED, CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.planners.registry import baseline_names, fit_baseline, planner_spec
@@ -179,6 +181,7 @@ def run_few_shot(
     from gptdriver.experiments.few_shot_report import write_few_shot_report
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     say = echo or (lambda line: None)
     dataset = load_dataset(data)
     train, val = dataset.split("train"), dataset.split("val")
@@ -312,7 +315,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
         plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))
     metrics = _evaluated(val, read_predictions(predictions), config)
-    training_metrics = json.loads((run_dir / runs.METRICS_FILE).read_text())
+    training_metrics = safejson.read(run_dir / runs.METRICS_FILE, "training metrics file")
     complete = status == "done"
     return {
         "method": LANGUAGE_MODEL,

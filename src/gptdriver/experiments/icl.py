@@ -31,6 +31,7 @@ from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
@@ -150,6 +151,7 @@ def run_icl(
     from gptdriver.planners.planning import plan_to_file
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     say = echo or (lambda line: None)
     dataset = load_dataset(data)
     frames = complete_future(dataset.split(config.split))[: config.limit]
@@ -186,11 +188,15 @@ def run_icl(
     results = {}
     for name, method, path in runs:
         with progress_counter(console, f"planning: {name}", len(frames)) as advance:
-            planned, skipped = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
+            outcome = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
         results[name] = evaluate_plans(frames, read_predictions(path), convention=config.convention, collision=config.collision)
         say(
-            f"{name}: planned {planned} frames, {skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
+            f"{name}: planned {outcome.planned} frames, {outcome.skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
             f"collision avg {results[name].collision['avg']:.2f} %, invalid {100 * results[name].invalid_share:.1f} %"
+            + (
+                f"; {len(outcome.transport_failures)} requests failed in transit (counted invalid; rerun to retry them)"
+                if outcome.transport_failures else ""
+            )
         )
 
     report = write_report(out, results, title="In-context learning against fine-tuning").markdown

@@ -9,21 +9,19 @@ each worker decodes with one thread, and the cores are used by running one worke
 :class:`PlannerPool` is itself a :class:`~gptdriver.planners.base.Planner`: each ``plan`` call
 splits its observations into contiguous shards, one per worker, and returns the plans in the
 order given, so whoever writes them (``plan``'s resumable predictions file) sees no difference.
-Workers die with the pool's process, however it ends (Linux: the parent-death signal).
+Workers die with the pool's process, however it ends (:func:`gptdriver.workers.process_pool`).
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import signal
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Observation
 from gptdriver.planners.base import Plan, Planner
+from gptdriver.workers import process_pool
 
 
 def available_cores() -> int:
@@ -45,27 +43,12 @@ def default_workers(device: str, frames: int, batch_size: int) -> int:
     return max(1, min(available_cores(), frames // (batch_size * BATCHES_PER_WORKER)))
 
 
-def die_with_parent() -> None:
-    """Ask the kernel to end this process when its parent dies (Linux; elsewhere nothing)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() == 1:  # the parent died before the request took effect
-        os._exit(1)
-
-
 _planner: Planner | None = None  # the worker process's own planner
 
 
 def _start_worker(load: Callable[[], Planner], threads: int) -> None:
     import torch
 
-    die_with_parent()
     torch.set_num_threads(threads)
     global _planner
     _planner = load()
@@ -100,10 +83,7 @@ class PlannerPool(Planner):
         self.workers = workers
         self.name = name or "planner-pool"
         self.stats = None  # the workers' decoding counters, summed, where their planners keep them
-        # spawn: fresh interpreters, so no torch thread pool or highway-env state is inherited.
-        self._pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker, initargs=(load, threads)
-        )
+        self._pool = process_pool(workers, initializer=_start_worker, initargs=(load, threads))
 
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         observations = list(observations)

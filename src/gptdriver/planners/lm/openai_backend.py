@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import random
+import re
 import threading
 import time
 from collections.abc import Coroutine, Sequence
@@ -34,7 +35,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import ChatPrompt, Completion, TextBackend
+from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, ChatPrompt, Completion, TextBackend
 from gptdriver.planners.lm.ledger import Ledger, LedgerEntry, LedgerSummary, Prices
 
 log = logging.getLogger(__name__)
@@ -97,8 +98,13 @@ def resolve_api_key(base_url: str | None) -> str:
 
 
 def redact(text: str, key: str) -> str:
-    """``text`` with the API key scrubbed out (error messages may quote request headers)."""
-    return text.replace(key, "[redacted]") if key and key != PLACEHOLDER_KEY else text
+    """``text`` with the API key scrubbed out (error messages may quote request headers). A short
+    key (a test's ``x``) goes only where it stands alone, so that it does not eat the x of every word."""
+    if not key or key == PLACEHOLDER_KEY:
+        return text
+    if len(key) >= 8:
+        return text.replace(key, "[redacted]")
+    return re.sub(rf"(?<![\w-]){re.escape(key)}(?![\w-])", "[redacted]", text)
 
 
 def prompt_key(model: str, prompt: ChatPrompt, reasoning: bool) -> str:
@@ -290,6 +296,8 @@ class OpenAIBackend:
             return _Failure(f"connection error: {exc.__cause__ or exc}", retryable=True)
         except openai.APIStatusError as exc:
             status = exc.status_code
+            if getattr(exc, "code", None) == "context_length_exceeded":  # final: the prompt never fits
+                return _Failure(f"{PROMPT_TOO_LONG}: {exc.message}", retryable=False)
             retryable = status in (408, 409, 429) or status >= 500
             return _Failure(exc.message, retryable, _retry_after_seconds(exc.response.headers))
         except openai.APIResponseValidationError as exc:

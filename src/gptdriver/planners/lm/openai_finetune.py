@@ -19,7 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.openai_backend import redact, resolve_api_key
 
 JOB_FILE = "openai_job.json"
@@ -71,10 +73,10 @@ class JobRecord:
 
     @staticmethod
     def load(path: Path) -> "JobRecord":
+        record = safejson.read(path, "fine-tuning record (move it away to start afresh)")
         try:
-            record = json.loads(path.read_text(encoding="utf-8"))
             return JobRecord(**{**record, "settings": FinetuneSettings(**record["settings"])})
-        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        except (KeyError, TypeError) as exc:
             raise GptDriverError(f"{path}: not a fine-tuning record ({exc}); move it away to start afresh") from None
 
 
@@ -118,6 +120,7 @@ def finetune_openai(
     import openai
 
     out = Path(out)
+    sweep_stale_partials_in(out)
     key = resolve_api_key(base_url)
     run = _Run(out, _resume_or_start(out, settings, echo))
     # The SDK's own retries (with backoff) cover rate limits and server errors here.

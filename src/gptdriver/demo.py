@@ -147,7 +147,10 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
 
-def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = 32) -> None:
+PLAN_BATCH = 32  # frames the language model decodes together
+
+
+def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = PLAN_BATCH) -> None:
     """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
     from gptdriver.planners.planning import plan_to_file
 
@@ -184,7 +187,8 @@ def run_demo(
     from gptdriver.evaluation.predictions import read_predictions
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.generation import sampling_for
-    from gptdriver.planners.lm.run import embedded_start, load_language_planner
+    from gptdriver.planners.lm.run import default_device, embedded_start, language_planner_loader, load_language_planner
+    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
     from gptdriver.experiments.figures import draw_auto
@@ -234,8 +238,14 @@ def run_demo(
     _stage(console, 4, "plan the val split with the language model")
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
-    planner = load_language_planner(run_dir, sampling=sampling_for(preset.samples, seed=preset.seed))
-    _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning")
+    sampling = sampling_for(preset.samples, seed=preset.seed)
+    workers = default_workers(default_device(), len(frames), PLAN_BATCH)
+    if workers > 1:  # one planning process per core (see gptdriver.planners.workers)
+        with PlannerPool(language_planner_loader(run_dir, sampling=sampling), workers) as pool:
+            _plan_with_progress(pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH * workers)
+    else:
+        planner = load_language_planner(run_dir, sampling=sampling)
+        _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH)
     lap("plan")
 
     _stage(console, 5, "baselines")

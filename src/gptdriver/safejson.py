@@ -121,19 +121,26 @@ def read(
     error: type[GptDriverError] = GptDriverError,
 ) -> Any:
     """The value of the JSON file at ``path`` (a ``what``: "manifest", "split file", ...)."""
+    data = read_bytes(path, what, max_bytes=limits.max_bytes, error=error)
+    return parse(data, str(path), what=what, limits=limits, error=error)
+
+
+def read_bytes(
+    path: str | Path, what: str, *, max_bytes: int | None = None, error: type[GptDriverError] = GptDriverError
+) -> bytes:
+    """The bytes of the file at ``path`` (a ``what``), every failure a one-line ``error``."""
     path = Path(path)
     try:
         size = path.stat().st_size
-        if size > limits.max_bytes:
-            raise error(f"{path}: {size} bytes, more than the {limits.max_bytes} a {what} may have")
-        data = path.read_bytes()
+        if max_bytes is not None and size > max_bytes:
+            raise error(f"{path}: {size} bytes, more than the {max_bytes} a {what} may have")
+        return path.read_bytes()
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
     except IsADirectoryError:
         raise error(f"{path}: is a directory, expected a {what}") from None
     except OSError as exc:
         raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
-    return parse(data, str(path), what=what, limits=limits, error=error)
 
 
 def field_path(location: tuple) -> str:

@@ -35,7 +35,7 @@ from gptdriver.errors import GptDriverError, GptDriverWarning
 from gptdriver.frames.types import FUTURE_STEPS
 from gptdriver.partials import partial_prefix
 from gptdriver.planners.base import Plan
-from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, validated
+from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, read_bytes, validated
 from gptdriver.sources.gptdriver_cache import load_pickle
 
 # One record is a few kilobytes; a line of megabytes is not a prediction.
@@ -237,14 +237,7 @@ def read_predictions(path: str | Path) -> dict[str, Plan]:
     final newline is what an interrupted writer leaves: it is ignored with a :class:`TornLineWarning`.
     """
     path = Path(path)
-    try:
-        content = path.read_bytes()
-    except FileNotFoundError:
-        raise PredictionFileError(f"{path}: no such predictions file") from None
-    except IsADirectoryError:
-        raise PredictionFileError(f"{path}: is a directory, expected a predictions file") from None
-    except OSError as exc:
-        raise PredictionFileError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    content = read_bytes(path, "predictions file", error=PredictionFileError)
     lines = content.split(b"\n")
     torn_candidate = not content.endswith(b"\n")
     plans: dict[str, Plan] = {}

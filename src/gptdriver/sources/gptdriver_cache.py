@@ -18,6 +18,7 @@ containers, so a hostile file cannot run code.
 
 from __future__ import annotations
 
+import io
 import pickle
 import warnings
 from collections.abc import Mapping
@@ -27,6 +28,7 @@ from pathlib import Path
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.gptdriver_cache import frame_from_cache_entry
 from gptdriver.safejson import read as read_json
+from gptdriver.safejson import read_bytes
 
 SOURCE_NAME = "gptdriver-cache"
 
@@ -59,15 +61,9 @@ class _ArraysOnlyUnpickler(pickle.Unpickler):
 def load_pickle(path: str | Path, what: str = "pickle"):
     """Load a pickle of numpy arrays and containers; every failure is a one-line GptDriverError."""
     path = Path(path)
+    data = read_bytes(path, what)
     try:
-        with open(path, "rb") as handle:
-            return _ArraysOnlyUnpickler(handle).load()
-    except FileNotFoundError:
-        raise GptDriverError(f"{path}: no such {what}") from None
-    except IsADirectoryError:
-        raise GptDriverError(f"{path}: is a directory, expected a {what}") from None
-    except OSError as exc:
-        raise GptDriverError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+        return _ArraysOnlyUnpickler(io.BytesIO(data)).load()
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError, IndexError) as exc:
         raise GptDriverError(f"{path}: corrupt or truncated {what} ({type(exc).__name__}: {exc})") from None
 

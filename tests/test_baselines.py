@@ -173,12 +173,15 @@ def test_lane_velocity_fails_frames_without_a_route_and_says_why():
 
 
 def test_registry_names_and_makes_every_baseline():
-    assert baseline_names() == ["constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp"]
+    assert baseline_names() == [
+        "constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp", "memory"
+    ]
     assert set(baseline_names()) <= set(planner_names())
     for name in baseline_names():
         planner = make_planner(name)
         assert isinstance(planner, Planner) and planner.name == name
-        assert planner_spec(name).trainable == name.endswith("-mlp")
+        assert planner_spec(name).trainable == (name.endswith("-mlp") or name == "memory")
+        assert planner_spec(name).epochs == name.endswith("-mlp")  # only the MLPs take seed and max_epochs
 
 
 def test_registry_rejects_unknown_names_and_bad_settings():

@@ -768,15 +768,21 @@ def baseline(
         help="constant-velocity (v*t), constant-acceleration (from the ego history, never reversing), "
         "lane-velocity (the current speed along the map's route centreline; frames without a map fail), "
         "ego-mlp (AD-MLP: ego history, state and command), object-mlp (ego-mlp plus the 8 nearest "
-        "objects and their predicted futures) or context-mlp (object-mlp plus the map's route: the lane-following "
-        "rollout and the nearest lanes' offsets).",
+        "objects and their predicted futures), context-mlp (object-mlp plus the map's route: the lane-following "
+        "rollout and the nearest lanes' offsets) or memory (what the human drove in the most similar train "
+        "moment by ego status, never of the frame's own scene; --k K averages the K nearest).",
     ),
     data: Path = typer.Option(..., "--data", help="Dataset directory (made by simulate or import)."),
     out: Path = typer.Option(..., "--out", help="Predictions file to write (JSON lines, one plan per frame)."),
     split: str = typer.Option("val", "--split", help="Split to predict ('all' for every frame)."),
     train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on."),
-    save: Path | None = typer.Option(None, "--save", help="Save the trained MLP here (config.json + model.safetensors)."),
-    load: Path | None = typer.Option(None, "--load", help="Plan with an MLP saved by --save instead of training one."),
+    save: Path | None = typer.Option(
+        None, "--save", help="Save the trained MLP (config.json + model.safetensors) or the memory (config.json + memory.*) here."
+    ),
+    load: Path | None = typer.Option(None, "--load", help="Plan with a model saved by --save instead of training one."),
+    k: int | None = typer.Option(
+        None, "--k", min=1, help="memory: plan with the mean future of the K nearest experiences (default 1: the nearest alone)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed for weights, batches and the held-out scenes."),
     epochs: int | None = typer.Option(
         None, "--epochs", min=1, help="Most training epochs (default 200); early stopping may end sooner."
@@ -797,6 +803,8 @@ def baseline(
         raise GptDriverError("--save and --load exclude each other: --load plans with a model that is already trained")
     if (save or load) and not trainable:
         raise GptDriverError(f"{name} has nothing to train, save or load; drop --save/--load")
+    if k is not None and name != "memory":
+        raise GptDriverError(f"--k is the memory baseline's; {name} takes no K")
     dataset = load_dataset(data)
     frames = dataset.split(split)
     if not frames:
@@ -805,11 +813,13 @@ def baseline(
         planner = load_planner(load)
         if planner.name != name:
             raise GptDriverError(f"{load} holds a {planner.name!r} model, not {name!r}")
+        if k is not None:
+            planner.config = planner.config.model_copy(update={"k": k})
     else:
         train_frames = dataset.split(train_split) if trainable else []
         if trainable and not train_frames:
             raise GptDriverError(f"{data}: training split {train_split!r} is empty; {name} has nothing to learn from")
-        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True)
+        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True, settings={} if k is None else {"k": k})
     summary = getattr(planner, "training", None)
     if summary is not None and not load:
         console.print(

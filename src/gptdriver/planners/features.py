@@ -30,9 +30,19 @@ from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, HISTORY_STEPS, Co
 _COMMANDS = len(Command)
 _CLASSES = list(OccupancyClass)
 
-# history (past rows only; the last row is always the origin), velocity, acceleration, yaw rate,
-# CAN speed + flag, steering curvature + flag, command one-hot.
-EGO_FEATURES = 2 * HISTORY_STEPS + 2 + 2 + 1 + 2 + 2 + _COMMANDS
+# The ego-status columns, group by group in order: history (past rows only; the last row is
+# always the origin), velocity, acceleration, yaw rate, CAN speed + flag, steering curvature +
+# flag, command one-hot.
+EGO_FEATURE_GROUPS = {
+    "history": 2 * HISTORY_STEPS,
+    "velocity": 2,
+    "acceleration": 2,
+    "yaw_rate": 1,
+    "can_speed": 2,
+    "steering": 2,
+    "command": _COMMANDS,
+}
+EGO_FEATURES = sum(EGO_FEATURE_GROUPS.values())
 # position, velocity, length + width, cos/sin yaw, class one-hot, predicted future, its mask, present.
 OBJECT_FEATURES = 2 + 2 + 2 + 2 + len(_CLASSES) + 2 * FUTURE_STEPS + FUTURE_STEPS + 1
 # rollout + flag, nearest left lane offset + flag, nearest right lane offset + flag.

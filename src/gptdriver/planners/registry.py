@@ -23,12 +23,14 @@ CONFIG_FILE = "config.json"
 
 @dataclass(frozen=True)
 class PlannerSpec:
-    """A registered planner: where its class lives, whether it learns, whether it is a baseline."""
+    """A registered planner: where its class lives, whether it learns, whether it is a baseline, and
+    whether its training runs in seeded epochs (it then takes ``seed`` and ``max_epochs``)."""
 
     name: str
     entry_point: str
     trainable: bool = False
     baseline: bool = False
+    epochs: bool = False
 
     def load_class(self) -> type[Planner]:
         module_name, _, attribute = self.entry_point.partition(":")
@@ -38,11 +40,15 @@ class PlannerSpec:
 _REGISTRY: dict[str, PlannerSpec] = {}
 
 
-def register_planner(name: str, entry_point: str, *, trainable: bool = False, baseline: bool = False) -> None:
-    """Register a planner class under ``name``; registering a name twice is a bug."""
+def register_planner(
+    name: str, entry_point: str, *, trainable: bool = False, baseline: bool = False, epochs: bool | None = None
+) -> None:
+    """Register a planner class under ``name``; registering a name twice is a bug. ``epochs``
+    defaults to ``trainable``: a learner that trains otherwise (a memory) says ``epochs=False``."""
     if name in _REGISTRY and _REGISTRY[name].entry_point != entry_point:
         raise ValueError(f"planner {name!r} is already registered as {_REGISTRY[name].entry_point}")
-    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline)
+    epochs = trainable if epochs is None else epochs
+    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline, epochs=epochs)
 
 
 def planner_spec(name: str) -> PlannerSpec:
@@ -69,20 +75,31 @@ def make_planner(name: str, **kwargs) -> Planner:
 
 
 def fit_baseline(
-    name: str, frames: Sequence[Frame], *, seed: int = 0, max_epochs: int | None = None, progress: bool = False
+    name: str,
+    frames: Sequence[Frame],
+    *,
+    seed: int = 0,
+    max_epochs: int | None = None,
+    progress: bool = False,
+    settings: dict | None = None,
 ) -> Planner:
     """A baseline ready to plan: analytic ones as they are, learned ones trained on ``frames``.
 
     Every caller (CLI, demo, experiments) trains the baselines this one way, so they compare alike.
+    ``settings`` go to the planner's constructor beside the seed and epochs (e.g. the memory's k).
     """
     spec = planner_spec(name)
     if not spec.baseline:
         raise GptDriverError(f"{name!r} is not a baseline; baselines: {', '.join(baseline_names())}")
+    settings = dict(settings or {})
     if not spec.trainable:
-        return make_planner(name)
+        return make_planner(name, **settings)
     if not frames:
         raise GptDriverError(f"{name} needs training frames, and the training split is empty")
-    settings = {"seed": seed} if max_epochs is None else {"seed": seed, "max_epochs": max_epochs}
+    if spec.epochs:
+        settings["seed"] = seed
+        if max_epochs is not None:
+            settings["max_epochs"] = max_epochs
     return make_planner(name, **settings).fit(frames, progress=progress)
 
 
@@ -118,4 +135,5 @@ register_planner("lane-velocity", "gptdriver.planners.baselines:LaneVelocityPlan
 register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=True, baseline=True)
 register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)
 register_planner("context-mlp", "gptdriver.planners.mlp:ContextMLPPlanner", trainable=True, baseline=True)
+register_planner("memory", "gptdriver.planners.memory:MemoryPlanner", trainable=True, baseline=True, epochs=False)
 register_planner("language-model", "gptdriver.planners.lm.planner:LanguageModelPlanner", trainable=True)

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
-from gptdriver.experiments.exemplars import InContextPlanner, exemplar_pairs, select_exemplars, standardised
+from gptdriver.experiments.exemplars import InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.features import ego_features
 from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.planners.memory import key_scale
 from gptdriver.testing import make_frame
 from gptdriver.testing.fake_backend import FixedAnswerBackend
 
@@ -32,6 +33,11 @@ def pool_and_queries(n_pool=40, n_queries=9, seed=3):
     return pool, queries
 
 
+def standardised(pool, queries):
+    mean, spread = key_scale(pool)
+    return (pool - mean) / spread, (queries - mean) / spread
+
+
 def brute_force_nearest(pool, queries, k):
     pool_x, query_x = standardised(
         ego_features([f.observation for f in pool]).astype(np.float64),
@@ -48,6 +54,38 @@ def test_nearest_returns_the_truly_nearest_frames_in_order():
     chosen = select_exemplars([q.observation for q in queries], pool, 5, "nearest")
     assert chosen.shape == (9, 5)
     np.testing.assert_array_equal(chosen, brute_force_nearest(pool, queries, 5))
+
+
+def selection_before_the_index(queries, pool, k):
+    """The nearest selection as it was before it used the memory's index: one (queries, pool) block
+    of squared distances |q|^2 + |p|^2 - 2 q.p, argpartition, then ordered with ties by pool index."""
+    scene_codes = {scene: code for code, scene in enumerate(sorted({f.scene_id for f in pool} | {q.scene_id for q in queries}))}
+    pool_scenes = np.array([scene_codes[f.scene_id] for f in pool])
+    query_scenes = np.array([scene_codes[q.scene_id] for q in queries])
+    pool_x, query_x = standardised(ego_features([f.observation for f in pool]).astype(np.float64), ego_features(queries).astype(np.float64))
+    distances = np.einsum("nd,nd->n", query_x, query_x)[:, None] + np.einsum("md,md->m", pool_x, pool_x)[None, :] - 2.0 * query_x @ pool_x.T
+    distances = np.maximum(distances, 0.0)
+    distances[query_scenes[:, None] == pool_scenes[None, :]] = np.inf
+    candidates = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    rows = np.arange(len(queries))[:, None]
+    order = np.lexsort((candidates, distances[rows, candidates]), axis=1)
+    return candidates[rows, order][:, :k]
+
+
+def test_nearest_selects_as_before_it_used_the_memory_index():
+    # 120 train frames in 30 scenes, queried by 20 val frames and by the train frames themselves.
+    pool, queries = pool_and_queries(n_pool=120, n_queries=20, seed=11)
+    for asking in ([q.observation for q in queries], [f.observation for f in pool]):
+        for k in (1, 4, 16):
+            np.testing.assert_array_equal(select_exemplars(asking, pool, k), selection_before_the_index(asking, pool, k))
+
+
+def test_exact_ties_go_to_the_earlier_pool_frame():
+    # Stationary frames share one key to the bit. The index breaks their ties by pool order, as
+    # documented (the block formula above let BLAS rounding decide between such twins).
+    pool = [make_frame(token=f"still{i}", scene_id=f"s{i}", speed=0.0) for i in range(6)] + [make_frame(token="moving", scene_id="m", speed=9.0)]
+    chosen = select_exemplars([make_frame(token="q", scene_id="s2", speed=0.0).observation], pool, 4)
+    assert chosen.tolist() == [[0, 1, 3, 4]]
 
 
 def test_nearest_normalises_features_so_no_one_feature_dominates():

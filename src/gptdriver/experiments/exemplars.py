@@ -3,7 +3,8 @@
 ``nearest`` follows Agent-Driver's memory: each observation's ego status (past positions, velocity,
 acceleration, yaw rate, CAN data, mission command: :func:`gptdriver.planners.features.ego_features`)
 is standardised by the pool's mean and spread, and the k pool frames nearest in Euclidean distance
-are the exemplars, nearest first (ties by pool order). ``random`` draws k distinct pool frames with
+are the exemplars, nearest first (ties by pool order). They are found through the experience
+memory's exact index (:class:`gptdriver.planners.memory.NearestKeys`) with unit weights. ``random`` draws k distinct pool frames with
 a generator seeded by the run seed and the frame's token, so a frame gets the same exemplars
 however the run is batched or resumed.
 
@@ -25,18 +26,9 @@ from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.planners.features import ego_features
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
+from gptdriver.planners.memory import NearestKeys, key_scale
 
 SELECTIONS = ("nearest", "random")
-_QUERY_CHUNK = 512  # queries per distance block: (512, pool) float64 at a time
-
-
-def standardised(pool: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both feature blocks scaled by the pool's per-column mean and standard deviation; constant
-    columns keep scale 1 (they cannot tell frames apart)."""
-    mean = pool.mean(axis=0)
-    spread = pool.std(axis=0)
-    spread = np.where(spread > 1e-12, spread, 1.0)
-    return (pool - mean) / spread, (queries - mean) / spread
 
 
 def select_exemplars(
@@ -62,22 +54,10 @@ def select_exemplars(
     if selection == "random":
         return np.stack([_random_choice(q.token, np.flatnonzero(pool_scenes != s), k, seed) for q, s in zip(queries, query_scenes)])
 
-    pool_features, query_features = standardised(
-        ego_features([f.observation for f in pool]).astype(np.float64), ego_features(queries).astype(np.float64)
-    )
-    pool_norms = np.einsum("md,md->m", pool_features, pool_features)
-    chosen = np.empty((len(queries), k), dtype=np.int64)
-    for start in range(0, len(queries), _QUERY_CHUNK):
-        block = query_features[start : start + _QUERY_CHUNK]
-        # Squared distances |q|^2 + |p|^2 - 2 q.p, one (chunk, pool) matrix at a time.
-        distances = np.einsum("nd,nd->n", block, block)[:, None] + pool_norms[None, :] - 2.0 * block @ pool_features.T
-        distances = np.maximum(distances, 0.0)
-        distances[query_scenes[start : start + _QUERY_CHUNK, None] == pool_scenes[None, :]] = np.inf
-        candidates = np.argpartition(distances, k - 1, axis=1)[:, :k] if k < len(pool) else np.tile(np.arange(len(pool)), (len(block), 1))
-        # Order the k by distance, ties by pool index, so the choice never depends on argpartition.
-        rows = np.arange(len(block))[:, None]
-        order = np.lexsort((candidates, distances[rows, candidates]), axis=1)
-        chosen[start : start + len(block)] = candidates[rows, order][:, :k]
+    pool_features = ego_features([f.observation for f in pool]).astype(np.float64)
+    mean, spread = key_scale(pool_features)
+    index = NearestKeys((pool_features - mean) / spread, pool_scenes)
+    chosen, _ = index.search((ego_features(queries).astype(np.float64) - mean) / spread, query_scenes, k)
     return chosen
 
 

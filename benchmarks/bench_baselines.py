@@ -36,7 +36,7 @@ def main() -> None:
     print(f"{'planner':<24}{'train s':>8}{'epochs':>8}  {'UniAD L2 1/2/3 s':<20}{'ST-P3 L2 1/2/3/avg':<26}{'vs CV':>6}")
     reference = None
     for name in baseline_names():
-        for loss in args.losses if planner_spec(name).trainable else [None]:
+        for loss in args.losses if planner_spec(name).epochs else [None]:
             started = time.perf_counter()
             if loss is None:
                 planner = fit_baseline(name, train)

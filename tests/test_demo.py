@@ -27,7 +27,9 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
         assert (out / name).exists(), name
     assert len(list((out / "figures").glob("*.png"))) >= 1
     planners = set(result.metrics)
-    assert planners == {"gpt-driver", "constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp"}
+    assert planners == {
+        "gpt-driver", "constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp", "memory"
+    }
     frames = {m["frames"] for m in result.metrics.values()}
     assert len(frames) == 1  # every planner is scored on the same frames
     lm = result.metrics["gpt-driver"]

@@ -301,3 +301,23 @@ def test_info_counts_meta_actions(dataset_dir, capsys):
         "MOVE FORWARD WITH A CONSTANT SPEED": N_SCENES * FRAMES_PER_SCENE - 1,
         "(incomplete future)": 1,
     }
+
+
+def test_prompt_and_tokens_with_the_memory_section(dataset_dir, capsys):
+    from gptdriver.dataset import load_dataset
+    from gptdriver.language.lookup import pick_frame
+    from gptdriver.language.prompts import MEMORY_LINE
+    from gptdriver.planners.memory import ExperienceMemory
+
+    dataset = load_dataset(dataset_dir)
+    frame = pick_frame(dataset, index=0, split="val")
+    memory = ExperienceMemory.build(dataset.split("train"))
+    future, action = memory.experiences(frame.observation, 1)[0]
+    code, stdout, _ = _run(capsys, "prompt", dataset_dir, "--index", 0, "--split", "val", "--memory", 1)
+    assert code == 0
+    lines = [line for line in stdout.splitlines() if line.startswith(MEMORY_LINE)]
+    assert lines == [f"{MEMORY_LINE} [{', '.join(f'({x:.2f},{y:.2f})' for x, y in future)}] ({action})"]
+    code, stdout, _ = _run(capsys, "tokens", dataset_dir, "--index", 0, "--split", "val", "--memory", 2)
+    assert code == 0 and "│ Experience Memory " in stdout  # a row of its own in the section table
+    code, _, stderr = _run(capsys, "prompt", dataset_dir, "--index", 0, "--memory", -1)
+    assert code != 0 and "--memory" in stderr and "greater than or equal to 0" in stderr

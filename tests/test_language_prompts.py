@@ -346,3 +346,52 @@ def test_map_section_adds_the_route_rollout_and_adjacent_lanes_before_the_goal()
     lone = RoadMap(lanes=(Lane("a", np.array([[10.0, -5.0], [10.0, 50.0]]), 3.5),))
     routeless = PromptEncoder(PromptConfig(map_section=True)).user_message(make_frame(road_map=lone).observation)
     assert f"{ROUTE_LINE} unknown\n{ADJACENT_LINE} [10.00]\n" in routeless
+
+
+def test_memory_off_leaves_the_paper_prompt_byte_for_byte_unchanged(cache_frame):
+    def never_asked(observation, k):
+        raise AssertionError("the memory was read with the memory section off")
+
+    encoder = PromptEncoder(PromptConfig(memory_k=0), experiences=never_asked)
+    assert encoder.user_message(cache_frame.observation) == EXPECTED_USER
+    assert encoder.system_message() == PromptEncoder().system_message()
+    assert "Experience Memory" not in encoder.system_message()
+
+
+def test_memory_section_lists_the_past_scenes_before_the_goal_and_numbers_its_input():
+    from gptdriver.language.prompts import MEMORY_LINE, MEMORY_SECTION, MISSION_GOAL_SECTION
+    from gptdriver.testing.factory import straight_road_map
+
+    asked = []
+
+    def experiences(observation, k):
+        asked.append((observation.token, k))
+        return [(np.column_stack([np.zeros(6), 4.0 * np.arange(1, 7)]), "MOVE FORWARD WITH A CONSTANT SPEED"),
+                (np.column_stack([np.full(6, -0.5), 3.0 * np.arange(1, 7)]), "CHANGE LANE TO LEFT WITH A DECELERATION")][:k]
+
+    observation = make_frame(token="now", speed=8.0, road_map=straight_road_map()).observation
+    for map_section in (False, True):
+        plain = PromptEncoder(PromptConfig(map_section=map_section)).user_message(observation)
+        encoder = PromptEncoder(PromptConfig(map_section=map_section, memory_k=2), experiences)
+        lines = encoder.user_message(observation).splitlines()
+        start = lines.index(MEMORY_SECTION)
+        assert lines[start + 1] == (
+            f"{MEMORY_LINE} [(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)] "
+            "(MOVE FORWARD WITH A CONSTANT SPEED)"
+        )
+        assert lines[start + 2].startswith(f"{MEMORY_LINE} [(-0.50,3.00),") and lines[start + 2].endswith("(CHANGE LANE TO LEFT WITH A DECELERATION)")
+        assert lines[start + 3].startswith(MISSION_GOAL_SECTION)
+        assert lines[:start] + lines[start + 3 :] == plain.splitlines()  # nothing else changes
+        system = encoder.system_message()
+        assert ("6. Experience Memory:" if map_section else "5. Experience Memory:") in system
+        assert system.replace(system[system.index(f"{5 + map_section}. Experience") :].split("\n")[0] + "\n", "") == (
+            PromptEncoder(PromptConfig(map_section=map_section)).system_message()
+        )
+    assert asked == [("now", 2), ("now", 2)]
+
+
+def test_memory_section_errors():
+    with pytest.raises(GptDriverError, match="0 or more past scenes"):
+        PromptConfig(memory_k=-1)
+    with pytest.raises(GptDriverError, match="needs an experience memory"):
+        PromptEncoder(PromptConfig(memory_k=1))

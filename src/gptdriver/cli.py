@@ -546,6 +546,10 @@ _ACCELERATION_HINT = typer.Option(
 _MAP = typer.Option(
     False, "--map", help="Add the map section: the route's lane-following rollout and the adjacent lanes' offsets (not in the paper)."
 )
+_MEMORY = typer.Option(
+    0, "--memory", min=0, help="Add the K past scenes of the dataset's train split most similar by ego status (never the "
+    "frame's own scene) and what the human drove in each (Agent-Driver's memory; not in the paper).",
+)
 _DECIMALS = typer.Option(
     2, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 (not in the paper)."
 )
@@ -572,9 +576,17 @@ def _prompt_encoder(
     acceleration_hint: bool,
     decimals: int,
     map_section: bool,
+    memory_k: int = 0,
+    dataset=None,
 ):
+    """The prompt encoder of the prompt options; ``--memory K`` remembers ``dataset``'s train split."""
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
+    experiences = None
+    if memory_k:
+        from gptdriver.planners.memory import ExperienceMemory
+
+        experiences = ExperienceMemory.build(dataset.split("train")).experiences
     return PromptEncoder(
         PromptConfig(
             perception_range_m=perception_range,
@@ -586,7 +598,9 @@ def _prompt_encoder(
             acceleration_hint=acceleration_hint,
             decimals=decimals,
             map_section=map_section,
-        )
+            memory_k=memory_k,
+        ),
+        experiences,
     )
 
 
@@ -677,6 +691,7 @@ def prompt(
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
     map_section: bool = _MAP,
+    memory: int = _MEMORY,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -684,10 +699,11 @@ def prompt(
     from gptdriver.language.chat import build_chat, chat_prompt
     from gptdriver.language.lookup import pick_frame
 
-    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    dataset = load_dataset(data)
+    frame = pick_frame(dataset, index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals, map_section,
+        acceleration_hint, decimals, map_section, memory, dataset,
     )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
@@ -719,6 +735,7 @@ def tokens(
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
     map_section: bool = _MAP,
+    memory: int = _MEMORY,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -732,10 +749,11 @@ def tokens(
     from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
 
     text_tokenizer = load_tokenizer(tokenizer)
-    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    dataset = load_dataset(data)
+    frame = pick_frame(dataset, index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals, map_section,
+        acceleration_hint, decimals, map_section, memory, dataset,
     )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")

@@ -32,10 +32,21 @@ mission goal, in the same style::
 the 6 waypoints of driving at the current speed along the route's centreline, and the x offsets of
 the centrelines of the nearest lane on each side that runs the ego's way (negative: left; a side
 without one is left out). A frame without a map, or without a route, says ``unknown``.
+
+``PromptConfig(memory_k=K)`` (``--memory K``, not in the paper; Agent-Driver's experience memory)
+adds the K most similar past scenes, nearest first, and what the human drove there::
+
+    Experience Memory:
+     - A similar past scene: the human drove [(0.00,4.10), ..., (0.10,24.90)] (MOVE FORWARD WITH A CONSTANT SPEED)
+
+The encoder then needs ``experiences``: a function of (observation, K) giving K (future, meta
+action) pairs, the future (6, 2) in the ego frame, metres (an
+:class:`~gptdriver.planners.memory.ExperienceMemory`'s ``experiences``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -60,16 +71,20 @@ SystemVariant = Literal["full", "short"]
 SYSTEM_VARIANTS: tuple[str, ...] = ("full", "short")
 
 MAP_SECTION = "Map:"
+MEMORY_SECTION = "Experience Memory:"
 MISSION_GOAL_SECTION = "Mission Goal:"
 # Section headers of the user message, in order (the token inspector splits on them; the map
-# section is there only with --map).
+# section is there only with --map, the memory only with --memory).
 USER_SECTIONS: tuple[str, ...] = (
     "Perception and Prediction:",
     "Ego-States:",
     "Historical Trajectory (last 2 seconds):",
     MAP_SECTION,
+    MEMORY_SECTION,
     MISSION_GOAL_SECTION,
 )
+# (observation, k) -> k (future (6, 2) ego frame metres, meta-action text) pairs, nearest first.
+Experiences = Callable[[Observation, int], Sequence[tuple[np.ndarray, str]]]
 
 _ROLE = (
     "**Autonomous Driving Planner**\n"
@@ -95,8 +110,13 @@ _INPUTS = (
 )
 
 _MAP_INPUT = (
-    "5. Map: where following your route's lane at your current speed takes you in 3 seconds, and the "
+    "{number}. Map: where following your route's lane at your current speed takes you in 3 seconds, and the "
     "lateral offsets of the nearest lanes beside you (negative: left).\n"
+)
+
+_MEMORY_INPUT = (
+    "{number}. Experience Memory: the past scenes most similar to yours and the trajectory the human drove "
+    "in each, for reference.\n"
 )
 
 _TASK_REASONING = (
@@ -168,6 +188,8 @@ class PromptConfig:
         digit-level tokenizer).
     map_section: add the map section (the route's lane-following rollout and the adjacent lanes'
         offsets; see the module docstring). Not in the paper; off by default.
+    memory_k: add this many past scenes from an experience memory (see the module docstring); 0,
+        the default, adds none.
     """
 
     perception_range_m: float = 20.0
@@ -179,6 +201,7 @@ class PromptConfig:
     acceleration_hint: bool = False
     decimals: int = formatting.DECIMALS
     map_section: bool = False
+    memory_k: int = 0
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -191,14 +214,22 @@ class PromptConfig:
             raise GptDriverError("answer offsets are relative to the motion hint; turn the motion hint on too")
         if self.decimals not in formatting.DECIMAL_CHOICES:
             raise GptDriverError(f"numbers are written with 1 or 2 decimals, got {self.decimals!r}")
+        if not isinstance(self.memory_k, int) or self.memory_k < 0:
+            raise GptDriverError(f"the memory section holds 0 or more past scenes, got {self.memory_k!r}")
 
 
 class PromptEncoder:
-    """Writes the system message and per-frame user messages for one :class:`PromptConfig`."""
+    """Writes the system message and per-frame user messages for one :class:`PromptConfig`.
 
-    def __init__(self, config: PromptConfig | None = None):
+    experiences: where the memory section's past scenes come from; required when ``memory_k`` > 0.
+    """
+
+    def __init__(self, config: PromptConfig | None = None, experiences: Experiences | None = None):
         self.config = config or PromptConfig()
         self._custom_system = _read_system_prompt(self.config.system_prompt_path)
+        if self.config.memory_k and experiences is None:
+            raise GptDriverError("the memory section needs an experience memory to read past scenes from")
+        self.experiences = experiences
 
     def system_message(self, reasoning: bool = True) -> str:
         """The fixed context. ``reasoning`` False describes the trajectory-only output."""
@@ -211,7 +242,10 @@ class PromptEncoder:
         unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
-        inputs = _INPUTS.format(unknown_note=unknown_note) + (_MAP_INPUT if self.config.map_section else "")
+        extra_inputs = [text for text, on in ((_MAP_INPUT, self.config.map_section), (_MEMORY_INPUT, self.config.memory_k)) if on]
+        inputs = _INPUTS.format(unknown_note=unknown_note) + "".join(
+            text.format(number=number) for number, text in enumerate(extra_inputs, start=5)
+        )
         return _ROLE + _CONTEXT + inputs + task + output + offsets_note
 
     def trajectory_origin(self, observation: Observation) -> np.ndarray | None:
@@ -230,9 +264,17 @@ class PromptEncoder:
                 _motion_hint_section(observation, decimals) if self.config.motion_hint else "",
                 _acceleration_hint_section(observation, decimals) if self.config.acceleration_hint else "",
                 map_section(observation, decimals) if self.config.map_section else "",
+                self._memory_section(observation) if self.config.memory_k else "",
                 f"{MISSION_GOAL_SECTION} {observation.command.value}\n",
             ]
         )
+
+    def _memory_section(self, observation: Observation) -> str:
+        lines = [
+            f"{MEMORY_LINE} {formatting.point_list(future, self.config.decimals)} ({action})\n"
+            for future, action in self.experiences(observation, self.config.memory_k)
+        ]
+        return f"{MEMORY_SECTION}\n" + "".join(lines)
 
     def _perception_section(self, observation: Observation) -> str:
         objects = observation.objects
@@ -290,6 +332,7 @@ def _acceleration_hint_section(observation: Observation, decimals: int) -> str:
     return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
 
 
+MEMORY_LINE = " - A similar past scene: the human drove"
 ROUTE_LINE = " - Route Lane-Following (next 3 seconds):"
 ADJACENT_LINE = " - Adjacent Lanes (lateral offsets):"
 

@@ -26,7 +26,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +48,9 @@ MEMORY_FORMAT_VERSION = 1
 NO_SCENE = -1  # scene code of a query whose scene has no experience in the memory
 
 _QUERY_CHUNK = 512  # queries re-ranked at a time: (512, candidates, features) float64
+# Fewer queries than this search on one OpenMP thread: waking faiss's threads cost 16 ms a query
+# on a busy 2-core machine, against 0.4 ms on one (docs/memory.md).
+_ONE_THREAD_QUERIES = 64
 # faiss ranks in float32. Its squared distances are trusted to within this share of
 # |query|^2 + max |key|^2 (float32 carries ~6e-8; the sums over ~20 columns stay well inside).
 _FLOAT32_TOLERANCE = 1e-5
@@ -136,7 +140,8 @@ class NearestKeys:
         return np.where(known, self.scene_sizes[np.where(known, query_scenes, 0)], 0)
 
     def _search_rows(self, queries: np.ndarray, scenes: np.ndarray, k: int, fetch: int) -> tuple[np.ndarray, np.ndarray]:
-        index_squared, candidates = self.index.search(queries.astype(np.float32), fetch)  # (m, fetch), ascending
+        with _faiss_threads(1 if len(queries) < _ONE_THREAD_QUERIES else None):
+            index_squared, candidates = self.index.search(queries.astype(np.float32), fetch)  # (m, fetch), ascending
         exact = np.einsum("mfd,mfd->mf", *(2 * [self.keys[candidates] - queries[:, None, :]]))
         exact[self.scenes[candidates] == scenes[:, None]] = np.inf
         chosen, chosen_squared = _first_k(exact, candidates, k)
@@ -150,6 +155,20 @@ class NearestKeys:
             row_chosen, row_squared = _first_k(distances[None], np.arange(len(self.keys))[None], k)
             chosen[row], chosen_squared[row] = row_chosen[0], row_squared[0]
         return chosen, chosen_squared
+
+
+@contextmanager
+def _faiss_threads(threads: int | None) -> Iterator[None]:
+    """faiss's OpenMP threads set to ``threads`` inside (None: as they are), restored after."""
+    import faiss
+
+    before = faiss.omp_get_max_threads()
+    if threads is not None:
+        faiss.omp_set_num_threads(threads)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 def _first_k(distances: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -240,6 +259,11 @@ class ExperienceMemory:
             return Recall(np.zeros((0, k), dtype=np.int64), np.zeros((0, k)))
         indices, distances = self.index.search(self.scaled(ego_features(observations)), self.query_scenes(observations), k)
         return Recall(indices, distances)
+
+    def experiences(self, observation: Observation, k: int) -> list[tuple[np.ndarray, str]]:
+        """The k experiences nearest one observation as (future (6, 2), meta action) pairs, nearest
+        first: what the prompt's memory section reads (:class:`~gptdriver.language.prompts.PromptEncoder`)."""
+        return [(self.futures[j], self.meta_actions[j]) for j in self.retrieve([observation], k).indices[0]]
 
     # -- saving and loading ------------------------------------------------------------------
 

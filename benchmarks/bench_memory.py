@@ -1,0 +1,160 @@
+"""The experience memory: its index's build and query time at 30k and 300k entries, and the
+memory baseline against constant velocity and the ego MLP.
+
+    .venv/bin/python benchmarks/bench_memory.py [--sizes 30000 300000] [--queries 2000] [--keys kinematic|gaussian]
+    .venv/bin/python benchmarks/bench_memory.py --data runs/maps/all runs/maps/ngsim [--seed 0] [--resamples 2000]
+
+The keys are synthetic ego statuses with the layout of ``ego_features``: a speed, acceleration
+and yaw rate per entry give the past positions through a constant-turn-rate model (plus 5 cm of
+noise), half the entries carry CAN data, and the mission command is drawn at random; entries
+come in scenes of 200 (``--keys gaussian``: independent standard normal columns instead, the
+worst case for a tree). They are standardised as the memory does. Each size is measured for:
+
+* build: the index over every key (faiss's flat L2 index here; the memory recomputes it on load);
+* val queries: entries of no scene in the memory, k = 1 and k = 16;
+* train queries: entries of the memory itself, each excluding its own scene's 200 entries;
+* one query alone (closed-loop planning asks one frame at a time), median of 50;
+
+against the exact numpy scan that the ICL exemplar selection used before (a (512, N) block of
+squared distances at a time, float64), and scikit-learn's KD tree where scikit-learn is installed
+(it is not a dependency; ``pip install scikit-learn`` to compare). Times are wall seconds on this
+machine, single process.
+
+``--data DIR...`` trains the ego MLP (``--seed``) and builds the memory on each dataset's train
+split, then prints UniAD L2 and collision on its val split for constant velocity, the ego MLP,
+the memory's nearest experience (k = 1) and the mean of its 16 nearest, overall and by command,
+with each planner's difference to constant velocity in average L2 (95 % scene bootstrap; the
+helpers of ``bench_maps.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from gptdriver.planners.memory import NO_SCENE, NearestKeys, key_scale
+
+SCENE_SIZE = 200
+
+
+def synthetic_keys(count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 20) float64 ego-status keys in ``ego_features``' column order."""
+    speed, acceleration, yaw_rate = rng.uniform(0, 30, count), rng.normal(0, 1.5, count), rng.normal(0, 0.08, count)
+    times = 0.5 * np.arange(-4, 0)  # the four past rows, seconds
+    heading = yaw_rate[:, None] * times[None, :]
+    travelled = speed[:, None] * times + 0.5 * acceleration[:, None] * times**2
+    history = np.stack([travelled * np.sin(heading), travelled * np.cos(heading)], axis=-1).reshape(count, 8)
+    history += rng.normal(0, 0.05, history.shape)
+    has_can = rng.random(count) < 0.5
+    return np.column_stack(
+        [
+            history,
+            np.zeros(count), speed,
+            rng.normal(0, 0.3, count), acceleration,
+            yaw_rate,
+            np.where(has_can, speed, 0.0), has_can,
+            np.where(has_can, yaw_rate / np.maximum(speed, 1.0), 0.0), has_can,
+            np.eye(3)[rng.integers(0, 3, count)],
+        ]
+    )
+
+
+def numpy_scan(keys: np.ndarray, scenes: np.ndarray, queries: np.ndarray, query_scenes: np.ndarray, k: int) -> np.ndarray:
+    """The exact block scan the exemplar selection used before the index: (M, k) indices."""
+    norms = np.einsum("nd,nd->n", keys, keys)
+    chosen = np.empty((len(queries), k), dtype=np.int64)
+    for start in range(0, len(queries), 512):
+        block = queries[start : start + 512]
+        distances = np.einsum("md,md->m", block, block)[:, None] + norms[None, :] - 2.0 * block @ keys.T
+        distances[query_scenes[start : start + 512, None] == scenes[None, :]] = np.inf
+        candidates = np.argpartition(distances, k - 1, axis=1)[:, :k]
+        rows = np.arange(len(block))[:, None]
+        chosen[start : start + len(block)] = candidates[rows, np.lexsort((candidates, distances[rows, candidates]), axis=1)]
+    return chosen
+
+
+def timed(function, *args) -> tuple[float, object]:
+    started = time.perf_counter()
+    result = function(*args)
+    return time.perf_counter() - started, result
+
+
+def compare_planners(path: str, seed: int, resamples: int) -> None:
+    """The memory baseline against constant velocity and the ego MLP on ``path``'s val split."""
+    from bench_maps import compare
+
+    from gptdriver.dataset import load_dataset
+    from gptdriver.planners.registry import fit_baseline
+
+    dataset = load_dataset(path)
+    train = dataset.split("train")
+    val = [f for f in dataset.split("val") if f.truth.future_mask.all()]
+    print(f"\n{path}: {len(train)} train frames, {len(val)} val frames in {len({f.scene_id for f in val})} scenes")
+    planners = {"constant-velocity": fit_baseline("constant-velocity", [])}
+    for label, name, settings in (("ego-mlp", "ego-mlp", {}), ("memory k=1", "memory", {"k": 1}), ("memory k=16", "memory", {"k": 16})):
+        seconds, planners[label] = timed(lambda: fit_baseline(name, train, seed=seed, settings=settings))
+        print(f"  {label}: trained or built in {seconds:.2f} s")
+    compare(val, planners, "constant-velocity", resamples, seed)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[30_000, 300_000])
+    parser.add_argument("--queries", type=int, default=2000)
+    parser.add_argument("--keys", choices=["kinematic", "gaussian"], default="kinematic")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--data", nargs="+", help="datasets to compare the memory baseline on, instead of timing the index")
+    parser.add_argument("--resamples", type=int, default=2000)
+    args = parser.parse_args()
+    if args.data:
+        for path in args.data:
+            compare_planners(path, args.seed, args.resamples)
+        return
+    make_keys = synthetic_keys if args.keys == "kinematic" else lambda count, rng: rng.normal(0, 1, (count, 20))
+    try:
+        from sklearn.neighbors import KDTree
+    except ImportError:
+        KDTree = None
+
+    print(f"{'entries':>8} {'method':<14}{'build s':>9}{'val k=1 ms/q':>14}{'val k=16 ms/q':>15}{'train k=16 ms/q':>17}{'one query ms':>14}")
+    for size in args.sizes:
+        rng = np.random.default_rng(args.seed)
+        raw = make_keys(size, rng)
+        mean, spread = key_scale(raw)
+        keys = (raw - mean) / spread
+        scenes = np.arange(size) // SCENE_SIZE
+        val = (make_keys(args.queries, rng) - mean) / spread
+        val_scenes = np.full(args.queries, NO_SCENE)
+        train_rows = rng.choice(size, args.queries, replace=False)
+        train, train_scenes = keys[train_rows], scenes[train_rows]
+        per_query = lambda seconds: f"{1e3 * seconds / args.queries:.3f}"  # noqa: E731
+
+        build, index = timed(NearestKeys, keys, scenes)
+        val_1, found_1 = timed(index.search, val, val_scenes, 1)
+        val_16, (found_16, _) = timed(index.search, val, val_scenes, 16)
+        train_16, (found_train, _) = timed(index.search, train, train_scenes, 16)
+        one = np.median([timed(index.search, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)])
+        print(f"{size:>8} {'faiss flat':<14}{build:>9.3f}{per_query(val_1):>14}{per_query(val_16):>15}{per_query(train_16):>17}{1e3 * one:>14.2f}")
+
+        scan_1, _ = timed(numpy_scan, keys, scenes, val, val_scenes, 1)
+        scan_16, scanned_16 = timed(numpy_scan, keys, scenes, val, val_scenes, 16)
+        scan_train, scanned_train = timed(numpy_scan, keys, scenes, train, train_scenes, 16)
+        scan_one = np.median([timed(numpy_scan, keys, scenes, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)])
+        print(f"{size:>8} {'numpy scan':<14}{0.0:>9.3f}{per_query(scan_1):>14}{per_query(scan_16):>15}{per_query(scan_train):>17}{1e3 * scan_one:>14.2f}")
+        agree = (found_16 == scanned_16).all(axis=1).mean(), (found_train == scanned_train).all(axis=1).mean()
+        print(f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and {100 * agree[1]:.1f} % of train queries")
+
+        if KDTree is not None:
+            # No scene exclusion in the tree: train queries ask for k + 200 and drop their scene.
+            tree_build, tree = timed(KDTree, keys)
+            tree_1, _ = timed(tree.query, val, 1)
+            tree_16, _ = timed(tree.query, val, 16)
+            tree_train, _ = timed(tree.query, train, 16 + SCENE_SIZE)
+            tree_one = np.median([timed(tree.query, val[i : i + 1], 16)[0] for i in range(50)])
+            print(f"{size:>8} {'sklearn KDTree':<14}{tree_build:>9.3f}{per_query(tree_1):>14}{per_query(tree_16):>15}{per_query(tree_train):>17}{1e3 * tree_one:>14.2f}")
+
+
+if __name__ == "__main__":
+    main()

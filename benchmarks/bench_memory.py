@@ -24,7 +24,9 @@ machine, single process.
 split, then prints UniAD L2 and collision on its val split for constant velocity, the ego MLP,
 the memory's nearest experience (k = 1) and the mean of its 16 nearest, overall and by command,
 with each planner's difference to constant velocity in average L2 (95 % scene bootstrap; the
-helpers of ``bench_maps.py``).
+helpers of ``bench_maps.py``), and the mean number of user-message tokens the ``--memory K``
+prompt section adds on those frames (K = 1 and 3; GPT-3.5's cl100k and the embedded model's
+tokenizer).
 """
 
 from __future__ import annotations
@@ -97,6 +99,28 @@ def compare_planners(path: str, seed: int, resamples: int) -> None:
         seconds, planners[label] = timed(lambda: fit_baseline(name, train, seed=seed, settings=settings))
         print(f"  {label}: trained or built in {seconds:.2f} s")
     compare(val, planners, "constant-velocity", resamples, seed)
+    memory = planners["memory k=1"].memory
+    for name, (without, added) in memory_token_cost(val, memory).items():
+        print(f"  --memory K adds, per frame, to {without:.1f} user tokens ({name}): " + ", ".join(f"K={k}: {a:.1f}" for k, a in added.items()))
+
+
+def memory_token_cost(frames, memory) -> dict[str, tuple[float, dict[int, float]]]:
+    """Per tokenizer: the mean user tokens without the memory section, and what K = 1 and 3 add."""
+    from bench_maps import EMBEDDED_TOKENIZER
+
+    from gptdriver.language.prompts import PromptConfig, PromptEncoder
+    from gptdriver.language.tokens import load_tokenizer
+
+    encoders = {k: PromptEncoder(PromptConfig(memory_k=k), memory.experiences) for k in (1, 3)}
+    costs = {}
+    for name, tokenizer in (("cl100k", load_tokenizer("cl100k")), ("embedded", load_tokenizer(str(EMBEDDED_TOKENIZER)))):
+        without = np.mean([len(tokenizer.encode(PromptEncoder().user_message(f.observation))) for f in frames])
+        added = {
+            k: float(np.mean([len(tokenizer.encode(encoder.user_message(f.observation))) for f in frames]) - without)
+            for k, encoder in encoders.items()
+        }
+        costs[name] = (float(without), added)
+    return costs
 
 
 def main() -> None:

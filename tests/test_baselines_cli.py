@@ -85,6 +85,8 @@ def empty_train(tmp_path_factory):
         (["constant-velocity", "--save", "{tmp}/m"], "nothing to train, save or load"),
         (["ego-mlp", "--save", "{tmp}/m", "--load", "{tmp}/m"], "exclude each other"),
         (["ego-mlp", "--load", "{tmp}/absent-model"], "no such model directory"),
+        (["ego-mlp", "--k", "3"], "--k is the memory baseline's; ego-mlp takes no K"),
+        (["memory", "--data", "{empty_train}"], "training split 'train' is empty"),
     ],
 )
 def test_user_mistakes_are_one_line_errors(tmp_path, capsys, dataset, empty_train, args, message):
@@ -105,3 +107,31 @@ def test_loading_a_model_of_another_baseline_is_an_error(tmp_path, capsys, datas
     assert run(capsys, "object-mlp", "--data", data, "--out", tmp_path / "a.jsonl", "--save", model, "--epochs", "1")[0] == 0
     code, _, stderr = run(capsys, "ego-mlp", "--data", data, "--out", tmp_path / "b.jsonl", "--load", model)
     assert code == 1 and "holds a 'object-mlp' model, not 'ego-mlp'" in stderr
+
+
+def test_memory_plans_with_the_nearest_train_future_saves_and_reloads(tmp_path, capsys, dataset):
+    from gptdriver.dataset import load_dataset
+    from gptdriver.planners.memory import ExperienceMemory
+
+    data, val = dataset
+    model, first, second, mean = (tmp_path / name for name in ("memory", "first.jsonl", "second.jsonl", "mean.jsonl"))
+    code, stdout, _ = run(capsys, "memory", "--data", data, "--out", first, "--save", model)
+    assert code == 0 and "saved memory" in stdout and "wrote 8 memory plans" in stdout
+    assert (model / "memory.safetensors").exists() and (model / "memory.json").exists()
+    train = load_dataset(data).split("train")
+    memory = ExperienceMemory.build(train)
+    recall = memory.retrieve([frame.observation for frame in val.values()], 2)
+    planned = predictions.read_predictions(first)
+    for frame, row in zip(val.values(), recall.indices):
+        np.testing.assert_allclose(planned[frame.token].trajectory, train[row[0]].truth.future, atol=1e-6)
+    code, _, _ = run(capsys, "memory", "--data", data, "--out", second, "--load", model)
+    assert code == 0
+    reloaded = predictions.read_predictions(second)
+    for token in val:
+        np.testing.assert_allclose(reloaded[token].trajectory, planned[token].trajectory, atol=1e-9)
+    # --k averages the k nearest, with a saved memory too.
+    code, _, _ = run(capsys, "memory", "--data", data, "--out", mean, "--load", model, "--k", "2")
+    assert code == 0
+    averaged = predictions.read_predictions(mean)
+    for frame, row in zip(val.values(), recall.indices):
+        np.testing.assert_allclose(averaged[frame.token].trajectory, np.mean([train[j].truth.future for j in row], axis=0), atol=1e-6)

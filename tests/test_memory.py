@@ -207,3 +207,16 @@ def test_a_damaged_memory_directory_is_a_one_line_error(tmp_path, damage, messag
     with pytest.raises(GptDriverError, match=message) as error:
         load_planner(directory)
     assert "\n" not in str(error.value)
+
+
+def test_queries_split_into_chunks_answer_as_one_batch(monkeypatch):
+    import gptdriver.planners.memory as memory_module
+
+    rng = np.random.default_rng(5)
+    keys, scenes = rng.normal(0, 1, (800, 5)), np.repeat(np.arange(8), 100)
+    queries, query_scenes = rng.normal(0, 1, (40, 5)), rng.integers(-1, 8, 40)
+    whole = NearestKeys(keys, scenes).search(queries, query_scenes, 4)
+    monkeypatch.setattr(memory_module, "_CANDIDATES_PER_CHUNK", 300)  # 1 or 2 queries per faiss call
+    chunked = NearestKeys(keys, scenes).search(queries, query_scenes, 4)
+    np.testing.assert_array_equal(chunked[0], whole[0])
+    np.testing.assert_array_equal(chunked[1], whole[1])

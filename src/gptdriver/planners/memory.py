@@ -47,7 +47,10 @@ MEMORY_INDEX_FILE = "memory.json"
 MEMORY_FORMAT_VERSION = 1
 NO_SCENE = -1  # scene code of a query whose scene has no experience in the memory
 
-_QUERY_CHUNK = 512  # queries re-ranked at a time: (512, candidates, features) float64
+# Queries re-ranked at a time: at most 512, and at most 2^18 candidates in all (the (queries,
+# candidates, features) float64 differences stay under about 40 MB).
+_QUERY_CHUNK = 512
+_CANDIDATES_PER_CHUNK = 2**18
 # Fewer queries than this search on one OpenMP thread: waking faiss's threads cost 16 ms a query
 # on a busy 2-core machine, against 0.4 ms on one (docs/memory.md).
 _ONE_THREAD_QUERIES = 64
@@ -131,7 +134,10 @@ class NearestKeys:
         # few calls serve every query.
         fetch = np.minimum(len(self.keys), 2 ** np.ceil(np.log2(2 * k + 8 + own)).astype(np.int64))
         for size in np.unique(fetch):
-            for rows in np.array_split(np.flatnonzero(fetch == size), max(1, -(-int((fetch == size).sum()) // _QUERY_CHUNK))):
+            group = np.flatnonzero(fetch == size)
+            chunk = max(1, min(_QUERY_CHUNK, _CANDIDATES_PER_CHUNK // int(size)))
+            for start in range(0, len(group), chunk):
+                rows = group[start : start + chunk]
                 indices[rows], squared[rows] = self._search_rows(queries[rows], query_scenes[rows], k, int(size))
         return indices, np.sqrt(squared)
 
@@ -149,10 +155,11 @@ class NearestKeys:
         unsure = (fetch < len(self.keys)) & ~(chosen_squared[:, -1] < index_squared[:, -1] - 2 * tolerance)
         for row in np.flatnonzero(unsure):
             # Every row left out is at least the last candidate's distance minus the tolerance; here
-            # that does not rule it out, so scan them all.
+            # that does not rule it out, so scan them all. Every row tied with the k-th stays in.
             distances = np.einsum("nd,nd->n", *(2 * [self.keys - queries[row]]))
             distances[self.scenes == scenes[row]] = np.inf
-            row_chosen, row_squared = _first_k(distances[None], np.arange(len(self.keys))[None], k)
+            near = np.flatnonzero(distances <= np.partition(distances, k - 1)[k - 1])
+            row_chosen, row_squared = _first_k(distances[near][None], near[None], k)
             chosen[row], chosen_squared[row] = row_chosen[0], row_squared[0]
         return chosen, chosen_squared
 

@@ -793,7 +793,7 @@ def baseline(
     data: Path = typer.Option(..., "--data", help="Dataset directory (made by simulate or import)."),
     out: Path = typer.Option(..., "--out", help="Predictions file to write (JSON lines, one plan per frame)."),
     split: str = typer.Option("val", "--split", help="Split to predict ('all' for every frame)."),
-    train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on."),
+    train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on and the memory remembers."),
     save: Path | None = typer.Option(
         None, "--save", help="Save the trained MLP (config.json + model.safetensors) or the memory (config.json + memory.*) here."
     ),

@@ -218,13 +218,13 @@ class ExperienceMemory:
         self.tokens = tuple(tokens)
         self.scene_ids = tuple(scene_ids)
         self.weights = weights or KeyWeights()
-        n = len(self.keys)
-        if self.keys.shape != (n, EGO_FEATURES) or self.futures.shape != (n, FUTURE_STEPS, 2):
-            raise ValueError(f"keys {self.keys.shape} and futures {self.futures.shape} do not hold {n} experiences")
-        if not n == len(self.meta_actions) == len(self.tokens) == len(self.scene_ids):
-            raise ValueError("every experience needs one meta action, token and scene id")
+        n = len(self.tokens)
         if n == 0:
             raise GptDriverError("an experience memory needs at least one frame with a complete human future")
+        if self.keys.shape != (n, EGO_FEATURES) or self.futures.shape != (n, FUTURE_STEPS, 2):
+            raise ValueError(f"keys {self.keys.shape} and futures {self.futures.shape} do not hold {n} experiences")
+        if not n == len(self.meta_actions) == len(self.scene_ids):
+            raise ValueError("every experience needs one meta action, token and scene id")
         self.mean, self.spread = key_scale(self.keys)
         self.column_weights = self.weights.columns()
         self.scene_codes = {scene: code for code, scene in enumerate(dict.fromkeys(self.scene_ids))}

@@ -51,8 +51,8 @@ NO_SCENE = -1  # scene code of a query whose scene has no experience in the memo
 # candidates, features) float64 differences stay under about 40 MB).
 _QUERY_CHUNK = 512
 _CANDIDATES_PER_CHUNK = 2**18
-# Fewer queries than this search on one OpenMP thread: waking faiss's threads cost 16 ms a query
-# on a busy 2-core machine, against 0.4 ms on one (docs/memory.md).
+# Fewer queries than this search on one OpenMP thread: waking faiss's threads for a single query
+# cost far more than the search itself on a busy machine (docs/memory.md).
 _ONE_THREAD_QUERIES = 64
 # faiss ranks in float32. Its squared distances are trusted to within this share of
 # |query|^2 + max |key|^2 (float32 carries ~6e-8; the sums over ~20 columns stay well inside).
@@ -391,8 +391,8 @@ class MemoryPlanner(Planner):
         self.memory: ExperienceMemory | None = None
 
     def fit(self, frames: Sequence[Frame], progress: bool = False) -> "MemoryPlanner":
-        """Remember the frames (those with a complete human future); ``progress`` is accepted for
-        the baselines' common interface, building takes well under a second per 10k frames."""
+        """Remember the frames (those with a complete human future). ``progress`` is there for the
+        baselines' common interface: building is a single pass with nothing to report."""
         self.memory = ExperienceMemory.build(frames, self.config.weights)
         return self
 

@@ -77,6 +77,12 @@ def numpy_scan(keys: np.ndarray, scenes: np.ndarray, queries: np.ndarray, query_
     return chosen
 
 
+def print_row(entries: int, method: str, build: float, batches: tuple[float, ...], one: float, queries: int) -> None:
+    """One table row: build seconds, each batch's time in ms per query, the lone query in ms."""
+    val_1, val_16, train_16 = (f"{1e3 * seconds / queries:.3f}" for seconds in batches)
+    print(f"{entries:>8} {method:<14}{build:>9.3f}{val_1:>14}{val_16:>15}{train_16:>17}{1e3 * one:>14.2f}")
+
+
 def timed(function, *args) -> tuple[float, object]:
     started = time.perf_counter()
     result = function(*args)
@@ -153,31 +159,30 @@ def main() -> None:
         val_scenes = np.full(args.queries, NO_SCENE)
         train_rows = rng.choice(size, args.queries, replace=False)
         train, train_scenes = keys[train_rows], scenes[train_rows]
-        per_query = lambda seconds: f"{1e3 * seconds / args.queries:.3f}"  # noqa: E731
 
         build, index = timed(NearestKeys, keys, scenes)
-        val_1, found_1 = timed(index.search, val, val_scenes, 1)
+        val_1, _ = timed(index.search, val, val_scenes, 1)
         val_16, (found_16, _) = timed(index.search, val, val_scenes, 16)
         train_16, (found_train, _) = timed(index.search, train, train_scenes, 16)
         one = np.median([timed(index.search, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)])
-        print(f"{size:>8} {'faiss flat':<14}{build:>9.3f}{per_query(val_1):>14}{per_query(val_16):>15}{per_query(train_16):>17}{1e3 * one:>14.2f}")
+        print_row(size, "faiss flat", build, (val_1, val_16, train_16), one, args.queries)
 
         scan_1, _ = timed(numpy_scan, keys, scenes, val, val_scenes, 1)
         scan_16, scanned_16 = timed(numpy_scan, keys, scenes, val, val_scenes, 16)
         scan_train, scanned_train = timed(numpy_scan, keys, scenes, train, train_scenes, 16)
         scan_one = np.median([timed(numpy_scan, keys, scenes, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)])
-        print(f"{size:>8} {'numpy scan':<14}{0.0:>9.3f}{per_query(scan_1):>14}{per_query(scan_16):>15}{per_query(scan_train):>17}{1e3 * scan_one:>14.2f}")
+        print_row(size, "numpy scan", 0.0, (scan_1, scan_16, scan_train), scan_one, args.queries)
         agree = (found_16 == scanned_16).all(axis=1).mean(), (found_train == scanned_train).all(axis=1).mean()
         print(f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and {100 * agree[1]:.1f} % of train queries")
 
         if KDTree is not None:
-            # No scene exclusion in the tree: train queries ask for k + 200 and drop their scene.
+            # The tree cannot exclude a scene either: train queries ask for k + 200, as the memory does.
             tree_build, tree = timed(KDTree, keys)
             tree_1, _ = timed(tree.query, val, 1)
             tree_16, _ = timed(tree.query, val, 16)
             tree_train, _ = timed(tree.query, train, 16 + SCENE_SIZE)
             tree_one = np.median([timed(tree.query, val[i : i + 1], 16)[0] for i in range(50)])
-            print(f"{size:>8} {'sklearn KDTree':<14}{tree_build:>9.3f}{per_query(tree_1):>14}{per_query(tree_16):>15}{per_query(tree_train):>17}{1e3 * tree_one:>14.2f}")
+            print_row(size, "sklearn KDTree", tree_build, (tree_1, tree_16, tree_train), tree_one, args.queries)
 
 
 if __name__ == "__main__":

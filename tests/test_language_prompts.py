@@ -379,7 +379,8 @@ def test_memory_section_lists_the_past_scenes_before_the_goal_and_numbers_its_in
             f"{MEMORY_LINE} [(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)] "
             "(MOVE FORWARD WITH A CONSTANT SPEED)"
         )
-        assert lines[start + 2].startswith(f"{MEMORY_LINE} [(-0.50,3.00),") and lines[start + 2].endswith("(CHANGE LANE TO LEFT WITH A DECELERATION)")
+        assert lines[start + 2].startswith(f"{MEMORY_LINE} [(-0.50,3.00),")
+        assert lines[start + 2].endswith("(CHANGE LANE TO LEFT WITH A DECELERATION)")
         assert lines[start + 3].startswith(MISSION_GOAL_SECTION)
         assert lines[:start] + lines[start + 3 :] == plain.splitlines()  # nothing else changes
         system = encoder.system_message()

@@ -70,7 +70,12 @@ def test_weights_decide_which_group_counts():
     same_command = make_frame(token="same-command", scene_id="b", speed=12.0, command="LEFT")
     query = make_frame(token="q", scene_id="val", speed=10.0, command="LEFT")
     pool = [*fillers, same_speed, same_command]
-    for weights, expected in ((KeyWeights(), "same-command"), (KeyWeights(command=0.0), "same-speed"), (KeyWeights(velocity=0.0, history=0.0), "same-command")):
+    cases = (
+        (KeyWeights(), "same-command"),
+        (KeyWeights(command=0.0), "same-speed"),
+        (KeyWeights(velocity=0.0, history=0.0), "same-command"),
+    )
+    for weights, expected in cases:
         memory = ExperienceMemory.build(pool, weights)
         recall = memory.retrieve([query.observation], 4)
         assert memory.tokens[recall.indices[0, 0]] == expected, weights
@@ -155,7 +160,12 @@ def test_memory_baseline_fails_frames_that_lack_k_experiences_outside_their_scen
 
 
 def test_memory_baseline_bad_settings_and_untrained_use_are_one_line_errors():
-    for settings, message in (({"k": 0}, "k: Input should be greater than or equal to 1"), ({"weights": {"speed": 1}}, "weights.speed"), ({"weights": {"command": -1}}, "weights.command")):
+    cases = (
+        ({"k": 0}, "k: Input should be greater than or equal to 1"),
+        ({"weights": {"speed": 1}}, "weights.speed"),
+        ({"weights": {"command": -1}}, "weights.command"),
+    )
+    for settings, message in cases:
         with pytest.raises(GptDriverError, match=message) as error:
             MemoryPlanner(**settings)
         assert "\n" not in str(error.value)

@@ -3,6 +3,7 @@ memory baseline against constant velocity and the ego MLP.
 
     .venv/bin/python benchmarks/bench_memory.py [--sizes 30000 300000] [--queries 2000] [--keys kinematic|gaussian]
     .venv/bin/python benchmarks/bench_memory.py --data runs/maps/all runs/maps/ngsim [--seed 0] [--resamples 2000]
+    .venv/bin/python benchmarks/bench_memory.py --tune runs/maps/all runs/maps/ngsim
 
 The keys are synthetic ego statuses with the layout of ``ego_features``: a speed, acceleration
 and yaw rate per entry give the past positions through a constant-turn-rate model (plus 5 cm of
@@ -27,6 +28,10 @@ with each planner's difference to constant velocity in average L2 (95 % scene bo
 helpers of ``bench_maps.py``), and the mean number of user-message tokens the ``--memory K``
 prompt section adds on those frames (K = 1 and 3; GPT-3.5's cl100k and the embedded model's
 tokenizer).
+
+``--tune DIR...`` chooses k and the key weights on a split carved from train (a fifth of the train
+scenes held out, as the MLPs' early stopping does), never on val: it prints the held-out L2 /
+collision of a small grid, then scores the best setting and the defaults on val.
 """
 
 from __future__ import annotations
@@ -110,6 +115,54 @@ def compare_planners(path: str, seed: int, resamples: int) -> None:
         print(f"  --memory K adds, per frame, to {without:.1f} user tokens ({name}): " + ", ".join(f"K={k}: {a:.1f}" for k, a in added.items()))
 
 
+# Key weights tried by --tune: the defaults, then more or less of each group that could matter.
+TUNING_WEIGHTS = (
+    {},
+    {"command": 3.0},
+    {"history": 0.5},
+    {"velocity": 2.0},
+    {"velocity": 3.0, "command": 3.0},
+    {"yaw_rate": 3.0},
+    {"can_speed": 0.0, "steering": 0.0},
+)
+TUNING_K = (1, 4, 16, 64)
+
+
+def tune(path: str, seed: int, resamples: int) -> None:
+    """Choose the memory's k and weights on held-out train scenes, then score the choice on val."""
+    from bench_maps import compare
+
+    from gptdriver.dataset import load_dataset
+    from gptdriver.evaluation.evaluate import evaluate_plans
+    from gptdriver.planners.memory import MemoryPlanner
+    from gptdriver.planners.mlp import held_out_mask
+    from gptdriver.planners.registry import fit_baseline
+
+    dataset = load_dataset(path)
+    train = [f for f in dataset.split("train") if f.truth.future_mask.all()]
+    held = held_out_mask(train, 0.2, seed)
+    remembered, tuning = [f for f, h in zip(train, held) if not h], [f for f, h in zip(train, held) if h]
+    print(f"\n{path}: remembering {len(remembered)} train frames, tuning on {len(tuning)} held-out train frames")
+    scores = {}
+    for weights in TUNING_WEIGHTS:
+        cells = []
+        for k in TUNING_K:
+            planner = MemoryPlanner(k=k, weights=weights).fit(remembered)
+            result = evaluate_plans(tuning, {p.token: p for p in planner.plan([f.observation for f in tuning])}, convention="uniad")
+            scores[(k, tuple(weights.items()))] = result.l2["avg"]
+            cells.append(f"k={k} {result.l2['avg']:.3f} / {result.collision['avg']:.2f}")
+        print(f"  {str(weights or 'unit weights'):<38}" + "  ".join(cells))
+    k, weights = min(scores, key=scores.__getitem__)
+    print(f"  best on held-out train: k={k}, weights {dict(weights) or 'unit'}; on val:")
+    val = [f for f in dataset.split("val") if f.truth.future_mask.all()]
+    planners = {
+        "constant-velocity": fit_baseline("constant-velocity", []),
+        "memory k=16": fit_baseline("memory", dataset.split("train"), settings={"k": 16}),
+        "memory tuned": fit_baseline("memory", dataset.split("train"), settings={"k": k, "weights": dict(weights)}),
+    }
+    compare(val, planners, "constant-velocity", resamples, seed)
+
+
 def memory_token_cost(frames, memory) -> dict[str, tuple[float, dict[int, float]]]:
     """Per tokenizer: the mean user tokens without the memory section, and what K = 1 and 3 add."""
     from bench_maps import EMBEDDED_TOKENIZER
@@ -136,11 +189,14 @@ def main() -> None:
     parser.add_argument("--keys", choices=["kinematic", "gaussian"], default="kinematic")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", nargs="+", help="datasets to compare the memory baseline on, instead of timing the index")
+    parser.add_argument("--tune", nargs="+", help="datasets to choose k and the key weights on (held-out train scenes)")
     parser.add_argument("--resamples", type=int, default=2000)
     args = parser.parse_args()
-    if args.data:
-        for path in args.data:
+    if args.data or args.tune:
+        for path in args.data or []:
             compare_planners(path, args.seed, args.resamples)
+        for path in args.tune or []:
+            tune(path, args.seed, args.resamples)
         return
     make_keys = synthetic_keys if args.keys == "kinematic" else lambda count, rng: rng.normal(0, 1, (count, 20))
     try:

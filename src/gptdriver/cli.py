@@ -569,6 +569,10 @@ _ACCELERATION_HINT = typer.Option(
 _MAP = typer.Option(
     False, "--map", help="Add the map section: the route's lane-following rollout and the adjacent lanes' offsets (not in the paper)."
 )
+_MEMORY = typer.Option(
+    0, "--memory", min=0, help="Add the K past scenes of the dataset's train split most similar by ego status (never the "
+    "frame's own scene) and what the human drove in each (Agent-Driver's memory; not in the paper).",
+)
 _DECIMALS = typer.Option(
     2, "--decimals", help="Decimals of every number in prompts and answers: 2 (centimetres, as GPT-Driver) or 1 (not in the paper)."
 )
@@ -595,9 +599,17 @@ def _prompt_encoder(
     acceleration_hint: bool,
     decimals: int,
     map_section: bool,
+    memory_k: int = 0,
+    dataset=None,
 ):
+    """The prompt encoder of the prompt options; ``--memory K`` remembers ``dataset``'s train split."""
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
+    experiences = None
+    if memory_k:
+        from gptdriver.planners.memory import ExperienceMemory
+
+        experiences = ExperienceMemory.build(dataset.split("train")).experiences
     return PromptEncoder(
         PromptConfig(
             perception_range_m=perception_range,
@@ -609,7 +621,9 @@ def _prompt_encoder(
             acceleration_hint=acceleration_hint,
             decimals=decimals,
             map_section=map_section,
-        )
+            memory_k=memory_k,
+        ),
+        experiences,
     )
 
 
@@ -700,6 +714,7 @@ def prompt(
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
     map_section: bool = _MAP,
+    memory: int = _MEMORY,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     from gptdriver.dataset import load_dataset
@@ -707,10 +722,11 @@ def prompt(
     from gptdriver.language.chat import build_chat, chat_prompt
     from gptdriver.language.lookup import pick_frame
 
-    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    dataset = load_dataset(data)
+    frame = pick_frame(dataset, index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals, map_section,
+        acceleration_hint, decimals, map_section, memory, dataset,
     )
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
@@ -742,6 +758,7 @@ def tokens(
     acceleration_hint: bool = _ACCELERATION_HINT,
     decimals: int = _DECIMALS,
     map_section: bool = _MAP,
+    memory: int = _MEMORY,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -755,10 +772,11 @@ def tokens(
     from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
 
     text_tokenizer = load_tokenizer(tokenizer)
-    frame = pick_frame(load_dataset(data), index=index, token=token, split=split)
+    dataset = load_dataset(data)
+    frame = pick_frame(dataset, index=index, token=token, split=split)
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
-        acceleration_hint, decimals, map_section,
+        acceleration_hint, decimals, map_section, memory, dataset,
     )
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
@@ -791,15 +809,21 @@ def baseline(
         help="constant-velocity (v*t), constant-acceleration (from the ego history, never reversing), "
         "lane-velocity (the current speed along the map's route centreline; frames without a map fail), "
         "ego-mlp (AD-MLP: ego history, state and command), object-mlp (ego-mlp plus the 8 nearest "
-        "objects and their predicted futures) or context-mlp (object-mlp plus the map's route: the lane-following "
-        "rollout and the nearest lanes' offsets).",
+        "objects and their predicted futures), context-mlp (object-mlp plus the map's route: the lane-following "
+        "rollout and the nearest lanes' offsets) or memory (what the human drove in the most similar train "
+        "moment by ego status, never of the frame's own scene; --k K averages the K nearest).",
     ),
     data: Path = typer.Option(..., "--data", help="Dataset directory (made by simulate or import)."),
     out: Path = typer.Option(..., "--out", help="Predictions file to write (JSON lines, one plan per frame)."),
     split: str = typer.Option("val", "--split", help="Split to predict ('all' for every frame)."),
-    train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on."),
-    save: Path | None = typer.Option(None, "--save", help="Save the trained MLP here (config.json + model.safetensors)."),
-    load: Path | None = typer.Option(None, "--load", help="Plan with an MLP saved by --save instead of training one."),
+    train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on and the memory remembers."),
+    save: Path | None = typer.Option(
+        None, "--save", help="Save the trained MLP (config.json + model.safetensors) or the memory (config.json + memory.*) here."
+    ),
+    load: Path | None = typer.Option(None, "--load", help="Plan with a model saved by --save instead of training one."),
+    k: int | None = typer.Option(
+        None, "--k", min=1, help="memory: plan with the mean future of the K nearest experiences (default 1: the nearest alone)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed for weights, batches and the held-out scenes."),
     epochs: int | None = typer.Option(
         None, "--epochs", min=1, help="Most training epochs (default 200); early stopping may end sooner."
@@ -820,6 +844,8 @@ def baseline(
         raise GptDriverError("--save and --load exclude each other: --load plans with a model that is already trained")
     if (save or load) and not trainable:
         raise GptDriverError(f"{name} has nothing to train, save or load; drop --save/--load")
+    if k is not None and name != "memory":
+        raise GptDriverError(f"--k is the memory baseline's; {name} takes no K")
     dataset = load_dataset(data)
     frames = dataset.split(split)
     if not frames:
@@ -828,11 +854,13 @@ def baseline(
         planner = load_planner(load)
         if planner.name != name:
             raise GptDriverError(f"{load} holds a {planner.name!r} model, not {name!r}")
+        if k is not None:
+            planner.config = planner.config.model_copy(update={"k": k})
     else:
         train_frames = dataset.split(train_split) if trainable else []
         if trainable and not train_frames:
             raise GptDriverError(f"{data}: training split {train_split!r} is empty; {name} has nothing to learn from")
-        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True)
+        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True, settings={} if k is None else {"k": k})
     summary = getattr(planner, "training", None)
     if summary is not None and not load:
         console.print(

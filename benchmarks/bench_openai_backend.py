@@ -64,7 +64,7 @@ def main() -> None:
         for concurrency in args.concurrency:
             sizes = app.state.batching.batch_sizes
             sizes.clear()
-            backend = OpenAIBackend("bench", base_url=server.base_url + "/v1", max_concurrency=concurrency, timeout=600)
+            backend = OpenAIBackend(app.state.model_name, base_url=server.base_url + "/v1", max_concurrency=concurrency, timeout=600)
             backend.complete(prompts[:2])  # warm the connection and the model
             sizes.clear()
             batch = prompts  # no ledger file: every prompt is requested at every concurrency

@@ -145,10 +145,19 @@ def test_stale_partials_inside_a_run_folder_are_swept(tmp_path):
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = [tmp_path / f".config.json.partial-{dead.pid}", tmp_path / f".episode-0001.json.partial-{dead.pid}-k2j3"]
-    kept = [tmp_path / f".metrics.json.partial-{os.getpid()}", tmp_path / "config.json", tmp_path / ".model.partial"]
+    nested = tmp_path / "runs" / "fraction-0.1"
+    nested.mkdir(parents=True)
+    stale_folder = tmp_path / "runs" / f".fraction-0.5.partial-{dead.pid}-x1"
+    (stale_folder / "model").mkdir(parents=True)
+    (stale_folder / "model" / f".weights.partial-{dead.pid}").write_text("{}")
+    stale = [
+        tmp_path / f".config.json.partial-{dead.pid}",
+        tmp_path / f".episode-0001.json.partial-{dead.pid}-k2j3",
+        nested / f".metrics.json.partial-{dead.pid}",
+    ]
+    kept = [tmp_path / f".metrics.json.partial-{os.getpid()}", tmp_path / "config.json", tmp_path / ".model.partial", nested / "config.json"]
     for path in stale + kept:
         path.write_text("{}")
-    assert sorted(sweep_stale_partials_in(tmp_path)) == sorted(stale)
-    assert all(path.exists() for path in kept) and not any(path.exists() for path in stale)
+    assert sorted(sweep_stale_partials_in(tmp_path)) == sorted(stale + [stale_folder])  # nothing inside a removed folder
+    assert all(path.exists() for path in kept) and not any(path.exists() for path in stale + [stale_folder])
     assert sweep_stale_partials_in(tmp_path / "missing") == []

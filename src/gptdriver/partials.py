@@ -66,14 +66,15 @@ def sweep_stale_partials(target: str | Path) -> list[Path]:
 
 
 def sweep_stale_partials_in(directory: str | Path) -> list[Path]:
-    """The same for every output directly inside ``directory`` (a run or experiment folder, whose
-    records are each written atomically); returns what was removed."""
+    """The same for every output inside ``directory`` and its subfolders (a run or experiment
+    folder, whose records are each written atomically, some in folders of their own); returns what
+    was removed."""
     directory = Path(directory)
-    if not directory.is_dir():
-        return []
     removed = []
-    for entry in directory.iterdir():
-        marker = next((m for m in _MARKERS if entry.name.startswith(".") and m in entry.name), None)
-        if marker is not None and _remove_if_stale(entry, marker):
-            removed.append(entry)
+    for folder, subfolders, files in os.walk(directory):
+        for name in [*subfolders, *files]:
+            marker = next((m for m in _MARKERS if name.startswith(".") and m in name), None)
+            if marker is not None and _remove_if_stale(Path(folder) / name, marker):
+                removed.append(Path(folder) / name)
+        subfolders[:] = [name for name in subfolders if (Path(folder) / name).exists()]  # not into what was removed
     return removed

@@ -136,3 +136,15 @@ def test_incomplete_future_has_no_target():
         assistant_message(broken)
     with pytest.raises(FrameError, match="incomplete"):
         meta_action(broken)
+
+
+def test_typical_thoughts_are_written_as_the_labels_write_them():
+    from gptdriver.language.reasoning import NotableObject, Reasoning, typical_thoughts
+
+    none, one = typical_thoughts()
+    label = Reasoning((), "STOP").thoughts_text()
+    assert none.startswith(label.removesuffix("STOP\n")) and none.endswith("Trajectory:")
+    car = NotableObject(index=0, category="car", position=(0.0, 0.0), time_s=0.0)
+    assert one.startswith(Reasoning((car,), "STOP").thoughts_text().removesuffix("STOP\n"))
+    assert " - Notable Objects from Perception: car at (0.00,0.00)\n" in one
+    assert "within the safe zone of the ego-vehicle at the 0.0-second timestep\n" in one

@@ -15,6 +15,7 @@ from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.constrained import TrajectoryGrammar
 from gptdriver.planners.lm.embedded import build_embedded_model
+from gptdriver.planners.lm import generation
 from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
@@ -139,13 +140,26 @@ def test_batched_decoding_matches_one_prompt_at_a_time(model, tokenizer, frames,
     again, _ = decode(model, tokenizer, prompts, prefix=prefix, prefix_cache=cache, **options)  # cache reused
     assert batched == alone and shared == alone and again == alone
     assert shared_stats.fed_tokens < stats.fed_tokens  # the prefix was not fed again
-    # One prompt: every model call makes one choice, and choices + forced tokens are the answer.
+    # One prompt: every model call makes one choice, except the choices prompt lookup had proposed
+    # and fed already; choices + forced tokens are the answer.
     answer, single = decode(model, tokenizer, prompts[:1], **options)
-    assert single.model_calls == single.chosen_tokens
+    assert single.model_calls + single.accepted_tokens == single.chosen_tokens
     written = single.chosen_tokens + single.forced_tokens
     # A free-text token that met the end token (or the budget) is dropped for the forced header.
     dropped = written - len(answer[0])
     assert dropped == 0 if not reasoning else dropped in (0, 1)
+
+
+def test_prompt_lookup_proposals_change_no_free_text(model, tokenizer, frames, monkeypatch):
+    """Proposed tokens that the model does not choose are dropped from the cache: batched free text
+    with proposals is the text decoded without them, for every row."""
+    prompts = [prompt_ids(tokenizer, chat_prompt(f.observation, ENCODER, reasoning=True)) for f in frames[:4]]
+    options = dict(grammar=TrajectoryGrammar(tokenizer), reasoning=True, max_new_tokens=24)
+    drafted, stats = decode(model, tokenizer, prompts, **options)
+    monkeypatch.setattr(generation, "_DRAFT_POSITIONS", 0)
+    plain, plain_stats = decode(model, tokenizer, prompts, **options)
+    assert drafted == plain
+    assert plain_stats.accepted_tokens == 0 and stats.fed_tokens > plain_stats.fed_tokens  # proposals were fed
 
 
 def test_long_prompts_get_less_free_text_or_an_error(model, tokenizer, frames):

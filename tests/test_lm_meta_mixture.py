@@ -295,3 +295,18 @@ def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
     with pytest.raises(GptDriverError, match="choose one"):
         LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True))
     LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)
+
+
+@pytest.mark.parametrize("weigh", [True, False])
+def test_prompt_lookup_changes_no_answer_and_saves_calls(two_minded, tokenizer, monkeypatch, weigh):
+    """Greedy free text checks the tokens prompt lookup proposes (what followed the last earlier
+    occurrence of the latest tokens) in one call: the answers are the ones decoded a token a call,
+    in fewer calls."""
+    drafted = LocalBackend(two_minded, tokenizer, batch_size=1, weigh_meta_actions=weigh)
+    with_lookup = [c.text for c in drafted.complete(PROMPTS)]
+    monkeypatch.setattr(generation, "_DRAFT_POSITIONS", 0)
+    plain = LocalBackend(two_minded, tokenizer, batch_size=1, weigh_meta_actions=weigh)
+    assert with_lookup == [c.text for c in plain.complete(PROMPTS)]
+    assert drafted.stats.accepted_tokens > 0 and plain.stats.accepted_tokens == 0
+    assert drafted.stats.model_calls < plain.stats.model_calls
+    assert drafted.stats.chosen_tokens == plain.stats.chosen_tokens

@@ -146,6 +146,16 @@ def label_reasoning(frame: Frame, config: ReasoningConfig | None = None) -> Reas
     )
 
 
+def typical_thoughts(decimals: int = formatting.DECIMALS) -> list[str]:
+    """Thoughts as the labels write them, one with no notable object and one with one, for decoders
+    that propose the tokens an answer is likely to copy (every meta action is scored apart)."""
+    car = NotableObject(index=0, category="car", position=(0.0, 0.0), time_s=0.0)
+    return [
+        Reasoning((), "").thoughts_text(decimals) + TRAJECTORY_HEADER,
+        Reasoning((car,), "").thoughts_text(decimals) + TRAJECTORY_HEADER,
+    ]
+
+
 def trajectory_text(points: np.ndarray, decimals: int = formatting.DECIMALS) -> str:
     """The trajectory as the assistant writes it: ``[(x1,y1), ..., (x6,y6)]``."""
     return formatting.point_list(points, decimals)

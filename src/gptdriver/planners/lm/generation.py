@@ -28,6 +28,7 @@ each samples its numbers. The reasoning is written once, greedily.
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 from gptdriver.errors import GptDriverError
@@ -42,12 +43,21 @@ _SPARE_POSITIONS = 128  # room a KV buffer keeps for the tokens still to come
 # Logits kept by a call that scores meta-action trees (rows x tree tokens x vocabulary; about
 # 256 MB): with a large vocabulary, fewer trees are scored per call.
 _SCORED_LOGITS = 1 << 26
+# Greedy free text is decoded with prompt lookup: each row proposes the tokens that followed the
+# last earlier occurrence of its latest tokens (in the prompt or its own answer; the thoughts copy
+# the objects' descriptions), and one call checks them all. Up to this many a row, and this many
+# in all per call, so a wide batch does not pay more for proposals than it saves.
+_DRAFT_TOKENS = 8
+_DRAFT_POSITIONS = 64
+_DRAFT_NGRAM = 3
 
 
 @dataclass
 class DecodeStats:
     """What a decode cost: model calls (forward passes, prefill included), tokens fed through the
-    model, tokens chosen by a model call and tokens the format forced without one; and how many
+    model, tokens chosen by a model call (of which ``accepted_tokens`` had been proposed by prompt
+    lookup and fed already, so they cost no call of their own) and tokens the format forced
+    without one; and how many
     numbers consistent-number decoding kept to a window (see ``TrajectoryGrammar.split_window``),
     and how many answers weighed more than one meta action (see :mod:`~gptdriver.planners.lm.meta_mixture`)."""
 
@@ -57,9 +67,10 @@ class DecodeStats:
     forced_tokens: int = 0
     windowed_numbers: int = 0
     weighed_answers: int = 0
+    accepted_tokens: int = 0
 
     def add(self, other: "DecodeStats") -> None:
-        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers", "weighed_answers"):
+        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers", "weighed_answers", "accepted_tokens"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -116,6 +127,9 @@ class _Row:
     seed_ids: list[int] = field(default_factory=list)  # the token ids that seed its samples
     branch: int = 0  # weighed answers: which likely meta action the row follows
     tree: ActionTree | None = None  # weighed answers: the meta-action tree the next call scores
+    draft: list[int] = field(default_factory=list)  # proposed tokens at the end of ``pending``
+    lookup: dict = field(default_factory=dict)  # n-gram -> where it last began in seed_ids + generated
+    looked_up: int = 0  # positions of seed_ids + generated entered in ``lookup``
 
 
 def new_cache(model):
@@ -254,6 +268,7 @@ def decode(
     median_numbers: bool = True,
     stop_texts: tuple[str, ...] = (),
     weighing: MetaActionWeighing | None = None,
+    proposals: Sequence[Sequence[int]] = (),
 ) -> tuple[list, DecodeStats]:
     """Answers (token ids, the end-of-sequence token left out) for a batch of prompts: greedy, or
     with ``sampling`` ``samples`` answers per prompt (prompt by prompt, in order) that share their
@@ -275,6 +290,8 @@ def decode(
         meta action in one forward pass over its cache, and forks into a trajectory after each
         likely one; its entry in the answers is then a :class:`WeighedAnswer` instead of token ids.
         Rows that never write a meta action are decoded as without it.
+    proposals: token sequences (typical answers) that prompt lookup may copy from too, where the
+        row's own prompt and answer hold no earlier occurrence of its latest tokens.
     """
     import torch
 
@@ -283,13 +300,13 @@ def decode(
     with torch.inference_mode():
         return _decode(
             model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling,
-            consistent_numbers, median_numbers, stop_texts, weighing,
+            consistent_numbers, median_numbers, stop_texts, weighing, _ngram_index(proposals),
         )
 
 
 def _decode(
     model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers,
-    stop_texts, weighing,
+    stop_texts, weighing, typical,
 ):
     import torch
 
@@ -326,7 +343,9 @@ def _decode(
         chunk_ids, chunk_mask, positions = _chunk(batch_rows, pad_id, device)
         # A call that scores trees keeps the logits of every tree node; its mask says which
         # earlier tokens each node sees (its own branch), the others' are causal as usual.
-        keep_logits = max((len(row.pending) for row in batch_rows if row.tree is not None), default=1)
+        keep_logits = max(
+            [len(row.pending) for row in batch_rows if row.tree is not None] + [1 + len(row.draft) for row in batch_rows], default=1
+        )
         attention = _tree_mask(batch_rows, mask, chunk_mask) if trees else None
         mask = torch.cat([mask, chunk_mask], dim=1)
         logits = model(
@@ -344,6 +363,7 @@ def _decode(
         stats.fed_tokens += int(chunk_mask.sum())
         greedy = logits.argmax(dim=-1).tolist()
         keep, still_active, hidden = [], [], []  # per surviving row: its batch position, its index, cache columns it must not see
+        draft_tokens = min(_DRAFT_TOKENS, _DRAFT_POSITIONS // len(active))
         for j, r in enumerate(active):
             row = rows[r]
             row.length += len(row.pending)
@@ -351,6 +371,13 @@ def _decode(
                 group, hide = _weigh(rows, r, all_logits[j], width, mask.shape[1] - width, weighing, grammar, weighed, stats)
             elif row.mode in (_WAITING, _DONE):  # riding along: fed nothing
                 group, hide = [r], [[]]
+            elif row.mode == _FREE and row.generator is None and not (sampling is not None and sampling.reasoning):
+                group = [r]
+                checked = all_logits[j, all_logits.shape[1] - 1 - len(row.draft) :]
+                hide = [_greedy_free_steps(row, checked, banned, mask.shape[1], grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)]
+                if row.mode == _FREE:
+                    row.draft = _proposal(row, draft_tokens, typical)
+                    row.pending = row.pending + row.draft
             elif row.mode == _FREE:
                 fork = sampling is not None and sampling.reasoning and not row.forked
                 group = _fork(rows, r, sampling) if fork else [r]
@@ -569,6 +596,70 @@ def _free_step(
     if grammar is not None and tokenizer.decode(row.generated[-_HEADER_TAIL_TOKENS:]).endswith(TRAJECTORY_HEADER):
         row.pending = []
         _enter_grammar(row, grammar.newline_ids, grammar, stats, first=[token])
+
+
+def _greedy_free_steps(
+    row: _Row, checked, banned, columns: int, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing
+) -> list[int]:
+    """Greedy free text after a call that fed the row its last token and ``row.draft``:
+    ``checked`` (1 + len(draft), V) holds the logits after each of them. The model's choice after
+    the last token is written; while it is the proposed token that was fed next, that token's
+    cache entry stands and the model's choice after it is written too. Returns the cache columns
+    (of the ``columns`` the cache now has) of the proposals that were not taken, which the row must
+    no longer see."""
+    import torch
+
+    draft, row.draft = row.draft, []
+    scores = checked.clone()
+    scores[:, banned] = -float("inf")
+    predicted = scores.argmax(dim=-1).tolist()
+    kept = 0
+    while True:
+        token = predicted[kept]
+        _free_step(row, token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)
+        if row.mode != _FREE or kept == len(draft) or token != draft[kept]:
+            break  # this token was not fed (a proposal that ended the free text counts as not fed)
+        kept += 1
+        stats.accepted_tokens += 1
+    rejected = len(draft) - kept
+    row.length -= rejected
+    return list(range(columns - rejected, columns))
+
+
+def _proposal(row: _Row, tokens: int, typical: dict) -> list[int]:
+    """Prompt lookup: up to ``tokens`` tokens that followed the latest earlier occurrence of the
+    row's last ``_DRAFT_NGRAM`` (or fewer) tokens, in its prompt and its answer so far, else in the
+    typical answers (``typical``: :func:`_ngram_index` of them)."""
+    if tokens < 1:
+        return []
+    sequence = row.seed_ids + row.generated
+    # Index the n-grams that now have a token after them (all but those ending at the last position).
+    for end in range(max(row.looked_up, 1), len(sequence)):
+        for n in range(1, _DRAFT_NGRAM + 1):
+            if end - n >= 0:
+                row.lookup[tuple(sequence[end - n : end])] = end - n
+    row.looked_up = len(sequence)
+    for n in range(_DRAFT_NGRAM, 0, -1):
+        tail = tuple(sequence[-n:])
+        if tail in row.lookup:
+            start = row.lookup[tail]
+            return sequence[start + n : start + n + tokens]
+        if tail in typical:
+            source, start = typical[tail]
+            return list(source[start + n : start + n + tokens])
+    return []
+
+
+def _ngram_index(sequences: Sequence[Sequence[int]]) -> dict:
+    """n-gram (up to ``_DRAFT_NGRAM`` tokens) -> (a sequence, where the n-gram begins in it), for
+    the n-grams followed by a token; the first occurrence wins."""
+    index: dict = {}
+    for sequence in sequences:
+        sequence = tuple(sequence)
+        for end in range(1, len(sequence)):
+            for n in range(1, min(_DRAFT_NGRAM, end) + 1):
+                index.setdefault(sequence[end - n : end], (sequence, end - n))
+    return index
 
 
 def _enter_grammar(row: _Row, header: list[int], grammar: TrajectoryGrammar, stats, first: list[int] = ()) -> None:

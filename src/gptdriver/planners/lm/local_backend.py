@@ -25,6 +25,7 @@ from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer
 from gptdriver.language.parser import parse_output
+from gptdriver.language.reasoning import typical_thoughts
 from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
 from gptdriver.planners.lm.generation import (
@@ -35,7 +36,7 @@ from gptdriver.planners.lm.generation import (
     WeighedAnswer,
     decode,
 )
-from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
+from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids, text_ids
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 # Below this size a model's operations are too small to split over CPU threads: decoding runs on
@@ -114,6 +115,14 @@ class LocalBackend:
         self._grammar = None
         self._prefix_cache = PrefixCache()
         self._prefixes: dict[str, list[int]] = {}
+        self._typical: list[list[int]] | None = None
+
+    @property
+    def _typical_answers(self) -> list[list[int]]:
+        """Token ids of typical thoughts, which prompt lookup may copy from (see generation)."""
+        if self._typical is None:
+            self._typical = [text_ids(self.tokenizer, text) for text in typical_thoughts(self.decimals)]
+        return self._typical
 
     @property
     def grammar(self):
@@ -199,6 +208,7 @@ class LocalBackend:
             consistent_numbers=self.consistent_numbers,
             median_numbers=self.median_numbers,
             weighing=weighing,
+            proposals=self._typical_answers if reasoning else (),
         )
         self.stats.add(stats)
         if weighing is None:

@@ -199,7 +199,7 @@ def _edit_json(path, **changes):
     ("damage", "message"),
     [
         (lambda d: (d / "memory.json").unlink(), "no memory.json; no experience memory was saved here"),
-        (lambda d: (d / "memory.json").write_text("{oops"), "memory.json: unreadable or corrupt JSON"),
+        (lambda d: (d / "memory.json").write_text("{oops"), "memory.json: unreadable memory index: not valid JSON"),
         (lambda d: _edit_json(d / "memory.json", format_version=7), "format version 7"),
         (lambda d: _edit_json(d / "memory.json", tokens=["a", "b"]), f"array 'keys' is \\(30, {EGO_FEATURES}\\), expected \\(2, {EGO_FEATURES}\\)"),
         (lambda d: _edit_json(d / "memory.json", scenes=["only-one"]), "array 'scene' points past the 1 names"),

@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from gptdriver import __version__
+from gptdriver import __version__, safejson
 from gptdriver.errors import GptDriverError, invalid_settings
 from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
 from gptdriver.language.meta_action import meta_action
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.planners.features import EGO_FEATURE_GROUPS, EGO_FEATURES, ego_features
-from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
+from gptdriver.planners.registry import CONFIG_FILE, saved_settings, write_saved_config
 
 MEMORY_ARRAYS_FILE = "memory.safetensors"
 MEMORY_INDEX_FILE = "memory.json"
@@ -311,12 +311,9 @@ class ExperienceMemory:
 
         directory = Path(directory)
         index_path, arrays_path = directory / MEMORY_INDEX_FILE, directory / MEMORY_ARRAYS_FILE
-        try:
-            index = json.loads(index_path.read_text())
-        except FileNotFoundError:
-            raise GptDriverError(f"{directory}: no {MEMORY_INDEX_FILE}; no experience memory was saved here") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise GptDriverError(f"{index_path}: unreadable or corrupt JSON ({exc})") from None
+        if not index_path.exists():
+            raise GptDriverError(f"{directory}: no {MEMORY_INDEX_FILE}; no experience memory was saved here")
+        index = safejson.read(index_path, "memory index")
         if not isinstance(index, dict) or index.get("format_version") != MEMORY_FORMAT_VERSION:
             version = index.get("format_version") if isinstance(index, dict) else None
             raise GptDriverError(f"{index_path}: format version {version!r}, this gptdriver reads {MEMORY_FORMAT_VERSION}")
@@ -438,10 +435,7 @@ class MemoryPlanner(Planner):
                 "experiences": len(memory),
                 "config": self.config.model_dump(mode="json"),
             }
-            # The config goes last: a directory whose save was interrupted has none.
-            config_path = directory / CONFIG_FILE
-            Path(f"{config_path}.partial").write_text(json.dumps(saved, indent=2) + "\n")
-            os.replace(f"{config_path}.partial", config_path)
+            write_saved_config(directory, saved)
         except OSError as exc:
             raise GptDriverError(f"cannot save {self.name} to {directory}: {exc.strerror or exc}") from None
         return directory
@@ -450,12 +444,7 @@ class MemoryPlanner(Planner):
     def from_pretrained(cls, directory: str | Path) -> "MemoryPlanner":
         """Load a planner saved with :meth:`save_pretrained`; a bad directory is a GptDriverError."""
         directory = Path(directory)
-        saved = read_saved_config(directory)
-        if saved["planner"] != cls.name:
-            raise GptDriverError(f"{directory} holds a {saved['planner']!r} planner, not {cls.name!r}")
-        settings = saved.get("config")
-        if not isinstance(settings, dict):
-            raise GptDriverError(f"{directory / CONFIG_FILE}: no 'config' settings")
+        saved, settings = saved_settings(directory, cls.name)
         try:
             planner = cls(**settings)
         except GptDriverError as exc:

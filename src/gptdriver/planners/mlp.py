@@ -23,7 +23,6 @@ buffers, so a saved model (``config.json`` + ``model.safetensors``, as in Huggin
 from __future__ import annotations
 
 import copy
-import json
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -50,7 +49,7 @@ from gptdriver.planners.features import (
     object_features,
     route_features,
 )
-from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
+from gptdriver.planners.registry import CONFIG_FILE, saved_settings, write_saved_config
 
 WEIGHTS_FILE = "model.safetensors"
 FORMAT_VERSION = 2  # 2: the object MLP reads objects through a shared encoder
@@ -298,11 +297,7 @@ class MLPPlanner(Planner):
                 "config": self.config.model_dump(mode="json"),
                 "training": self.training.model_dump() if self.training else None,
             }
-            # The config goes last: a directory whose save was interrupted has none, or an old one
-            # next to weights of the same shape.
-            config_path = directory / CONFIG_FILE
-            Path(f"{config_path}.partial").write_text(json.dumps(saved, indent=2) + "\n")
-            os.replace(f"{config_path}.partial", config_path)
+            write_saved_config(directory, saved)
         except OSError as exc:
             raise GptDriverError(f"cannot save {self.name} to {directory}: {exc.strerror or exc}") from None
         return directory
@@ -314,16 +309,11 @@ class MLPPlanner(Planner):
         from safetensors.torch import load_file
 
         directory = Path(directory)
-        saved = read_saved_config(directory)
-        if saved["planner"] != cls.name:
-            raise GptDriverError(f"{directory} holds a {saved['planner']!r} planner, not {cls.name!r}")
+        saved, settings = saved_settings(directory, cls.name)
         if saved.get("format_version") != FORMAT_VERSION:
             raise GptDriverError(
                 f"{directory / CONFIG_FILE}: format version {saved.get('format_version')!r}, this gptdriver reads {FORMAT_VERSION}"
             )
-        settings = saved.get("config")
-        if not isinstance(settings, dict):
-            raise GptDriverError(f"{directory / CONFIG_FILE}: no 'config' settings")
         try:
             planner = cls(**settings)
         except GptDriverError as exc:

@@ -9,6 +9,8 @@ class's ``from_pretrained``.
 from __future__ import annotations
 
 import importlib
+import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,6 +117,26 @@ def read_saved_config(directory: str | Path) -> dict:
     if not isinstance(config, dict) or not isinstance(config.get("planner"), str):
         raise GptDriverError(f"{path}: no 'planner' name; not a saved gptdriver planner")
     return config
+
+
+def write_saved_config(directory: Path, saved: dict) -> None:
+    """Write a saved planner's ``config.json``, last and atomically: a directory whose save was
+    interrupted has none (or an old one next to weights of the same shape). OSError propagates."""
+    config_path = directory / CONFIG_FILE
+    Path(f"{config_path}.partial").write_text(json.dumps(saved, indent=2) + "\n")
+    os.replace(f"{config_path}.partial", config_path)
+
+
+def saved_settings(directory: str | Path, planner: str) -> tuple[dict, dict]:
+    """The ``config.json`` of a directory saved by ``planner``, and its ``config`` settings."""
+    directory = Path(directory)
+    saved = read_saved_config(directory)
+    if saved["planner"] != planner:
+        raise GptDriverError(f"{directory} holds a {saved['planner']!r} planner, not {planner!r}")
+    settings = saved.get("config")
+    if not isinstance(settings, dict):
+        raise GptDriverError(f"{directory / CONFIG_FILE}: no 'config' settings")
+    return saved, settings
 
 
 def load_planner(directory: str | Path) -> Planner:

@@ -361,7 +361,6 @@ def _decode(
         logits[:, banned] = -float("inf")
         stats.model_calls += 1
         stats.fed_tokens += int(chunk_mask.sum())
-        greedy = logits.argmax(dim=-1).tolist()
         keep, still_active, hidden = [], [], []  # per surviving row: its batch position, its index, cache columns it must not see
         draft_tokens = min(_DRAFT_TOKENS, _DRAFT_POSITIONS // len(active))
         for j, r in enumerate(active):
@@ -378,12 +377,12 @@ def _decode(
                 if row.mode == _FREE:
                     row.draft = _proposal(row, draft_tokens, typical)
                     row.pending = row.pending + row.draft
-            elif row.mode == _FREE:
+            elif row.mode == _FREE:  # sampled reasoning: every member of a fork has its generator
                 fork = sampling is not None and sampling.reasoning and not row.forked
                 group = _fork(rows, r, sampling) if fork else [r]
                 hide = [[]] * len(group)
                 for member in group:
-                    token = greedy[j] if rows[member].generator is None else _sample(logits[j], rows[member], sampling)
+                    token = _sample(logits[j], rows[member], sampling)
                     _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)
             else:
                 group = _fork(rows, r, sampling) if sampling and not row.forked else [r]

@@ -19,6 +19,11 @@ def _scene_key(scene_id: str, seed: int) -> float:
     return int.from_bytes(digest[:8], "big") / 2**64
 
 
+def scene_rank(scene_ids: Iterable[str], seed: int = 0) -> list[str]:
+    """The distinct scenes in a seeded pseudo-random order that does not depend on input order."""
+    return sorted(set(scene_ids), key=lambda s: (_scene_key(s, seed), s))
+
+
 def assign_splits(scene_ids: Iterable[str], val_fraction: float = 0.2, seed: int = 0) -> dict[str, list[str]]:
     """Split scenes into ``train`` and ``val``.
 
@@ -28,7 +33,7 @@ def assign_splits(scene_ids: Iterable[str], val_fraction: float = 0.2, seed: int
     if not 0.0 <= val_fraction < 1.0:
         raise GptDriverError(f"val fraction must be in [0, 1), got {val_fraction}")
     scenes = sorted(set(scene_ids))
-    ranked = sorted(scenes, key=lambda s: (_scene_key(s, seed), s))
+    ranked = scene_rank(scenes, seed)
     n_val = int(round(val_fraction * len(scenes)))
     if val_fraction > 0 and len(scenes) >= 2:
         n_val = min(max(n_val, 1), len(scenes) - 1)

@@ -138,3 +138,25 @@ def test_episodes_are_deterministic_by_seed():
     assert replace(first.metrics, **timing) == replace(again.metrics, **timing)
     assert [r["ego"] for r in first.steps] == [r["ego"] for r in again.steps]
     assert [r["ego"] for r in first.steps] != [r["ego"] for r in other.steps]
+
+
+def test_route_steering_keeps_a_drifting_plan_in_its_lane_and_says_so():
+    staged = {}
+
+    def stage(env, ego):
+        clear_road(env, ego)
+        staged["ego"] = ego
+
+    def lateral_offset():
+        ego = staged["ego"]
+        return ego.lane.local_coordinates(ego.position)[1]
+
+    drifting = FixedPlanner(lambda o: np.column_stack([0.3 * TIMES, o.ego.velocity[1] * TIMES]))  # 0.9 m in 3 s
+    settings = EpisodeSettings(env="highway", duration_s=6.0, lanes=3, vehicles=2)
+    plain = run_episode(settings, drifting, seed=4, edit_scene=stage)
+    drifted = lateral_offset()
+    steered = run_episode(replace(settings, route_steering=True), drifting, seed=4, edit_scene=stage)
+    assert abs(lateral_offset()) < 0.3 < drifted
+    assert all(record["route_followed"] for record in steered.steps)
+    assert "route_followed" not in plain.steps[0]
+    assert "route_steering" not in settings.to_json() and replace(settings, route_steering=True).to_json()["route_steering"]

@@ -9,12 +9,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import shapely
 
 from gptdriver.dataset import load_dataset, write_dataset
 from gptdriver.dataset.schema import MAP_COLUMNS
 from gptdriver.errors import DatasetError, FrameError
 from gptdriver.frames.lane_graph import LaneGraph, road_map_at
-from gptdriver.frames.roadmap import Lane, RoadMap, adjacent_lane_offsets, route_rollout
+from gptdriver.frames.roadmap import Lane, RoadMap, adjacent_lane_offsets, follow_route, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, Command
 from gptdriver.testing.factory import make_frame, straight_road_map
 
@@ -201,3 +202,45 @@ def test_nearest_adjacent_lanes_are_one_per_side_or_none():
     assert nearest_adjacent_lanes(straight_road_map(lanes=4, width=4.0, ego_lane=1)) == (-4.0, 4.0)
     assert nearest_adjacent_lanes(straight_road_map(lanes=3, width=4.0, ego_lane=0)) == (None, 4.0)
     assert nearest_adjacent_lanes(straight_road_map(lanes=1, ego_lane=0)) == (None, None)
+
+
+# -- following the route in closed loop ---------------------------------------------------------
+
+
+def _curving_route() -> RoadMap:
+    """A 3.5 m lane from the ego bending right on a 40 m radius (ego frame, y forward)."""
+    angles = np.linspace(np.pi, np.pi * 0.6, 60)
+    centreline = np.column_stack([40.0 + 40.0 * np.cos(angles), 40.0 * np.sin(angles)])
+    return RoadMap(lanes=(Lane("bend", centreline, 3.5),), route=("bend",))
+
+
+def test_a_plan_inside_the_lane_follows_the_centreline_at_its_own_progress():
+    road_map = _curving_route()
+    straight = np.column_stack([np.zeros(6), 3.0 * FUTURE_TIMES])  # runs straight on, bend ahead
+    followed = follow_route(straight, road_map)
+    assert followed is not None
+    path = shapely.LineString(road_map.route_centreline())
+    np.testing.assert_allclose(shapely.distance(path, shapely.points(followed)), 0.0, atol=1e-9)
+    # the same arc length along the lane as each waypoint's projection: the plan's speed is kept
+    np.testing.assert_allclose(
+        shapely.line_locate_point(path, shapely.points(followed)),
+        shapely.line_locate_point(path, shapely.points(straight)),
+        atol=1e-9,
+    )
+    assert followed[-1, 0] > 0.5  # pulled right, round the bend
+
+
+def test_a_plan_that_leaves_the_lane_is_driven_as_it_is():
+    road_map = _curving_route()
+    lane_change = np.column_stack([np.linspace(-0.5, -3.5, 6), 5.0 * FUTURE_TIMES])
+    assert follow_route(lane_change, road_map) is None
+    assert follow_route(lane_change[:1] * 0, RoadMap(lanes=())) is None
+    assert follow_route(lane_change, None) is None
+
+
+def test_progress_along_the_route_never_goes_backwards():
+    road_map = straight_road_map()
+    wobbly = np.array([[0.0, 2.0], [0.1, 5.0], [0.0, 4.0], [-0.1, 9.0], [0.0, 12.0], [0.1, 15.0]])
+    followed = follow_route(wobbly, road_map)
+    assert followed is not None
+    assert np.all(np.diff(followed[:, 1]) >= 0)

@@ -39,6 +39,7 @@ import numpy as np
 from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, ego_to_world, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
+from gptdriver.frames.roadmap import follow_route
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
 from gptdriver.planners.base import Plan, Planner
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
@@ -55,6 +56,8 @@ class EpisodeSettings:
     duration_s: seconds driven by the planner after the 2 s warm-up.
     lanes, density, vehicles: traffic settings; None takes the data source's defaults.
     simulation_frequency: Hz, a multiple of 2; the controller runs at this rate.
+    route_steering: where a plan stays in the route's lane, track the lane's centreline at the
+        plan's progress instead of the plan's own path (:func:`~gptdriver.frames.roadmap.follow_route`).
     """
 
     env: str
@@ -63,6 +66,7 @@ class EpisodeSettings:
     density: float | None = None
     vehicles: int | None = None
     simulation_frequency: int = 10
+    route_steering: bool = False
 
     def simulation_config(self, seed: int) -> SimulationConfig:
         """The data source's config for this episode (validated, defaults filled in)."""
@@ -81,7 +85,11 @@ class EpisodeSettings:
         ).resolved()
 
     def to_json(self) -> dict:
-        return asdict(self)
+        # Off records nothing, so a run made before route steering existed still resumes.
+        values = asdict(self)
+        if not self.route_steering:
+            del values["route_steering"]
+        return values
 
 
 @dataclass
@@ -348,6 +356,10 @@ def run_episode(
                         object_range_m=config.object_range_m,
                     )
                     trajectory = planning.plan(observation, elapsed_s, _ego_record(ego))
+                    if settings.route_steering:
+                        followed = follow_route(trajectory, observation.road_map)
+                        planning.records[-1]["route_followed"] = followed is not None
+                        trajectory = trajectory if followed is None else followed
                     tracked = plan_to_world(trajectory, ego.position.copy(), float(ego.heading))
                     plan_step = step
                     if film is not None and observation.road_map is not None and observation.road_map.route:

@@ -129,6 +129,7 @@ def episode_settings(
     density: float | None = None,
     vehicles: int | None = None,
     simulation_frequency: int = 10,
+    route_steering: bool = False,
 ) -> EpisodeSettings:
     """Episode settings from command-line choices: a preset's values, overridden by explicit ones."""
     values: dict = {}
@@ -144,7 +145,7 @@ def episode_settings(
         values["env"] = env
     explicit = {"duration_s": duration_s, "lanes": lanes, "density": density, "vehicles": vehicles}
     values.update({key: value for key, value in explicit.items() if value is not None})
-    settings = EpisodeSettings(simulation_frequency=simulation_frequency, **values)
+    settings = EpisodeSettings(simulation_frequency=simulation_frequency, route_steering=route_steering, **values)
     if settings.duration_s <= 0:
         raise GptDriverError(f"--duration must be positive, got {settings.duration_s:g}")
     settings.simulation_config(seed=0)  # the data source checks env, lanes, density, vehicles, frequency

@@ -190,3 +190,23 @@ def nearest_adjacent_lanes(road_map: RoadMap) -> tuple[float | None, float | Non
     offsets = adjacent_lane_offsets(road_map)
     left, right = offsets[offsets < 0], offsets[offsets > 0]
     return (float(left.max()) if left.size else None, float(right.min()) if right.size else None)
+
+
+def follow_route(trajectory: np.ndarray, road_map: RoadMap | None) -> np.ndarray | None:
+    """The plan moved onto the route centreline where it means to stay in the route's lane.
+
+    trajectory: (T, 2) ego frame, x right, y forward, metres. Each waypoint is projected on the
+    route centreline; where every waypoint lies within half the current lane's width of it, the
+    result (T, 2) is the centreline point at each waypoint's arc length (the plan's progress, the
+    lane's shape; arc lengths never go backwards). None where the plan leaves the lane (a lane
+    change, a turn off the route) or there is no route: then the plan is driven as it is.
+    """
+    if road_map is None or not road_map.route:
+        return None
+    centreline = road_map.route_centreline()
+    path = shapely.LineString(centreline)
+    waypoints = shapely.points(np.asarray(trajectory, dtype=np.float64))
+    if np.max(shapely.distance(path, waypoints)) > 0.5 * road_map.lane(road_map.route[0]).width:
+        return None
+    progress = np.maximum.accumulate(shapely.line_locate_point(path, waypoints))
+    return shapely.get_coordinates(shapely.line_interpolate_point(path, progress))

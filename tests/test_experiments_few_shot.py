@@ -186,15 +186,14 @@ def test_fit_to_time_reaches_each_training_and_older_studies_still_compare():
     fitted = with_language_model(max_minutes_per_run=5.0, fit_to_time=True)
     assert "fit_to_time" not in plain.settings()["language_model"]  # as studies recorded it before the option
     assert fitted.settings()["language_model"]["fit_to_time"] is True  # so the two refuse to mix
-    assert "meta_action_weight" not in plain.settings()["language_model"]
-    heavy = replace(tiny_language_model(), reasoning=True, meta_action_weight=5.0)
-    weighted = baselines_only(fractions=(0.5, 1.0), language_model=heavy, max_minutes_per_run=5.0)
-    assert weighted.settings()["language_model"]["meta_action_weight"] == 5.0
+    reasoned = baselines_only(
+        fractions=(0.5, 1.0), language_model=replace(tiny_language_model(), reasoning=True), max_minutes_per_run=5.0
+    )
     assert "number_loss_weight" not in plain.settings()["language_model"]
     scored = baselines_only(language_model=replace(tiny_language_model(), number_loss_weight=2.0), max_minutes_per_run=5.0)
     assert scored.settings()["language_model"]["number_loss_weight"] == 2.0
     # Planned after weighed meta actions: a study planned before (no key) would refuse to mix.
-    assert weighted.settings()["meta_actions"] == "weighed"
+    assert reasoned.settings()["meta_actions"] == "weighed"
     assert "meta_actions" not in plain.settings()  # trained without reasoning: nothing to weigh
     assert "meta_actions" not in baselines_only().settings()
     training = fitted.training_config()

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gptdriver.language.formatting import rounding_error_m
+from gptdriver.language.formatting import ROUNDING_ERROR_M
 from gptdriver.language.parser import FAILURES, parse_output
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.language.reasoning import assistant_message
@@ -134,6 +134,6 @@ def test_prompt_target_parse_round_trip(points, reasoning):
     for strict in (True, False):
         result = parse_output(target, strict=strict)
         assert result.failure is None, (target, result.detail)
-        assert np.max(np.abs(result.trajectory - future)) <= rounding_error_m() + 1e-9
+        assert np.max(np.abs(result.trajectory - future)) <= ROUNDING_ERROR_M + 1e-9
         if reasoning:
             assert result.meta_action is not None

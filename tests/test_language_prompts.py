@@ -198,7 +198,6 @@ def test_system_message_variants_and_custom_file(tmp_path):
         ({"perception_range_m": 0.0}, "perception range"),
         ({"perception_range_m": float("nan")}, "perception range"),
         ({"system_prompt_path": "/nonexistent/system.txt"}, "not found"),
-        ({"answer_offsets": True}, "turn the motion hint on"),
     ],
 )
 def test_bad_prompt_config_is_a_clear_error(config, message):
@@ -227,92 +226,20 @@ def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
     assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()
 
 
-def test_acceleration_hint_adds_the_constant_acceleration_rollout_after_the_velocity_one():
-    from gptdriver.language.prompts import ACCELERATION_HINT_SECTION, MOTION_HINT_SECTION
-
-    braking = make_frame(speed=8.0, acceleration=-2.0)
-    plain = PromptEncoder(PromptConfig(motion_hint=True)).user_message(braking.observation)
-    both = PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True)).user_message(braking.observation)
-    assert ACCELERATION_HINT_SECTION not in plain
-    lines = both.splitlines()
-    line = next(l for l in lines if l.startswith(ACCELERATION_HINT_SECTION))
-    assert lines.index(line) == next(i for i, l in enumerate(lines) if l.startswith(MOTION_HINT_SECTION)) + 1
-    # 8 m/s braking at 2 m/s^2 is 8 t - t^2: the human future of this frame, to the centimetre.
-    assert line.endswith("[(0.00,3.75), (0.00,7.00), (0.00,9.75), (0.00,12.00), (0.00,13.75), (0.00,15.00)]")
-    assert [l for l in lines if l != line] == plain.splitlines()
-    # Without the velocity rollout the acceleration one still comes alone.
-    alone = PromptEncoder(PromptConfig(acceleration_hint=True)).user_message(braking.observation)
-    assert ACCELERATION_HINT_SECTION in alone and MOTION_HINT_SECTION not in alone
-
-
-def test_constant_acceleration_rollout_stops_a_braking_ego_and_follows_its_heading():
-    from gptdriver.language.kinematics import constant_acceleration_rollout, constant_velocity_rollout
-
-    # 2 m/s braking at 2 m/s^2 stops after 1 s, 1 m on, and stays there rather than reversing.
-    stopping = constant_acceleration_rollout(make_frame(speed=2.0, acceleration=-2.0).observation.ego)
-    np.testing.assert_allclose(stopping[:, 1], [0.75, 1.0, 1.0, 1.0, 1.0, 1.0])
-    # No acceleration: the constant-velocity rollout.
-    cruising = make_frame(speed=8.0).observation
-    np.testing.assert_allclose(constant_acceleration_rollout(cruising.ego), constant_velocity_rollout(cruising.ego))
-    # The along-track part of the acceleration counts, along the velocity vector (here 45 degrees left).
-    ego = cruising.ego
-    diagonal = replace(
-        cruising,
-        ego=replace(ego, velocity=np.array([-3.0, 3.0]), acceleration=np.array([-1.0, 1.0])),
-    )
-    rollout = constant_acceleration_rollout(diagonal.ego)
-    times = 0.5 * np.arange(1, 7)
-    distance = np.hypot(3.0, 3.0) * times + 0.5 * np.hypot(1.0, 1.0) * times**2
-    np.testing.assert_allclose(rollout, distance[:, None] * np.array([-1.0, 1.0]) / np.sqrt(2))
-    # A standing ego has no direction to accelerate along: it stays put.
-    standing = replace(cruising, ego=replace(ego, velocity=np.zeros(2), acceleration=np.array([0.0, 3.0])))
-    np.testing.assert_allclose(constant_acceleration_rollout(standing.ego), np.zeros((6, 2)))
-
-
-def test_answer_offsets_write_the_target_relative_to_the_rollout_and_say_so():
-    from gptdriver.language.parser import parse_output
-    from gptdriver.language.kinematics import constant_velocity_rollout
-
-    frame = make_frame(speed=8.0)
-    straight = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True)))
-    # The human future here is the rollout itself, so every offset is zero, written without a sign.
-    assert straight.assistant.endswith("[" + ", ".join(["(0.00,0.00)"] * 6) + "]")
-
-    future = frame.truth.future + np.array([0.3, -1.2]) * np.arange(1, 7)[:, None] ** 2 / 36
-    bending = replace(frame, truth=replace(frame.truth, future=future))
-    for variant in ("full", "short"):
-        encoder = PromptEncoder(PromptConfig(system_variant=variant, motion_hint=True, answer_offsets=True))
-        example = build_chat(bending, encoder)
-        assert "offsets from the Constant-Velocity Rollout" in example.system
-        assert "offsets" not in PromptEncoder(PromptConfig(system_variant=variant, motion_hint=True)).system_message()
-        offsets = parse_output(example.assistant).trajectory
-        np.testing.assert_allclose(offsets[-1], [0.3, -1.2], atol=0.005)
-        np.testing.assert_allclose(offsets + constant_velocity_rollout(frame.observation.ego), future, atol=0.005)
-    # The default stays GPT-Driver's absolute waypoints.
-    absolute = parse_output(build_chat(bending, PromptEncoder(PromptConfig(motion_hint=True))).assistant).trajectory
-    np.testing.assert_allclose(absolute, future, atol=0.005)
-
-
-def test_one_decimal_writes_every_number_of_prompt_and_answer_in_decimetres():
+def test_every_number_of_prompt_and_answer_has_two_decimals():
     import re
 
     from gptdriver.language.parser import parse_output
 
     frame = make_frame(speed=8.3, acceleration=-0.7, objects=[{"xy": (0.4, 9.27)}, {"xy": (-3.61, 2.05), "velocity": (0.0, 3.3)}])
-    two = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True)))
-    one = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, acceleration_hint=True, decimals=1)))
+    example = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True)))
     numbers = re.compile(r"-?\d+\.(\d+)")
-    assert "Notable Objects" in one.assistant and "at (" in one.assistant  # the thoughts name objects too
-    for example, decimals in ((two, 2), (one, 1)):
-        written = numbers.findall(example.user) + numbers.findall(example.assistant.split("Trajectory:")[-1])
-        assert written and {len(fraction) for fraction in written} == {decimals}
-        notable = [line for line in example.assistant.splitlines() if " at (" in line]
-        assert all(re.search(rf"\(-?\d+\.\d{{{decimals}}},-?\d+\.\d{{{decimals}}}\)", line) for line in notable)
-    # The same frame, rounded to the decimetre instead of the centimetre.
-    np.testing.assert_allclose(parse_output(one.assistant).trajectory, frame.truth.future, atol=0.05 + 1e-9)
-    assert one.user.count("\n") == two.user.count("\n")
-    with pytest.raises(GptDriverError, match="1 or 2 decimals"):
-        PromptConfig(decimals=3)
+    assert "Notable Objects" in example.assistant and "at (" in example.assistant  # the thoughts name objects too
+    written = numbers.findall(example.user) + numbers.findall(example.assistant.split("Trajectory:")[-1])
+    assert written and {len(fraction) for fraction in written} == {2}
+    notable = [line for line in example.assistant.splitlines() if " at (" in line]
+    assert notable and all(re.search(r"\(-?\d+\.\d{2},-?\d+\.\d{2}\)", line) for line in notable)
+    np.testing.assert_allclose(parse_output(example.assistant).trajectory, frame.truth.future, atol=0.005 + 1e-9)
 
 
 def test_a_frame_s_map_leaves_the_paper_prompt_byte_for_byte_unchanged(cache_frame):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 
 import numpy as np
 import pytest
@@ -58,21 +57,6 @@ def test_paper_grammar_leaves_only_sign_integer_and_decimals_to_the_model(frames
     assert tokenizer.decode(forced) == ","
     with pytest.raises(KeyError):  # 100 and beyond are out of the parser's range
         grammar.advance(state, ids_of(tokenizer, "100")[0])
-
-
-def test_one_decimal_grammar_offers_ten_decimals_and_answers_in_them(frames):
-    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split="paper", word_vocab_size=TINY_WORD_VOCAB))
-    grammar = TrajectoryGrammar(tokenizer, decimals=1)
-    _, state = grammar.forced(grammar.advance(grammar.forced(grammar.start())[1], ids_of(tokenizer, "23")[0]))
-    assert sorted(tokenizer.decode([t]) for t in grammar.allowed(state)) == [str(d) for d in range(10)]
-    # The greedy answer and the median of samples both come in the run's format.
-    model = build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
-    prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:2]]
-    one_decimal = re.compile(r"\[(\(-?\d+\.\d,-?\d+\.\d\)(, )?){6}\]")
-    for sampling in (None, TrajectorySampling(samples=3, temperature=1.0, seed=0)):
-        backend = LocalBackend(model, tokenizer, max_new_tokens=4, sampling=sampling, decimals=1)
-        for completion in backend.complete(prompts, reasoning=False):
-            assert one_decimal.fullmatch(completion.text.strip()), completion.text
 
 
 def test_digit_grammar_lets_the_model_end_the_integer_part(frames):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,8 +10,7 @@ import pytest
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.language import formatting
-from gptdriver.language.chat import build_chat
-from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.lm.backend import Completion
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
@@ -61,28 +59,6 @@ def test_parsed_answers_become_plans_and_failures_stay_invalid(frames):
     assert good.prompt_tokens == 10 and good.completion_tokens == 40 and good.latency_s == 0.1 and "Trajectory" in good.text
     assert plans[1].trajectory is None and plans[1].failure == "wrong_count" and plans[1].text.startswith("Meta Action")
     assert plans[2].trajectory is None and plans[2].failure.startswith("backend_error") and "timeout" in plans[2].failure
-
-
-def test_offset_answers_become_absolute_plans():
-    # A backend answering with the training target under answer_offsets: planning must undo the
-    # offsets exactly as the target wrote them, whatever the frame's speed and turn.
-    frames = [make_frame(token=f"t{i}", speed=2.0 + 3 * i) for i in range(3)]
-    frames = [replace(f, truth=replace(f.truth, future=f.truth.future + [0.4 * i, -0.7])) for i, f in enumerate(frames)]
-    encoder = PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True))
-    targets = {encoder.user_message(f.observation): build_chat(f, encoder).assistant for f in frames}
-
-    class TargetBackend:
-        name = "targets"
-
-        def complete(self, prompts, *, reasoning=True):
-            return [Completion(targets[p.user], 10, 40, 0.1) for p in prompts]
-
-    plans = LanguageModelPlanner(TargetBackend(), encoder).plan([f.observation for f in frames])
-    for plan, frame in zip(plans, frames, strict=True):
-        np.testing.assert_allclose(plan.trajectory, frame.truth.future, atol=0.005)
-    # The same answers read as absolute waypoints would be the offsets themselves, metres off.
-    absolute = LanguageModelPlanner(TargetBackend(), PromptEncoder(PromptConfig(motion_hint=True)))
-    assert not np.allclose(absolute.plan([frames[2].observation])[0].trajectory, frames[2].truth.future, atol=1.0)
 
 
 def test_fallback_is_constant_velocity_from_the_velocity_vector():

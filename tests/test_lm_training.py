@@ -24,7 +24,7 @@ from gptdriver.planners.lm.embedded import build_embedded_model
 from gptdriver.planners.lm.run import load_language_planner, read_run_config
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import (
-    IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model, weighted_token_loss,
+    IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model,
 )
 
 TINY = TrainingConfig(
@@ -72,78 +72,26 @@ def test_loss_mask_covers_only_the_answer():
     assert torch.allclose(loss, manual, atol=1e-5)
 
 
-def _weighted_example(weight: float):
-    frames = varied_frames(3)
-    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
-    examples = [build_chat(f, PromptEncoder(PromptConfig(system_variant="short"))) for f in frames[:2]]
-    return tokenizer, examples, [tokenize_example(tokenizer, e, meta_action_weight=weight) for e in examples]
-
-
-def test_the_meta_action_weight_falls_on_the_meta_action_line_alone():
-    tokenizer, examples, (features, _) = _weighted_example(4.0)
-    assert tokenize_example(tokenizer, examples[0]).loss_weights is None  # unweighted: as before
-    weights = np.array(features.loss_weights)
-    labels = np.array(features.labels)
-    assert len(weights) == len(features.input_ids)
-    assert (weights[labels == IGNORE_INDEX] == 0).all()  # the prompt
-    heavy = [token for token, w in zip(features.input_ids, weights) if w == 4.0]
-    meta_line = next(line for line in examples[0].assistant.splitlines() if line.startswith("Meta Action:"))
-    assert tokenizer.decode(heavy).strip() == meta_line
-    light = (weights == 1.0) & (labels != IGNORE_INDEX)
-    assert light.sum() == (labels != IGNORE_INDEX).sum() - len(heavy)  # the thoughts, trajectory and end token
-    assert weights[-1] == 1.0
-
-
-def test_the_weighted_loss_is_the_trainers_at_weight_1_and_scales_the_meta_action_tokens():
-    import torch
-
-    tokenizer, _, weighted = _weighted_example(4.0)
-    batch = collate(tokenizer.pad_token_id)([vars(f) for f in weighted])
-    weights = batch.pop("loss_weights")
-    assert (weights[batch["attention_mask"] == 0] == 0).all()  # padding weighs nothing
-    model = build_embedded_model(TINY_MODEL, tokenizer).eval()
-    logits = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).logits.detach().requires_grad_()
-    with torch.no_grad():
-        trainer_loss = model(**batch).loss
-    unit = torch.where(weights > 0, torch.ones_like(weights), weights)
-    assert torch.allclose(weighted_token_loss(logits, batch["labels"], unit), trainer_loss, atol=1e-5)
-
-    # Each token's gradient is its weight times its unweighted one.
-    weighted_token_loss(logits, batch["labels"], weights).backward()
-    heavy_grad = logits.grad.clone()
-    logits.grad = None
-    weighted_token_loss(logits, batch["labels"], unit).backward()
-    scale = weights[:, 1:].unsqueeze(-1)
-    assert torch.allclose(heavy_grad[:, :-1], logits.grad[:, :-1] * scale, atol=1e-7)
-    assert (scale == 4.0).sum() > 0
-    assert torch.allclose(weighted_token_loss(logits, batch["labels"], weights, num_items_in_batch=10) * 10,
-                          weighted_token_loss(logits, batch["labels"], weights) * (batch["labels"][:, 1:] != IGNORE_INDEX).sum())
-
-
-@pytest.mark.parametrize("setting, plain_value, heavy_value", [("meta_action_weight", 1.0, 5.0), ("number_loss_weight", 0.0, 5.0)])
-def test_a_train_loss_option_trains_other_weights_records_it_and_leaves_the_validation_loss(
-    setting, plain_value, heavy_value, data, tmp_path
-):
+def test_the_number_loss_trains_other_weights_is_recorded_and_leaves_the_validation_loss(data, tmp_path):
     import torch
     from transformers import AutoModelForCausalLM
 
     def trained_weights(name: str, value: float, **changes):
-        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, **{setting: value}, **changes)
+        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, number_loss_weight=value, **changes)
         result = train_language_model(data, tmp_path / name, config)
         return result, AutoModelForCausalLM.from_pretrained(tmp_path / name / "model").state_dict()
 
-    _, plain = trained_weights("plain", plain_value)
-    _, plain_again = trained_weights("plain-again", plain_value)
-    heavy_run, heavy = trained_weights("heavy", heavy_value)
+    _, plain = trained_weights("plain", 0.0)
+    _, plain_again = trained_weights("plain-again", 0.0)
+    heavy_run, heavy = trained_weights("heavy", 5.0)
     assert all(torch.equal(plain[k], plain_again[k]) for k in plain)  # seeded: only the option differs below
     assert any(not torch.allclose(plain[k], heavy[k]) for k in plain)
-    assert read_run_config(heavy_run.run_dir).training[setting] == heavy_value
+    assert read_run_config(heavy_run.run_dir).training["number_loss_weight"] == 5.0
 
     # With a negligible learning rate both end with the same model, and the validation loss, the
-    # plain cross entropy, scores them alike (the train loss, weighted or with the number loss added,
-    # is higher).
-    still_plain, _ = trained_weights("still-plain", plain_value, learning_rate=1e-12)
-    still_heavy, _ = trained_weights("still-heavy", heavy_value, learning_rate=1e-12)
+    # plain cross entropy, scores them alike (the train loss, with the number loss added, is higher).
+    still_plain, _ = trained_weights("still-plain", 0.0, learning_rate=1e-12)
+    still_heavy, _ = trained_weights("still-heavy", 5.0, learning_rate=1e-12)
     assert still_heavy.metrics["eval_loss"] == pytest.approx(still_plain.metrics["eval_loss"], rel=1e-5)
     assert still_heavy.metrics["train_loss"] > still_plain.metrics["train_loss"] * 1.05
 
@@ -279,14 +227,6 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
     assert again.resumed_from is None and read_run_config(out).reasoning is True
     with pytest.raises(GptDriverError, match="other settings.*motion_hint"):
         train_language_model(data, out, replace(TINY, reasoning=True, motion_hint=True))
-    with pytest.raises(GptDriverError, match="other settings.*answer_offsets"):
-        train_language_model(data, out, replace(TINY, reasoning=True, answer_offsets=True, motion_hint=True))
-    with pytest.raises(GptDriverError, match="other settings.*acceleration_hint"):
-        train_language_model(data, out, replace(TINY, reasoning=True, acceleration_hint=True))
-    with pytest.raises(GptDriverError, match="other settings.*decimals"):
-        train_language_model(data, out, replace(TINY, reasoning=True, decimals=1))
-    with pytest.raises(GptDriverError, match="other settings.*meta_action_weight"):
-        train_language_model(data, out, replace(TINY, reasoning=True, meta_action_weight=3.0))
     with pytest.raises(GptDriverError, match="other settings.*number_loss_weight"):
         train_language_model(data, out, replace(TINY, reasoning=True, number_loss_weight=1.0))
 
@@ -297,11 +237,54 @@ def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path)
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     old = runs.read_run_config(out)
-    for key in ("motion_hint", "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight"):
+    for key in ("motion_hint", "number_loss_weight"):
         del old.training[key]  # as older gptdrivers wrote it
     runs.write_run_config(out, old)
     resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
     assert resumed.resumed_from and resumed.metrics["steps"] == 2
+
+
+def _record_settings(run_dir: Path, **settings) -> None:
+    """Write ``settings`` into the prompt and training settings of a run's config.json, as an
+    earlier gptdriver recorded the settings it had."""
+    path = run_dir / "config.json"
+    saved = json.loads(path.read_text())
+    saved["prompt"].update(settings)
+    saved["training"].update(settings)
+    path.write_text(json.dumps(saved))
+
+
+def test_a_run_recording_retired_settings_at_their_fixed_values_plans_and_resumes(data, tmp_path):
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
+    _record_settings(out, answer_offsets=False, acceleration_hint=False, decimals=2, meta_action_weight=1.0)
+    assert "answer_offsets" not in read_run_config(out).prompt
+    load_language_planner(out, batch_size=2)
+    resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    assert resumed.resumed_from and resumed.metrics["steps"] == 2
+
+
+@pytest.mark.parametrize(
+    "setting, value", [("answer_offsets", True), ("acceleration_hint", True), ("decimals", 1), ("meta_action_weight", 5.0)]
+)
+def test_a_run_trained_with_a_retired_setting_is_a_one_line_error(trained, tmp_path, setting, value):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(trained.run_dir, out)
+    _record_settings(out, **{setting: value})
+    with pytest.raises(GptDriverError, match=rf"config.json: {setting} is {value!r}, a setting gptdriver retired") as error:
+        load_language_planner(out)
+    assert "\n" not in str(error.value) and "docs/results.md" in str(error.value)
+
+
+def test_the_shipped_checkpoint_config_still_reads():
+    from gptdriver.planners.lm import run as runs
+
+    config = runs.read_run_config(runs.packaged_embedded_dir())
+    encoder = PromptEncoder(config.prompt_config(runs.packaged_embedded_dir()))
+    assert config.status == "done" and encoder.config.motion_hint and encoder.config.system_variant == "short"
+    assert not set(runs.RETIRED_SETTINGS) & (set(config.prompt) | set(config.training))
 
 
 def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):

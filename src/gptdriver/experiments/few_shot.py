@@ -141,7 +141,7 @@ class FewShotConfig:
 
 # Training options added after studies were first recorded, with the value they had before: left
 # out of the settings at that value, so a study made before the option existed still resumes.
-_LATER_TRAINING_OPTIONS = {"fit_to_time": False, "meta_action_weight": 1.0, "number_loss_weight": 0.0}
+_LATER_TRAINING_OPTIONS = {"fit_to_time": False, "number_loss_weight": 0.0}
 
 
 @dataclass

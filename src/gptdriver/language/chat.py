@@ -49,11 +49,5 @@ def build_chat(
     return ChatExample(
         system=prompt.system,
         user=prompt.user,
-        assistant=assistant_message(
-            frame,
-            reasoning=reasoning,
-            config=reasoning_config,
-            trajectory_origin=encoder.trajectory_origin(frame.observation),
-            decimals=encoder.config.decimals,
-        ),
+        assistant=assistant_message(frame, reasoning=reasoning, config=reasoning_config),
     )

@@ -24,13 +24,13 @@ def median_trajectory(trajectories: Sequence[np.ndarray]) -> np.ndarray:
     return np.median(np.stack([np.asarray(t, dtype=np.float64) for t in trajectories]), axis=0)
 
 
-def median_answer(texts: Sequence[str], decimals: int = formatting.DECIMALS) -> str:
+def median_answer(texts: Sequence[str]) -> str:
     """The first answer's reasoning, then ``Trajectory:`` and the median of the trajectories that
-    parse, with ``decimals`` decimals. With none that parses, the first answer as it is (so the
+    parse. With none that parses, the first answer as it is (so the
     planner reports its failure)."""
     trajectories = [parsed.trajectory for parsed in map(parse_output, texts) if parsed.ok]
     if not trajectories:
         return texts[0]
-    trajectory = formatting.point_list(median_trajectory(trajectories), decimals)
+    trajectory = formatting.point_list(median_trajectory(trajectories))
     reasoning, header, _ = texts[0].rpartition(TRAJECTORY_HEADER)
     return f"{reasoning}{TRAJECTORY_HEADER}\n{trajectory}" if header else trajectory  # trajectory-only answers

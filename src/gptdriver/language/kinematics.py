@@ -4,8 +4,8 @@ The prompt states velocities as distances covered in one 0.5 s step (m/s x 0.5),
 as the change of that step distance over the last two history steps; the reasoning labeler rolls
 the ego forward with the same two numbers (:func:`hypothetical_trajectory`).
 
-The prompt's optional motion hints (not in the paper) are rollouts in SI units from the ego state:
-:func:`constant_velocity_rollout` and :func:`constant_acceleration_rollout`.
+The prompt's optional motion hint (not in the paper) is a rollout in SI units from the ego state:
+:func:`constant_velocity_rollout`.
 """
 
 from __future__ import annotations
@@ -41,21 +41,6 @@ def hypothetical_trajectory(ego: EgoState) -> np.ndarray:
 def constant_velocity_rollout(ego: EgoState) -> np.ndarray:
     """(6, 2) ego frame, x right, y forward, metres: the ego velocity vector times 0.5 s .. 3 s."""
     return np.asarray(ego.velocity, dtype=np.float64)[None, :] * FUTURE_TIMES[:, None]
-
-
-def constant_acceleration_rollout(ego: EgoState) -> np.ndarray:
-    """(6, 2) ego frame, x right, y forward, metres: the ego driving straight along its velocity
-    vector, its speed changing at the along-track part of ``ego.acceleration``; a braking ego stops
-    where its speed reaches zero instead of reversing."""
-    velocity = np.asarray(ego.velocity, dtype=np.float64)
-    speed = float(np.hypot(*velocity))
-    if speed < 1e-6:  # no direction of travel to accelerate along
-        return np.zeros((FUTURE_STEPS, 2))
-    direction = velocity / speed
-    acceleration = float(np.dot(ego.acceleration, direction))
-    times = FUTURE_TIMES if acceleration >= 0 else np.minimum(FUTURE_TIMES, speed / -acceleration)
-    distance = speed * times + 0.5 * acceleration * times**2
-    return distance[:, None] * direction[None, :]
 
 
 def step_speeds(path: np.ndarray) -> np.ndarray:

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -60,7 +59,6 @@ from gptdriver.frames.roadmap import nearest_adjacent_lanes, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, STEP_SECONDS, Observation
 from gptdriver.language import formatting
 from gptdriver.language.kinematics import (
-    constant_acceleration_rollout,
     constant_velocity_rollout,
     step_acceleration,
     step_velocity,
@@ -155,11 +153,6 @@ _OUTPUT_TRAJECTORY = (
     "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
 )
 
-_OFFSETS_NOTE = (
-    "- The trajectory is written as offsets from the Constant-Velocity Rollout: waypoint k = rollout "
-    "waypoint k + offset k.\n"
-)
-
 _UNKNOWN_NOTE = " (UN,UN) marks a predicted position that is unknown."
 
 
@@ -174,18 +167,6 @@ class PromptConfig:
     motion_hint: add the ego's constant-velocity rollout (6 waypoints) to the user message. Not in
         the paper: a lever for small models, which then correct numbers they can copy instead of
         doing k x 0.5 x speed digit by digit. Off by default, so prompts stay GPT-Driver's.
-    answer_offsets: the answer's trajectory is written as offsets from that rollout (waypoint k =
-        rollout k + offset k) instead of GPT-Driver's absolute waypoints, so the numbers a model
-        writes are small corrections. Needs ``motion_hint``; the system message says so. Off by
-        default.
-    acceleration_hint: add the ego's constant-acceleration rollout too (its speed changing at the
-        current along-track acceleration, stopping rather than reversing). Not in the paper: where
-        the acceleration persists (simulated highway and merge traffic) it is 2x closer to the
-        human future than the constant-velocity rollout, and where it does not (turns, stop-and-go)
-        2x further, so the model learns which to follow. Off by default.
-    decimals: how every number of the prompt and the answer is written: 2 (GPT-Driver's
-        centimetres) or 1 (decimetres, not in the paper; a token fewer per number only with a
-        digit-level tokenizer).
     map_section: add the map section (the route's lane-following rollout and the adjacent lanes'
         offsets; see the module docstring). Not in the paper; off by default.
     memory_k: add this many past scenes from an experience memory (see the module docstring); 0,
@@ -197,9 +178,6 @@ class PromptConfig:
     system_variant: SystemVariant = "full"
     system_prompt_path: Path | None = None
     motion_hint: bool = False
-    answer_offsets: bool = False
-    acceleration_hint: bool = False
-    decimals: int = formatting.DECIMALS
     map_section: bool = False
     memory_k: int = 0
 
@@ -210,10 +188,6 @@ class PromptConfig:
             raise GptDriverError(f"unknown system prompt variant {self.system_variant!r}; choose full or short")
         if self.system_prompt_path is not None:
             object.__setattr__(self, "system_prompt_path", Path(self.system_prompt_path))
-        if self.answer_offsets and not self.motion_hint:
-            raise GptDriverError("answer offsets are relative to the motion hint; turn the motion hint on too")
-        if self.decimals not in formatting.DECIMAL_CHOICES:
-            raise GptDriverError(f"numbers are written with 1 or 2 decimals, got {self.decimals!r}")
         if not isinstance(self.memory_k, int) or self.memory_k < 0:
             raise GptDriverError(f"the memory section holds 0 or more past scenes, got {self.memory_k!r}")
 
@@ -235,10 +209,9 @@ class PromptEncoder:
         """The fixed context. ``reasoning`` False describes the trajectory-only output."""
         if self._custom_system is not None:
             return self._custom_system
-        offsets_note = _OFFSETS_NOTE if self.config.answer_offsets else ""
         if self.config.system_variant == "short":
             output = _OUTPUT_REASONING_SHORT if reasoning else _OUTPUT_TRAJECTORY
-            return _ROLE + output + offsets_note
+            return _ROLE + output
         unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
@@ -246,24 +219,17 @@ class PromptEncoder:
         inputs = _INPUTS.format(unknown_note=unknown_note) + "".join(
             text.format(number=number) for number, text in enumerate(extra_inputs, start=5)
         )
-        return _ROLE + _CONTEXT + inputs + task + output + offsets_note
-
-    def trajectory_origin(self, observation: Observation) -> np.ndarray | None:
-        """(6, 2) ego frame, metres: what the answer's waypoints are offsets from, or None where
-        they are absolute (GPT-Driver's format)."""
-        return constant_velocity_rollout(observation.ego) if self.config.answer_offsets else None
+        return _ROLE + _CONTEXT + inputs + task + output
 
     def user_message(self, observation: Observation) -> str:
         """The description of one frame (perception and prediction, ego states, history, goal)."""
-        decimals = self.config.decimals
         return "\n" + "".join(
             [
                 self._perception_section(observation),
-                _ego_section(observation, decimals),
-                _history_section(observation, decimals),
-                _motion_hint_section(observation, decimals) if self.config.motion_hint else "",
-                _acceleration_hint_section(observation, decimals) if self.config.acceleration_hint else "",
-                map_section(observation, decimals) if self.config.map_section else "",
+                _ego_section(observation),
+                _history_section(observation),
+                _motion_hint_section(observation) if self.config.motion_hint else "",
+                map_section(observation) if self.config.map_section else "",
                 self._memory_section(observation) if self.config.memory_k else "",
                 f"{MISSION_GOAL_SECTION} {observation.command.value}\n",
             ]
@@ -271,33 +237,31 @@ class PromptEncoder:
 
     def _memory_section(self, observation: Observation) -> str:
         lines = [
-            f"{MEMORY_LINE} {formatting.point_list(future, self.config.decimals)} ({action})\n"
+            f"{MEMORY_LINE} {formatting.point_list(future)} ({action})\n"
             for future, action in self.experiences(observation, self.config.memory_k)
         ]
         return f"{MEMORY_SECTION}\n" + "".join(lines)
 
     def _perception_section(self, observation: Observation) -> str:
         objects = observation.objects
-        decimals = self.config.decimals
         lines = [USER_SECTIONS[0] + "\n"]
         for i in np.flatnonzero(prompt_object_mask(objects, self.config.perception_range_m)):
             name = short_name(objects.categories[i])
-            here = formatting.point(objects.boxes[i, :2], decimals)
+            here = formatting.point(objects.boxes[i, :2])
             future, known = objects.predicted_future[i], objects.predicted_mask[i]
             if self.config.full_prediction:
-                steps = ", ".join(formatting.point(p, decimals) if k else "(UN,UN)" for p, k in zip(future, known))
+                steps = ", ".join(formatting.point(p) if k else "(UN,UN)" for p, k in zip(future, known))
                 lines.append(f" - {name} at {here}. Future trajectory: [{steps}]\n")
             elif known[-1]:
-                lines.append(f" - {name} at {here}, moving to {formatting.point(future[-1], decimals)}.\n")
+                lines.append(f" - {name} at {here}, moving to {formatting.point(future[-1])}.\n")
             else:
                 lines.append(f" - {name} at {here}, moving to unknown location.\n")
         return "".join(lines)
 
 
-def _ego_section(observation: Observation, decimals: int) -> str:
+def _ego_section(observation: Observation) -> str:
     ego = observation.ego
-    n = partial(formatting.number, decimals=decimals)
-    point = partial(formatting.point, decimals=decimals)
+    n, point = formatting.number, formatting.point
     can_bus = ego.acceleration
     heading_speed = (ego.can_speed or 0.0) * STEP_SECONDS
     return (
@@ -311,25 +275,17 @@ def _ego_section(observation: Observation, decimals: int) -> str:
     )
 
 
-def _history_section(observation: Observation, decimals: int) -> str:
+def _history_section(observation: Observation) -> str:
     # The 4 past waypoints (t-2 s .. t-0.5 s); the current position (0, 0) is left out.
-    return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1], decimals)}\n"
+    return f"{USER_SECTIONS[2]} {formatting.point_list(observation.ego.history[:-1])}\n"
 
 
 MOTION_HINT_SECTION = "Constant-Velocity Rollout (next 3 seconds):"
 
 
-def _motion_hint_section(observation: Observation, decimals: int) -> str:
+def _motion_hint_section(observation: Observation) -> str:
     rollout = constant_velocity_rollout(observation.ego)
-    return f"{MOTION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
-
-
-ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
-
-
-def _acceleration_hint_section(observation: Observation, decimals: int) -> str:
-    rollout = constant_acceleration_rollout(observation.ego)
-    return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
+    return f"{MOTION_HINT_SECTION} {formatting.point_list(rollout)}\n"
 
 
 MEMORY_LINE = " - A similar past scene: the human drove"
@@ -337,15 +293,15 @@ ROUTE_LINE = " - Route Lane-Following (next 3 seconds):"
 ADJACENT_LINE = " - Adjacent Lanes (lateral offsets):"
 
 
-def map_section(observation: Observation, decimals: int = formatting.DECIMALS) -> str:
+def map_section(observation: Observation) -> str:
     """The ``--map`` section of one frame (see the module docstring)."""
     road_map = observation.road_map
     if road_map is None:
         return f"{MAP_SECTION} unknown\n"
     speed = float(np.hypot(*observation.ego.velocity))
     rollout = route_rollout(road_map, speed, FUTURE_TIMES)
-    route = "unknown" if rollout is None else formatting.point_list(rollout, decimals)
-    offsets = ", ".join(formatting.number(x, decimals) for x in nearest_adjacent_lanes(road_map) if x is not None)
+    route = "unknown" if rollout is None else formatting.point_list(rollout)
+    offsets = ", ".join(formatting.number(x) for x in nearest_adjacent_lanes(road_map) if x is not None)
     return f"{MAP_SECTION}\n{ROUTE_LINE} {route}\n{ADJACENT_LINE} [{offsets}]\n"
 
 

@@ -81,8 +81,8 @@ class NotableObject:
     position: tuple[float, float]
     time_s: float  # the first step (0.0 .. 3.0 s) at which it is in the safe zone
 
-    def perception_text(self, decimals: int = formatting.DECIMALS) -> str:
-        return f"{self.category} at {formatting.point(self.position, decimals)}"
+    def perception_text(self) -> str:
+        return f"{self.category} at {formatting.point(self.position)}"
 
     @property
     def effect_text(self) -> str:
@@ -95,14 +95,13 @@ class Reasoning:
     notable_objects: tuple[NotableObject, ...]
     meta_action: str
 
-    def thoughts_text(self, decimals: int = formatting.DECIMALS) -> str:
-        """The ``Thoughts:`` block and the ``Meta Action:`` line, each line ending in a newline;
-        object positions with ``decimals`` decimals."""
+    def thoughts_text(self) -> str:
+        """The ``Thoughts:`` block and the ``Meta Action:`` line, each line ending in a newline."""
         lines = ["Thoughts:\n"]
         if not self.notable_objects:
             lines += [NOTABLE_PREFIX + "None\n", EFFECT_PREFIX + "None\n"]
         for obj in self.notable_objects:
-            lines += [NOTABLE_PREFIX + obj.perception_text(decimals) + "\n", EFFECT_PREFIX + obj.effect_text + "\n"]
+            lines += [NOTABLE_PREFIX + obj.perception_text() + "\n", EFFECT_PREFIX + obj.effect_text + "\n"]
         lines.append(META_ACTION_PREFIX + self.meta_action + "\n")
         return "".join(lines)
 
@@ -146,43 +145,27 @@ def label_reasoning(frame: Frame, config: ReasoningConfig | None = None) -> Reas
     )
 
 
-def typical_thoughts(decimals: int = formatting.DECIMALS) -> list[str]:
+def typical_thoughts() -> list[str]:
     """Thoughts as the labels write them, one with no notable object and one with one, for decoders
     that propose the tokens an answer is likely to copy (every meta action is scored apart)."""
     car = NotableObject(index=0, category="car", position=(0.0, 0.0), time_s=0.0)
     return [
-        Reasoning((), "").thoughts_text(decimals) + TRAJECTORY_HEADER,
-        Reasoning((car,), "").thoughts_text(decimals) + TRAJECTORY_HEADER,
+        Reasoning((), "").thoughts_text() + TRAJECTORY_HEADER,
+        Reasoning((car,), "").thoughts_text() + TRAJECTORY_HEADER,
     ]
 
 
-def trajectory_text(points: np.ndarray, decimals: int = formatting.DECIMALS) -> str:
+def trajectory_text(points: np.ndarray) -> str:
     """The trajectory as the assistant writes it: ``[(x1,y1), ..., (x6,y6)]``."""
-    return formatting.point_list(points, decimals)
+    return formatting.point_list(points)
 
 
-def assistant_message(
-    frame: Frame,
-    reasoning: bool = True,
-    config: ReasoningConfig | None = None,
-    trajectory_origin: np.ndarray | None = None,
-    decimals: int = formatting.DECIMALS,
-) -> str:
+def assistant_message(frame: Frame, reasoning: bool = True, config: ReasoningConfig | None = None) -> str:
     """The fine-tuning target of a frame: thoughts, meta action and the human trajectory, or the
-    trajectory alone when ``reasoning`` is False. The human future must be complete.
-
-    trajectory_origin: (6, 2) ego frame, metres; the trajectory is written as offsets from it
-    (see ``PromptConfig.answer_offsets``). None writes absolute waypoints, as GPT-Driver does.
-    decimals: of every number written (``PromptConfig.decimals``)."""
+    trajectory alone when ``reasoning`` is False. The human future must be complete."""
     if not np.all(frame.truth.future_mask):
         raise FrameError(frame.token, "truth.future_mask", "the human future is incomplete; no training target")
-    if trajectory_origin is None:
-        trajectory = trajectory_text(frame.truth.future, decimals)
-    else:
-        # Offsets are mostly near zero; rounding first and adding +0.0 writes "0.00", never "-0.00",
-        # so the target carries no sign the model would have to guess.
-        offsets = np.round(frame.truth.future - trajectory_origin, decimals) + 0.0
-        trajectory = trajectory_text(offsets, decimals)
+    trajectory = trajectory_text(frame.truth.future)
     if not reasoning:
         return trajectory
-    return label_reasoning(frame, config).thoughts_text(decimals) + TRAJECTORY_HEADER + "\n" + trajectory
+    return label_reasoning(frame, config).thoughts_text() + TRAJECTORY_HEADER + "\n" + trajectory

@@ -1,8 +1,7 @@
 """Constrained decoding of the trajectory: a token-level automaton for ``[(x1,y1), ..., (x6,y6)]``.
 
 The trajectory is written exactly as :mod:`gptdriver.language.formatting` writes targets: fixed
-pieces (``[(``, ``,``, ``), (``, ``)]``) around 12 numbers with two decimals (or one, as the
-run's prompts were written). The automaton walks
+pieces (``[(``, ``,``, ``), (``, ``)]``) around 12 numbers with two decimals. The automaton walks
 that format one token at a time:
 
 * a fixed piece is tokenized once; its tokens are **forced**: the decoder appends them without a
@@ -70,10 +69,9 @@ class GrammarState:
 class TrajectoryGrammar:
     """The token automaton of one tokenizer (build once per tokenizer; it is reused)."""
 
-    def __init__(self, tokenizer, steps: int = FUTURE_STEPS, decimals: int = formatting.DECIMALS):
+    def __init__(self, tokenizer, steps: int = FUTURE_STEPS):
         self._tokenizer = tokenizer
-        self.decimals = decimals
-        probe = formatting.point_list(np.zeros((steps, 2)), decimals)
+        probe = formatting.point_list(np.zeros((steps, 2)))
         pieces = re.split(r"-?\d+\.\d+", probe)  # 2 * steps numbers between 2 * steps + 1 pieces
         self._fixed = [self.tokenize(piece) for piece in pieces]
         self._n_slots = len(pieces) + 2 * steps
@@ -92,10 +90,10 @@ class TrajectoryGrammar:
 
     def _build_number_trie(self) -> None:
         numbers = [
-            f"{sign}{integer}.{fraction:0{self.decimals}d}"
+            f"{sign}{integer}.{fraction:0{formatting.DECIMALS}d}"
             for sign in ("", "-")
             for integer in range(MAX_INTEGER + 1)
-            for fraction in range(10**self.decimals)
+            for fraction in range(10**formatting.DECIMALS)
         ]
         for text, ids in zip(numbers, self._tokenizer(numbers, add_special_tokens=False)["input_ids"]):
             value = float(text)
@@ -121,8 +119,8 @@ class TrajectoryGrammar:
         values = np.tile([[-12.34, 56.78]], (steps, 1)).ravel()
         ids = list(self._fixed[0])
         for index, value in enumerate(values):
-            ids += self.tokenize(formatting.number(value, self.decimals)) + self._fixed[index + 1]
-        expected = formatting.point_list(values.reshape(steps, 2), self.decimals)
+            ids += self.tokenize(formatting.number(value)) + self._fixed[index + 1]
+        expected = formatting.point_list(values.reshape(steps, 2))
         text = self._tokenizer.decode(ids)
         if text != expected:
             raise GptDriverError(
@@ -234,7 +232,7 @@ class TrajectoryGrammar:
         if lean < MIN_SPLIT_PROBABILITY or lean < ONE_SIDED_RATIO * other:
             return None
         lower, upper = sorted((chosen, neighbour))
-        step = 10.0**-self.decimals
+        step = 10.0**-formatting.DECIMALS
         if lows[upper] - highs[lower] > 1.5 * step:  # next in order, but not touching: "1." and "10"
             return None
         boundary = (highs[lower] + lows[upper]) / 2

@@ -55,8 +55,6 @@ class LocalBackend:
         freely until it ends its answer.
     max_new_tokens: the budget of free tokens per answer.
     sampling: sample the trajectory (the median of ``sampling.samples``); None: greedy.
-    decimals: of the trajectory's numbers, as the model was trained to write them
-        (``PromptConfig.decimals``).
     consistent_numbers: with constrained decoding, keep a number whose integer the model split
         between two neighbours near their boundary (see :mod:`~gptdriver.planners.lm.constrained`).
     median_numbers: with greedy constrained decoding, write each part of a number at the median of
@@ -78,7 +76,6 @@ class LocalBackend:
         constrained: bool = True,
         max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
         sampling: TrajectorySampling | None = None,
-        decimals: int = formatting.DECIMALS,
         consistent_numbers: bool = True,
         median_numbers: bool = True,
         weigh_meta_actions: bool = True,
@@ -104,7 +101,6 @@ class LocalBackend:
         self.constrained = constrained
         self.max_new_tokens = max_new_tokens
         self.sampling = sampling
-        self.decimals = decimals
         self.consistent_numbers = consistent_numbers
         self.median_numbers = median_numbers
         self.weigh_meta_actions = weigh_meta_actions
@@ -121,7 +117,7 @@ class LocalBackend:
     def _typical_answers(self) -> list[list[int]]:
         """Token ids of typical thoughts, which prompt lookup may copy from (see generation)."""
         if self._typical is None:
-            self._typical = [text_ids(self.tokenizer, text) for text in typical_thoughts(self.decimals)]
+            self._typical = [text_ids(self.tokenizer, text) for text in typical_thoughts()]
         return self._typical
 
     @property
@@ -129,7 +125,7 @@ class LocalBackend:
         if self._grammar is None:
             from gptdriver.planners.lm.constrained import TrajectoryGrammar
 
-            self._grammar = TrajectoryGrammar(self.tokenizer, decimals=self.decimals)
+            self._grammar = TrajectoryGrammar(self.tokenizer)
         return self._grammar
 
     def weights_changed(self) -> None:
@@ -232,7 +228,7 @@ class LocalBackend:
         """One answer from its samples' token ids (the median trajectory of several), with the
         tokens written."""
         texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
-        return (texts[0] if len(texts) == 1 else median_answer(texts, self.decimals)), _generated_tokens(samples)
+        return (texts[0] if len(texts) == 1 else median_answer(texts)), _generated_tokens(samples)
 
     def _weighed(self, answer: WeighedAnswer) -> tuple[str, int]:
         """The answer whose trajectory is the belief-weighted mean of its branches' trajectories
@@ -245,7 +241,7 @@ class LocalBackend:
             written += generated
         mixed = meta_mixture.mixed_trajectory(trajectories, [weight for _, weight, _ in answer.branches])
         action = answer.branches[0][0]
-        return meta_mixture.continued_answer(head, action) + "\n" + formatting.point_list(mixed, self.decimals), written
+        return meta_mixture.continued_answer(head, action) + "\n" + formatting.point_list(mixed), written
 
 
 def _generated_tokens(samples: list[list[int]]) -> int:

@@ -117,8 +117,8 @@ def number_targets(tokenizer, answer: str, vocabulary: NumberVocabulary) -> tupl
 def number_token_loss(logits, labels, classes, scales, vocabulary: NumberVocabulary, num_items_in_batch=None):
     """The Huber loss, in metres, of each trajectory number token's expected value against the true
     one: (B, T, V) logits, (B, T) labels, classes (-1: not scored) and scales, each position
-    predicting the next one's label. Summed and divided by the labelled tokens, as
-    :func:`~gptdriver.planners.lm.training.weighted_token_loss` divides, so the two add up."""
+    predicting the next one's label. Summed and divided by the labelled tokens, as the causal-LM
+    cross entropy divides, so the two add up."""
     import torch
     import torch.nn.functional as F
 

@@ -173,10 +173,11 @@ def _export(run: _Run, echo) -> None:
     from gptdriver.language.export import export_chat_jsonl, training_frames
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
     from gptdriver.language.tokens import load_tokenizer
+    from gptdriver.planners.lm.run import without_retired
 
     settings = run.record.settings
     try:
-        encoder = PromptEncoder(PromptConfig(**settings.prompt))
+        encoder = PromptEncoder(PromptConfig(**without_retired(settings.prompt, run.out / JOB_FILE)))
     except TypeError as exc:
         raise GptDriverError(f"{run.out / JOB_FILE}: bad prompt settings ({exc})") from None
     frames = training_frames(load_dataset(settings.data), settings.split, settings.fraction, settings.seed)

@@ -70,13 +70,9 @@ class LanguageModelPlanner(Planner):
                 plans.append(Plan(trajectory=None, failure=failure, **common))
                 continue
             parsed = parse_output(completion.text, strict=self.strict)
-            trajectory = parsed.trajectory
-            origin = self.encoder.trajectory_origin(observation)
-            if trajectory is not None and origin is not None:
-                trajectory = trajectory + origin  # the answer wrote offsets; plans are absolute
             plans.append(
                 Plan(
-                    trajectory=trajectory,
+                    trajectory=parsed.trajectory,
                     failure=parsed.failure,
                     meta_action=parsed.meta_action,
                     notable_objects=parsed.notable_objects,

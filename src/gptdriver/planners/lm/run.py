@@ -26,6 +26,7 @@ from pathlib import Path
 from gptdriver import __version__
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.language.formatting import DECIMALS
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
 PLANNER_NAME = "language-model"
@@ -38,6 +39,10 @@ METRICS_FILE = "metrics.json"
 SYSTEM_PROMPT_FILE = "system_prompt.txt"
 EMBEDDED = "embedded"
 HF_PREFIX = "hf:"
+
+# Settings that configs of earlier gptdrivers record, retired once they measured no gain
+# (docs/results.md), with the value every run now trains and plans with.
+RETIRED_SETTINGS = {"answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS, "meta_action_weight": 1.0}
 
 # Run statuses: training (in progress, or killed: resumable), stopped (the time limit: a usable
 # model, resumable), done.
@@ -131,15 +136,29 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
         return RunConfig(
             model=data["model"],
             reasoning=bool(data["reasoning"]),
-            prompt=dict(data["prompt"]),
+            prompt=without_retired(dict(data["prompt"]), path),
             adapter=bool(data.get("adapter", False)),
             tokenizer=data.get("tokenizer"),
             embedded=data.get("embedded"),
-            training=dict(data.get("training") or {}),
+            training=without_retired(dict(data.get("training") or {}), path),
             status=str(data.get("status", "training")),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise GptDriverError(f"{path}: incomplete run config ({exc})") from None
+
+
+def without_retired(settings: dict, where) -> dict:
+    """``settings`` without the :data:`RETIRED_SETTINGS` (unset, None, means the fixed value); one
+    recorded at another value is an error: this gptdriver cannot plan or resume such a run."""
+    kept = dict(settings)
+    for key, fixed in RETIRED_SETTINGS.items():
+        value = kept.pop(key, None)
+        if value is not None and value != fixed:
+            raise GptDriverError(
+                f"{where}: {key} is {value!r}, a setting gptdriver retired (its numbers: docs/results.md); "
+                f"only {fixed!r} is supported now: retrain without it"
+            )
+    return kept
 
 
 def hf_path(spec: str) -> str:
@@ -292,7 +311,6 @@ def load_language_planner(
         constrained=constrained,
         max_new_tokens=max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
         sampling=sampling,
-        decimals=encoder.config.decimals,
         consistent_numbers=consistent_numbers,
         median_numbers=median_numbers,
         weigh_meta_actions=not (sampling is not None and sampling.reasoning) if weigh_meta_actions is None else weigh_meta_actions,

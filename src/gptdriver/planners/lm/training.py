@@ -2,9 +2,8 @@
 
 Each train frame becomes GPT-Driver's prompt and its target answer (reasoning and the human
 trajectory, :func:`gptdriver.language.chat.build_chat`). The loss is the language-modelling loss on
-the answer's tokens only: prompt tokens are labelled -100 (``meta_action_weight`` can weigh the
-meta action's tokens above the rest, and ``number_loss_weight`` adds a regression loss on the
-trajectory's numbers, :mod:`~gptdriver.planners.lm.number_loss`). Training runs on the Hugging Face
+the answer's tokens only: prompt tokens are labelled -100 (``number_loss_weight`` adds a regression
+loss on the trajectory's numbers, :mod:`~gptdriver.planners.lm.number_loss`). Training runs on the Hugging Face
 ``Trainer``, so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
 
 The run directory (:mod:`gptdriver.planners.lm.run`) gets checkpoints as training goes; a rerun
@@ -31,9 +30,7 @@ from gptdriver import safejson
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
-from gptdriver.language.formatting import DECIMAL_CHOICES, DECIMALS
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
-from gptdriver.language.reasoning import META_ACTION_PREFIX
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
@@ -45,15 +42,13 @@ IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
     "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "answer_offsets", "acceleration_hint", "decimals", "meta_action_weight", "number_loss_weight", "map_section",
+    "number_loss_weight", "map_section",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
-_PROMPT_DEFAULTS = {
-    "motion_hint": False, "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS, "map_section": False,
-}
+_PROMPT_DEFAULTS = {"motion_hint": False, "map_section": False}
 # Training settings that runs written before they existed trained with.
-_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "meta_action_weight": 1.0, "number_loss_weight": 0.0}
+_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -82,18 +77,10 @@ class TrainingConfig:
     motion_hint: put the ego's constant-velocity rollout in the prompt
         (:class:`~gptdriver.language.prompts.PromptConfig`); None: as the ``init_from`` run was
         trained, else off (GPT-Driver's prompt).
-    answer_offsets: write the target trajectory as offsets from that rollout; None: as the
-        ``init_from`` run was trained, else off (GPT-Driver's absolute waypoints).
-    acceleration_hint: put the ego's constant-acceleration rollout in the prompt too; None: as the
-        ``init_from`` run was trained, else off.
-    decimals: of every number in prompts and answers, 1 or 2; None: as the ``init_from`` run was
-        trained, else 2 (GPT-Driver's).
     map_section: put the map section (route lane-following rollout, adjacent lanes) in the prompt;
         None: as the ``init_from`` run was trained, else off.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
-    meta_action_weight: the train loss's weight on the meta action's tokens (``Meta Action: ...``),
-        the other answer tokens weighing 1. The validation loss stays unweighted, so runs compare.
     number_loss_weight: the weight of the trajectory numbers' regression loss
         (:mod:`~gptdriver.planners.lm.number_loss`) added to the train loss; 0: cross entropy alone.
         The validation loss stays the cross entropy alone.
@@ -120,11 +107,7 @@ class TrainingConfig:
     init_from: str | None = None
     bf16: bool | None = None
     motion_hint: bool | None = None
-    answer_offsets: bool | None = None
-    acceleration_hint: bool | None = None
-    decimals: int | None = None
     map_section: bool | None = None
-    meta_action_weight: float = 1.0
     number_loss_weight: float = 0.0
 
     def __post_init__(self):
@@ -147,12 +130,6 @@ class TrainingConfig:
         if self.eval_frames < 0 or self.evaluations < 1:
             raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
-        if self.decimals is not None and self.decimals not in DECIMAL_CHOICES:
-            raise GptDriverError(f"--decimals must be 1 or 2, got {self.decimals}")
-        if not self.meta_action_weight > 0:
-            raise GptDriverError(f"--meta-action-weight must be positive, got {self.meta_action_weight}")
-        if self.meta_action_weight != 1.0 and not self.reasoning:
-            raise GptDriverError("--meta-action-weight weighs the meta action, which --no-reasoning answers lack")
         if not self.number_loss_weight >= 0:
             raise GptDriverError(f"--number-loss must be 0 or more, got {self.number_loss_weight}")
         if self.init_from is not None and not self.is_embedded:
@@ -194,9 +171,6 @@ class TrainingConfig:
         return PromptConfig(
             system_variant=self.system_variant,
             motion_hint=bool(self.motion_hint),
-            answer_offsets=bool(self.answer_offsets),
-            acceleration_hint=bool(self.acceleration_hint),
-            decimals=self.decimals,
             map_section=bool(self.map_section),
         )
 
@@ -206,61 +180,26 @@ class TrainingConfig:
 
 @dataclass
 class Features:
-    """One tokenized example: prompt + answer ids, labels masking the prompt, and (weighted
-    examples only) each token's loss weight; with a number loss, each token's candidate class and
-    scale (:func:`~gptdriver.planners.lm.number_loss.number_targets`; -1 and 0: not a number)."""
+    """One tokenized example: prompt + answer ids and labels masking the prompt; with a number loss,
+    each token's candidate class and scale (:func:`~gptdriver.planners.lm.number_loss.number_targets`;
+    -1 and 0: not a number)."""
 
     input_ids: list[int]
     labels: list[int]
-    loss_weights: list[float] | None = None
     number_classes: list[int] | None = None
     number_scales: list[float] | None = None
 
 
-def tokenize_example(
-    tokenizer, example: ChatExample, meta_action_weight: float = 1.0, numbers: NumberVocabulary | None = None
-) -> Features:
+def tokenize_example(tokenizer, example: ChatExample, numbers: NumberVocabulary | None = None) -> Features:
     """numbers: the tokenizer's digit tokens, to score the trajectory's numbers; None: no number loss."""
     prompt = prompt_ids(tokenizer, example.prompt())
     answer = answer_ids(tokenizer, example.assistant)
     features = Features(input_ids=prompt + answer, labels=[IGNORE_INDEX] * len(prompt) + answer)
-    if meta_action_weight != 1.0:
-        answer_weights = meta_action_token_weights(tokenizer, example.assistant, meta_action_weight)
-        features.loss_weights = [0.0] * len(prompt) + answer_weights + [1.0]  # the end-of-sequence token
     if numbers is not None:
         classes, scales = number_targets(tokenizer, example.assistant, numbers)
-        features.number_classes = [-1] * len(prompt) + classes + [-1]
+        features.number_classes = [-1] * len(prompt) + classes + [-1]  # the end-of-sequence token
         features.number_scales = [0.0] * len(prompt) + scales + [0.0]
     return features
-
-
-def meta_action_token_weights(tokenizer, answer: str, weight: float) -> list[float]:
-    """Per token of ``answer`` (tokenized as :func:`answer_ids` does, without its end token): ``weight``
-    for the tokens of its ``Meta Action: ...`` line (the newline left out), 1 for the others."""
-    encoded = tokenizer(answer, add_special_tokens=False, return_offsets_mapping=True)
-    start = answer.find(META_ACTION_PREFIX)
-    if start < 0:
-        raise GptDriverError(f"a target answer has no {META_ACTION_PREFIX.strip()!r} line to weigh: {answer[:80]!r}")
-    end = answer.find("\n", start)
-    end = len(answer) if end < 0 else end
-    # A token weighs as the meta action when its characters overlap the line's.
-    return [weight if a < end and b > start else 1.0 for a, b in encoded["offset_mapping"]]
-
-
-def weighted_token_loss(logits, labels, weights, num_items_in_batch=None):
-    """The causal-LM cross entropy with per-token weights: (B, T, V) logits, (B, T) labels (-100 skipped)
-    and weights (None: all 1), each position predicting the next one's label. Summed with the weights
-    and divided by the labelled tokens (``num_items_in_batch``, the Trainer's count over accumulated
-    batches and devices, when given), so weights of 1 give the Trainer's own loss."""
-    import torch.nn.functional as F
-
-    logits = logits[:, :-1].float()
-    labels = labels[:, 1:]
-    losses = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=IGNORE_INDEX, reduction="none")
-    if weights is not None:
-        losses = losses * weights[:, 1:].to(logits.dtype).reshape(-1)
-    count = num_items_in_batch if num_items_in_batch is not None else (labels != IGNORE_INDEX).sum()
-    return losses.sum() / count
 
 
 class ExampleDataset:
@@ -280,11 +219,11 @@ class ExampleDataset:
 
 
 # Per-token columns of Features some examples carry, with their padding and dtype: padding is never scored.
-_OPTIONAL_COLUMNS = {"loss_weights": (0.0, "float32"), "number_classes": (-1, "long"), "number_scales": (0.0, "float32")}
+_OPTIONAL_COLUMNS = {"number_classes": (-1, "long"), "number_scales": (0.0, "float32")}
 
 
 def collate(pad_id: int):
-    """Right-pad a batch; padding gets attention 0, label -100, loss weight 0 and no number class."""
+    """Right-pad a batch; padding gets attention 0, label -100 and no number class."""
 
     def collate_batch(items: list[dict]) -> dict:
         import torch
@@ -383,7 +322,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     model = _model(config, tokenizer)
     limit = getattr(model.config, "max_position_embeddings", None)
     numbers = NumberVocabulary.of(tokenizer) if config.number_loss_weight > 0 else None
-    train_features = _features(tokenizer, train_examples, limit, config.meta_action_weight, numbers)
+    train_features = _features(tokenizer, train_examples, limit, numbers)
     val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
     n_parameters = parameter_count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -524,10 +463,9 @@ def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExa
 
 
 def _features(
-    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, meta_action_weight: float = 1.0,
-    numbers: NumberVocabulary | None = None,
+    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, numbers: NumberVocabulary | None = None
 ) -> list[Features]:
-    features = [tokenize_example(tokenizer, example, meta_action_weight, numbers) for example in examples]
+    features = [tokenize_example(tokenizer, example, numbers) for example in examples]
     if max_positions is not None:
         too_long = [f for f in features if len(f.input_ids) > max_positions]
         if too_long:
@@ -653,19 +591,16 @@ def _trainer(
             return self.lr_scheduler
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            weights = inputs.pop("loss_weights", None)
             classes, scales = inputs.pop("number_classes", None), inputs.pop("number_scales", None)
-            if weights is None and classes is None:  # plain (and the validation loss): the Trainer's own loss
+            if classes is None:  # plain (and the validation loss): the Trainer's own loss
                 return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-            labels = inputs.pop("labels")
-            outputs = model(**inputs)
-            loss = weighted_token_loss(outputs.logits, labels, weights, num_items_in_batch)
-            if classes is not None:
-                loss = loss + config.number_loss_weight * number_token_loss(
-                    outputs.logits, labels, classes, scales, numbers, num_items_in_batch
-                )
+            loss, outputs = super().compute_loss(model, inputs, True, num_items_in_batch)
+            number_loss = config.number_loss_weight * number_token_loss(
+                outputs.logits, inputs["labels"], classes, scales, numbers, num_items_in_batch
+            )
             if self.args.average_tokens_across_devices and num_items_in_batch is not None:
-                loss = loss * self.accelerator.num_processes  # as the Trainer scales its own loss
+                number_loss = number_loss * self.accelerator.num_processes  # as the Trainer scales its own loss
+            loss = loss + number_loss
             return (loss, outputs) if return_outputs else loss
 
         def evaluate(self, *args, **kwargs):
@@ -685,8 +620,7 @@ def _trainer(
 
                     unwrapped = self.accelerator.unwrap_model(self.model)
                     backend = LocalBackend(
-                        unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget,
-                        decimals=encoder.config.decimals,
+                        unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget
                     )
                     planner = LanguageModelPlanner(backend, encoder, reasoning=config.reasoning)
                 extra = {"eval_l2": validation_l2(planner, l2_frames)}

@@ -141,7 +141,7 @@ def test_the_cosine_schedule_is_transformers_cosine():
     import torch
     from transformers import get_cosine_schedule_with_warmup
 
-    from gptdriver.planners.lm.training import cosine_factor
+    from gptdriver.planners.lm.trainer import cosine_factor
 
     optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
     reference = get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=4, num_training_steps=40)
@@ -151,7 +151,7 @@ def test_the_cosine_schedule_is_transformers_cosine():
 
 
 def test_fitting_the_schedule_ends_it_where_the_time_runs_out():
-    from gptdriver.planners.lm.training import CosineSchedule
+    from gptdriver.planners.lm.trainer import CosineSchedule
 
     schedule = CosineSchedule()
     schedule.start(300)
@@ -165,10 +165,10 @@ def test_fitting_the_schedule_ends_it_where_the_time_runs_out():
 
 
 def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, tmp_path, monkeypatch):
-    from gptdriver.planners.lm import training
+    from gptdriver.planners.lm import trainer
 
     ticks = iter(range(0, 10_000, 10))  # every reading of the clock is 10 s later: a step takes 10 s
-    monkeypatch.setattr(training, "_clock", lambda: float(next(ticks)))
+    monkeypatch.setattr(trainer, "_clock", lambda: float(next(ticks)))
     out = tmp_path / "run"
     config = replace(TINY, max_steps=30, evaluations=3, max_minutes=1.0, fit_to_time=True)
     fitted = train_language_model(data, out, config)
@@ -182,7 +182,7 @@ def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, t
     rates = [entry["learning_rate"] for entry in _trainer_log(out, 5) if "learning_rate" in entry]
     # Each step's rate along a 5-step cosine: the last step is its smallest, where 30 steps would
     # still be near the peak.
-    assert rates == pytest.approx([1e-3 * training.cosine_factor(step, 1, 5) for step in range(5)])
+    assert rates == pytest.approx([1e-3 * trainer.cosine_factor(step, 1, 5) for step in range(5)])
 
     again = train_language_model(data, out, replace(config, max_minutes=None, fit_to_time=False))
     assert again.resumed_from.endswith("checkpoint-5") and again.metrics["steps"] == 5  # not on to 30

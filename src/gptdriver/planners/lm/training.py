@@ -1,10 +1,14 @@
 """Supervised fine-tuning of a local language model on a dataset's chat examples.
 
+It reads top to bottom: the settings (:class:`TrainingConfig`), the data, the tokenizer and the
+model, then the run (:func:`train_language_model`) and the helpers of its directory.
+
 Each train frame becomes GPT-Driver's prompt and its target answer (reasoning and the human
 trajectory, :func:`gptdriver.language.chat.build_chat`). The loss is the language-modelling loss on
 the answer's tokens only: prompt tokens are labelled -100 (``number_loss_weight`` adds a regression
-loss on the trajectory's numbers, :mod:`~gptdriver.planners.lm.number_loss`). Training runs on the Hugging Face
-``Trainer``, so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
+loss on the trajectory's numbers, :mod:`~gptdriver.planners.lm.number_loss`). Training runs on the
+Hugging Face ``Trainer`` (:mod:`~gptdriver.planners.lm.trainer`: the loss, the schedule and the
+callbacks), so ``accelerate launch gptdriver train ...`` spreads it over GPUs and nodes unchanged.
 
 The run directory (:mod:`gptdriver.planners.lm.run`) gets checkpoints as training goes; a rerun
 with the same ``--out`` resumes from the last complete one (a run killed at any moment loses at
@@ -15,15 +19,11 @@ decoding, so every frame counts); TensorBoard logs go to ``RUN/logs``.
 
 from __future__ import annotations
 
-import json
-import math
 import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-
-import numpy as np
 
 from gptdriver.dataset import even_spread, load_dataset, sample_scenes
 from gptdriver import safejson
@@ -34,7 +34,7 @@ from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model, parameter_count
-from gptdriver.planners.lm.number_loss import NumberVocabulary, number_targets, number_token_loss
+from gptdriver.planners.lm.number_loss import NumberVocabulary, number_targets
 from gptdriver.planners.lm.templates import answer_ids, ensure_chat_template, prompt_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 
@@ -52,6 +52,12 @@ _SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
+_FITTED_SCHEDULE_FILE = "schedule.json"  # the schedule a run fitted to its time, for a resume to keep
+
+
+# ---------------------------------------------------------------------------------------------
+# The settings
+# ---------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -178,6 +184,24 @@ class TrainingConfig:
         return asdict(self)
 
 
+# ---------------------------------------------------------------------------------------------
+# The data: chat examples, tokenized with the prompt masked out of the loss
+# ---------------------------------------------------------------------------------------------
+
+
+def chat_examples(frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bool) -> tuple[list, list[ChatExample], int]:
+    """The frames that have a training target, their examples, and how many were skipped."""
+    kept, examples, skipped = [], [], 0
+    for frame in frames:
+        try:
+            examples.append(build_chat(frame, encoder, reasoning=reasoning))
+        except FrameError:  # an incomplete human future: no target
+            skipped += 1
+            continue
+        kept.append(frame)
+    return kept, examples, skipped
+
+
 @dataclass
 class Features:
     """One tokenized example: prompt + answer ids and labels masking the prompt; with a number loss,
@@ -202,6 +226,25 @@ def tokenize_example(tokenizer, example: ChatExample, numbers: NumberVocabulary 
     return features
 
 
+def _features(
+    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, numbers: NumberVocabulary | None = None
+) -> list[Features]:
+    """Every example tokenized (:func:`tokenize_example`); one longer than the model's positions is an error."""
+    features = [tokenize_example(tokenizer, example, numbers) for example in examples]
+    if max_positions is not None:
+        too_long = [f for f in features if len(f.input_ids) > max_positions]
+        if too_long:
+            raise GptDriverError(
+                f"{len(too_long)} examples are longer than the model's {max_positions} positions "
+                f"(longest {max(len(f.input_ids) for f in too_long)} tokens); shorten the prompts (perception range)"
+            )
+    return features
+
+
+# Per-token columns of Features some examples carry, with their padding and dtype: padding is never scored.
+_OPTIONAL_COLUMNS = {"number_classes": (-1, "long"), "number_scales": (0.0, "float32")}
+
+
 class ExampleDataset:
     """A torch-style dataset of :class:`Features` (dicts of lists, as the Trainer expects)."""
 
@@ -216,10 +259,6 @@ class ExampleDataset:
         row = {"input_ids": item.input_ids, "labels": item.labels}
         row.update({name: getattr(item, name) for name in _OPTIONAL_COLUMNS if getattr(item, name) is not None})
         return row
-
-
-# Per-token columns of Features some examples carry, with their padding and dtype: padding is never scored.
-_OPTIONAL_COLUMNS = {"number_classes": (-1, "long"), "number_scales": (0.0, "float32")}
 
 
 def collate(pad_id: int):
@@ -247,36 +286,79 @@ def collate(pad_id: int):
     return collate_batch
 
 
-def chat_examples(frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bool) -> tuple[list, list[ChatExample], int]:
-    """The frames that have a training target, their examples, and how many were skipped."""
-    kept, examples, skipped = [], [], 0
-    for frame in frames:
+# ---------------------------------------------------------------------------------------------
+# The tokenizer and the model
+# ---------------------------------------------------------------------------------------------
+
+
+def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExample], is_main: bool):
+    """The embedded tokenizer (trained once, then reloaded on resume) or the base model's."""
+    from transformers import AutoTokenizer
+
+    saved = run_dir / runs.MODEL_DIR
+    if (saved / "tokenizer.json").exists() or (saved / "tokenizer_config.json").exists():
+        return AutoTokenizer.from_pretrained(saved)
+    if config.init_from is not None:
+        tokenizer = AutoTokenizer.from_pretrained(_init_model_dir(config.init_from))
+    elif config.is_embedded:
+        texts = (text for example in examples for text in (example.system, example.user, example.assistant))
+        tokenizer = train_tokenizer(
+            texts, TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size)
+        )
+    else:
+        path = runs.hf_path(config.model)
         try:
-            examples.append(build_chat(frame, encoder, reasoning=reasoning))
-        except FrameError:  # an incomplete human future: no target
-            skipped += 1
-            continue
-        kept.append(frame)
-    return kept, examples, skipped
+            tokenizer = AutoTokenizer.from_pretrained(path)
+        except (OSError, ValueError) as exc:
+            raise GptDriverError(f"{path}: cannot load its tokenizer ({exc})") from None
+        ensure_chat_template(tokenizer, path)
+    if is_main:
+        tokenizer.save_pretrained(saved)
+    return tokenizer
 
 
-def validation_l2(planner, frames: Sequence[Frame]) -> float:
-    """Mean L2 (metres, over frames and the 6 steps) of ``frames`` planned with the current weights
-    by a planner over a LocalBackend. Decoding is constrained, so every frame that fits the model
-    has a trajectory."""
-    from gptdriver.evaluation.metrics import l2_per_step
+def _model(config: TrainingConfig, tokenizer):
+    """The model to train: the ``init_from`` run's, a new embedded model, or the ``hf:`` model (with
+    LoRA adapters unless ``lora`` is off)."""
+    from transformers import AutoModelForCausalLM
 
-    planner.backend.weights_changed()
-    plans = planner.plan([f.observation for f in frames])
-    pairs = [(p.trajectory, f.truth.future) for p, f in zip(plans, frames) if p.trajectory is not None]
-    if not pairs:  # every prompt was too long for the model
-        return float("nan")
-    planned, truth = (np.array(side, dtype=np.float64) for side in zip(*pairs))
-    return float(l2_per_step(planned, truth).mean())
+    if config.init_from is not None:
+        return AutoModelForCausalLM.from_pretrained(_init_model_dir(config.init_from))
+    if config.is_embedded:
+        return build_embedded_model(config.embedded, tokenizer, seed=config.seed)
+
+    path = runs.hf_path(config.model)
+    try:
+        model = AutoModelForCausalLM.from_pretrained(path)
+    except (OSError, ValueError) as exc:
+        raise GptDriverError(f"{path}: cannot load a causal language model ({exc})") from None
+    if model.config.pad_token_id is None:
+        model.config.pad_token_id = tokenizer.pad_token_id
+    if not config.lora:
+        return model
+    from peft import LoraConfig, get_peft_model
+
+    lora = LoraConfig(
+        r=config.lora_rank,
+        lora_alpha=2 * config.lora_rank,
+        lora_dropout=0.05,
+        target_modules="all-linear",
+        task_type="CAUSAL_LM",
+    )
+    return get_peft_model(model, lora)
+
+
+def _init_model_dir(init_from: str) -> Path:
+    """The model directory of a finished, full-weight embedded run to start from."""
+    run_dir = Path(init_from)
+    previous = runs.read_run_config(run_dir)
+    if previous.model != runs.EMBEDDED or previous.adapter or previous.status not in runs.USABLE_STATUSES:
+        raise GptDriverError(f"{run_dir}: init_from needs a finished embedded run (it is {previous.model!r}, {previous.status})")
+    return run_dir / runs.MODEL_DIR
 
 
 # ---------------------------------------------------------------------------------------------
-# The run: data, tokenizer, model, Trainer
+# The run: prepare its directory, build the Trainer, train, save
 # ---------------------------------------------------------------------------------------------
 
 
@@ -295,8 +377,12 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     """
     from accelerate import PartialState
 
+    from gptdriver.planners.lm.trainer import CosineSchedule, ValidationL2, build_trainer
+
     config = config.resolved()
     run_dir = Path(out)
+
+    # The examples: the train frames (a seeded share of the scenes) and the val frames, as chats.
     dataset = load_dataset(data)
     train_frames = dataset.split("train")
     if not train_frames:
@@ -310,6 +396,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         raise GptDriverError(f"{data}: no train frame has a complete human future to learn from")
     val_frames, val_examples, _ = chat_examples(dataset.split("val"), encoder, config.reasoning)
 
+    # The run directory and the tokenizer (the main process first: it may train the tokenizer).
     state = PartialState()
     with state.main_process_first():
         if state.is_main_process:
@@ -319,36 +406,48 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     if state.is_main_process:
         runs.write_run_config(run_dir, _run_config(config, data, len(train_frames), skipped))
 
+    # The model and the tokenized examples: the loss uses 4x as many val frames as the planned L2.
     model = _model(config, tokenizer)
     limit = getattr(model.config, "max_position_embeddings", None)
     numbers = NumberVocabulary.of(tokenizer) if config.number_loss_weight > 0 else None
     train_features = _features(tokenizer, train_examples, limit, numbers)
     val_loss_features = _features(tokenizer, _spread(val_examples, 4 * config.eval_frames), limit)
-    n_parameters = parameter_count(model)
-    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    l2_frames, l2_examples = _spread(val_frames, config.eval_frames), _spread(val_examples, config.eval_frames)
+    validation_l2 = None
+    if l2_frames:
+        # The validation planner's free-text budget: the longest target answer, with some room.
+        budget = max(len(tokenizer(e.assistant)["input_ids"]) for e in l2_examples) + 16
+        validation_l2 = ValidationL2(l2_frames, tokenizer, encoder, config.reasoning, budget)
 
+    # The Trainer, resuming from the last complete checkpoint and the schedule fitted before it.
     checkpoint = _last_checkpoint(run_dir / runs.CHECKPOINTS_DIR) if resume else None
-    trainer, schedule, time_limit = _trainer(
-        model, tokenizer, encoder, config, run_dir, train_features, val_loss_features,
-        _spread(val_frames, config.eval_frames), _spread(val_examples, config.eval_frames), console,
-        fitted=_fitted_schedule(run_dir) if checkpoint else None, numbers=numbers,
+    fitted = _fitted_schedule(run_dir) if checkpoint else None
+    schedule = CosineSchedule(fitted)
+    trainer, time_limit = build_trainer(
+        model, tokenizer, config, run_dir, ExampleDataset(train_features),
+        ExampleDataset(val_loss_features) if val_loss_features else None, collate(tokenizer.pad_token_id),
+        schedule=schedule, fitted=fitted, schedule_file=run_dir / _FITTED_SCHEDULE_FILE, validation_l2=validation_l2,
+        console=console, numbers=numbers,
     )
     # A finished run has nothing left to train (the Trainer would take one step more).
-    if checkpoint is not None and _step(checkpoint) >= _planned_steps(trainer) and (run_dir / runs.METRICS_FILE).exists():
+    if checkpoint is not None and _step(checkpoint) >= trainer.planned_steps() and (run_dir / runs.METRICS_FILE).exists():
         if state.is_main_process:
             done = runs.read_run_config(run_dir)
             done.status = "done"
             runs.write_run_config(run_dir, done)
         metrics = safejson.read(run_dir / runs.METRICS_FILE, "training metrics file")
         return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint))
+
+    # Train.
     started = time.perf_counter()
     output = trainer.train(resume_from_checkpoint=str(checkpoint) if checkpoint else None)
     seconds = time.perf_counter() - started
     stopped = time_limit is not None and time_limit.stopped
 
+    # Save the model, the metrics and the run's status.
     metrics = {
-        "parameters": n_parameters,
-        "trainable_parameters": trainable,
+        "parameters": parameter_count(model),
+        "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "train_frames": len(train_frames),
         "skipped_frames": skipped,
         "steps": trainer.state.global_step,
@@ -357,7 +456,7 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         "epochs": trainer.state.epoch,
         "train_loss": output.training_loss,
         "train_seconds": seconds,
-        "train_tokens_per_second": _tokens_per_second(trainer, output, seconds),
+        "train_tokens_per_second": trainer.tokens_per_second(output, seconds),
         "stopped_by_time_limit": stopped,
         **_last_logged(trainer.state.log_history, ("loss", "eval_loss", "eval_l2")),
     }
@@ -368,31 +467,6 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         done.status = "stopped" if stopped else "done"
         runs.write_run_config(run_dir, done)
     return TrainingResult(run_dir=run_dir, metrics=metrics, resumed_from=str(checkpoint) if checkpoint else None)
-
-
-def _step(checkpoint: Path) -> int:
-    return int(checkpoint.name.rpartition("-")[2])
-
-
-def _planned_steps(trainer) -> int:
-    """The optimizer steps the Trainer will run to (per process), as it counts them."""
-    if trainer.args.max_steps > 0:
-        return trainer.args.max_steps
-    per_epoch = max(1, len(trainer.get_train_dataloader()) // trainer.args.gradient_accumulation_steps)
-    return math.ceil(trainer.args.num_train_epochs * per_epoch)
-
-
-def _spread(items: Sequence, count: int) -> list:
-    """``count`` items evenly spaced through ``items`` (consecutive frames are near duplicates)."""
-    return even_spread(items, count) if count > 0 else []
-
-
-def _tokens_per_second(trainer, output, seconds: float) -> float:
-    """Tokens trained per second of this invocation, evaluations left out (after a resume the
-    Trainer's count includes the tokens of the earlier invocations)."""
-    seen = trainer.state.num_input_tokens_seen - getattr(trainer, "tokens_at_start", 0)
-    training_seconds = output.metrics.get("train_runtime", seconds) - type(trainer).eval_seconds
-    return seen / max(training_seconds, 1e-9)
 
 
 def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> None:
@@ -436,82 +510,10 @@ def _run_config(config: TrainingConfig, data, n_frames: int, skipped: int) -> ru
     )
 
 
-def _tokenizer(run_dir: Path, config: TrainingConfig, examples: Sequence[ChatExample], is_main: bool):
-    """The embedded tokenizer (trained once, then reloaded on resume) or the base model's."""
-    from transformers import AutoTokenizer
-
-    saved = run_dir / runs.MODEL_DIR
-    if (saved / "tokenizer.json").exists() or (saved / "tokenizer_config.json").exists():
-        return AutoTokenizer.from_pretrained(saved)
-    if config.init_from is not None:
-        tokenizer = AutoTokenizer.from_pretrained(_init_model_dir(config.init_from))
-    elif config.is_embedded:
-        texts = (text for example in examples for text in (example.system, example.user, example.assistant))
-        tokenizer = train_tokenizer(
-            texts, TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size)
-        )
-    else:
-        path = runs.hf_path(config.model)
-        try:
-            tokenizer = AutoTokenizer.from_pretrained(path)
-        except (OSError, ValueError) as exc:
-            raise GptDriverError(f"{path}: cannot load its tokenizer ({exc})") from None
-        ensure_chat_template(tokenizer, path)
-    if is_main:
-        tokenizer.save_pretrained(saved)
-    return tokenizer
-
-
-def _features(
-    tokenizer, examples: Sequence[ChatExample], max_positions: int | None, numbers: NumberVocabulary | None = None
-) -> list[Features]:
-    features = [tokenize_example(tokenizer, example, numbers) for example in examples]
-    if max_positions is not None:
-        too_long = [f for f in features if len(f.input_ids) > max_positions]
-        if too_long:
-            raise GptDriverError(
-                f"{len(too_long)} examples are longer than the model's {max_positions} positions "
-                f"(longest {max(len(f.input_ids) for f in too_long)} tokens); shorten the prompts (perception range)"
-            )
-    return features
-
-
-def _init_model_dir(init_from: str) -> Path:
-    """The model directory of a finished, full-weight embedded run to start from."""
-    run_dir = Path(init_from)
-    previous = runs.read_run_config(run_dir)
-    if previous.model != runs.EMBEDDED or previous.adapter or previous.status not in runs.USABLE_STATUSES:
-        raise GptDriverError(f"{run_dir}: init_from needs a finished embedded run (it is {previous.model!r}, {previous.status})")
-    return run_dir / runs.MODEL_DIR
-
-
-def _model(config: TrainingConfig, tokenizer):
-    from transformers import AutoModelForCausalLM
-
-    if config.init_from is not None:
-        return AutoModelForCausalLM.from_pretrained(_init_model_dir(config.init_from))
-    if config.is_embedded:
-        return build_embedded_model(config.embedded, tokenizer, seed=config.seed)
-
-    path = runs.hf_path(config.model)
-    try:
-        model = AutoModelForCausalLM.from_pretrained(path)
-    except (OSError, ValueError) as exc:
-        raise GptDriverError(f"{path}: cannot load a causal language model ({exc})") from None
-    if model.config.pad_token_id is None:
-        model.config.pad_token_id = tokenizer.pad_token_id
-    if not config.lora:
-        return model
-    from peft import LoraConfig, get_peft_model
-
-    lora = LoraConfig(
-        r=config.lora_rank,
-        lora_alpha=2 * config.lora_rank,
-        lora_dropout=0.05,
-        target_modules="all-linear",
-        task_type="CAUSAL_LM",
-    )
-    return get_peft_model(model, lora)
+def _fitted_schedule(run_dir: Path) -> dict | None:
+    """The schedule an earlier invocation fitted this run to (``CosineSchedule.to_dict``), if any."""
+    path = run_dir / _FITTED_SCHEDULE_FILE
+    return safejson.read(path, "fitted schedule") if path.exists() else None
 
 
 def _last_checkpoint(directory: Path) -> Path | None:
@@ -526,12 +528,21 @@ def _last_checkpoint(directory: Path) -> Path | None:
     return max(candidates)[1] if candidates else None
 
 
+def _step(checkpoint: Path) -> int:
+    return int(checkpoint.name.rpartition("-")[2])
+
+
 def _readable_json(path: Path) -> bool:
     try:
         safejson.read(path, "checkpoint state")
     except GptDriverError:
         return False
     return True
+
+
+def _spread(items: Sequence, count: int) -> list:
+    """``count`` items evenly spaced through ``items`` (consecutive frames are near duplicates)."""
+    return even_spread(items, count) if count > 0 else []
 
 
 def _last_logged(history: list[dict], keys: Sequence[str]) -> dict:
@@ -556,290 +567,3 @@ def _save_model(trainer, tokenizer, run_dir: Path) -> None:
         target.rename(retired)
     partial.rename(target)
     shutil.rmtree(retired, ignore_errors=True)
-
-
-def _trainer(
-    model, tokenizer, encoder, config, run_dir, train_features, val_features, l2_frames, l2_examples, console,
-    fitted=None, numbers: NumberVocabulary | None = None,
-):
-    """The Trainer, its learning-rate schedule and its time limit (None without ``max_minutes``).
-    fitted: the schedule an earlier invocation of this run fitted to its time (resuming).
-    numbers: the tokenizer's digit tokens, where the train loss scores the trajectory's numbers."""
-    import torch
-    from transformers import Trainer, TrainerCallback, TrainingArguments
-    from transformers.integrations import TensorBoardCallback
-
-    steps_per_epoch = math.ceil(len(train_features) / config.batch_size)
-    total_steps = config.max_steps or max(1, math.ceil(steps_per_epoch * config.epochs))
-    interval = max(1, total_steps // config.evaluations)
-    schedule = CosineSchedule(fitted)
-    has_val = bool(val_features)
-    # The validation planner's free-text budget: the longest target answer, with some room.
-    budget = max((len(tokenizer(e.assistant)["input_ids"]) for e in l2_examples), default=32) + 16
-
-    planner = None  # built at the first evaluation, on the unwrapped model
-
-    class SFTTrainer(Trainer):
-        eval_seconds = 0.0  # time spent evaluating, left out of the training throughput
-
-        def create_scheduler(self, num_training_steps, optimizer=None):
-            from torch.optim.lr_scheduler import LambdaLR
-
-            if self.lr_scheduler is None:  # a function of the schedule's horizon, which fit_to_time moves
-                schedule.start(num_training_steps)
-                self.lr_scheduler = LambdaLR(optimizer or self.optimizer, lambda step: schedule.factor(step))
-            return self.lr_scheduler
-
-        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            classes, scales = inputs.pop("number_classes", None), inputs.pop("number_scales", None)
-            if classes is None:  # plain (and the validation loss): the Trainer's own loss
-                return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-            loss, outputs = super().compute_loss(model, inputs, True, num_items_in_batch)
-            number_loss = config.number_loss_weight * number_token_loss(
-                outputs.logits, inputs["labels"], classes, scales, numbers, num_items_in_batch
-            )
-            if self.args.average_tokens_across_devices and num_items_in_batch is not None:
-                number_loss = number_loss * self.accelerator.num_processes  # as the Trainer scales its own loss
-            loss = loss + number_loss
-            return (loss, outputs) if return_outputs else loss
-
-        def evaluate(self, *args, **kwargs):
-            started = time.perf_counter()
-            try:
-                return self._evaluate_with_l2(*args, **kwargs)
-            finally:
-                SFTTrainer.eval_seconds += time.perf_counter() - started
-
-        def _evaluate_with_l2(self, *args, **kwargs):
-            nonlocal planner
-            metrics = super().evaluate(*args, **kwargs)
-            if l2_frames and self.is_world_process_zero():
-                if planner is None:
-                    from gptdriver.planners.lm.local_backend import LocalBackend
-                    from gptdriver.planners.lm.planner import LanguageModelPlanner
-
-                    unwrapped = self.accelerator.unwrap_model(self.model)
-                    backend = LocalBackend(
-                        unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget
-                    )
-                    planner = LanguageModelPlanner(backend, encoder, reasoning=config.reasoning)
-                extra = {"eval_l2": validation_l2(planner, l2_frames)}
-                self.log(extra)
-                metrics.update(extra)
-            return metrics
-
-    arguments = TrainingArguments(
-        output_dir=str(run_dir / runs.CHECKPOINTS_DIR),
-        per_device_train_batch_size=config.batch_size,
-        per_device_eval_batch_size=config.batch_size,
-        num_train_epochs=config.epochs,
-        # A fitted schedule ends where it was fitted to: a resume finishes it, and no more.
-        max_steps=fitted["steps"] if fitted else config.max_steps or -1,
-        learning_rate=config.learning_rate,
-        weight_decay=0.01,
-        logging_steps=max(1, min(interval, total_steps // 50 or 1)),
-        logging_first_step=True,
-        eval_strategy="steps" if has_val else "no",
-        eval_steps=interval,
-        save_strategy="steps",
-        save_steps=interval,
-        save_total_limit=2,
-        report_to="none",
-        disable_tqdm=True,
-        seed=config.seed,
-        data_seed=config.seed,
-        dataloader_num_workers=0,
-        remove_unused_columns=False,
-        include_num_input_tokens_seen="non_padding",
-        train_sampling_strategy="group_by_length",
-        use_cpu=not torch.cuda.is_available(),
-        bf16=config.bf16,
-        ddp_find_unused_parameters=False,  # every weight takes part in each step; the search costs time
-    )
-    progress = _RichProgress(console, TrainerCallback, schedule)
-    time_limit = None
-    if config.max_minutes:
-        time_limit = _TimeLimit(
-            config.max_minutes * 60, TrainerCallback, schedule if config.fit_to_time else None, run_dir, evaluate=has_val
-        )
-    tensorboard = TensorBoardCallback()
-    tensorboard.logging_dir = str(run_dir / runs.LOGS_DIR)
-    trainer = SFTTrainer(
-        model=model,
-        args=arguments,
-        data_collator=collate(tokenizer.pad_token_id),
-        train_dataset=ExampleDataset(train_features),
-        eval_dataset=ExampleDataset(val_features) if has_val else None,
-        processing_class=tokenizer,
-        callbacks=[tensorboard, progress.callback] + ([time_limit.callback] if time_limit else []),
-    )
-    from transformers.trainer_callback import PrinterCallback, ProgressCallback
-
-    for default in (PrinterCallback, ProgressCallback):
-        trainer.remove_callback(default)
-
-    class TokensAtStart(TrainerCallback):
-        def on_train_begin(self, args, state, control, **kwargs):
-            trainer.tokens_at_start = state.num_input_tokens_seen  # restored from a checkpoint when resuming
-
-    trainer.add_callback(TokensAtStart())
-    return trainer, schedule, time_limit
-
-
-def cosine_factor(step: int, warmup_steps: int, horizon: int) -> float:
-    """The learning-rate factor at ``step``: linear warmup over ``warmup_steps``, then half a cosine
-    down to 0 at ``horizon`` (transformers' ``cosine`` schedule), and 0 after it."""
-    if step < warmup_steps:
-        return step / max(1, warmup_steps)
-    progress = min(1.0, (step - warmup_steps) / max(1, horizon - warmup_steps))
-    return 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-class CosineSchedule:
-    """Warmup over the first 1/30 of the steps, then cosine decay to 0 at ``horizon``, which
-    fitting to a deadline moves; it never passes ``cap``: the run's steps (``epochs`` /
-    ``max_steps``), or what an earlier invocation of a resumed run fitted."""
-
-    def __init__(self, fitted: dict | None = None):
-        self.fitted = fitted  # {"steps", "warmup_steps"} saved by an earlier invocation's fit
-        self.warmup_steps = self.horizon = self.cap = 0
-
-    def start(self, total_steps: int) -> None:
-        """Set out a run of ``total_steps`` optimizer steps (the Trainer's count, per process)."""
-        if self.fitted:
-            self.warmup_steps, total_steps = self.fitted["warmup_steps"], min(total_steps, self.fitted["steps"])
-        else:
-            self.warmup_steps = max(1, total_steps // 30)
-        self.cap = self.horizon = total_steps
-
-    def to_dict(self) -> dict:
-        return {"steps": self.horizon, "warmup_steps": self.warmup_steps}
-
-    def factor(self, step: int) -> float:
-        return cosine_factor(step, self.warmup_steps, self.horizon)
-
-    def fit(self, step: int, steps_per_second: float, seconds_left: float) -> int:
-        """End the schedule at the step this run reaches in ``seconds_left`` at its measured speed
-        (a 2 % margin for the final save), never before ``step`` or past ``cap``."""
-        reachable = step + math.floor(steps_per_second * max(0.0, seconds_left) * 0.98)
-        self.horizon = max(step, min(self.cap, reachable))
-        return self.horizon
-
-
-_FITTED_SCHEDULE_FILE = "schedule.json"
-
-
-def _fitted_schedule(run_dir: Path) -> dict | None:
-    """The schedule an earlier invocation fitted this run to (``CosineSchedule.to_dict``), if any."""
-    path = run_dir / _FITTED_SCHEDULE_FILE
-    return safejson.read(path, "fitted schedule") if path.exists() else None
-
-
-def _clock() -> float:
-    return time.monotonic()
-
-
-class _TimeLimit:
-    """Ask the Trainer to save and stop once ``seconds`` of this invocation have passed.
-
-    With a ``schedule`` to fit, each step also refits the schedule's end to the deadline from the
-    speed so far (evaluations included), and the run ends, finished, where its schedule does.
-    With ``evaluate``, the step it stops at is evaluated too: evaluations are spaced on the steps
-    the run planned, so one fitted to a fraction of them might otherwise end without any, or with
-    a val loss from long before its last weights."""
-
-    def __init__(
-        self, seconds: float, base, schedule: CosineSchedule | None = None, run_dir: Path | None = None,
-        evaluate: bool = False,
-    ):
-        self.seconds = seconds
-        self.stopped = False
-        outer = self
-
-        def stop(control) -> None:
-            control.should_training_stop = True
-            control.should_save = True
-            control.should_evaluate = control.should_evaluate or evaluate
-
-        class Callback(base):
-            def on_train_begin(self, args, state, control, **kwargs):
-                outer.started, outer.first_step = _clock(), state.global_step
-
-            def on_step_end(self, args, state, control, **kwargs):
-                elapsed = _clock() - outer.started
-                if schedule is not None:
-                    done = state.global_step - outer.first_step
-                    horizon = schedule.fit(state.global_step, done / max(elapsed, 1e-9), outer.seconds - elapsed)
-                    schedule.horizon = _same_on_every_process(horizon)
-                    if state.global_step >= schedule.horizon:
-                        stop(control)
-                        return
-                if elapsed > outer.seconds and state.global_step < state.max_steps:
-                    stop(control)
-                    outer.stopped = True
-
-            def on_save(self, args, state, control, **kwargs):
-                if schedule is not None and state.is_world_process_zero:
-                    (run_dir / _FITTED_SCHEDULE_FILE).write_text(json.dumps(schedule.to_dict()) + "\n")
-
-        self.callback = Callback()
-
-
-def _same_on_every_process(value: int) -> int:
-    """The first process's ``value`` (one number for all processes of a distributed run)."""
-    import torch.distributed as dist
-
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return value
-    box = [value]
-    dist.broadcast_object_list(box, src=0)
-    return box[0]
-
-
-class _RichProgress:
-    """A rich progress bar with the latest train loss, validation loss and validation L2."""
-
-    def __init__(self, console, base, schedule: CosineSchedule):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-        self.progress = Progress(
-            TextColumn("training"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            TextColumn("{task.fields[metrics]}"),
-            console=console,
-            transient=False,
-        )
-        self.task = None
-        self.latest: dict[str, float] = {}
-        outer = self
-
-        class Callback(base):
-            def on_train_begin(self, args, state, control, **kwargs):
-                if state.is_world_process_zero:
-                    outer.progress.start()
-                    outer.task = outer.progress.add_task(
-                        "train", total=schedule.horizon or state.max_steps, completed=state.global_step, metrics=""
-                    )
-
-            def on_step_end(self, args, state, control, **kwargs):
-                if outer.task is not None:  # the total moves with a schedule fitted to the time
-                    outer.progress.update(outer.task, completed=state.global_step, total=schedule.horizon)
-
-            def on_log(self, args, state, control, logs=None, **kwargs):
-                if outer.task is None or not logs:
-                    return
-                for key, label in (("loss", "loss"), ("eval_loss", "val loss"), ("eval_l2", "val L2")):
-                    if key in logs:
-                        outer.latest[label] = logs[key]
-                text = "  ".join(f"{label} {value:.3f}" for label, value in outer.latest.items())
-                outer.progress.update(outer.task, metrics=text)
-
-            def on_train_end(self, args, state, control, **kwargs):
-                if outer.task is not None:
-                    outer.progress.update(outer.task, completed=state.global_step, total=schedule.horizon)
-                    outer.progress.stop()
-
-        self.callback = Callback()

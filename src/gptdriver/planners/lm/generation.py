@@ -133,9 +133,9 @@ class _Row:
 
 
 def new_cache(model):
-    """A KV cache for ``model`` whose full-attention layers append in place (see :func:`_growing_layer`)."""
-    from transformers import DynamicCache
-    from transformers.cache_utils import DynamicLayer
+    """A KV cache for ``model`` whose full-attention layers append in place (see :func:`_growing_layer`);
+    other layers (sliding windows) stay transformers' own."""
+    from transformers import DynamicCache, DynamicLayer
 
     cache = DynamicCache(config=model.config)
     cache.layers = [_growing_layer() if type(layer) is DynamicLayer else layer for layer in cache.layers]
@@ -149,8 +149,14 @@ def _growing_layer():
     32 long prompts that was a quarter of the decoding time. Here a call writes its few new
     positions into the buffer (growing it by a fixed margin when full: a copy every 128 positions,
     not every call) and the layer exposes views of the filled part.
+
+    It subclasses transformers' ``DynamicLayer`` (exported by ``transformers``, documented with the
+    cache classes but not a stable extension point): it overrides what a layer does to its tensors
+    (``update``, ``get_seq_length``, ``batch_repeat_interleave``, ``batch_select_indices``, ``crop``).
+    pyproject.toml pins the range it ran on; tests/test_lm_cache.py checks that it decodes exactly
+    as ``DynamicLayer`` does.
     """
-    from transformers.cache_utils import DynamicLayer
+    from transformers import DynamicLayer
 
     class GrowingLayer(DynamicLayer):
         def lazy_initialization(self, key_states, value_states):

@@ -40,6 +40,8 @@ class EmbeddedModelConfig:
 
 
 # Named sizes for the command line: tiny for tests and smoke runs, small (the default) and medium.
+# Medium is for runs at a larger scale (a GPU, or thousands more steps): on the CPU, at equal time,
+# it lost to small (docs/results.md, "Levers kept for a larger scale").
 EMBEDDED_SIZES: dict[str, EmbeddedModelConfig] = {
     "tiny": EmbeddedModelConfig(hidden_size=64, num_layers=2, num_heads=2, intermediate_size=172),
     "small": EmbeddedModelConfig(),

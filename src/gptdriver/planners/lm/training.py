@@ -89,7 +89,9 @@ class TrainingConfig:
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     number_loss_weight: the weight of the trajectory numbers' regression loss
         (:mod:`~gptdriver.planners.lm.number_loss`) added to the train loss; 0: cross entropy alone.
-        The validation loss stays the cross entropy alone.
+        The validation loss stays the cross entropy alone. Kept for runs at a larger scale (a GPU
+        run gets the thousands of steps it was never measured at; at a short CPU budget it gained
+        nothing: docs/results.md, "Levers kept for a larger scale").
     """
 
     model: str = runs.EMBEDDED

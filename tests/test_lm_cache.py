@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 from packaging.requirements import Requirement
 
 from gptdriver.planners.lm import generation
 from gptdriver.planners.lm.embedded import build_embedded_model
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
 
@@ -100,4 +100,5 @@ def test_the_prefix_cache_hands_out_copies_that_leave_it_as_it_was(model):
     _step(model, reference, prefix, 0)
     reference.batch_repeat_interleave(2)
     after = torch.full((2, 1), 7, dtype=torch.long)
-    torch.testing.assert_close(_step(model, second, after, 30), _step(model, reference, after, 30), rtol=1e-5, atol=1e-5)
+    expected = _step(model, reference, after, 30)
+    torch.testing.assert_close(_step(model, second, after, 30), expected, rtol=1e-5, atol=1e-5)

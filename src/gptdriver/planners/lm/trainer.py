@@ -84,7 +84,8 @@ class ValidationL2:
         self, frames: Sequence[Frame], tokenizer, encoder: PromptEncoder, reasoning: bool, max_new_tokens: int
     ):
         self.frames = list(frames)
-        self.tokenizer, self.encoder, self.reasoning, self.max_new_tokens = tokenizer, encoder, reasoning, max_new_tokens
+        self.tokenizer, self.encoder, self.reasoning = tokenizer, encoder, reasoning
+        self.max_new_tokens = max_new_tokens
         self.planner = None
 
     def __call__(self, model) -> float:
@@ -257,7 +258,14 @@ class RichProgress(TrainerCallback):
     follows the schedule's horizon, which moves with a schedule fitted to the time."""
 
     def __init__(self, console, schedule: CosineSchedule):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self.progress = Progress(
             TextColumn("training"),

@@ -432,7 +432,8 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
         console=console, numbers=numbers,
     )
     # A finished run has nothing left to train (the Trainer would take one step more).
-    if checkpoint is not None and _step(checkpoint) >= trainer.planned_steps() and (run_dir / runs.METRICS_FILE).exists():
+    finished = checkpoint is not None and _step(checkpoint) >= trainer.planned_steps()
+    if finished and (run_dir / runs.METRICS_FILE).exists():
         if state.is_main_process:
             done = runs.read_run_config(run_dir)
             done.status = "done"

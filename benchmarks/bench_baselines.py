@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 from gptdriver.dataset import load_dataset
-from gptdriver.evaluation.metrics import l2_by_horizon, l2_per_step
+from gptdriver.evaluation.metrics import l2_by_horizon
+from gptdriver.frames.geometry import l2_per_step
 from gptdriver.planners.base import Planner
 from gptdriver.planners.registry import baseline_names, fit_baseline, make_planner, planner_spec
 

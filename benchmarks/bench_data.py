@@ -19,8 +19,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from gptdriver.dataset import load_dataset, write_dataset
-from gptdriver.dataset.info import neighbour_counts
 from gptdriver.frames.types import Frame
+from gptdriver.reports.dataset_info import neighbour_counts
 from gptdriver.sources.highway.config import ENVIRONMENTS, SimulationConfig
 from gptdriver.sources.highway.simulate import simulate_scene
 

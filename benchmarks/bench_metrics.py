@@ -24,10 +24,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from eval_vad_reference import random_frames, random_plans, step_collisions  # noqa: E402
-
 from gptdriver.evaluation.evaluate import evaluate_plans  # noqa: E402
 from gptdriver.evaluation.metrics import Convention  # noqa: E402
-from gptdriver.planners.base import Plan  # noqa: E402
+from gptdriver.frames.plan import Plan  # noqa: E402
 
 
 def main() -> None:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
 from gptdriver.serving.app import create_app
 from gptdriver.serving.server import ServerThread

@@ -8,8 +8,9 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from gptdriver.closedloop.episode import EpisodeSettings, run_episode
 from gptdriver.frames.geometry import world_to_ego, y_down_to_y_up
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 
 TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
 FEW_CARS = EpisodeSettings(env="highway", duration_s=4.0, lanes=3, vehicles=4)

@@ -12,8 +12,8 @@ import pytest
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.occupancy import ego_cells
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Frame
-from gptdriver.planners.base import Plan
 from gptdriver.testing import make_frame
 
 TIMES = 0.5 * np.arange(1, 7)

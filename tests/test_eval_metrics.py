@@ -11,8 +11,8 @@ from gptdriver.evaluation.collision import object_steps, trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon
 from gptdriver.evaluation.occupancy import EGO_FORWARD_OFFSET_M, EGO_LENGTH_M
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Frame
-from gptdriver.planners.base import Plan
 from gptdriver.testing import make_frame
 
 # The human swerves into the left lane (x = -4 m), clear of anything in the ego lane.

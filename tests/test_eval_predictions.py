@@ -9,8 +9,7 @@ import pickle
 import numpy as np
 import pytest
 
-from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import (
+from gptdriver.dataset.predictions import (
     PredictionFileError,
     TornLineWarning,
     read_any_predictions,
@@ -19,7 +18,8 @@ from gptdriver.evaluation.predictions import (
     write_gptdriver_pickle,
     write_predictions,
 )
-from gptdriver.planners.base import Plan
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.plan import Plan
 
 TRAJECTORY = np.column_stack([np.linspace(0.1, 0.6, 6), np.linspace(2.5, 15.0, 6)])
 

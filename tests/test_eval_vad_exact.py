@@ -6,14 +6,21 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from eval_vad_reference import _corners_in_image, _ego_footprint, box_collisions, occupancy
-from eval_vad_reference import random_frames, random_plans, stp3_metrics
 
+from eval_vad_reference import (
+    _corners_in_image,
+    _ego_footprint,
+    box_collisions,
+    occupancy,
+    random_frames,
+    random_plans,
+    stp3_metrics,
+)
 from gptdriver.evaluation.collision import object_steps, trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.metrics import Convention
 from gptdriver.evaluation.occupancy import EGO_COL_OFFSETS, EGO_ROW_OFFSETS, box_vertices_px, polygon_fill_contains
-from gptdriver.planners.base import Plan
+from gptdriver.frames.plan import Plan
 
 CELLS = 200
 ALL_ROWS, ALL_COLS = (a.reshape(1, -1) for a in np.meshgrid(np.arange(CELLS), np.arange(CELLS), indexing="ij"))

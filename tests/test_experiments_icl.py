@@ -10,8 +10,8 @@ from fastapi.responses import JSONResponse
 
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.icl import EMBEDDED_WARNING, ICLConfig, run_icl
 from gptdriver.planners.lm import run as runs
 from gptdriver.planners.lm.planner import LanguageModelPlanner

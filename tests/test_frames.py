@@ -17,10 +17,9 @@ from gptdriver.frames.geometry import (
     wrap_angle,
     y_down_to_y_up,
 )
-from gptdriver.frames.gptdriver_cache import frame_from_cache_entry, frame_to_cache_entry, heading_to_vad_yaw
 from gptdriver.frames.types import FUTURE_STEPS, Command, Frame
+from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry, frame_to_cache_entry, heading_to_vad_yaw
 from gptdriver.testing.factory import make_frame
-
 
 # --- geometry ------------------------------------------------------------------------------------
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from gptdriver.dataset import load_dataset
-from gptdriver.dataset.info import neighbour_counts
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Command
+from gptdriver.reports.dataset_info import neighbour_counts
 from gptdriver.sources.highway.config import SimulationConfig
 from gptdriver.sources.highway.simulate import scene_seed, simulate_dataset, simulate_scene
 

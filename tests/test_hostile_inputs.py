@@ -14,9 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from gptdriver import safejson
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
+from gptdriver.dataset.predictions import PredictionFileError, read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import PredictionFileError, read_predictions
-from gptdriver.frames.gptdriver_cache import frame_to_cache_entry
+from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
 from gptdriver.testing import make_frame
 from hostile_json import MALFORMED_DOCUMENTS, WRONG_TOP_LEVEL, hostile_json
 

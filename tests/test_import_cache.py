@@ -13,8 +13,8 @@ from gptdriver.dataset import load_dataset
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.evaluation.metrics import Convention
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
-from gptdriver.frames.gptdriver_cache import frame_to_cache_entry
-from gptdriver.sources.gptdriver_cache import import_gptdriver_cache
+from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
+from gptdriver.sources.gptdriver_cache.importer import import_gptdriver_cache
 from gptdriver.testing import make_frame
 
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.gptdriver_cache import frame_from_cache_entry
+from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry
 from gptdriver.language.chat import build_chat, chat_prompt
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.reasoning import assistant_message
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.testing import make_frame
 
 

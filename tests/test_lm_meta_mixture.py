@@ -4,21 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.language.meta_action import MetaAction, classify_meta_action, every_meta_action
 from gptdriver.language.parser import parse_output
-from gptdriver.planners.lm import meta_mixture
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.planners.lm import generation, meta_mixture
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm import generation
 from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, TrajectorySampling, WeighedAnswer, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from lm_support import (
+    TINY_MODEL,
+    TINY_WORD_VOCAB,
+    corpus,
+    one_torch_thread,  # noqa: F401  (an autouse fixture)
+    varied_frames,
+)
 
 THOUGHTS = (
     "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"

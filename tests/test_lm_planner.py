@@ -8,12 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.language import formatting
-from gptdriver.language.chat import build_chat
+from gptdriver.language.chat import Completion, build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
-from gptdriver.planners.lm.backend import Completion
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
 from gptdriver.testing import make_frame

@@ -18,8 +18,8 @@ pytest.importorskip("nuscenes", reason="needs the [nuscenes] extra: run bash .ci
 
 from gptdriver.cli import main  # noqa: E402
 from gptdriver.dataset import load_dataset  # noqa: E402
-from gptdriver.frames.gptdriver_cache import frame_from_cache_entry  # noqa: E402
 from gptdriver.frames.types import Command  # noqa: E402
+from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry  # noqa: E402
 from gptdriver.sources.nuscenes import NuScenesImportConfig, load_nuscenes_frames  # noqa: E402
 
 VERSION = "v1.0-mini"

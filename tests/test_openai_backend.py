@@ -14,9 +14,9 @@ import pytest
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import read_predictions
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.planners.lm.ledger import Ledger, read_ledger
 from gptdriver.planners.lm.openai_backend import OpenAIBackend, RetryPolicy, backend_from_spec, prompt_key
 from gptdriver.planners.lm.planner import LanguageModelPlanner

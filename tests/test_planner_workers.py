@@ -3,7 +3,6 @@ parent, and local decoding on one thread for small models."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -13,13 +12,13 @@ from functools import partial
 
 import numpy as np
 import pytest
-from lm_support import TINY_MODEL, corpus, varied_frames, write_varied_dataset
 
 from gptdriver.cli import main
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.planners.registry import make_planner
 from gptdriver.planners.workers import PlannerPool, default_workers
+from lm_support import TINY_MODEL, corpus, varied_frames, write_varied_dataset
 
 
 def test_a_pool_plans_what_one_planner_plans_in_the_same_order():
@@ -132,7 +131,7 @@ def test_workers_are_for_local_models(data, tmp_path, capsys):
 def test_small_models_decode_on_one_thread_and_leave_torch_as_it_was():
     import torch
 
-    from gptdriver.planners.lm.backend import ChatPrompt
+    from gptdriver.language.chat import ChatPrompt
     from gptdriver.planners.lm.embedded import build_embedded_model
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer

@@ -8,10 +8,10 @@ import pytest
 
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
+from gptdriver.dataset.predictions import write_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
-from gptdriver.evaluation.predictions import write_predictions
-from gptdriver.planners.base import Plan
+from gptdriver.frames.plan import Plan
 from gptdriver.reports.report import write_report
 from gptdriver.testing import make_frame
 

@@ -11,7 +11,7 @@ import openai
 import pytest
 
 from gptdriver.cli import main
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.serving.app import create_app
 from gptdriver.serving.batching import BatchingBackend
 from gptdriver.serving.faults import FaultInjector, malformed, slow, status

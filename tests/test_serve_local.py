@@ -12,7 +12,6 @@ import time
 import httpx
 import numpy as np
 import pytest
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
@@ -21,6 +20,7 @@ from gptdriver.serving.app import create_app
 from gptdriver.serving.runs import app_for_run
 from gptdriver.serving.schemas import ObservationModel
 from gptdriver.serving.server import ServerThread
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 pytestmark = pytest.mark.slow  # builds a model and decodes with it on the CPU
 
@@ -174,8 +174,8 @@ def test_the_serve_command_serves_injects_faults_and_stops_on_ctrl_c(run_dir):
 
 
 def test_a_prompt_too_long_for_the_model_is_400_before_decoding(local_planner):
+    from gptdriver.language.chat import ChatPrompt
     from gptdriver.planners.lm.templates import prompt_ids
-    from gptdriver.planners.lm.backend import ChatPrompt
     from gptdriver.serving.context import local_prompt_budget
 
     backend = local_planner.backend

@@ -8,9 +8,9 @@ from matplotlib.image import imread
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset, write_dataset
-from gptdriver.evaluation.predictions import write_predictions
+from gptdriver.dataset.predictions import write_predictions
 from gptdriver.experiments.figures import interesting_frames
-from gptdriver.planners.base import Plan
+from gptdriver.frames.plan import Plan
 from gptdriver.reports.reasoning_figure import draw_reasoning_figure, notable_object_indices
 from gptdriver.testing import make_frame
 

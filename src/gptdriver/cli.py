@@ -99,7 +99,7 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON instead of tables."),
 ) -> None:
     """Counts of a dataset: frames, scenes, splits, commands, categories, meta actions, neighbours."""
-    from gptdriver.dataset.info import dataset_info, render_info
+    from gptdriver.reports.dataset_info import dataset_info, render_info
 
     summary = dataset_info(data)
     if as_json:
@@ -365,7 +365,7 @@ def import_gptdriver_cache_command(
 
     Example: gptdriver import gptdriver-cache --pkl data/cached_nuscenes_info.pkl --split data/split.json --out runs/nuscenes
     """
-    from gptdriver.sources.gptdriver_cache import import_gptdriver_cache
+    from gptdriver.sources.gptdriver_cache.importer import import_gptdriver_cache
 
     summary = import_gptdriver_cache(pkl, split, out, scene_map=scene_map, overwrite=overwrite, progress=True)
     splits = ", ".join(f"{name} {count}" for name, count in summary.split_frames.items())
@@ -389,7 +389,7 @@ _SNAP_HELP = (
 def _load_plans(pred: Path, frames) -> dict:
     """Predictions by suffix (a torn last line, from an interrupted writer, is a warning), with a
     warning when none of them is for one of ``frames``: then every frame counts invalid."""
-    from gptdriver.evaluation.predictions import read_any_predictions
+    from gptdriver.dataset.predictions import read_any_predictions
 
     plans = read_any_predictions(pred)
     scored = {frame.token for frame in frames}
@@ -534,8 +534,8 @@ def merge(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
 ) -> None:
     """Merge datasets (e.g. four simulated environments, or simulation + NGSIM); scenes keep their splits."""
-    from gptdriver.dataset.info import dataset_info
     from gptdriver.dataset.merge import merge_datasets
+    from gptdriver.reports.dataset_info import dataset_info
 
     merge_datasets(datasets, out, overwrite=overwrite)
     summary = dataset_info(out)
@@ -834,7 +834,7 @@ def baseline(
     Example: gptdriver baseline ego-mlp --data runs/highway --out runs/ego-mlp.jsonl --save runs/ego-mlp
     """
     from gptdriver.dataset import load_dataset
-    from gptdriver.evaluation.predictions import write_predictions
+    from gptdriver.dataset.predictions import write_predictions
     from gptdriver.planners.registry import baseline_names, fit_baseline, load_planner, planner_spec
 
     if name not in baseline_names():

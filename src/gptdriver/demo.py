@@ -183,15 +183,15 @@ def run_demo(
 ) -> DemoResult:
     """Run (or resume) the demo into ``out``; returns the metrics of every planner."""
     from gptdriver.dataset import load_dataset
+    from gptdriver.dataset.predictions import read_predictions
     from gptdriver.evaluation.evaluate import evaluate_plans
-    from gptdriver.evaluation.predictions import read_predictions
+    from gptdriver.experiments.figures import draw_auto
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.generation import sampling_for
     from gptdriver.planners.lm.run import default_device, embedded_start, language_planner_loader, load_language_planner
-    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
-    from gptdriver.experiments.figures import draw_auto
+    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()

@@ -39,8 +39,9 @@ import numpy as np
 from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, ego_to_world, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
 WARMUP_SECONDS = HISTORY_STEPS * STEP_SECONDS  # 2 s of history before the first plan

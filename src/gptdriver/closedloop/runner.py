@@ -17,8 +17,6 @@ number of episodes or workers. A rerun skips the episodes already stored and run
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,18 +24,17 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from gptdriver import safejson
 from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_episode
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
-from gptdriver import safejson
 from gptdriver.errors import GptDriverError
-from gptdriver.partials import partial_prefix, sweep_stale_partials_in
+from gptdriver.io import write_json_atomically, write_text_atomically
+from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 from gptdriver.workers import process_pool
 
 IDM_PLANNER = "idm"
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 RUN_FILE = "run.json"
 
 # DiLu (Wen et al., 2024): highway-v0, 4 lanes, density 2.0, 15 vehicles, 30 s (30 decisions at 1 Hz).
@@ -184,24 +181,15 @@ def _episode_path(out: Path, seed: int, suffix: str) -> Path:
     return out / "episodes" / f"seed-{seed:010d}{suffix}"
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=partial_prefix(path), dir=path.parent)
-    with os.fdopen(handle, "w") as stream:
-        stream.write(text)
-    os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes files private; these are ordinary outputs
-    os.replace(temporary, path)
-
-
 def _store_episode(out: Path, result: EpisodeResult, simulation_frequency: int) -> None:
     seed = result.metrics.seed
     steps = "".join(json.dumps(record) + "\n" for record in result.steps)
-    _write_atomically(_episode_path(out, seed, ".jsonl"), steps)
+    write_text_atomically(_episode_path(out, seed, ".jsonl"), steps)
     if result.film is not None:
         result.film.write_gif(_episode_path(out, seed, ".gif"), simulation_frequency)
     # The metrics file marks the episode done, so it is written last.
     record = {"ended": result.ended, **result.metrics.to_json()}
-    _write_atomically(_episode_path(out, seed, ".json"), json.dumps(record, indent=2) + "\n")
+    write_json_atomically(_episode_path(out, seed, ".json"), record)
 
 
 def _load_episode(out: Path, seed: int, need_gif: bool) -> tuple[EpisodeMetrics, str] | None:
@@ -231,7 +219,7 @@ def _check_run_file(out: Path, settings: RunSettings) -> None:
     elif out.exists() and not out.is_dir():
         raise GptDriverError(f"{out} exists and is not a directory")
     else:
-        _write_atomically(path, json.dumps(wanted, indent=2) + "\n")
+        write_json_atomically(path, wanted)
 
 
 _worker_planner: Planner | None = None
@@ -339,8 +327,8 @@ def run_closed_loop(
             {"episode": index, "ended": ended, **metrics.to_json()} for index, (metrics, ended) in enumerate(ordered)
         ],
     }
-    _write_atomically(out / "metrics.json", json.dumps(report, indent=2) + "\n")
-    _write_atomically(out / "summary.md", summary_markdown(report))
+    write_json_atomically(out / "metrics.json", report)
+    write_text_atomically(out / "summary.md", summary_markdown(report))
     return report
 
 

@@ -1,4 +1,5 @@
-"""The dataset store: Parquet frames, a manifest, and scene-level splits."""
+"""The files of the data flow: the dataset store (Parquet frames, a manifest, scene-level splits)
+and the prediction files that hold one planner's plans for a split (:mod:`.predictions`)."""
 
 from gptdriver.dataset.splits import assign_splits, even_spread, sample_scenes
 from gptdriver.dataset.store import Dataset, describe, load_dataset, read_manifest, write_dataset

@@ -27,16 +27,10 @@ import pyarrow.parquet as pq
 from gptdriver.dataset.schema import SCHEMA_VERSION, frames_to_table, table_to_frames
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.types import Frame
-from gptdriver.partials import partial_prefix
+from gptdriver.io import atomic_output, write_json_atomically
 from gptdriver.safejson import read as read_json
 
 RUN_FILE = "run.json"
-
-
-def _write_atomically(path: Path, write) -> None:
-    partial = path.with_name(partial_prefix(path))
-    write(partial)
-    partial.replace(path)
 
 
 class SceneStore:
@@ -54,7 +48,7 @@ class SceneStore:
             self.path.mkdir(parents=True, exist_ok=True)
             run_file = self.path / RUN_FILE
             if not run_file.exists():
-                _write_atomically(run_file, lambda p: p.write_text(json.dumps(self.key, indent=1) + "\n"))
+                write_json_atomically(run_file, self.key, indent=1)
         except OSError as exc:
             raise DatasetError(f"cannot keep finished scenes in {self.path}: {exc.strerror or exc}") from None
 
@@ -91,9 +85,10 @@ class SceneStore:
         frames_file, marker = self._files(scene)
         try:
             if frames:
-                _write_atomically(frames_file, lambda p: pq.write_table(frames_to_table(frames), p, compression="zstd"))
+                with atomic_output(frames_file) as partial:
+                    pq.write_table(frames_to_table(frames), partial, compression="zstd")
             record = {"frames": len(frames), "report": report}
-            _write_atomically(marker, lambda p: p.write_text(json.dumps(record) + "\n"))
+            write_json_atomically(marker, record, indent=None)
             directory = os.open(self.path, os.O_RDONLY)
             try:
                 os.fsync(directory)  # the renames survive a power loss

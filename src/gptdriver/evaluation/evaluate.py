@@ -25,12 +25,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gptdriver.evaluation.collision import CollisionMethod, object_steps, trajectory_collisions
-from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon, l2_per_step
-from gptdriver.evaluation.predictions import trajectory_problem
+from gptdriver.dataset.predictions import trajectory_problem
 from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.collision import CollisionMethod, object_steps, trajectory_collisions
+from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon
+from gptdriver.frames.geometry import l2_per_step
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Command, Frame
-from gptdriver.planners.base import Plan
 
 FALLBACK = "constant-velocity"
 MISSING = "missing"

@@ -48,11 +48,6 @@ class Convention(str, Enum):
         return frozenset({OccupancyClass.VEHICLE, OccupancyClass.PEDESTRIAN})
 
 
-def l2_per_step(trajectories: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """(F, 6) Euclidean distance between planned and human waypoints, both (F, 6, 2) metres."""
-    return np.linalg.norm(np.asarray(trajectories, dtype=np.float64) - np.asarray(truth, dtype=np.float64), axis=-1)
-
-
 def _per_frame_by_horizon(values: np.ndarray, convention: Convention, reduce_any: bool) -> np.ndarray:
     """(F, 3): each frame's value at 1, 2 and 3 s under the convention."""
     columns = []

@@ -20,12 +20,12 @@ from dataclasses import replace
 import numpy as np
 
 from gptdriver.errors import GptDriverError
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Frame, Observation
-from gptdriver.language.chat import build_chat
+from gptdriver.language.chat import ChatPrompt, Completion, build_chat
 from gptdriver.language.prompts import PromptEncoder
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 from gptdriver.planners.features import ego_features
-from gptdriver.planners.lm.backend import ChatPrompt, Completion
 from gptdriver.planners.memory import NearestKeys, key_scale
 
 SELECTIONS = ("nearest", "random")

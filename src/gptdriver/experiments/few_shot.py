@@ -21,7 +21,6 @@ its training from the last checkpoint, re-plans and replaces the cell.
 from __future__ import annotations
 
 import contextlib
-import json
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -30,12 +29,19 @@ from pathlib import Path
 
 import numpy as np
 
-from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_dataset
 from gptdriver import safejson
+from gptdriver.dataset import Dataset, load_dataset, sample_scenes, write_dataset
+from gptdriver.dataset.predictions import read_predictions, write_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
-from gptdriver.evaluation.predictions import read_predictions, write_predictions
-from gptdriver.experiments.common import WEIGHED, CellStore, check_settings, fraction_key, fraction_label, progress_counter
+from gptdriver.experiments.common import (
+    WEIGHED,
+    CellStore,
+    check_settings,
+    fraction_key,
+    fraction_label,
+    progress_counter,
+)
 from gptdriver.frames.types import Frame
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
@@ -293,9 +299,9 @@ def subset_dataset(dataset: Dataset, data: str | Path, train_frames: Sequence[Fr
 def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: TrainingConfig, config, fraction, console) -> dict:
     """Train (or resume) the language model on ``frames``, plan val resumably, evaluate."""
     from gptdriver.planners.lm import run as runs
-    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.lm.run import load_language_planner
     from gptdriver.planners.lm.training import train_language_model
+    from gptdriver.planners.planning import plan_to_file
 
     run_dir = cell_dir / "run"
     predictions = cell_dir / PREDICTIONS_FILE

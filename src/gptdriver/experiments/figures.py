@@ -19,9 +19,9 @@ from gptdriver.dataset import Dataset
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.experiments.common import file_name
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Command, Frame
 from gptdriver.language.lookup import pick_frame
-from gptdriver.planners.base import Plan
 from gptdriver.reports.reasoning_figure import draw_reasoning_figure, notable_object_indices
 
 KINDS = ("notable objects", "turn", "invalid output", "collision", "largest error")

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import load_dataset
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import EvaluationResult, evaluate_plans
 from gptdriver.evaluation.metrics import HORIZON_KEYS
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future

@@ -92,3 +92,10 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
         [centre + along + across, centre + along - across, centre - along - across, centre - along + across],
         axis=1,
     )
+
+
+def l2_per_step(trajectories: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(F, 6) Euclidean distance between planned and human waypoints, both (F, 6, 2) metres.
+
+    The L2 of the evaluation (:mod:`gptdriver.evaluation.metrics`) and of training's validation."""
+    return np.linalg.norm(np.asarray(trajectories, dtype=np.float64) - np.asarray(truth, dtype=np.float64), axis=-1)

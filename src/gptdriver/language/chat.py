@@ -1,4 +1,8 @@
-"""Chat examples: the system, user and assistant messages of one frame, and prompts for planners."""
+"""Chat examples: the system, user and assistant messages of one frame, and prompts for planners.
+
+:class:`ChatPrompt` (a request) and :class:`Completion` (a model's answer) are what every text
+backend exchanges (:mod:`gptdriver.planners.lm.backend`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,42 @@ from dataclasses import dataclass
 from gptdriver.frames.types import Frame, Observation
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.language.reasoning import ReasoningConfig, assistant_message
-from gptdriver.planners.lm.backend import ChatPrompt
+
+
+@dataclass(frozen=True)
+class ChatPrompt:
+    """One request: a system message and a user message (GPT-Driver's two-part prompt).
+
+    ``exemplars`` are solved (user, assistant) pairs shown before the question, for in-context
+    learning; fine-tuned use leaves them empty. Backends render :meth:`messages`, so exemplars reach
+    every backend the same way.
+    """
+
+    system: str
+    user: str
+    exemplars: tuple[tuple[str, str], ...] = ()
+
+    def messages(self) -> list[dict[str, str]]:
+        messages = [{"role": "system", "content": self.system}]
+        for user, assistant in self.exemplars:
+            messages += [{"role": "user", "content": user}, {"role": "assistant", "content": assistant}]
+        return messages + [{"role": "user", "content": self.user}]
+
+
+# A Completion error starting with this is final: the prompt does not fit the model, and asking
+# again cannot help. Any other error is a request that failed on its way (see Plan.transport_failed).
+PROMPT_TOO_LONG = "prompt_too_long"
+
+
+@dataclass(frozen=True)
+class Completion:
+    """The model's answer to one prompt, with what it cost."""
+
+    text: str
+    prompt_tokens: int
+    completion_tokens: int
+    latency_s: float
+    error: str | None = None  # set when the backend gave up on this prompt (after its retries)
 
 
 @dataclass(frozen=True)

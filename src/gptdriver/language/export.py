@@ -12,7 +12,6 @@ and 3 per example, so the totals estimate what one training epoch is billed.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from gptdriver.dataset import Dataset, sample_scenes
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Frame
+from gptdriver.io import atomic_output
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.language.reasoning import ReasoningConfig
@@ -115,10 +115,8 @@ def export_chat_jsonl(
 
         iterable = track(complete, description=f"writing {out.name}", transient=True)
     system_tokens: dict[str, int] = {}
-    partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with partial.open("w", encoding="utf-8") as handle:
+        with atomic_output(out) as partial, partial.open("w", encoding="utf-8") as handle:
             for frame in iterable:
                 example = build_chat(frame, encoder, reasoning=reasoning, reasoning_config=reasoning_config)
                 row: dict = {"messages": example.messages()}
@@ -132,11 +130,6 @@ def export_chat_jsonl(
                     summary.tokens.user += len(tokenizer.encode(example.user))
                     summary.tokens.assistant += len(tokenizer.encode(example.assistant))
                     summary.tokens.framing += 3 * TOKENS_PER_MESSAGE + TOKENS_PER_EXAMPLE
-        os.replace(partial, out)
     except OSError as exc:
-        partial.unlink(missing_ok=True)
         raise GptDriverError(f"cannot write {out}: {exc.strerror or exc}") from None
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
     return summary

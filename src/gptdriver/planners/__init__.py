@@ -1,5 +1,8 @@
-"""Planners: one interface (``Planner.plan(observations) -> plans``), many implementations."""
+"""Planners: one interface (``Planner.plan(observations) -> plans``), many implementations.
 
-from gptdriver.planners.base import Plan, Planner
+The plans they return are :class:`gptdriver.frames.plan.Plan` values.
+"""
 
-__all__ = ["Plan", "Planner"]
+from gptdriver.planners.base import Planner
+
+__all__ = ["Planner"]

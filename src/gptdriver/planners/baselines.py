@@ -13,9 +13,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.roadmap import route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, HISTORY_STEPS, STEP_SECONDS, Observation
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 
 HISTORY_TIMES = STEP_SECONDS * np.arange(-HISTORY_STEPS, 1)  # (5,) seconds, t-2 s .. t
 # (3, 5) least-squares map from 5 positions to the coefficients of c0 + c1 t + c2 t^2.

@@ -23,8 +23,6 @@ no pickled code.
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -36,9 +34,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from gptdriver import __version__, safejson
 from gptdriver.errors import GptDriverError, invalid_settings
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
+from gptdriver.io import atomic_output, write_json_atomically
 from gptdriver.language.meta_action import meta_action
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 from gptdriver.planners.features import EGO_FEATURE_GROUPS, EGO_FEATURES, ego_features
 from gptdriver.planners.registry import CONFIG_FILE, saved_settings, write_saved_config
 
@@ -296,10 +296,9 @@ class ExperienceMemory:
             "tokens": list(self.tokens),
         }
         try:
-            save_file(arrays, f"{directory / MEMORY_ARRAYS_FILE}.partial")
-            os.replace(f"{directory / MEMORY_ARRAYS_FILE}.partial", directory / MEMORY_ARRAYS_FILE)
-            Path(f"{directory / MEMORY_INDEX_FILE}.partial").write_text(json.dumps(index) + "\n")
-            os.replace(f"{directory / MEMORY_INDEX_FILE}.partial", directory / MEMORY_INDEX_FILE)
+            with atomic_output(directory / MEMORY_ARRAYS_FILE) as partial:
+                save_file(arrays, str(partial))
+            write_json_atomically(directory / MEMORY_INDEX_FILE, index, indent=None)
         except OSError as exc:
             raise GptDriverError(f"cannot save the experience memory to {directory}: {exc.strerror or exc}") from None
 

@@ -23,7 +23,6 @@ buffers, so a saved model (``config.json`` + ``model.safetensors``, as in Huggin
 from __future__ import annotations
 
 import copy
-import os
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -38,8 +37,10 @@ from torch import nn
 from gptdriver import __version__
 from gptdriver.dataset.splits import assign_splits
 from gptdriver.errors import GptDriverError, invalid_settings
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.io import atomic_output
+from gptdriver.planners.base import Planner
 from gptdriver.planners.baselines import timed_plans
 from gptdriver.planners.features import (
     EGO_FEATURES,
@@ -287,8 +288,8 @@ class MLPPlanner(Planner):
         try:
             directory.mkdir(parents=True, exist_ok=True)
             weights = directory / WEIGHTS_FILE
-            save_file({k: v.detach().contiguous() for k, v in network.state_dict().items()}, f"{weights}.partial")
-            os.replace(f"{weights}.partial", weights)
+            with atomic_output(weights) as partial:
+                save_file({k: v.detach().contiguous() for k, v in network.state_dict().items()}, str(partial))
             saved = {
                 "planner": self.name,
                 "format_version": FORMAT_VERSION,

@@ -1,12 +1,12 @@
 """Planning a dataset split into a predictions file, resumably, with any :class:`Planner`.
 
-The file is JSON lines in :mod:`gptdriver.evaluation.predictions`' format, one record per frame,
+The file is JSON lines in :mod:`gptdriver.dataset.predictions`' format, one record per frame,
 in frame order. Each batch's records are appended line by line and fsynced, so a run killed at any
 moment leaves whole records (and at worst one torn last line, which the next run cuts off). A rerun
 reads the records already there, skips those frames and plans the rest in the same batches.
 
 Resuming means finished work only: a frame whose request failed in transit (network, 5xx, timeout;
-see :attr:`~gptdriver.planners.base.Plan.transport_failed`) is stored as a failure, so a run that
+see :attr:`~gptdriver.frames.plan.Plan.transport_failed`) is stored as a failure, so a run that
 stops there is still scored honestly, but the next run removes its record and plans it again
 (``retry_failed``). A failure of the model's own answer is final.
 """
@@ -18,11 +18,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gptdriver.dataset.predictions import TornLineWarning, read_predictions, remove_predictions, write_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import TornLineWarning, read_predictions, remove_predictions, write_predictions
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Frame
 from gptdriver.partials import sweep_stale_partials
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 
 
 @dataclass

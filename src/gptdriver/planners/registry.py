@@ -2,15 +2,13 @@
 
 Each name maps to an entry point ``"module:attribute"`` that is imported only when the planner is
 made, so listing names never imports torch. A saved planner is a directory whose ``config.json``
-names its planner; :func:`load_planner` reads that name and hands the directory to the planner
-class's ``from_pretrained``.
+names its planner; :func:`load_planner` reads that name and hands the directory to the planner's
+loader (the class's ``from_pretrained``, or the function registered for it).
 """
 
 from __future__ import annotations
 
 import importlib
-import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,39 +16,65 @@ from pathlib import Path
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Frame
+from gptdriver.io import write_json_atomically
 from gptdriver.planners.base import Planner
 
 CONFIG_FILE = "config.json"
 
 
+def _resolve(entry_point: str):
+    """The attribute that ``"module:attribute"`` names, its module imported now."""
+    module_name, _, attribute = entry_point.partition(":")
+    return getattr(importlib.import_module(module_name), attribute)
+
+
 @dataclass(frozen=True)
 class PlannerSpec:
-    """A registered planner: where its class lives, whether it learns, whether it is a baseline, and
-    whether its training runs in seeded epochs (it then takes ``seed`` and ``max_epochs``)."""
+    """A registered planner: where its class lives, whether it learns, whether it is a baseline,
+    whether its training runs in seeded epochs (it then takes ``seed`` and ``max_epochs``), and how
+    a saved directory is loaded: ``loader`` (``"module:function"`` of the directory) or, without
+    one, the class's ``from_pretrained``."""
 
     name: str
     entry_point: str
     trainable: bool = False
     baseline: bool = False
     epochs: bool = False
+    loader: str | None = None
 
     def load_class(self) -> type[Planner]:
-        module_name, _, attribute = self.entry_point.partition(":")
-        return getattr(importlib.import_module(module_name), attribute)
+        return _resolve(self.entry_point)
+
+    def load_saved(self, directory: str | Path) -> Planner:
+        """The planner saved in ``directory``."""
+        if self.loader is not None:
+            return _resolve(self.loader)(directory)
+        planner_class = self.load_class()
+        if not hasattr(planner_class, "from_pretrained"):
+            raise GptDriverError(f"{directory}: planner {self.name!r} cannot be loaded from a directory")
+        return planner_class.from_pretrained(directory)
 
 
 _REGISTRY: dict[str, PlannerSpec] = {}
 
 
 def register_planner(
-    name: str, entry_point: str, *, trainable: bool = False, baseline: bool = False, epochs: bool | None = None
+    name: str,
+    entry_point: str,
+    *,
+    trainable: bool = False,
+    baseline: bool = False,
+    epochs: bool | None = None,
+    loader: str | None = None,
 ) -> None:
     """Register a planner class under ``name``; registering a name twice is a bug. ``epochs``
-    defaults to ``trainable``: a learner that trains otherwise (a memory) says ``epochs=False``."""
+    defaults to ``trainable``: a learner that trains otherwise (a memory) says ``epochs=False``.
+    ``loader`` names the function that loads a saved directory, where the class has no
+    ``from_pretrained`` of its own."""
     if name in _REGISTRY and _REGISTRY[name].entry_point != entry_point:
         raise ValueError(f"planner {name!r} is already registered as {_REGISTRY[name].entry_point}")
     epochs = trainable if epochs is None else epochs
-    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline, epochs=epochs)
+    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline, epochs=epochs, loader=loader)
 
 
 def planner_spec(name: str) -> PlannerSpec:
@@ -105,14 +129,15 @@ def fit_baseline(
     return make_planner(name, **settings).fit(frames, progress=progress)
 
 
-def read_saved_config(directory: str | Path) -> dict:
-    """The ``config.json`` of a saved planner directory, checked to name a planner."""
+def read_saved_config(directory: str | Path, *, what: str = "model directory", made_by: str = "a saved planner") -> dict:
+    """The ``config.json`` of a saved planner directory, checked to name a planner: the one reader
+    of that format (a language-model run is read here too). ``what`` and ``made_by`` word the errors."""
     directory = Path(directory)
     if not directory.is_dir():
-        raise GptDriverError(f"{directory}: no such model directory")
+        raise GptDriverError(f"{directory}: no such {what}")
     path = directory / CONFIG_FILE
     if not path.exists():
-        raise GptDriverError(f"{directory}: no {CONFIG_FILE}; not a saved planner, or its save did not finish")
+        raise GptDriverError(f"{directory}: no {CONFIG_FILE}; not {made_by}, or its save did not finish")
     config = safejson.read(path, "planner config")
     if not isinstance(config, dict) or not isinstance(config.get("planner"), str):
         raise GptDriverError(f"{path}: no 'planner' name; not a saved gptdriver planner")
@@ -122,9 +147,7 @@ def read_saved_config(directory: str | Path) -> dict:
 def write_saved_config(directory: Path, saved: dict) -> None:
     """Write a saved planner's ``config.json``, last and atomically: a directory whose save was
     interrupted has none (or an old one next to weights of the same shape). OSError propagates."""
-    config_path = directory / CONFIG_FILE
-    Path(f"{config_path}.partial").write_text(json.dumps(saved, indent=2) + "\n")
-    os.replace(f"{config_path}.partial", config_path)
+    write_json_atomically(directory / CONFIG_FILE, saved)
 
 
 def saved_settings(directory: str | Path, planner: str) -> tuple[dict, dict]:
@@ -140,12 +163,8 @@ def saved_settings(directory: str | Path, planner: str) -> tuple[dict, dict]:
 
 
 def load_planner(directory: str | Path) -> Planner:
-    """Load a planner saved with ``save_pretrained``, whichever registered kind it is."""
-    name = read_saved_config(directory)["planner"]
-    planner_class = planner_spec(name).load_class()
-    if not hasattr(planner_class, "from_pretrained"):
-        raise GptDriverError(f"{directory}: planner {name!r} cannot be loaded from a directory")
-    return planner_class.from_pretrained(directory)
+    """Load a saved planner (``save_pretrained``, or a language-model run), whichever registered kind it is."""
+    return planner_spec(read_saved_config(directory)["planner"]).load_saved(directory)
 
 
 register_planner("constant-velocity", "gptdriver.planners.baselines:ConstantVelocityPlanner", baseline=True)
@@ -155,4 +174,9 @@ register_planner("ego-mlp", "gptdriver.planners.mlp:EgoMLPPlanner", trainable=Tr
 register_planner("object-mlp", "gptdriver.planners.mlp:ObjectMLPPlanner", trainable=True, baseline=True)
 register_planner("context-mlp", "gptdriver.planners.mlp:ContextMLPPlanner", trainable=True, baseline=True)
 register_planner("memory", "gptdriver.planners.memory:MemoryPlanner", trainable=True, baseline=True, epochs=False)
-register_planner("language-model", "gptdriver.planners.lm.planner:LanguageModelPlanner", trainable=True)
+register_planner(
+    "language-model",
+    "gptdriver.planners.lm.planner:LanguageModelPlanner",
+    trainable=True,
+    loader="gptdriver.planners.lm.run:load_language_planner",
+)

@@ -6,7 +6,7 @@ else running one of them is often descheduled: batched decoding with two threads
 seventh of one thread's speed, while large prefill matrices still gained (see docs/speed.md). So
 each worker decodes with one thread, and the cores are used by running one worker per core.
 
-:class:`PlannerPool` is itself a :class:`~gptdriver.planners.base.Planner`: each ``plan`` call
+:class:`PlannerPool` is itself a :class:`~gptdriver.frames.plan.Planner`: each ``plan`` call
 splits its observations into contiguous shards, one per worker, and returns the plans in the
 order given, so whoever writes them (``plan``'s resumable predictions file) sees no difference.
 Workers die with the pool's process, however it ends (:func:`gptdriver.workers.process_pool`).
@@ -19,8 +19,9 @@ from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 
 from gptdriver.errors import GptDriverError
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Observation
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.planners.base import Planner
 from gptdriver.workers import process_pool
 
 

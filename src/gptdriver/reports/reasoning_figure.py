@@ -19,9 +19,9 @@ from matplotlib.patches import Polygon
 
 from gptdriver.frames.categories import short_name
 from gptdriver.frames.geometry import box_corners
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.roadmap import RoadMap
 from gptdriver.frames.types import Frame
-from gptdriver.planners.base import Plan
 
 # "car at (0.50,12.00)": an optional category word, then a point. A line may name several objects.
 _MENTION = re.compile(r"(?:([A-Za-z_]+)\s+at\s*)?\(\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*\)")

@@ -5,14 +5,13 @@
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import FALLBACK, EvaluationResult
+from gptdriver.io import write_json_atomically
 from gptdriver.reports.charts import horizon_chart
 from gptdriver.reports.tables import markdown_tables
 
@@ -29,12 +28,9 @@ class ReportFiles:
 
 
 def write_json(path: Path, data) -> None:
-    """Write JSON atomically (a temporary sibling renamed into place); NaN is refused."""
-    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    """Write a result's JSON atomically; NaN is refused. An unwritable path is a one-line error."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-        partial.replace(path)
+        write_json_atomically(path, data, allow_nan=False)
     except OSError as exc:
         raise GptDriverError(f"cannot write {path}: {exc.strerror or exc}") from None
 

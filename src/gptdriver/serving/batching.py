@@ -15,7 +15,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from gptdriver.planners.lm.backend import ChatPrompt, Completion, TextBackend
+from gptdriver.language.chat import ChatPrompt, Completion
+from gptdriver.planners.lm.backend import TextBackend
 
 
 @dataclass

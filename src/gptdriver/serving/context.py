@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Command, EgoState, Observation, PerceivedObjects
-from gptdriver.planners.base import Plan
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 from gptdriver.safejson import Coordinate
 
 # Objects one observation may hold: nuScenes frames hold up to ~100 within 50 m; a prompt of more

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES
+from gptdriver.language.chat import ChatPrompt, Completion
 from gptdriver.language.reasoning import TRAJECTORY_HEADER, trajectory_text
-from gptdriver.planners.lm.backend import ChatPrompt, Completion
 
 STRAIGHT_TRAJECTORY = np.column_stack(
     [np.zeros(FUTURE_STEPS), 5.0 * FUTURE_TIMES]

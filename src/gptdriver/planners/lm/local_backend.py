@@ -23,11 +23,11 @@ from collections.abc import Sequence
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
+from gptdriver.language.chat import ChatPrompt, Completion
 from gptdriver.language.consensus import median_answer
 from gptdriver.language.parser import parse_output
 from gptdriver.language.reasoning import typical_thoughts
 from gptdriver.planners.lm import meta_mixture
-from gptdriver.planners.lm.backend import ChatPrompt, Completion
 from gptdriver.planners.lm.generation import (
     DecodeStats,
     MetaActionWeighing,

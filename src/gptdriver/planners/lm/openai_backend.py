@@ -2,7 +2,7 @@
 
 With ``base_url`` the same client talks to vLLM, llama.cpp, Ollama or ``gptdriver serve``. A batch
 of prompts is sent concurrently (an asyncio semaphore bounds the requests in flight) and every
-prompt ends as a :class:`~gptdriver.planners.lm.backend.Completion`: a prompt that exhausts its
+prompt ends as a :class:`~gptdriver.language.chat.Completion`: a prompt that exhausts its
 retries gets one with ``error`` set, so one bad request never sinks a batch.
 
 Retries (ours, not the SDK's, so that every attempt is counted and explained): 429, 408, 409 and
@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, ChatPrompt, Completion, TextBackend
+from gptdriver.language.chat import PROMPT_TOO_LONG, ChatPrompt, Completion
+from gptdriver.planners.lm.backend import TextBackend
 from gptdriver.planners.lm.ledger import Ledger, LedgerEntry, LedgerSummary, Prices
 
 log = logging.getLogger(__name__)
@@ -223,7 +224,6 @@ class OpenAIBackend:
 
     async def _complete_all(self, prompts: list[ChatPrompt], reasoning: bool) -> list[Completion]:
         from openai import AsyncOpenAI
-
         from rich.progress import Progress
 
         keys = [prompt_key(self.model, p, reasoning) for p in prompts]

@@ -12,7 +12,6 @@ The API key comes from ``OPENAI_API_KEY`` only and never reaches the record or t
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -21,6 +20,7 @@ from typing import Any
 
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.openai_backend import redact, resolve_api_key
 
@@ -95,11 +95,7 @@ class _Run:
         for name, value in changes.items():
             setattr(self.record, name, value)
         self.record.updated_unix = time.time()
-        self.out.mkdir(parents=True, exist_ok=True)
-        path = self.out / JOB_FILE
-        partial = path.with_name(f".{JOB_FILE}.partial-{os.getpid()}")
-        partial.write_text(self.record.to_json() + "\n", encoding="utf-8")
-        os.replace(partial, path)
+        write_text_atomically(self.out / JOB_FILE, self.record.to_json() + "\n")
 
 
 def finetune_openai(

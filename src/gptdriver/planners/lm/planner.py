@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from gptdriver.frames.plan import TRANSPORT_FAILURE, Plan
 from gptdriver.frames.types import Observation
-from gptdriver.language.chat import chat_prompt
-from gptdriver.language.parser import parse_output
+from gptdriver.language.chat import PROMPT_TOO_LONG, chat_prompt
 from gptdriver.language.kinematics import constant_velocity_rollout
+from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptEncoder
-from gptdriver.planners.base import TRANSPORT_FAILURE, Plan, Planner
-from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, TextBackend
+from gptdriver.planners.base import Planner
+from gptdriver.planners.lm.backend import TextBackend
 
 BACKEND_ERROR = TRANSPORT_FAILURE  # a resumed run retries these frames
 
@@ -90,10 +91,3 @@ class LanguageModelPlanner(Planner):
         """(6, 2) constant velocity from the ego velocity vector (v * t), ego frame, metres: what
         closed-loop driving follows when a plan failed."""
         return constant_velocity_rollout(observation.ego)
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, **options) -> "LanguageModelPlanner":
-        """Load a run directory made by ``gptdriver train`` (see :mod:`gptdriver.planners.lm.run`)."""
-        from gptdriver.planners.lm.run import load_language_planner
-
-        return load_language_planner(directory, **options)

@@ -18,19 +18,17 @@ model; planning: the packaged checkpoint ``gptdriver/checkpoints/embedded/`` whe
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from gptdriver import __version__
-from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.io import write_json_atomically
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.registry import CONFIG_FILE, read_saved_config
 
 PLANNER_NAME = "language-model"
 RUN_FORMAT = 1
-CONFIG_FILE = "config.json"
 MODEL_DIR = "model"
 CHECKPOINTS_DIR = "checkpoints"
 LOGS_DIR = "logs"
@@ -97,18 +95,11 @@ def prompt_to_dict(config: PromptConfig) -> dict:
 
 def write_run_config(run_dir: Path, config: RunConfig) -> None:
     """Write ``config.json`` atomically (a temporary file renamed over it)."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _write_json_atomically(run_dir / CONFIG_FILE, config.to_json())
-
-
-def _write_json_atomically(path: Path, data: dict) -> None:
-    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    partial.write_text(json.dumps(data, indent=2) + "\n")
-    partial.replace(path)
+    write_json_atomically(run_dir / CONFIG_FILE, config.to_json())
 
 
 def write_metrics(run_dir: Path, metrics: dict) -> None:
-    _write_json_atomically(run_dir / METRICS_FILE, metrics)
+    write_json_atomically(run_dir / METRICS_FILE, metrics)
 
 
 def is_run_dir(path: Path) -> bool:
@@ -116,15 +107,12 @@ def is_run_dir(path: Path) -> bool:
 
 
 def read_run_config(run_dir: str | Path) -> RunConfig:
+    """The ``config.json`` of a run directory, read as every saved planner's is (:func:`read_saved_config`)."""
     run_dir = Path(run_dir)
     path = run_dir / CONFIG_FILE
-    if not run_dir.is_dir():
-        raise GptDriverError(f"{run_dir}: no such run directory")
-    if not path.exists():
-        raise GptDriverError(f"{run_dir}: no {CONFIG_FILE}; not a run directory made by 'gptdriver train'")
-    data = safejson.read(path, "run config")
-    if not isinstance(data, dict) or data.get("planner") != PLANNER_NAME:
-        raise GptDriverError(f"{path}: not a language-model run (planner is {data.get('planner')!r})")
+    data = read_saved_config(run_dir, what="run directory", made_by="a run directory made by 'gptdriver train'")
+    if data["planner"] != PLANNER_NAME:
+        raise GptDriverError(f"{path}: not a language-model run (planner is {data['planner']!r})")
     if data.get("format") != RUN_FORMAT:
         raise GptDriverError(f"{path}: run format {data.get('format')!r}, this gptdriver reads {RUN_FORMAT}")
     try:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import warnings
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import ChatPrompt
+from gptdriver.language.chat import ChatPrompt
 
 PLAIN_CHAT_TEMPLATE = (
     "{% for message in messages %}"

@@ -325,7 +325,7 @@ def validation_l2(planner, frames: Sequence[Frame]) -> float:
     """Mean L2 (metres, over frames and the 6 steps) of ``frames`` planned with the current weights
     by a planner over a LocalBackend. Decoding is constrained, so every frame that fits the model
     has a trajectory."""
-    from gptdriver.evaluation.metrics import l2_per_step
+    from gptdriver.frames.geometry import l2_per_step
 
     planner.backend.weights_changed()
     plans = planner.plan([f.observation for f in frames])

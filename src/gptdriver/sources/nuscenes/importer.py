@@ -8,10 +8,7 @@ GPT-Driver's ``cached_nuscenes_info.pkl`` and ``split.json`` for the same frames
 
 from __future__ import annotations
 
-import json
-import os
 import pickle
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,12 +19,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.gptdriver_cache import frame_to_cache_entry
 from gptdriver.frames.prediction import make_prediction_model
 from gptdriver.frames.types import Frame
-from gptdriver.sources.seeding import frame_rng
+from gptdriver.io import write_bytes_atomically, write_json_atomically
+from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
 from gptdriver.sources.nuscenes.can_bus import CanBus
 from gptdriver.sources.nuscenes.convert import LIDAR, SOURCE, sample_to_frame
+from gptdriver.sources.seeding import frame_rng
 
 # Version -> (our split name, the devkit's split name) pairs.
 VERSION_SPLITS = {
@@ -175,12 +173,8 @@ def write_gptdriver_cache(out: str | Path, frames: list[Frame], splits: dict[str
     split_of_scene = {scene: name for name, scenes in splits.items() for scene in scenes}
     entries = {frame.token: frame_to_cache_entry(frame) for frame in frames}
     tokens = {name: [f.token for f in frames if split_of_scene.get(f.scene_id) == name] for name in splits}
-    for name, payload in ((CACHE_FILE, pickle.dumps(entries)), (CACHE_SPLIT_FILE, json.dumps(tokens).encode())):
-        # Written beside and renamed: a reader never sees half a file.
-        handle, partial = tempfile.mkstemp(prefix=f".{name}.", dir=out)
-        with os.fdopen(handle, "wb") as file:
-            file.write(payload)
-        os.replace(partial, out / name)
+    write_bytes_atomically(out / CACHE_FILE, pickle.dumps(entries))
+    write_json_atomically(out / CACHE_SPLIT_FILE, tokens, indent=None)
     return out
 
 

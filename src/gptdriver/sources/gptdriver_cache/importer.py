@@ -2,7 +2,7 @@
 
 The pickle maps each nuScenes sample token to a dict of arrays (layout in
 ``shared/reference/nuscenes-cache.md``); each entry becomes one Frame through
-:func:`gptdriver.frames.gptdriver_cache.frame_from_cache_entry` (box sizes reordered, VAD's stored
+:func:`.convert.frame_from_cache_entry` (box sizes reordered, VAD's stored
 yaw turned into our heading, no future yaw so future headings repeat the current one). The
 category names (``vehicle.car``, ``human.pedestrian.adult`` or VAD's short ``car``, ``pedestrian``)
 decide each object's occupancy class for the collision metrics.
@@ -12,60 +12,22 @@ splits list tokens exactly as ``split.json`` does. With a scene map (a JSON ``{t
 e.g. from the nuScenes devkit's ``sample -> scene`` table) frames are grouped by scene and a scene
 must lie in one split. Tokens in the pickle that ``split.json`` does not name are not imported.
 
-Pickles are read with a restricted unpickler that only rebuilds numpy arrays and plain
-containers, so a hostile file cannot run code.
+Pickles are read with :func:`gptdriver.io.load_pickle`, which only rebuilds numpy arrays and
+plain containers, so a hostile file cannot run code.
 """
 
 from __future__ import annotations
 
-import io
-import pickle
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from gptdriver.errors import DatasetError, GptDriverError
-from gptdriver.frames.gptdriver_cache import frame_from_cache_entry
+from gptdriver.io import load_pickle
 from gptdriver.safejson import read as read_json
-from gptdriver.safejson import read_bytes
+from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry
 
 SOURCE_NAME = "gptdriver-cache"
-
-# What numpy arrays, numpy scalars and plain containers need to be rebuilt, under numpy 1 and 2.
-_ALLOWED_GLOBALS = {
-    ("numpy", "ndarray"),
-    ("numpy", "dtype"),
-    ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.numeric", "_frombuffer"),
-    ("_codecs", "encode"),
-    ("collections", "OrderedDict"),
-    ("builtins", "set"),
-    ("builtins", "frozenset"),
-}
-
-
-class _ArraysOnlyUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str):
-        if (module, name) not in _ALLOWED_GLOBALS:
-            raise pickle.UnpicklingError(f"refusing to load {module}.{name}: only numpy arrays and containers are allowed")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # numpy 2 reading numpy.core.* names
-            return super().find_class(module, name)
-
-
-def load_pickle(path: str | Path, what: str = "pickle"):
-    """Load a pickle of numpy arrays and containers; every failure is a one-line GptDriverError."""
-    path = Path(path)
-    data = read_bytes(path, what)
-    try:
-        return _ArraysOnlyUnpickler(io.BytesIO(data)).load()
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError, IndexError) as exc:
-        raise GptDriverError(f"{path}: corrupt or truncated {what} ({type(exc).__name__}: {exc})") from None
 
 
 def read_split_file(path: str | Path) -> dict[str, list[str]]:

@@ -1,4 +1,4 @@
-"""``gptdriver info``: what a dataset holds."""
+"""``gptdriver info``: what a dataset holds (a report: it reads the meta actions of the language layer)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from gptdriver.dataset.store import describe, load_dataset
+from gptdriver.language.meta_action import meta_action
 
 NEIGHBOUR_RADIUS_M = 30.0
 
@@ -27,9 +28,6 @@ INCOMPLETE_FUTURE = "(incomplete future)"
 def meta_action_counts(frames) -> dict[str, int]:
     """Frames per meta action of the human future (GPT-Driver's rules), most common first; frames
     whose future is incomplete count under INCOMPLETE_FUTURE."""
-    # Imported here: the language layer builds on the dataset layer, not the other way round.
-    from gptdriver.language.meta_action import meta_action
-
     labels = Counter(meta_action(f) if np.all(f.truth.future_mask) else INCOMPLETE_FUTURE for f in frames)
     return dict(sorted(labels.items(), key=lambda item: (-item[1], item[0])))
 

@@ -32,11 +32,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from gptdriver.errors import GptDriverError, GptDriverWarning
+from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS
-from gptdriver.partials import partial_prefix
-from gptdriver.planners.base import Plan
+from gptdriver.io import load_pickle, write_bytes_atomically
 from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, read_bytes, validated
-from gptdriver.sources.gptdriver_cache import load_pickle
 
 # One record is a few kilobytes; a line of megabytes is not a prediction.
 LINE_LIMITS = JsonLimits(max_bytes=4 << 20, max_depth=8)
@@ -171,13 +170,8 @@ def remove_predictions(path: str | Path, tokens: set[str]) -> int:
         else:
             kept.append(line)
     if removed:
-        partial = path.with_name(partial_prefix(path))
         try:
-            with open(partial, "wb") as handle:
-                handle.writelines(kept)
-                handle.flush()
-                os.fsync(handle.fileno())
-            partial.replace(path)
+            write_bytes_atomically(path, b"".join(kept))
         except OSError as exc:
             raise PredictionFileError(f"cannot rewrite {path}: {exc.strerror or exc}") from None
     return removed
@@ -313,11 +307,7 @@ def write_gptdriver_pickle(path: str | Path, plans: Iterable[Plan]) -> int:
             raise PredictionFileError(f"frame {plan.token!r} appears twice in the plans")
         data[plan.token] = np.asarray(plan.trajectory, dtype=np.float32)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
-        with open(partial, "wb") as handle:
-            pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL)
-        partial.replace(path)
+        write_bytes_atomically(path, pickle.dumps(data, protocol=pickle.HIGHEST_PROTOCOL))
     except OSError as exc:
         raise PredictionFileError(f"cannot write {path}: {exc.strerror or exc}") from None
     return len(data)

@@ -1,0 +1,49 @@
+"""A planner's answer for one observation: the value every planner returns and evaluation scores.
+
+It lives beside the Frames it answers, below the planners, so that the files that store plans
+(:mod:`gptdriver.dataset.predictions`) and the evaluation read it without importing any planner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# A failure reason starting "backend_error:" means the request never got an answer (network, 5xx,
+# timeout, a refused key): the frame was not planned, so a resumed run asks again. Any other
+# failure is the model's answer (unparseable, wrong shape) and is final.
+TRANSPORT_FAILURE = "backend_error"
+
+
+@dataclass
+class Plan:
+    """A planner's answer for one observation.
+
+    trajectory: (6, 2) ego frame, x right, y forward, metres, at 0.5 s .. 3 s; None when the
+        planner failed on this frame (then ``failure`` says why). Failures are never dropped:
+        evaluation fills them with a declared fallback and reports their share.
+    text: the generated text, for language-model planners.
+    meta_action, notable_objects: parsed reasoning, where the planner gives it.
+    prompt_tokens, completion_tokens: token counts, where a model was called.
+    latency_s: wall time spent on this frame (a batch's time shared equally by its frames).
+    """
+
+    token: str
+    trajectory: np.ndarray | None
+    failure: str | None = None
+    text: str | None = None
+    meta_action: str | None = None
+    notable_objects: list[str] = field(default_factory=list)
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    latency_s: float | None = None
+
+    @property
+    def valid(self) -> bool:
+        return self.trajectory is not None
+
+    @property
+    def transport_failed(self) -> bool:
+        """The request for this frame failed before any answer (see ``TRANSPORT_FAILURE``)."""
+        return self.trajectory is None and (self.failure or "").startswith(f"{TRANSPORT_FAILURE}:")

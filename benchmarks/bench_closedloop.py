@@ -20,7 +20,13 @@ import argparse
 import time
 from pathlib import Path
 
-from gptdriver.closedloop.runner import DILU_REFERENCE, RunSettings, comparison_table, episode_settings, run_closed_loop
+from gptdriver.closedloop.runner import (
+    DILU_REFERENCE,
+    ClosedLoopConfig,
+    comparison_table,
+    episode_config,
+    run_closed_loop,
+)
 
 
 def train_ego_mlp(out: Path, scenes: int, seed: int, workers: int) -> Path:
@@ -53,7 +59,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/bench-closedloop"))
     args = parser.parse_args()
 
-    settings = episode_settings(preset="dilu", duration_s=args.duration)
+    settings = episode_config(preset="dilu", duration_s=args.duration)
     ego_mlp = args.ego_mlp or train_ego_mlp(args.out, args.train_scenes, seed=args.seed + 1000, workers=args.workers)
     planners = {
         "idm (expert)": "idm",
@@ -63,7 +69,7 @@ def main() -> None:
     }
     reports, seconds = {}, {}
     for name, spec in planners.items():
-        run = RunSettings(planner=spec, episode=settings, seed=args.seed)
+        run = ClosedLoopConfig(planner=spec, episode=settings, seed=args.seed)
         started = time.perf_counter()
         reports[name] = run_closed_loop(run, args.episodes, args.out / name.split()[0], workers=args.workers)
         seconds[name] = time.perf_counter() - started
@@ -79,7 +85,7 @@ def main() -> None:
     # episodes. Each worker is a fresh interpreter (a few seconds of imports), counted here.
     if args.workers > 1:
         count = 4 * args.workers
-        run = RunSettings(planner="baseline:constant-velocity", episode=settings, seed=args.seed + 7)
+        run = ClosedLoopConfig(planner="baseline:constant-velocity", episode=settings, seed=args.seed + 7)
         timings = {}
         for workers in (1, args.workers):
             target = args.out / f"speed-{workers}-workers-{time.time_ns()}"

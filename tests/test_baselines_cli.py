@@ -6,10 +6,8 @@ import numpy as np
 import pytest
 
 from gptdriver.cli import main
-from gptdriver.dataset import write_dataset
+from gptdriver.dataset import predictions, write_dataset
 from gptdriver.testing import make_frame
-
-from gptdriver.evaluation import predictions
 
 
 @pytest.fixture(scope="module")

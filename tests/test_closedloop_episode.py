@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from highway_env.vehicle.kinematics import Vehicle
 
-from gptdriver.closedloop.episode import EpisodeSettings, run_episode
+from gptdriver.closedloop.episode import EpisodeConfig, run_episode
 from gptdriver.frames.geometry import world_to_ego, y_down_to_y_up
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS
 from gptdriver.planners.base import Planner
 
 TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)
-FEW_CARS = EpisodeSettings(env="highway", duration_s=4.0, lanes=3, vehicles=4)
+FEW_CARS = EpisodeConfig(env="highway", duration_s=4.0, lanes=3, vehicles=4)
 
 
 class FixedPlanner(Planner):
@@ -75,7 +75,7 @@ def test_tracks_the_centre_of_the_next_lane_in_highway_env():
         return world_to_ego(points, y_down_to_y_up(ego.position), float(heading))
 
     result = run_episode(
-        EpisodeSettings(env="highway", duration_s=8.0, lanes=2, vehicles=2), FixedPlanner(next_lane_at_22), 5, edit_scene=stage
+        EpisodeConfig(env="highway", duration_s=8.0, lanes=2, vehicles=2), FixedPlanner(next_lane_at_22), 5, edit_scene=stage
     )
     ego, lane = staged["ego"], staged["lane"]
     _, lateral = lane.local_coordinates(ego.position)
@@ -85,7 +85,7 @@ def test_tracks_the_centre_of_the_next_lane_in_highway_env():
 
 
 def test_driving_straight_at_speed_into_a_stopped_car_collides_and_is_counted():
-    settings = EpisodeSettings(env="highway", duration_s=10.0, lanes=1, vehicles=2)  # one lane: no way round
+    settings = EpisodeConfig(env="highway", duration_s=10.0, lanes=1, vehicles=2)  # one lane: no way round
     result = run_episode(settings, straight_at(25.0), seed=1, edit_scene=park_car_ahead(150.0))
     assert result.ended == "collision"
     assert result.metrics.collided and not result.metrics.success
@@ -97,7 +97,7 @@ def test_driving_straight_at_speed_into_a_stopped_car_collides_and_is_counted():
 
 
 def test_the_idm_expert_succeeds_on_an_easy_seed():
-    result = run_episode(EpisodeSettings(env="highway", duration_s=10.0, lanes=4, vehicles=8), None, seed=0)
+    result = run_episode(EpisodeConfig(env="highway", duration_s=10.0, lanes=4, vehicles=8), None, seed=0)
     assert result.metrics.success and result.ended == "duration"
     assert result.metrics.progress_m > 150.0
     assert result.metrics.duration_s == pytest.approx(10.0)

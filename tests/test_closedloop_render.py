@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from gptdriver.closedloop.episode import EpisodeSettings, run_episode
+from gptdriver.closedloop.episode import EpisodeConfig, run_episode
 from gptdriver.closedloop.render import PLAN_COLOUR, ROUTE_COLOUR
 from gptdriver.planners.baselines import LaneVelocityPlanner
 
@@ -12,7 +12,7 @@ def _pixels_of(image: np.ndarray, colour: np.ndarray) -> int:
 
 
 def test_the_film_shows_the_route_once_the_planner_drives():
-    settings = EpisodeSettings(env="highway", duration_s=1.0, lanes=2, vehicles=3)
+    settings = EpisodeConfig(env="highway", duration_s=1.0, lanes=2, vehicles=3)
     result = run_episode(settings, LaneVelocityPlanner(), 4, render=True)
     frames = result.film.frames
     assert _pixels_of(frames[0], ROUTE_COLOUR) == 0  # the warm-up: nothing planned yet

@@ -6,13 +6,13 @@ import pytest
 
 import gptdriver.closedloop.runner as runner
 from gptdriver.cli import main
-from gptdriver.closedloop.episode import EpisodeSettings
-from gptdriver.closedloop.runner import RunSettings, episode_settings, resolve_planner, run_closed_loop
+from gptdriver.closedloop.episode import EpisodeConfig
+from gptdriver.closedloop.runner import ClosedLoopConfig, episode_config, resolve_planner, run_closed_loop
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.baselines import ConstantVelocityPlanner
 
-TINY = EpisodeSettings(env="highway", duration_s=1.0, lanes=2, vehicles=3)
-CV = RunSettings(planner="baseline:constant-velocity", episode=TINY, seed=4)
+TINY = EpisodeConfig(env="highway", duration_s=1.0, lanes=2, vehicles=3)
+CV = ClosedLoopConfig(planner="baseline:constant-velocity", episode=TINY, seed=4)
 
 
 def count_episodes(monkeypatch):
@@ -59,7 +59,7 @@ def test_a_rerun_resumes_and_only_drives_the_missing_episodes(tmp_path, monkeypa
 
 def test_a_rerun_with_other_settings_is_refused(tmp_path):
     run_closed_loop(CV, 1, tmp_path, show_progress=False)
-    other = RunSettings(planner="idm", episode=TINY, seed=4)
+    other = ClosedLoopConfig(planner="idm", episode=TINY, seed=4)
     with pytest.raises(GptDriverError, match="planner differ"):
         run_closed_loop(other, 1, tmp_path, show_progress=False)
 
@@ -83,17 +83,17 @@ def test_render_gif_writes_one_film_per_episode(tmp_path):
 
 
 def test_presets_and_explicit_settings():
-    dilu = episode_settings(preset="dilu")
+    dilu = episode_config(preset="dilu")
     assert (dilu.env, dilu.lanes, dilu.density, dilu.vehicles, dilu.duration_s) == ("highway", 4, 2.0, 15, 30.0)
-    assert episode_settings(preset="dilu", vehicles=5, duration_s=3.0).vehicles == 5
+    assert episode_config(preset="dilu", vehicles=5, duration_s=3.0).vehicles == 5
     with pytest.raises(GptDriverError, match="drives in highway"):
-        episode_settings("merge", preset="dilu")
+        episode_config("merge", preset="dilu")
     with pytest.raises(GptDriverError, match="unknown preset"):
-        episode_settings(preset="carla")
+        episode_config(preset="carla")
     with pytest.raises(GptDriverError, match="say where to drive"):
-        episode_settings()
+        episode_config()
     with pytest.raises(GptDriverError, match="fixed road layout"):
-        episode_settings("intersection", lanes=3)
+        episode_config("intersection", lanes=3)
 
 
 def test_planner_specs(tmp_path):

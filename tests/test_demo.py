@@ -4,10 +4,10 @@ import json
 
 import pytest
 
-from gptdriver.demo import DemoPreset, preset_named, run_demo
+from gptdriver.demo import DemoConfig, preset_named, run_demo
 from gptdriver.errors import GptDriverError
 
-TINY = DemoPreset(
+TINY = DemoConfig(
     name="tiny",
     scenes={"highway": 2, "merge": 2, "roundabout": 2, "intersection": 3},
     duration=8.0,

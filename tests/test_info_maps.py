@@ -27,7 +27,7 @@ def test_info_counts_maps_skips_and_dead_ends(capsys, tmp_path):
 
 
 def test_info_says_why_a_source_has_no_map(capsys, tmp_path):
-    from gptdriver.sources.kinematics import KinematicsConfig, write_kinematics_dataset
+    from gptdriver.sources.synthetic_kinematics import KinematicsConfig, write_kinematics_dataset
 
     path = write_kinematics_dataset(KinematicsConfig(frames=20, seed=0), tmp_path / "kin")
     assert main(["info", str(path)]) == 0

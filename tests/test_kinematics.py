@@ -12,7 +12,7 @@ from gptdriver.frames.types import FUTURE_TIMES, Command
 from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.language.reasoning import assistant_message
-from gptdriver.sources.kinematics import KinematicsConfig, KinematicsDraw, ctra_samples, kinematics_frames
+from gptdriver.sources.synthetic_kinematics import KinematicsConfig, KinematicsDraw, ctra_samples, kinematics_frames
 
 HISTORY_TIMES = np.array([-2.0, -1.5, -1.0, -0.5])
 

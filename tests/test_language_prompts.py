@@ -227,7 +227,7 @@ def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
     assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()
 
 
-def test_acceleration_hint_adds_the_constant_acceleration_rollout_after_the_velocity_one():
+def test_acceleration_hint_adds_the_along_track_acceleration_rollout_after_the_velocity_one():
     from gptdriver.language.prompts import ACCELERATION_HINT_SECTION, MOTION_HINT_SECTION
 
     braking = make_frame(speed=8.0, acceleration=-2.0)
@@ -245,33 +245,33 @@ def test_acceleration_hint_adds_the_constant_acceleration_rollout_after_the_velo
     assert ACCELERATION_HINT_SECTION in alone and MOTION_HINT_SECTION not in alone
 
 
-def test_constant_acceleration_rollout_stops_a_braking_ego_and_follows_its_heading():
-    from gptdriver.language.kinematics import constant_acceleration_rollout, constant_velocity_rollout
+def test_along_track_acceleration_rollout_stops_a_braking_ego_and_follows_its_heading():
+    from gptdriver.language.ego_motion import along_track_acceleration_rollout, constant_velocity_rollout
 
     # 2 m/s braking at 2 m/s^2 stops after 1 s, 1 m on, and stays there rather than reversing.
-    stopping = constant_acceleration_rollout(make_frame(speed=2.0, acceleration=-2.0).observation.ego)
+    stopping = along_track_acceleration_rollout(make_frame(speed=2.0, acceleration=-2.0).observation.ego)
     np.testing.assert_allclose(stopping[:, 1], [0.75, 1.0, 1.0, 1.0, 1.0, 1.0])
     # No acceleration: the constant-velocity rollout.
     cruising = make_frame(speed=8.0).observation
-    np.testing.assert_allclose(constant_acceleration_rollout(cruising.ego), constant_velocity_rollout(cruising.ego))
+    np.testing.assert_allclose(along_track_acceleration_rollout(cruising.ego), constant_velocity_rollout(cruising.ego))
     # The along-track part of the acceleration counts, along the velocity vector (here 45 degrees left).
     ego = cruising.ego
     diagonal = replace(
         cruising,
         ego=replace(ego, velocity=np.array([-3.0, 3.0]), acceleration=np.array([-1.0, 1.0])),
     )
-    rollout = constant_acceleration_rollout(diagonal.ego)
+    rollout = along_track_acceleration_rollout(diagonal.ego)
     times = 0.5 * np.arange(1, 7)
     distance = np.hypot(3.0, 3.0) * times + 0.5 * np.hypot(1.0, 1.0) * times**2
     np.testing.assert_allclose(rollout, distance[:, None] * np.array([-1.0, 1.0]) / np.sqrt(2))
     # A standing ego has no direction to accelerate along: it stays put.
     standing = replace(cruising, ego=replace(ego, velocity=np.zeros(2), acceleration=np.array([0.0, 3.0])))
-    np.testing.assert_allclose(constant_acceleration_rollout(standing.ego), np.zeros((6, 2)))
+    np.testing.assert_allclose(along_track_acceleration_rollout(standing.ego), np.zeros((6, 2)))
 
 
 def test_answer_offsets_write_the_target_relative_to_the_rollout_and_say_so():
     from gptdriver.language.parser import parse_output
-    from gptdriver.language.kinematics import constant_velocity_rollout
+    from gptdriver.language.ego_motion import constant_velocity_rollout
 
     frame = make_frame(speed=8.0)
     straight = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True, answer_offsets=True)))

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from gptdriver.cli import main
-from gptdriver.dataset import write_dataset
-from gptdriver.evaluation import predictions
+from gptdriver.dataset import predictions, write_dataset
 from gptdriver.testing import make_frame
 from gptdriver.testing.factory import straight_road_map
 

@@ -10,7 +10,7 @@ from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from gptdriver.cli import main
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.openai_finetune import JOB_FILE, TRAINING_FILE, FinetuneSettings, finetune_openai
+from gptdriver.planners.lm.openai_finetune import JOB_FILE, TRAINING_FILE, OpenAIFinetuneConfig, finetune_openai
 from gptdriver.serving.server import ServerThread
 from gptdriver.testing import make_frame
 
@@ -116,8 +116,8 @@ def api(monkeypatch):
         yield mock
 
 
-def settings(dataset, **changes) -> FinetuneSettings:
-    return FinetuneSettings(**{"data": str(dataset), "model": "gpt-4o-mini-2024-07-18", "seed": 3, **changes})
+def settings(dataset, **changes) -> OpenAIFinetuneConfig:
+    return OpenAIFinetuneConfig(**{"data": str(dataset), "model": "gpt-4o-mini-2024-07-18", "seed": 3, **changes})
 
 
 def test_export_upload_create_poll_and_record(api, dataset, tmp_path):

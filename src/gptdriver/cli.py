@@ -199,7 +199,7 @@ def kinematics(
     gptdriver kinematics --frames 5000 --out data/kinematics
     gptdriver merge data/highway data/kinematics --out data/mixed
     """
-    from gptdriver.sources.kinematics import KinematicsConfig, write_kinematics_dataset
+    from gptdriver.sources.synthetic_kinematics import KinematicsConfig, write_kinematics_dataset
 
     config = KinematicsConfig.from_options(
         frames=frames,
@@ -1242,7 +1242,7 @@ def finetune_openai_command(
 
     Example: gptdriver finetune-openai --data runs/highway --out runs/ft-10pct --fraction 0.1
     """
-    from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
+    from gptdriver.planners.lm.openai_finetune import OpenAIFinetuneConfig, finetune_openai
 
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
@@ -1252,7 +1252,7 @@ def finetune_openai_command(
         **asdict(encoder.config),
         "system_prompt_path": str(system_prompt.resolve()) if system_prompt else None,
     }
-    settings = FinetuneSettings(
+    settings = OpenAIFinetuneConfig(
         data=str(data.resolve()),
         model=model,
         split=split,
@@ -1385,14 +1385,14 @@ def closed_loop(
 
     Example: gptdriver closed-loop --planner idm --preset dilu --episodes 20 --out runs/cl-idm
     """
-    from gptdriver.closedloop.runner import RunSettings, episode_settings, run_closed_loop
+    from gptdriver.closedloop.runner import ClosedLoopConfig, episode_config, run_closed_loop
 
-    settings = RunSettings(
+    settings = ClosedLoopConfig(
         planner=planner,
         seed=seed,
         samples=samples,
         temperature=temperature,
-        episode=episode_settings(
+        episode=episode_config(
             env,
             preset=preset,
             duration_s=duration,

@@ -34,7 +34,7 @@ LM_NAME = "gpt-driver"
 
 
 @dataclass(frozen=True)
-class DemoPreset:
+class DemoConfig:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
     (None: the environment's default); the language model trains for at most ``train_minutes``,
     its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame by weighing
@@ -56,7 +56,7 @@ class DemoPreset:
 
 
 PRESETS = {
-    "quick": DemoPreset(
+    "quick": DemoConfig(
         name="quick",
         scenes={"highway": 3, "merge": 3, "roundabout": 3, "intersection": 6},
         duration=15.0,
@@ -66,7 +66,7 @@ PRESETS = {
         figures=4,
         evaluations=2,
     ),
-    "default": DemoPreset(
+    "default": DemoConfig(
         name="default",
         scenes={"highway": 24, "merge": 24, "roundabout": 24, "intersection": 48},
         duration=None,
@@ -95,7 +95,7 @@ def _progress(console: Console) -> Progress:
     )
 
 
-def _simulate(out: Path, preset: DemoPreset, console: Console) -> Path:
+def _simulate(out: Path, preset: DemoConfig, console: Console) -> Path:
     from gptdriver.dataset.merge import merge_datasets
     from gptdriver.dataset.store import read_manifest
     from gptdriver.errors import DatasetError
@@ -162,7 +162,7 @@ def _plan_with_progress(planner, frames, path: Path, console: Console, label: st
         progress.advance(task, outcome.skipped)
 
 
-def _val_frames(dataset, preset: DemoPreset):
+def _val_frames(dataset, preset: DemoConfig):
     from gptdriver.dataset import even_spread
 
     frames = dataset.split("val")
@@ -175,7 +175,7 @@ def _val_frames(dataset, preset: DemoPreset):
 
 def run_demo(
     out: str | Path,
-    preset: DemoPreset,
+    preset: DemoConfig,
     *,
     from_scratch: bool = False,
     console: Console | None = None,
@@ -284,13 +284,13 @@ def _summary_table(results, console: Console) -> None:
     console.print(table)
 
 
-def preset_named(name: str, **overrides) -> DemoPreset:
+def preset_named(name: str, **overrides) -> DemoConfig:
     if name not in PRESETS:
         raise GptDriverError(f"unknown preset {name!r}; choose {', '.join(PRESETS)}")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
 
 
-def _decoding_note(preset: DemoPreset) -> str:
+def _decoding_note(preset: DemoConfig) -> str:
     weighing = f"; {LM_NAME} weighs its likely meta actions"
     if preset.samples == 1:
         return f"{weighing}, each followed greedily"

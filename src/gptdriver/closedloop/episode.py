@@ -49,7 +49,7 @@ GIF_FPS = 5
 
 
 @dataclass(frozen=True)
-class EpisodeSettings:
+class EpisodeConfig:
     """What one episode simulates; the same settings and seed give the same episode.
 
     env: highway, merge, roundabout or intersection.
@@ -273,7 +273,7 @@ class _TraceRecorder:
 
 
 def run_episode(
-    settings: EpisodeSettings,
+    settings: EpisodeConfig,
     planner: Planner | None,
     seed: int,
     *,

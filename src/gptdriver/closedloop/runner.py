@@ -25,7 +25,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from gptdriver import safejson
-from gptdriver.closedloop.episode import EpisodeResult, EpisodeSettings, run_episode
+from gptdriver.closedloop.episode import EpisodeConfig, EpisodeResult, run_episode
 from gptdriver.closedloop.metrics import EpisodeMetrics, aggregate_metrics
 from gptdriver.errors import GptDriverError
 from gptdriver.io import write_json_atomically, write_text_atomically
@@ -117,7 +117,7 @@ def check_planner_spec(spec: str) -> None:
 # --- settings -----------------------------------------------------------------------------------
 
 
-def episode_settings(
+def episode_config(
     env: str | None = None,
     *,
     preset: str | None = None,
@@ -126,7 +126,7 @@ def episode_settings(
     density: float | None = None,
     vehicles: int | None = None,
     simulation_frequency: int = 10,
-) -> EpisodeSettings:
+) -> EpisodeConfig:
     """Episode settings from command-line choices: a preset's values, overridden by explicit ones."""
     values: dict = {}
     if preset is not None:
@@ -141,7 +141,7 @@ def episode_settings(
         values["env"] = env
     explicit = {"duration_s": duration_s, "lanes": lanes, "density": density, "vehicles": vehicles}
     values.update({key: value for key, value in explicit.items() if value is not None})
-    settings = EpisodeSettings(simulation_frequency=simulation_frequency, **values)
+    settings = EpisodeConfig(simulation_frequency=simulation_frequency, **values)
     if settings.duration_s <= 0:
         raise GptDriverError(f"--duration must be positive, got {settings.duration_s:g}")
     settings.simulation_config(seed=0)  # the data source checks env, lanes, density, vehicles, frequency
@@ -152,11 +152,11 @@ def episode_settings(
 
 
 @dataclass(frozen=True)
-class RunSettings:
+class ClosedLoopConfig:
     """What a closed-loop run is; ``DIR/run.json`` holds it and a resumed run must match it."""
 
     planner: str
-    episode: EpisodeSettings
+    episode: EpisodeConfig
     seed: int = 0
     samples: int = 1  # a language model plans with the median of this many sampled trajectories
     temperature: float = TrajectorySampling.temperature
@@ -204,7 +204,7 @@ def _load_episode(out: Path, seed: int, need_gif: bool) -> tuple[EpisodeMetrics,
         return None  # a damaged record: run the episode again
 
 
-def _check_run_file(out: Path, settings: RunSettings) -> None:
+def _check_run_file(out: Path, settings: ClosedLoopConfig) -> None:
     path = out / RUN_FILE
     wanted = settings.to_json()
     if path.is_file():
@@ -226,7 +226,7 @@ _worker_planner: Planner | None = None
 _worker_error: GptDriverError | None = None
 
 
-def _init_worker(settings: RunSettings) -> None:
+def _init_worker(settings: ClosedLoopConfig) -> None:
     # A user's mistake here must reach the parent as that error, not as a broken process pool.
     global _worker_planner, _worker_error
     try:
@@ -235,7 +235,7 @@ def _init_worker(settings: RunSettings) -> None:
         _worker_error = exc
 
 
-def _worker_episode(settings: RunSettings, seed: int, out: Path, render: bool) -> tuple[EpisodeMetrics, str]:
+def _worker_episode(settings: ClosedLoopConfig, seed: int, out: Path, render: bool) -> tuple[EpisodeMetrics, str]:
     if _worker_error is not None:
         raise _worker_error
     result = run_episode(settings.episode, _worker_planner, seed, render=render)
@@ -244,7 +244,7 @@ def _worker_episode(settings: RunSettings, seed: int, out: Path, render: bool) -
 
 
 def run_closed_loop(
-    settings: RunSettings,
+    settings: ClosedLoopConfig,
     episodes: int,
     out: str | Path,
     *,

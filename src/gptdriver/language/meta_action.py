@@ -22,7 +22,7 @@ import numpy as np
 
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
-from gptdriver.language.kinematics import step_speeds
+from gptdriver.language.ego_motion import step_speeds
 
 
 class SpeedAction(str, Enum):

@@ -59,8 +59,8 @@ from gptdriver.frames.categories import short_name
 from gptdriver.frames.roadmap import nearest_adjacent_lanes, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, STEP_SECONDS, Observation
 from gptdriver.language import formatting
-from gptdriver.language.kinematics import (
-    constant_acceleration_rollout,
+from gptdriver.language.ego_motion import (
+    along_track_acceleration_rollout,
     constant_velocity_rollout,
     step_acceleration,
     step_velocity,
@@ -328,7 +328,7 @@ ACCELERATION_HINT_SECTION = "Constant-Acceleration Rollout (next 3 seconds):"
 
 
 def _acceleration_hint_section(observation: Observation, decimals: int) -> str:
-    rollout = constant_acceleration_rollout(observation.ego)
+    rollout = along_track_acceleration_rollout(observation.ego)
     return f"{ACCELERATION_HINT_SECTION} {formatting.point_list(rollout, decimals)}\n"
 
 

@@ -3,7 +3,7 @@
 The rules (paper section 3.3, and GPT-Driver's data-generation code):
 
 1. Roll the ego forward at its current velocity and acceleration (metres per 0.5 s, see
-   :mod:`gptdriver.language.kinematics`): a hypothetical trajectory at 0, 0.5, .., 3 s.
+   :mod:`gptdriver.language.ego_motion`): a hypothetical trajectory at 0, 0.5, .., 3 s.
 2. Of the objects the prompt lists (:mod:`gptdriver.language.visibility`), an object is notable when,
    at some step, its current (step 0) or predicted position lies in the ego's safe zone at that
    step: ahead of the ego (0 < dy < ego half length + object half length + forward margin) and
@@ -34,7 +34,7 @@ from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.categories import short_name
 from gptdriver.frames.types import STEP_SECONDS, Frame, Observation
 from gptdriver.language import formatting
-from gptdriver.language.kinematics import hypothetical_trajectory
+from gptdriver.language.ego_motion import hypothetical_trajectory
 from gptdriver.language.meta_action import MetaActionConfig, frame_meta_action
 from gptdriver.language.visibility import object_paths, prompt_object_mask
 

@@ -91,11 +91,13 @@ class ConstantAccelerationPlanner(Planner):
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         started = time.perf_counter()
         histories = np.array([o.ego.history for o in observations]).reshape(-1, HISTORY_STEPS + 1, 2)
-        return timed_plans(observations, constant_acceleration_futures(histories), started)
+        return timed_plans(observations, quadratic_fit_futures(histories), started)
 
 
-def constant_acceleration_futures(histories: np.ndarray) -> np.ndarray:
-    """(N, 6, 2) extrapolated futures from (N, 5, 2) ego histories (ego frame, last row (0, 0))."""
+def quadratic_fit_futures(histories: np.ndarray) -> np.ndarray:
+    """(N, 6, 2) extrapolated futures from (N, 5, 2) ego histories (ego frame, last row (0, 0)): a
+    quadratic fitted to the history, continued until the ego would reverse (the ``constant-acceleration``
+    baseline)."""
     # p(t) = c0 + c1 t + c2 t^2 fitted to each coordinate: c1 is the velocity at t = 0, 2 c2 the
     # acceleration. The plan starts from the ego's recorded position, not the fitted c0.
     coefficients = np.einsum("ck,nkd->ncd", _QUADRATIC_FIT, histories)  # (N, 3, 2)

@@ -30,7 +30,7 @@ TERMINAL_STATUSES = ("succeeded", "failed", "cancelled")
 
 
 @dataclass(frozen=True)
-class FinetuneSettings:
+class OpenAIFinetuneConfig:
     """What defines a fine-tuning run; a rerun with other settings is refused, not mixed in."""
 
     data: str
@@ -57,7 +57,7 @@ class FinetuneSettings:
 class JobRecord:
     """The state of a run, as written to ``RUN/openai_job.json``."""
 
-    settings: FinetuneSettings
+    settings: OpenAIFinetuneConfig
     examples: int | None = None
     training_tokens: int | None = None  # estimated tokens per epoch (cl100k_base)
     training_file_id: str | None = None
@@ -75,7 +75,7 @@ class JobRecord:
     def load(path: Path) -> "JobRecord":
         record = safejson.read(path, "fine-tuning record (move it away to start afresh)")
         try:
-            return JobRecord(**{**record, "settings": FinetuneSettings(**record["settings"])})
+            return JobRecord(**{**record, "settings": OpenAIFinetuneConfig(**record["settings"])})
         except (KeyError, TypeError) as exc:
             raise GptDriverError(f"{path}: not a fine-tuning record ({exc}); move it away to start afresh") from None
 
@@ -99,7 +99,7 @@ class _Run:
 
 
 def finetune_openai(
-    settings: FinetuneSettings,
+    settings: OpenAIFinetuneConfig,
     out: str | Path,
     *,
     base_url: str | None = None,
@@ -129,7 +129,7 @@ def finetune_openai(
             raise GptDriverError(f"OpenAI API: {redact(str(exc), key)}") from None
 
 
-def _resume_or_start(out: Path, settings: FinetuneSettings, echo: Callable[[str], None]) -> JobRecord:
+def _resume_or_start(out: Path, settings: OpenAIFinetuneConfig, echo: Callable[[str], None]) -> JobRecord:
     path = out / JOB_FILE
     if not path.exists():
         return JobRecord(settings=settings)

@@ -17,7 +17,7 @@ import numpy as np
 from gptdriver.frames.plan import TRANSPORT_FAILURE, Plan
 from gptdriver.frames.types import Observation
 from gptdriver.language.chat import PROMPT_TOO_LONG, chat_prompt
-from gptdriver.language.kinematics import constant_velocity_rollout
+from gptdriver.language.ego_motion import constant_velocity_rollout
 from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Planner

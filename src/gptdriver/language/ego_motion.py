@@ -5,7 +5,7 @@ as the change of that step distance over the last two history steps; the reasoni
 the ego forward with the same two numbers (:func:`hypothetical_trajectory`).
 
 The prompt's optional motion hints (not in the paper) are rollouts in SI units from the ego state:
-:func:`constant_velocity_rollout` and :func:`constant_acceleration_rollout`.
+:func:`constant_velocity_rollout` and :func:`along_track_acceleration_rollout`.
 """
 
 from __future__ import annotations
@@ -43,10 +43,12 @@ def constant_velocity_rollout(ego: EgoState) -> np.ndarray:
     return np.asarray(ego.velocity, dtype=np.float64)[None, :] * FUTURE_TIMES[:, None]
 
 
-def constant_acceleration_rollout(ego: EgoState) -> np.ndarray:
+def along_track_acceleration_rollout(ego: EgoState) -> np.ndarray:
     """(6, 2) ego frame, x right, y forward, metres: the ego driving straight along its velocity
     vector, its speed changing at the along-track part of ``ego.acceleration``; a braking ego stops
-    where its speed reaches zero instead of reversing."""
+    where its speed reaches zero instead of reversing. It reads the ego state as the prompt states
+    it; the ``constant-acceleration`` baseline fits the history instead
+    (:func:`gptdriver.planners.baselines.quadratic_fit_futures`)."""
     velocity = np.asarray(ego.velocity, dtype=np.float64)
     speed = float(np.hypot(*velocity))
     if speed < 1e-6:  # no direction of travel to accelerate along

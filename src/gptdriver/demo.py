@@ -27,6 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from gptdriver.errors import GptDriverError
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
 
 ENVIRONMENTS = ("highway", "merge", "roundabout", "intersection")
@@ -142,8 +143,7 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
         example = build_chat(frame, encoder, reasoning=True)
         lines += [f"=== {frame.token} ===", "--- system ---", example.system, "--- user ---", example.user,
                   "--- assistant ---", example.assistant, ""]
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text("\n".join(lines))
+    write_text_atomically(target, "\n".join(lines))
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
 

@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from gptdriver.evaluation.evaluate import FALLBACK
 from gptdriver.evaluation.metrics import HORIZON_KEYS
 from gptdriver.experiments.common import fraction_label
+from gptdriver.io import write_text_atomically
 from gptdriver.reports.report import write_json
 from gptdriver.reports.tables import markdown_table
 
@@ -121,7 +122,7 @@ def write_few_shot_report(
         ]
     )
     markdown_path = out / MARKDOWN_FILE
-    markdown_path.write_text(markdown + "\n")
+    write_text_atomically(markdown_path, markdown + "\n")
     metrics_path = out / METRICS_FILE
     write_json(
         metrics_path,

@@ -31,6 +31,7 @@ from gptdriver.evaluation.metrics import HORIZON_KEYS
 from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
@@ -247,7 +248,7 @@ def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames:
         ]
     )
     markdown_path = out / "icl.md"
-    markdown_path.write_text(markdown + "\n")
+    write_text_atomically(markdown_path, markdown + "\n")
     metrics_path = out / "icl.json"
     write_json(
         metrics_path,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import FALLBACK, EvaluationResult
-from gptdriver.io import write_json_atomically
+from gptdriver.io import write_json_atomically, write_text_atomically
 from gptdriver.reports.charts import horizon_chart
 from gptdriver.reports.tables import markdown_tables
 
@@ -72,7 +72,7 @@ def write_report(
     )
     markdown_path = out_dir / REPORT_FILE
     try:
-        markdown_path.write_text(markdown + "\n")
+        write_text_atomically(markdown_path, markdown + "\n")
     except OSError as exc:
         raise GptDriverError(f"cannot write {markdown_path}: {exc.strerror or exc}") from None
     metrics_path = out_dir / METRICS_FILE

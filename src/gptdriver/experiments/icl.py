@@ -33,12 +33,12 @@ from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exempl
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
+from gptdriver.planners.lm.openai_backend import OPENAI_PREFIX
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
 EXPERIMENT = "icl"
 ICL_FILE = "icl.jsonl"
-OPENAI_PREFIX = "openai:"
 EMBEDDED_WARNING = (
     "the embedded model is small and trained from scratch on planning answers alone: it has no in-context "
     "ability, so its in-context numbers show a model that cannot use exemplars (and prompts longer than its "

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.prediction import make_prediction_model
+from gptdriver.frames.object_prediction import make_prediction_model
 from gptdriver.frames.types import Command
 from gptdriver.sources.highway.convert import frame_at, frame_steps, frame_token, observation_at
 from gptdriver.sources.highway.recorder import VehicleInfo, VehicleLog, VehicleSample

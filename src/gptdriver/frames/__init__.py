@@ -1,4 +1,5 @@
-"""The one data model: Frames, their geometry, and object prediction models."""
+"""The one data model: Frames, the Plans that answer them (:mod:`.plan`), their geometry, and the
+object prediction models (:mod:`.object_prediction`)."""
 
 from gptdriver.frames.types import (
     FUTURE_STEPS,

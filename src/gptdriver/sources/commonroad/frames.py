@@ -22,7 +22,7 @@ import numpy as np
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.geometry import command_from_future, world_heading_to_ego, world_to_ego, world_vectors_to_ego
 from gptdriver.frames.lane_graph import current_lane, road_map_at
-from gptdriver.frames.prediction import PredictionModel
+from gptdriver.frames.object_prediction import PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     HISTORY_STEPS,

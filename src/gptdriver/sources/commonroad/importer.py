@@ -23,14 +23,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.prediction import make_prediction_model
+from gptdriver.frames.object_prediction import make_prediction_model
 from gptdriver.frames.types import Frame
-from gptdriver.sources.seeding import frame_rng
 from gptdriver.sources.commonroad.dedup import match_vehicles, select_frames
 from gptdriver.sources.commonroad.frames import SOURCE, build_frame, frame_columns, frame_token, steps_per_sample
 from gptdriver.sources.commonroad.reader import RecordedScenario, find_scenario_files, natural_key, read_scenario
+from gptdriver.sources.seeding import frame_rng
 from gptdriver.workers import process_pool
-
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from gptdriver.errors import FrameError
 from gptdriver.frames.geometry import wrap_angle
-from gptdriver.frames.prediction import PredictionModel
+from gptdriver.frames.object_prediction import PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     Command,

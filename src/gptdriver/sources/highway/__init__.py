@@ -18,7 +18,7 @@ The pieces, each reusable on its own:
 
 Closed-loop driving reuses the same converter on a live episode (no future is needed)::
 
-    from gptdriver.frames.prediction import make_prediction_model
+    from gptdriver.frames.object_prediction import make_prediction_model
     from gptdriver.sources.highway import VehicleRecorder, observation_at, route_command
 
     recorder = VehicleRecorder(scene_id="closed-loop-0", ego=env.vehicle)

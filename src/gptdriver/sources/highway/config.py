@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.prediction import PredictionModel, make_prediction_model
+from gptdriver.frames.object_prediction import PredictionModel, make_prediction_model
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS
 
 SAMPLE_HZ = round(1 / STEP_SECONDS)  # frames are sampled at 2 Hz

@@ -21,13 +21,13 @@ import numpy as np
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.geometry import (
     command_from_future,
-    wrap_angle,
     world_heading_to_ego,
     world_to_ego,
     world_vectors_to_ego,
+    wrap_angle,
 )
 from gptdriver.frames.lane_graph import road_map_at
-from gptdriver.frames.prediction import NoisyGroundTruthPrediction, PredictionModel
+from gptdriver.frames.object_prediction import NoisyGroundTruthPrediction, PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     HISTORY_STEPS,

@@ -26,7 +26,7 @@ import numpy as np
 
 from gptdriver.frames.categories import is_known
 from gptdriver.frames.geometry import command_from_future, wrap_angle
-from gptdriver.frames.prediction import PredictionModel
+from gptdriver.frames.object_prediction import PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     HISTORY_STEPS,

@@ -19,7 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.prediction import make_prediction_model
+from gptdriver.frames.object_prediction import make_prediction_model
 from gptdriver.frames.types import Frame
 from gptdriver.io import write_bytes_atomically, write_json_atomically
 from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry

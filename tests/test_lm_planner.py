@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.language import formatting
-from gptdriver.language.prompts import PromptEncoder
-from gptdriver.planners.lm.backend import Completion
+from gptdriver.language.chat import Completion, build_chat
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
 from gptdriver.testing import make_frame

@@ -8,7 +8,8 @@ import pytest
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS
-from gptdriver.planners.base import Plan, Planner
+from gptdriver.frames.plan import Plan
+from gptdriver.planners.base import Planner
 from gptdriver.planners.proposal import ProposalTool, out_of_fold_trajectories, scene_folds
 from gptdriver.testing import make_frame
 

@@ -99,7 +99,7 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON instead of tables."),
 ) -> None:
     """Counts of a dataset: frames, scenes, splits, commands, categories, meta actions, neighbours."""
-    from gptdriver.dataset.info import dataset_info, render_info
+    from gptdriver.reports.dataset_info import dataset_info, render_info
 
     summary = dataset_info(data)
     if as_json:
@@ -199,7 +199,7 @@ def kinematics(
     gptdriver kinematics --frames 5000 --out data/kinematics
     gptdriver merge data/highway data/kinematics --out data/mixed
     """
-    from gptdriver.sources.kinematics import KinematicsConfig, write_kinematics_dataset
+    from gptdriver.sources.synthetic_kinematics import KinematicsConfig, write_kinematics_dataset
 
     config = KinematicsConfig.from_options(
         frames=frames,
@@ -365,7 +365,7 @@ def import_gptdriver_cache_command(
 
     Example: gptdriver import gptdriver-cache --pkl data/cached_nuscenes_info.pkl --split data/split.json --out runs/nuscenes
     """
-    from gptdriver.sources.gptdriver_cache import import_gptdriver_cache
+    from gptdriver.sources.gptdriver_cache.importer import import_gptdriver_cache
 
     summary = import_gptdriver_cache(pkl, split, out, scene_map=scene_map, overwrite=overwrite, progress=True)
     splits = ", ".join(f"{name} {count}" for name, count in summary.split_frames.items())
@@ -389,7 +389,7 @@ _SNAP_HELP = (
 def _load_plans(pred: Path, frames) -> dict:
     """Predictions by suffix (a torn last line, from an interrupted writer, is a warning), with a
     warning when none of them is for one of ``frames``: then every frame counts invalid."""
-    from gptdriver.evaluation.predictions import read_any_predictions
+    from gptdriver.dataset.predictions import read_any_predictions
 
     plans = read_any_predictions(pred)
     scored = {frame.token for frame in frames}
@@ -534,8 +534,8 @@ def merge(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
 ) -> None:
     """Merge datasets (e.g. four simulated environments, or simulation + NGSIM); scenes keep their splits."""
-    from gptdriver.dataset.info import dataset_info
     from gptdriver.dataset.merge import merge_datasets
+    from gptdriver.reports.dataset_info import dataset_info
 
     merge_datasets(datasets, out, overwrite=overwrite)
     summary = dataset_info(out)
@@ -834,7 +834,7 @@ def baseline(
     Example: gptdriver baseline ego-mlp --data runs/highway --out runs/ego-mlp.jsonl --save runs/ego-mlp
     """
     from gptdriver.dataset import load_dataset
-    from gptdriver.evaluation.predictions import write_predictions
+    from gptdriver.dataset.predictions import write_predictions
     from gptdriver.planners.registry import baseline_names, fit_baseline, load_planner, planner_spec
 
     if name not in baseline_names():
@@ -1242,7 +1242,7 @@ def finetune_openai_command(
 
     Example: gptdriver finetune-openai --data runs/highway --out runs/ft-10pct --fraction 0.1
     """
-    from gptdriver.planners.lm.openai_finetune import FinetuneSettings, finetune_openai
+    from gptdriver.planners.lm.openai_finetune import OpenAIFinetuneConfig, finetune_openai
 
     encoder = _prompt_encoder(
         system_prompt, system_variant, perception_range, full_prediction, motion_hint, answer_offsets,
@@ -1252,7 +1252,7 @@ def finetune_openai_command(
         **asdict(encoder.config),
         "system_prompt_path": str(system_prompt.resolve()) if system_prompt else None,
     }
-    settings = FinetuneSettings(
+    settings = OpenAIFinetuneConfig(
         data=str(data.resolve()),
         model=model,
         split=split,
@@ -1385,14 +1385,14 @@ def closed_loop(
 
     Example: gptdriver closed-loop --planner idm --preset dilu --episodes 20 --out runs/cl-idm
     """
-    from gptdriver.closedloop.runner import RunSettings, episode_settings, run_closed_loop
+    from gptdriver.closedloop.runner import ClosedLoopConfig, episode_config, run_closed_loop
 
-    settings = RunSettings(
+    settings = ClosedLoopConfig(
         planner=planner,
         seed=seed,
         samples=samples,
         temperature=temperature,
-        episode=episode_settings(
+        episode=episode_config(
             env,
             preset=preset,
             duration_s=duration,

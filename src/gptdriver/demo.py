@@ -27,6 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from gptdriver.errors import GptDriverError
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
 
 ENVIRONMENTS = ("highway", "merge", "roundabout", "intersection")
@@ -34,7 +35,7 @@ LM_NAME = "gpt-driver"
 
 
 @dataclass(frozen=True)
-class DemoPreset:
+class DemoConfig:
     """How much work the demo does. ``scenes`` per environment; ``duration`` seconds per scene
     (None: the environment's default); the language model trains for at most ``train_minutes``,
     its learning-rate schedule fitted to them (``fit_to_time``), and plans each frame by weighing
@@ -56,7 +57,7 @@ class DemoPreset:
 
 
 PRESETS = {
-    "quick": DemoPreset(
+    "quick": DemoConfig(
         name="quick",
         scenes={"highway": 3, "merge": 3, "roundabout": 3, "intersection": 6},
         duration=15.0,
@@ -66,7 +67,7 @@ PRESETS = {
         figures=4,
         evaluations=2,
     ),
-    "default": DemoPreset(
+    "default": DemoConfig(
         name="default",
         scenes={"highway": 24, "merge": 24, "roundabout": 24, "intersection": 48},
         duration=None,
@@ -95,7 +96,7 @@ def _progress(console: Console) -> Progress:
     )
 
 
-def _simulate(out: Path, preset: DemoPreset, console: Console) -> Path:
+def _simulate(out: Path, preset: DemoConfig, console: Console) -> Path:
     from gptdriver.dataset.merge import merge_datasets
     from gptdriver.dataset.store import read_manifest
     from gptdriver.errors import DatasetError
@@ -142,8 +143,7 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
         example = build_chat(frame, encoder, reasoning=True)
         lines += [f"=== {frame.token} ===", "--- system ---", example.system, "--- user ---", example.user,
                   "--- assistant ---", example.assistant, ""]
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text("\n".join(lines))
+    write_text_atomically(target, "\n".join(lines))
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
 
@@ -162,7 +162,7 @@ def _plan_with_progress(planner, frames, path: Path, console: Console, label: st
         progress.advance(task, outcome.skipped)
 
 
-def _val_frames(dataset, preset: DemoPreset):
+def _val_frames(dataset, preset: DemoConfig):
     from gptdriver.dataset import even_spread
 
     frames = dataset.split("val")
@@ -175,7 +175,7 @@ def _val_frames(dataset, preset: DemoPreset):
 
 def run_demo(
     out: str | Path,
-    preset: DemoPreset,
+    preset: DemoConfig,
     *,
     from_scratch: bool = False,
     console: Console | None = None,
@@ -183,15 +183,15 @@ def run_demo(
 ) -> DemoResult:
     """Run (or resume) the demo into ``out``; returns the metrics of every planner."""
     from gptdriver.dataset import load_dataset
+    from gptdriver.dataset.predictions import read_predictions
     from gptdriver.evaluation.evaluate import evaluate_plans
-    from gptdriver.evaluation.predictions import read_predictions
+    from gptdriver.experiments.figures import draw_auto
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.generation import sampling_for
     from gptdriver.planners.lm.run import default_device, embedded_start, language_planner_loader, load_language_planner
-    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
-    from gptdriver.experiments.figures import draw_auto
+    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()
@@ -284,13 +284,13 @@ def _summary_table(results, console: Console) -> None:
     console.print(table)
 
 
-def preset_named(name: str, **overrides) -> DemoPreset:
+def preset_named(name: str, **overrides) -> DemoConfig:
     if name not in PRESETS:
         raise GptDriverError(f"unknown preset {name!r}; choose {', '.join(PRESETS)}")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
 
 
-def _decoding_note(preset: DemoPreset) -> str:
+def _decoding_note(preset: DemoConfig) -> str:
     weighing = f"; {LM_NAME} weighs its likely meta actions"
     if preset.samples == 1:
         return f"{weighing}, each followed greedily"

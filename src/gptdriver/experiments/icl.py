@@ -24,20 +24,21 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import load_dataset
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import EvaluationResult, evaluate_plans
 from gptdriver.evaluation.metrics import HORIZON_KEYS
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.experiments.common import WEIGHED, check_settings, file_name, progress_counter
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
+from gptdriver.planners.lm.openai_backend import OPENAI_PREFIX
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
 EXPERIMENT = "icl"
 ICL_FILE = "icl.jsonl"
-OPENAI_PREFIX = "openai:"
 EMBEDDED_WARNING = (
     "the embedded model is small and trained from scratch on planning answers alone: it has no in-context "
     "ability, so its in-context numbers show a model that cannot use exemplars (and prompts longer than its "
@@ -247,7 +248,7 @@ def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames:
         ]
     )
     markdown_path = out / "icl.md"
-    markdown_path.write_text(markdown + "\n")
+    write_text_atomically(markdown_path, markdown + "\n")
     metrics_path = out / "icl.json"
     write_json(
         metrics_path,

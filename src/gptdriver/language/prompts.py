@@ -58,7 +58,7 @@ from gptdriver.frames.categories import short_name
 from gptdriver.frames.roadmap import nearest_adjacent_lanes, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, STEP_SECONDS, Observation
 from gptdriver.language import formatting
-from gptdriver.language.kinematics import (
+from gptdriver.language.ego_motion import (
     constant_velocity_rollout,
     step_acceleration,
     step_velocity,

@@ -2,7 +2,7 @@
 
 With ``base_url`` the same client talks to vLLM, llama.cpp, Ollama or ``gptdriver serve``. A batch
 of prompts is sent concurrently (an asyncio semaphore bounds the requests in flight) and every
-prompt ends as a :class:`~gptdriver.planners.lm.backend.Completion`: a prompt that exhausts its
+prompt ends as a :class:`~gptdriver.language.chat.Completion`: a prompt that exhausts its
 retries gets one with ``error`` set, so one bad request never sinks a batch.
 
 Retries (ours, not the SDK's, so that every attempt is counted and explained): 429, 408, 409 and
@@ -35,12 +35,13 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.backend import PROMPT_TOO_LONG, ChatPrompt, Completion, TextBackend
+from gptdriver.language.chat import PROMPT_TOO_LONG, ChatPrompt, Completion
+from gptdriver.planners.lm.backend import TextBackend
 from gptdriver.planners.lm.ledger import Ledger, LedgerEntry, LedgerSummary, Prices
 
 log = logging.getLogger(__name__)
 
-OPENAI_SPEC_PREFIX = "openai:"
+OPENAI_PREFIX = "openai:"
 API_KEY_VARIABLE = "OPENAI_API_KEY"
 # Local OpenAI-compatible servers ignore the key, but the SDK insists on one.
 PLACEHOLDER_KEY = "no-key-needed"
@@ -192,7 +193,7 @@ class OpenAIBackend:
             raise GptDriverError(f"timeout must be positive, got {timeout}")
         self._key = resolve_api_key(base_url)
         self.model = model
-        self.name = f"{OPENAI_SPEC_PREFIX}{model}"
+        self.name = f"{OPENAI_PREFIX}{model}"
         self.base_url = base_url
         self.max_concurrency = max_concurrency
         self.timeout = timeout
@@ -223,7 +224,6 @@ class OpenAIBackend:
 
     async def _complete_all(self, prompts: list[ChatPrompt], reasoning: bool) -> list[Completion]:
         from openai import AsyncOpenAI
-
         from rich.progress import Progress
 
         keys = [prompt_key(self.model, p, reasoning) for p in prompts]
@@ -338,6 +338,6 @@ def backend_from_spec(spec: str, **options: Any) -> TextBackend:
     max_retries, timeout, temperature, max_tokens, price_in, price_out, ledger, ...); those set to
     None are left at their defaults, so a CLI can pass its options through unchanged.
     """
-    if not spec.startswith(OPENAI_SPEC_PREFIX) or not spec[len(OPENAI_SPEC_PREFIX) :]:
+    if not spec.startswith(OPENAI_PREFIX) or not spec[len(OPENAI_PREFIX) :]:
         raise GptDriverError(f"model spec {spec!r}: expected openai:MODEL, e.g. openai:gpt-4o-mini")
-    return OpenAIBackend(spec[len(OPENAI_SPEC_PREFIX) :], **{k: v for k, v in options.items() if v is not None})
+    return OpenAIBackend(spec[len(OPENAI_PREFIX) :], **{k: v for k, v in options.items() if v is not None})

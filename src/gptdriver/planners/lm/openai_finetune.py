@@ -12,7 +12,6 @@ The API key comes from ``OPENAI_API_KEY`` only and never reaches the record or t
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -21,6 +20,7 @@ from typing import Any
 
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
+from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
 from gptdriver.planners.lm.openai_backend import redact, resolve_api_key
 
@@ -30,7 +30,7 @@ TERMINAL_STATUSES = ("succeeded", "failed", "cancelled")
 
 
 @dataclass(frozen=True)
-class FinetuneSettings:
+class OpenAIFinetuneConfig:
     """What defines a fine-tuning run; a rerun with other settings is refused, not mixed in."""
 
     data: str
@@ -57,7 +57,7 @@ class FinetuneSettings:
 class JobRecord:
     """The state of a run, as written to ``RUN/openai_job.json``."""
 
-    settings: FinetuneSettings
+    settings: OpenAIFinetuneConfig
     examples: int | None = None
     training_tokens: int | None = None  # estimated tokens per epoch (cl100k_base)
     training_file_id: str | None = None
@@ -75,7 +75,7 @@ class JobRecord:
     def load(path: Path) -> "JobRecord":
         record = safejson.read(path, "fine-tuning record (move it away to start afresh)")
         try:
-            return JobRecord(**{**record, "settings": FinetuneSettings(**record["settings"])})
+            return JobRecord(**{**record, "settings": OpenAIFinetuneConfig(**record["settings"])})
         except (KeyError, TypeError) as exc:
             raise GptDriverError(f"{path}: not a fine-tuning record ({exc}); move it away to start afresh") from None
 
@@ -95,15 +95,11 @@ class _Run:
         for name, value in changes.items():
             setattr(self.record, name, value)
         self.record.updated_unix = time.time()
-        self.out.mkdir(parents=True, exist_ok=True)
-        path = self.out / JOB_FILE
-        partial = path.with_name(f".{JOB_FILE}.partial-{os.getpid()}")
-        partial.write_text(self.record.to_json() + "\n", encoding="utf-8")
-        os.replace(partial, path)
+        write_text_atomically(self.out / JOB_FILE, self.record.to_json() + "\n")
 
 
 def finetune_openai(
-    settings: FinetuneSettings,
+    settings: OpenAIFinetuneConfig,
     out: str | Path,
     *,
     base_url: str | None = None,
@@ -133,7 +129,7 @@ def finetune_openai(
             raise GptDriverError(f"OpenAI API: {redact(str(exc), key)}") from None
 
 
-def _resume_or_start(out: Path, settings: FinetuneSettings, echo: Callable[[str], None]) -> JobRecord:
+def _resume_or_start(out: Path, settings: OpenAIFinetuneConfig, echo: Callable[[str], None]) -> JobRecord:
     path = out / JOB_FILE
     if not path.exists():
         return JobRecord(settings=settings)

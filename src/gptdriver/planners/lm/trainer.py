@@ -89,7 +89,7 @@ class ValidationL2:
         self.planner = None
 
     def __call__(self, model) -> float:
-        from gptdriver.evaluation.metrics import l2_per_step
+        from gptdriver.frames.geometry import l2_per_step
         from gptdriver.planners.lm.local_backend import LocalBackend
         from gptdriver.planners.lm.planner import LanguageModelPlanner
 

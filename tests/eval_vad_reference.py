@@ -1,6 +1,6 @@
 """A plain, per-frame implementation of VAD's ST-P3-style planning metric, for checking gptdriver's.
 
-Written independently from the rules in shared/reference/metrics.md and VAD's ``PlanningMetric``:
+Written independently from the rules in docs/evaluation.md and VAD's ``PlanningMetric``:
 objects are painted with ``cv2.fillPoly`` on 200 x 200 images per future step (column from x, row
 from -y, corners rounded), the ego footprint comes from ``skimage.draw.polygon`` once and is shifted
 by each waypoint (divided by 0.5 m, truncated, clipped). Loops over frames, steps and objects, as

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -76,13 +75,6 @@ def test_breakdown_by_command_and_meta_action():
     assert sum(g.frames for g in result.by_meta_action.values()) == 3
     assert "TURN LEFT WITH A CONSTANT SPEED" in result.by_meta_action
     assert result.to_dict()["by_command"]["FORWARD"]["invalid"] == 1
-
-
-def test_meta_action_breakdown_is_skipped_when_its_module_is_missing(monkeypatch):
-    monkeypatch.setitem(sys.modules, "gptdriver.language.meta_action", None)  # import now fails
-    result = evaluate_plans([straight("a")], {}, "uniad")
-    assert result.by_meta_action is None and "meta-action breakdown skipped" in result.meta_action_note
-    assert result.to_dict()["by_meta_action"] is None
 
 
 def near_stop_frame():

@@ -30,6 +30,7 @@ from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by
 from gptdriver.evaluation.predictions import trajectory_problem
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS, Command, Frame
+from gptdriver.language.meta_action import meta_action
 from gptdriver.planners.base import Plan
 
 FALLBACK = "constant-velocity"
@@ -126,15 +127,6 @@ class EvaluationResult:
         }
 
 
-def _meta_actions(frames: Sequence[Frame]) -> tuple[list[str] | None, str | None]:
-    """The human future's meta action per frame, or None and why when that module is unavailable."""
-    try:
-        from gptdriver.language.meta_action import meta_action
-    except ImportError as exc:
-        return None, f"meta-action breakdown skipped: gptdriver.language.meta_action unavailable ({exc})"
-    return [meta_action(frame) for frame in frames], None
-
-
 def evaluate_plans(
     frames: Sequence[Frame],
     plans: Mapping[str, Plan],
@@ -201,13 +193,11 @@ def evaluate_plans(
         for command in Command
         if np.any(commands == command.value)
     }
-    actions, note = _meta_actions(evaluated)
-    by_meta_action = None
-    if actions is not None:
-        action_array = np.array(actions)
-        by_meta_action = {
-            action: group(np.flatnonzero(action_array == action)) for action, _ in Counter(actions).most_common()
-        }
+    actions = [meta_action(frame) for frame in evaluated]  # of the human future
+    action_array = np.array(actions)
+    by_meta_action = {
+        action: group(np.flatnonzero(action_array == action)) for action, _ in Counter(actions).most_common()
+    }
 
     return EvaluationResult(
         convention=convention,
@@ -220,7 +210,7 @@ def evaluate_plans(
         unmatched_predictions=sum(1 for token in plans if token not in known_tokens),
         by_command=by_command,
         by_meta_action=by_meta_action,
-        meta_action_note=note,
+        meta_action_note=None,
         tokens=[frame.token for frame in evaluated],
         valid=valid,
         l2_steps=l2_steps,

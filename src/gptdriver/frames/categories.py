@@ -74,7 +74,3 @@ def occupancy_class(category: str) -> OccupancyClass:
     if category.startswith("human."):
         return OccupancyClass.PEDESTRIAN
     return _SHORT_NAME_CLASS[short_name(category)]
-
-
-def known_short_names() -> list[str]:
-    return sorted(_SHORT_NAME_CLASS)

@@ -1,7 +1,7 @@
 """Frames to and from one entry of GPT-Driver's ``cached_nuscenes_info.pkl``.
 
 The cache layout (one dict of numpy arrays per sample token) is described in
-``shared/reference/nuscenes-cache.md``. Two conventions differ from ours and are converted here:
+``docs/real-data.md`` (GPT-Driver's cache). Two conventions differ from ours and are converted here:
 
 * box sizes are stored as (w, l, h), ours as (length, width, height);
 * box yaw follows VAD's stored convention: our heading (CCW from +x) is ``-(yaw + pi/2)``.

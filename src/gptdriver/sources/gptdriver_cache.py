@@ -1,7 +1,7 @@
 """Import GPT-Driver's cached nuScenes frames (``cached_nuscenes_info.pkl`` + ``split.json``).
 
 The pickle maps each nuScenes sample token to a dict of arrays (layout in
-``shared/reference/nuscenes-cache.md``); each entry becomes one Frame through
+``docs/real-data.md``, GPT-Driver's cache); each entry becomes one Frame through
 :func:`gptdriver.frames.gptdriver_cache.frame_from_cache_entry` (box sizes reordered, VAD's stored
 yaw turned into our heading, no future yaw so future headings repeat the current one). The
 category names (``vehicle.car``, ``human.pedestrian.adult`` or VAD's short ``car``, ``pedestrian``)

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test demo clean
+.PHONY: install test test-fast lint demo clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,18 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The tests not marked slow: under 3 minutes on 2 cores (docs/development.md).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow and not nuscenes"
+
+# Lint, format check, types (mypy checks the packages [tool.mypy] names in pyproject.toml), and
+# the import layers (lint-imports reads its contracts from the project's import-linter config).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 demo: $(STAMP)
 	$(BIN)/gptdriver demo --out runs/demo

@@ -6,7 +6,6 @@ Used by tests/test_lm_*.py. Everything is small enough to train for a few steps 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from gptdriver.dataset import write_dataset
 from gptdriver.language.chat import build_chat
@@ -55,14 +54,3 @@ def corpus(frames, reasoning: bool = True) -> list[str]:
     examples = [build_chat(frame, encoder, reasoning=reasoning) for frame in frames]
     return [text for e in examples for text in (e.system, e.user, e.assistant)]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One torch thread per test process: on the shared 2-core machine, OpenMP threads spinning
-    against other processes made these tests 2-3x slower. Behaviour does not depend on it."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)

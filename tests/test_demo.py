@@ -1,10 +1,16 @@
 """The main job end to end, on a tiny preset: every stage runs, writes its outputs and resumes."""
 
+import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
+from gptdriver import demo as demo_module
+from gptdriver.cli import main
+from gptdriver.dataset import load_dataset
 from gptdriver.demo import DemoPreset, preset_named, run_demo
+from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 
 TINY = DemoPreset(
@@ -33,7 +39,10 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     frames = {m["frames"] for m in result.metrics.values()}
     assert len(frames) == 1  # every planner is scored on the same frames
     lm = result.metrics["gpt-driver"]
-    assert lm["invalid"] <= lm["frames"]
+    # Every val frame was planned and scored, and the frames the model failed on count as invalid.
+    planned = read_predictions(out / "predictions" / "gpt-driver.jsonl")
+    assert len(planned) == lm["frames"] == min(TINY.max_val_frames, len(load_dataset(out / "data" / "mixed").split("val")))
+    assert lm["invalid"] == sum(not plan.valid for plan in planned.values())
     report = (out / "report.md").read_text()
     assert "gpt-driver" in report and "ego-mlp" in report
     assert f"median of {TINY.samples} sampled trajectories" in report  # how the LM decoded is on the report
@@ -63,9 +72,14 @@ def test_unknown_preset_is_a_clear_error():
         preset_named("huge")
 
 
-def test_presets_scale_up():
-    quick, default = preset_named("quick"), preset_named("default")
-    assert sum(quick.scenes.values()) < sum(default.scenes.values())
-    assert quick.train_minutes < default.train_minutes
-    assert quick.evaluations < default.evaluations  # the quick minute and a half goes to training
-    assert preset_named("quick", seed=3).seed == 3
+def test_demo_command_runs_the_preset_it_names_with_its_seed(monkeypatch, tmp_path):
+    ran = []
+    monkeypatch.setattr(demo_module, "run_demo", lambda out, preset, **kwargs: ran.append((Path(out), preset)))
+    assert main(["demo", "--quick", "--seed", "3", "--out", str(tmp_path / "q")]) == 0
+    assert main(["demo", "--out", str(tmp_path / "d")]) == 0
+    (quick_out, quick), (default_out, default) = ran
+    assert (quick_out, quick.name, quick.seed) == (tmp_path / "q", "quick", 3)
+    assert (default_out, default.name, default.seed) == (tmp_path / "d", "default", 0)
+    # An override replaces that field alone, and leaves the preset it came from as it was.
+    assert quick == dataclasses.replace(preset_named("quick"), seed=3)
+    assert preset_named("quick").seed == 0 and preset_named("quick", samples=None).samples == preset_named("quick").samples

@@ -11,7 +11,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture: one torch thread on shared cores)
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset, sample_scenes, write_dataset
@@ -21,6 +20,8 @@ from gptdriver.experiments.few_shot import FewShotConfig, run_few_shot
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.testing import make_frame
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -7,13 +7,14 @@ import re
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import write_varied_dataset
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.language.chat import chat_prompt
 from gptdriver.evaluation.predictions import read_predictions
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 @pytest.fixture(scope="module")

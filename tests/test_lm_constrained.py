@@ -6,7 +6,6 @@ import re
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
@@ -20,6 +19,8 @@ from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, de
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 ENCODER = PromptEncoder(PromptConfig(system_variant="short"))
 

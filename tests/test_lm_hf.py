@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset
@@ -15,6 +14,8 @@ from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.run import load_language_planner, read_run_config
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 def save_tiny_llama(path, with_chat_template: bool = True):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
@@ -19,6 +18,8 @@ from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, Tr
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 THOUGHTS = (
     "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"

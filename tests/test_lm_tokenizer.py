@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.backend import ChatPrompt
 from gptdriver.planners.lm.templates import PLAIN_CHAT_TEMPLATE, answer_ids, ensure_chat_template, prompt_ids, shared_prefix_ids
 from gptdriver.planners.lm.tokenizer import END_TOKEN, TokenizerConfig, train_tokenizer
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 @pytest.fixture(scope="module")

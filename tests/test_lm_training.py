@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset, sample_scenes
@@ -26,6 +25,8 @@ from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import (
     IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model, weighted_token_loss,
 )
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 TINY = TrainingConfig(
     max_steps=4, batch_size=4, evaluations=2, eval_frames=2, reasoning=False,

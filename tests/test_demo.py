@@ -10,8 +10,8 @@ from gptdriver import demo as demo_module
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.demo import DemoPreset, preset_named, run_demo
-from gptdriver.evaluation.predictions import read_predictions
 from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.predictions import read_predictions
 
 TINY = DemoPreset(
     name="tiny",
@@ -26,6 +26,7 @@ TINY = DemoPreset(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # simulates, trains and plans twice: minutes on 2 busy cores
 def test_demo_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "demo"
     result = run_demo(out, TINY, from_scratch=True)
@@ -41,7 +42,8 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     lm = result.metrics["gpt-driver"]
     # Every val frame was planned and scored, and the frames the model failed on count as invalid.
     planned = read_predictions(out / "predictions" / "gpt-driver.jsonl")
-    assert len(planned) == lm["frames"] == min(TINY.max_val_frames, len(load_dataset(out / "data" / "mixed").split("val")))
+    val_frames = load_dataset(out / "data" / "mixed").split("val")
+    assert len(planned) == lm["frames"] == min(TINY.max_val_frames, len(val_frames))
     assert lm["invalid"] == sum(not plan.valid for plan in planned.values())
     report = (out / "report.md").read_text()
     assert "gpt-driver" in report and "ego-mlp" in report
@@ -82,4 +84,5 @@ def test_demo_command_runs_the_preset_it_names_with_its_seed(monkeypatch, tmp_pa
     assert (default_out, default.name, default.seed) == (tmp_path / "d", "default", 0)
     # An override replaces that field alone, and leaves the preset it came from as it was.
     assert quick == dataclasses.replace(preset_named("quick"), seed=3)
-    assert preset_named("quick").seed == 0 and preset_named("quick", samples=None).samples == preset_named("quick").samples
+    assert preset_named("quick").seed == 0
+    assert preset_named("quick", samples=None).samples == preset_named("quick").samples  # None: not given

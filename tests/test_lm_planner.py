@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,3 +152,16 @@ def test_the_shipped_checkpoint_loads_through_the_registry_and_plans():
     (plan,) = planner.plan([make_frame(objects=[{"xy": (0.0, 15.0)}]).observation])
     assert plan.valid and plan.trajectory.shape == (6, 2)  # constrained decoding always parses
     assert plan.text and "Trajectory:" in plan.text
+
+
+def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():
+    """Its config names the corpus relative to where the recipe ran, and the recipe that made it."""
+    from gptdriver.planners.lm.run import packaged_embedded_dir, read_run_config
+
+    config_text = (packaged_embedded_dir() / "config.json").read_text()
+    assert '"/' not in config_text  # no absolute path anywhere
+    training = read_run_config(packaged_embedded_dir()).training
+    assert training["data"] == "corpus/all" and training["init_from"] == "run4"  # a run name, as --init-from takes
+    script = Path(__file__).resolve().parents[1] / training["recipe"].split()[0]
+    recipe = script.read_text()
+    assert "--out corpus/all" in recipe and "--init-from run4 --out run5" in recipe

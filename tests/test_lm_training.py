@@ -121,6 +121,7 @@ def test_the_weighted_loss_is_the_trainers_at_weight_1_and_scales_the_meta_actio
                           weighted_token_loss(logits, batch["labels"], weights) * (batch["labels"][:, 1:] != IGNORE_INDEX).sum())
 
 
+@pytest.mark.slow  # trains two runs
 @pytest.mark.parametrize("setting, plain_value, heavy_value", [("meta_action_weight", 1.0, 5.0), ("number_loss_weight", 0.0, 5.0)])
 def test_a_train_loss_option_trains_other_weights_records_it_and_leaves_the_validation_loss(
     setting, plain_value, heavy_value, data, tmp_path
@@ -149,6 +150,7 @@ def test_a_train_loss_option_trains_other_weights_records_it_and_leaves_the_vali
     assert still_heavy.metrics["train_loss"] > still_plain.metrics["train_loss"] * 1.05
 
 
+@pytest.mark.slow  # trains
 def test_train_save_load_plan_evaluate(trained, data):
     run_dir = trained.run_dir
     assert {p.name for p in run_dir.iterdir()} >= {"config.json", "model", "checkpoints", "logs", "metrics.json"}
@@ -170,6 +172,7 @@ def test_train_save_load_plan_evaluate(trained, data):
     assert result.overall.invalid == 0 and np.isfinite(result.overall.l2["avg"])
 
 
+@pytest.mark.slow  # trains
 def test_fraction_samples_train_scenes(data, tmp_path):
     result = train_language_model(data, tmp_path / "run", replace(TINY, fraction=0.5, max_steps=1, evaluations=1))
     train = load_dataset(data).split("train")
@@ -177,6 +180,7 @@ def test_fraction_samples_train_scenes(data, tmp_path):
     assert result.metrics["train_frames"] == sum(f.scene_id in scenes for f in train) < len(train)
 
 
+@pytest.mark.slow  # trains
 def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
     out = tmp_path / "run"
     stopped = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3, max_minutes=1e-6))
@@ -217,6 +221,7 @@ def test_fitting_the_schedule_ends_it_where_the_time_runs_out():
     assert (resumed.warmup_steps, resumed.cap) == (10, 118)  # a resume keeps the fitted schedule
 
 
+@pytest.mark.slow  # trains
 def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, tmp_path, monkeypatch):
     from gptdriver.planners.lm import training
 
@@ -251,6 +256,7 @@ def _trainer_log(run_dir: Path, step: int) -> list[dict]:
     return json.loads(state.read_text())["log_history"]
 
 
+@pytest.mark.slow  # trains
 def test_rerunning_a_finished_run_trains_nothing_more(data, tmp_path):
     out = tmp_path / "run"
     first = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
@@ -262,6 +268,7 @@ def test_rerunning_a_finished_run_trains_nothing_more(data, tmp_path):
     assert longer.metrics["steps"] == 3  # asking for more steps still continues it
 
 
+@pytest.mark.slow  # trains
 def test_a_torn_last_checkpoint_is_skipped_on_resume(data, tmp_path):
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=4, evaluations=2))
@@ -271,6 +278,7 @@ def test_a_torn_last_checkpoint_is_skipped_on_resume(data, tmp_path):
     assert resumed.resumed_from.endswith("checkpoint-2") and resumed.metrics["steps"] == 6
 
 
+@pytest.mark.slow  # trains
 def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path):
     out = tmp_path / "run"
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
@@ -292,6 +300,7 @@ def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path)
         train_language_model(data, out, replace(TINY, reasoning=True, number_loss_weight=1.0))
 
 
+@pytest.mark.slow  # trains
 def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
     from gptdriver.planners.lm import run as runs
 
@@ -305,6 +314,7 @@ def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path)
     assert resumed.resumed_from and resumed.metrics["steps"] == 2
 
 
+@pytest.mark.slow  # trains
 def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):
     import torch
     from transformers import AutoModelForCausalLM
@@ -322,6 +332,7 @@ def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):
         TrainingConfig(model="hf:somewhere", init_from=str(trained.run_dir))
 
 
+@pytest.mark.slow  # trains
 def test_fine_tuning_a_trained_embedded_model_defaults_to_a_lower_learning_rate(trained):
     assert TrainingConfig().resolved().learning_rate == 1e-3  # a new model
     assert TrainingConfig(init_from=str(trained.run_dir)).resolved().learning_rate == 3e-4
@@ -361,6 +372,7 @@ print("resumed from", result.resumed_from)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # a training subprocess, killed, then resumed
 def test_training_killed_mid_run_resumes_from_its_last_checkpoint(data, tmp_path):
     """kill -9 while training, then the same command again: it continues and finishes."""
     out = tmp_path / "run"

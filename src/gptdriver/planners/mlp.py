@@ -9,8 +9,8 @@
   so what it learns starts from PDM's prior rather than from nothing. One small encoder, shared by all K objects, reads each
   present object; their max-pool joins the ego features (a Deep Sets / PointNet-style set input).
   Sharing the weights is what lets it learn from little data: the flat concatenation of K object
-  slots it replaced had K times the input weights, and on the 211 frames of ``demo --quick`` its
-  early stopping kept an untrained epoch (13.9 m average L2 against the ego MLP's 0.79 m).
+  slots it replaced had K times the input weights, and on the few frames of ``demo --quick`` its
+  early stopping kept an untrained epoch (docs/results.md).
 
 Both output (6, 2) waypoints in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. They
 train in seconds on a CPU: Adam on an L1 (default) or L2 loss in metres over the logged waypoints,

@@ -29,9 +29,9 @@ def bound_heap_growth() -> None:
     """Give buffers of 1 MiB and more back to the system when they are freed (glibc only).
 
     glibc raises its mmap threshold after a large buffer is freed (up to 32 MiB), so the next large
-    request bodies and their parsed copies come from the heap, which it keeps: measured on the load
-    benchmark, oversized requests grew the server's RSS by 20 % and it stayed there. A fixed
-    threshold keeps large buffers mapped, and RSS flat (+3 %).
+    request bodies and their parsed copies come from the heap, which it keeps: oversized requests
+    grew the server's RSS, and it stayed grown. A fixed threshold keeps large buffers mapped, and
+    RSS flat (docs/reliability.md has the load benchmark's numbers).
     """
     if not sys.platform.startswith("linux"):
         return

@@ -30,8 +30,7 @@ belief is its median, not its mode. The buckets of a choice have a value order (
 below "1" ... below "99"; "00" below "01" ... for the decimals), so
 :meth:`TrajectoryGrammar.median_choice` takes the bucket where their cumulative probability
 reaches one half: with 40 % on "8", 30 % on "9" and 30 % on "12", it
-writes 9, not 8. On all 2,745 val frames of the corpus this took the shipped checkpoint from
-1.31 m to 1.28 m average L2 (a scene bootstrap puts the gain between 0.01 and 0.05 m).
+writes 9, not 8. What it gains on the shipped checkpoint is in docs/models.md.
 
 The pieces are tokenized one by one. With the embedded tokenizer, which never merges across them,
 that is exactly how the training text is tokenized; with another tokenizer the text is still the

@@ -1,9 +1,9 @@
 """The embedded model: a small Llama-style decoder built from a ``transformers`` config.
 
-Llama-style blocks (RMSNorm, rotary positions, SwiGLU, no biases, tied embeddings) measured fastest
-per parameter on CPU here. The default, 4 layers x 256 hidden, is about 3.7 M parameters with the
-``paper`` tokenizer and trains at thousands of tokens per second on two cores. The model is a
-normal Hugging Face model: ``save_pretrained`` / ``AutoModelForCausalLM.from_pretrained``.
+Llama-style blocks (RMSNorm, rotary positions, SwiGLU, no biases, tied embeddings), the fastest
+per parameter of those measured on a CPU. The default is 4 layers x 256 hidden (its size and speed:
+the checkpoint's model card and docs/models.md). The model is a normal Hugging Face model:
+``save_pretrained`` / ``AutoModelForCausalLM.from_pretrained``.
 """
 
 from __future__ import annotations

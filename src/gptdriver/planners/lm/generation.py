@@ -85,7 +85,7 @@ class TrajectorySampling:
     """
 
     samples: int = 1
-    temperature: float = 0.6  # stage-3 checkpoint, median of 8: 1.40 m avg L2 at 0.6, 1.47 m at 1.0
+    temperature: float = 0.6  # the best of those measured for the median of 8 (docs/models.md)
     seed: int = 0
     reasoning: bool = False
 

@@ -8,8 +8,7 @@ constrained unless asked otherwise.
 With a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` of K samples, each answer
 keeps its greedy reasoning and writes the coordinate-wise median of K sampled trajectories: the
 model's per-token choices are a mode, not an estimate of where the car will be, and a median of
-samples is a better estimate (on the shipped checkpoint, 16 samples at temperature 0.6 cut the
-average L2 by a tenth; see the checkpoint's README).
+samples is a better estimate (docs/models.md has what it measured).
 
 With ``weigh_meta_actions`` (the default), an answer's greedy thoughts are followed by every likely
 meta action in turn, and the answer writes the mean of their trajectories weighted by the model's

@@ -2,10 +2,9 @@
 
 The answer's meta action is one greedy choice, and the trajectory then follows it. The model often
 spreads its belief over two meta actions (keep the speed or accelerate; turn or go straight), and a
-trajectory committed to one of them is far from the truth when the other happens. On the corpus of
-the shipped checkpoint the greedy meta action differed from the rule label on a third of the val
-frames, and those frames carried two thirds of the error; with the label's reasoning forced in
-(an oracle), the same model scored 0.96 m against 1.27 m.
+trajectory committed to one of them is far from the truth when the other happens. On the shipped
+checkpoint's corpus the frames where the greedy meta action differs from the rule label carry most
+of the error (docs/models.md has the numbers).
 
 So the decoder (:mod:`~gptdriver.planners.lm.generation`, with a ``MetaActionWeighing``) writes
 the greedy thoughts up to ``Meta Action:``, then scores every meta action the rules can write
@@ -28,7 +27,7 @@ from gptdriver.language.reasoning import META_ACTION_PREFIX, TRAJECTORY_HEADER
 
 META_LINE = META_ACTION_PREFIX.rstrip()  # "Meta Action:"; the space may belong to the next token
 # Meta actions below this share of the belief are left out (and the rest renormalised): each kept
-# one costs a trajectory's decoding. 1 % and up to 8 actions scored as 5 % and 4 (1.12 m, 256 frames).
+# one costs a trajectory's decoding. Lower thresholds and more actions scored no better (docs/models.md).
 MIN_WEIGHT = 0.05
 MAX_ACTIONS = 4
 

@@ -179,8 +179,8 @@ def default_device() -> str:
 
 
 def cpu_has_fast_bf16() -> bool:
-    """True on CPUs with bfloat16 matrix units (AMX or AVX512-BF16): there bf16 planning measured
-    about 2x the float32 plans/s at batch 32 for the embedded model."""
+    """True on CPUs with bfloat16 matrix units (AMX or AVX512-BF16), where bf16 planning is faster
+    than float32 (docs/speed.md)."""
     try:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:

@@ -16,7 +16,7 @@
 #   MAX_STEPS    cap on every stage's optimizer steps (the schedule is then that short)
 #   MAX_MINUTES  cap on every stage's time limit
 #   SHIP         a directory to copy the last stage into as a checkpoint (config.json, metrics.json, model/)
-#   SMOKE=1      SCENES=2, MAX_STEPS=2, MAX_MINUTES=2, PROCS=1, --size tiny, one NGSIM file
+#   SMOKE=1      SCENES=2, MAX_STEPS=2, MAX_MINUTES=2, PROCS=1 (unless set), --size tiny, one NGSIM file
 #
 # Every command resumes when rerun after a kill (datasets are skipped once written, runs continue
 # from their last checkpoint). Stages 1, 3 and 4 stopped at their time limits on the machine that
@@ -26,11 +26,11 @@ set -euo pipefail
 OUT=${OUT:-pretrain}
 NGSIM=${NGSIM-../shared/data/ngsim/us101}
 GPTDRIVER=${GPTDRIVER:-gptdriver}
-PROCS=${PROCS:-2}
 SIZE=small
 if [[ "${SMOKE:-0}" == 1 ]]; then
-    SCENES=${SCENES:-2} MAX_STEPS=${MAX_STEPS:-2} MAX_MINUTES=${MAX_MINUTES:-2} PROCS=1 SIZE=tiny
+    SCENES=${SCENES:-2} MAX_STEPS=${MAX_STEPS:-2} MAX_MINUTES=${MAX_MINUTES:-2} PROCS=${PROCS:-1} SIZE=tiny
 fi
+PROCS=${PROCS:-2}
 
 scenes() { echo "${SCENES:-$1}"; }                                     # the recipe's count, or SCENES
 steps() { if [[ -n "${MAX_STEPS:-}" ]] && (( MAX_STEPS < $1 )); then echo "$MAX_STEPS"; else echo "$1"; fi; }
@@ -52,7 +52,10 @@ parts=(corpus/highway corpus/merge corpus/roundabout corpus/intersection)
 if [[ -n "$NGSIM" ]]; then
     case "$NGSIM" in /*) ngsim_dir=$NGSIM ;; *) ngsim_dir=$OLDPWD/$NGSIM ;; esac  # relative to where the script started
     ngsim_files=("$ngsim_dir")
-    [[ "${SMOKE:-0}" == 1 ]] && ngsim_files=("$(ls "$ngsim_dir"/*.xml* | head -1)")
+    if [[ "${SMOKE:-0}" == 1 ]]; then
+        scenarios=("$ngsim_dir"/*.xml*)
+        ngsim_files=("${scenarios[0]}")  # one recording is enough to check the step runs
+    fi
     [[ -f corpus/ngsim/manifest.json ]] || gptdriver import commonroad "${ngsim_files[@]}" --out corpus/ngsim
     parts+=(corpus/ngsim)
 fi
@@ -70,7 +73,7 @@ stage3=(train --data corpus/all --init-from run2 --out run3 --epochs 1 --max-ste
         --max-minutes "$(minutes 78)" --batch-size 8 --lr 1e-3 --threads 1)
 if [[ "$PROCS" -gt 1 ]]; then
     echo "+ torchrun --nproc_per_node $PROCS gptdriver ${stage3[*]}" >&2
-    torchrun --standalone --nproc_per_node "$PROCS" --no-python "$GPTDRIVER" "${stage3[@]}"
+    torchrun --standalone --nproc_per_node "$PROCS" --no-python $GPTDRIVER "${stage3[@]}"
 else
     gptdriver "${stage3[@]}"
 fi
@@ -89,6 +92,7 @@ if [[ -n "${SHIP:-}" ]]; then
     mkdir -p "$ship"
     rm -rf "$ship/model"
     cp -r run5/model "$ship/model"
+    rm -f "$ship/model/training_args.bin"  # the Trainer's pickle: not needed to load or fine-tune
     cp run5/metrics.json "$ship/metrics.json"
     python3 - run5/config.json "$ship/config.json" <<'PY'
 import json, sys

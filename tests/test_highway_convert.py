@@ -168,6 +168,7 @@ def test_live_observation_refuses_a_ground_truth_prediction():
         )
 
 
+@pytest.mark.slow  # simulates roundabout scenes
 def test_route_command_follows_roundabout_exits_from_any_lane():
     """highway-env's route lookup indexes a missing lane for an ego in an inner lane before a road
     with fewer lanes; route_command must name an existing lane and always give a command."""

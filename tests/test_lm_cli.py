@@ -128,6 +128,7 @@ def test_plan_samples_writes_the_median_of_sampled_trajectories(run_dir, data, t
     assert all(np.allclose(median[t].trajectory, repeat[t].trajectory) for t in plain)  # seeded, whatever the batch
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_dir, data, tmp_path, capsys):
     common = ["plan", "--model", str(run_dir), "--data", str(data), "--limit", "3"]
     assert main([*common, "--out", str(tmp_path / "on.jsonl")]) == 0
@@ -147,6 +148,7 @@ def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_d
     assert len(read_predictions(sampled)) == 3 and all(p.valid for p in read_predictions(sampled).values())
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_plan_weighs_the_meta_actions_of_the_shipped_checkpoint_unless_told_not_to(data, tmp_path, capsys):
     """The shipped checkpoint reasons, so its answers weigh the likely meta actions by default."""
     common = ["plan", "--model", "embedded", "--data", str(data), "--limit", "6", "--threads", "1"]
@@ -163,6 +165,7 @@ def test_plan_weighs_the_meta_actions_of_the_shipped_checkpoint_unless_told_not_
     assert "answers weighed" not in capsys.readouterr().out
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):
     from gptdriver.planners.lm import run as runs
 

@@ -388,6 +388,7 @@ def test_no_median_choice_where_buckets_overlap(frames):
     assert grammar.median_choice(state, allowed, p) is None
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_median_numbers_write_the_median_of_a_wide_belief(paper_tokenizer, frames):
     """A model that puts 40 % on "8", 30 % on "9" and 30 % on "12", then "03": its most likely
     integer is 8, but half its belief lies at 9 or above. Mode decoding writes 8.03, median

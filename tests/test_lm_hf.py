@@ -54,6 +54,7 @@ def plan_val(run_or_spec, data):
     return planner, planner.plan([f.observation for f in frames])
 
 
+@pytest.mark.slow  # fine-tunes
 def test_lora_fine_tuning_saves_an_adapter_that_plans(base, data, tmp_path):
     result = train_language_model(data, tmp_path / "run", replace(CONFIG, model=f"hf:{base}"))
     model_dir = tmp_path / "run" / "model"
@@ -66,6 +67,7 @@ def test_lora_fine_tuning_saves_an_adapter_that_plans(base, data, tmp_path):
     assert all(p.valid for p in plans) and planner.reasoning is False
 
 
+@pytest.mark.slow  # fine-tunes
 def test_full_fine_tuning_saves_the_whole_model(base, data, tmp_path):
     result = train_language_model(data, tmp_path / "run", replace(CONFIG, model=f"hf:{base}", lora=False))
     assert (tmp_path / "run" / "model" / "model.safetensors").exists()

@@ -182,6 +182,7 @@ def _weighed(model, tokenizer, prompts, prefix=None, **options):
     return answers
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("scored_logits", [None, 1])
 @pytest.mark.parametrize("with_prefix", [False, True])
 def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, tokenizer, monkeypatch, scored_logits, with_prefix):
@@ -203,6 +204,7 @@ def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, toke
         assert [(a, pytest.approx(w)) for a, w, _ in answer.branches] == answer.belief.likely()
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_the_two_minded_model_believes_what_it_was_fitted_to(two_minded, tokenizer):
     (answer,) = _weighed(two_minded, tokenizer, [prompt_ids(tokenizer, PROMPTS[0])])
     p = dict(zip(answer.belief.actions, answer.belief.probabilities))
@@ -236,6 +238,7 @@ def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
     return texts
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("samples", [1, 3])
 @pytest.mark.parametrize("which", ["embedded", "hf"])
 def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minded_hf, tokenizer, samples, which):
@@ -251,6 +254,7 @@ def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minde
     assert [c.text for c in completions] == _reference_weighed_answers(model, tokenizer, prompts, sampling)
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
     answers, _ = decode(two_minded, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
@@ -261,6 +265,7 @@ def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
         decode(two_minded, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=9, stop_texts=("x",))
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, tokenizer):
     """Greedy follows MOVE FORWARD and writes 1.00 everywhere; weighing the meta actions writes
     about 0.6 x 1.00 + 0.4 x 3.00, exactly the belief's mean of the two trajectories, and the text
@@ -298,6 +303,7 @@ def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
     LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("weigh", [True, False])
 def test_prompt_lookup_changes_no_answer_and_saves_calls(two_minded, tokenizer, monkeypatch, weigh):
     """Greedy free text checks the tokens prompt lookup proposes (what followed the last earlier

@@ -22,6 +22,7 @@ from gptdriver.planners.registry import make_planner
 from gptdriver.planners.workers import PlannerPool, default_workers
 
 
+@pytest.mark.slow  # starts planning processes
 def test_a_pool_plans_what_one_planner_plans_in_the_same_order():
     observations = [frame.observation for frame in varied_frames(7, seed=2)]
     expected = make_planner("constant-velocity").plan(observations)
@@ -44,6 +45,7 @@ def _no_such_planner():
     raise GptDriverError("cannot load")
 
 
+@pytest.mark.slow  # starts planning processes
 def test_a_worker_that_cannot_load_its_planner_is_a_one_line_error():
     with PlannerPool(_no_such_planner, workers=1) as pool, pytest.raises(GptDriverError, match="rerun with --workers 1"):
         pool.plan([varied_frames(1)[0].observation])
@@ -59,6 +61,7 @@ def test_workers_are_one_per_core_with_enough_batches_and_one_on_a_gpu(monkeypat
     assert default_workers("cuda", 10_000, 32) == 1
 
 
+@pytest.mark.slow  # starts planning processes
 @pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM])
 def test_workers_die_with_their_parent(signal_number, tmp_path):
     script = textwrap.dedent(
@@ -129,6 +132,7 @@ def test_workers_are_for_local_models(data, tmp_path, capsys):
     assert "--workers is for local models" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # starts planning processes
 def test_small_models_decode_on_one_thread_and_leave_torch_as_it_was():
     import torch
 

@@ -115,6 +115,7 @@ def test_hostile_json_bodies_are_client_errors_never_500(server, path, name):
     assert "error" in response.json()
 
 
+@pytest.mark.slow  # hundreds of generated requests
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(document=hostile_json())
 def test_generated_hostile_bodies_never_get_a_5xx(server, document):

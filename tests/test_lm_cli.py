@@ -7,15 +7,16 @@ import re
 
 import numpy as np
 import pytest
+from lm_support import write_varied_dataset
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.language.chat import chat_prompt
-from lm_support import (
-    one_torch_thread,  # noqa: F401  (an autouse fixture)
     write_varied_dataset,
 )
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 @pytest.fixture(scope="module")
@@ -129,6 +130,7 @@ def test_plan_samples_writes_the_median_of_sampled_trajectories(run_dir, data, t
     assert all(np.allclose(median[t].trajectory, repeat[t].trajectory) for t in plain)  # seeded, whatever the batch
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_dir, data, tmp_path, capsys):
     common = ["plan", "--model", str(run_dir), "--data", str(data), "--limit", "3"]
     assert main([*common, "--out", str(tmp_path / "on.jsonl")]) == 0
@@ -148,6 +150,7 @@ def test_plan_reports_its_number_decoding_and_samples_reasoning_on_request(run_d
     assert len(read_predictions(sampled)) == 3 and all(p.valid for p in read_predictions(sampled).values())
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_plan_weighs_the_meta_actions_of_the_shipped_checkpoint_unless_told_not_to(data, tmp_path, capsys):
     """The shipped checkpoint reasons, so its answers weigh the likely meta actions by default."""
     common = ["plan", "--model", "embedded", "--data", str(data), "--limit", "6", "--threads", "1"]
@@ -164,6 +167,7 @@ def test_plan_weighs_the_meta_actions_of_the_shipped_checkpoint_unless_told_not_
     assert "answers weighed" not in capsys.readouterr().out
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_dir, data, tmp_path, monkeypatch):
     from gptdriver.planners.lm import run as runs
 

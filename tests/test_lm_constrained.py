@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
@@ -19,6 +18,8 @@ from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, de
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 ENCODER = PromptEncoder(PromptConfig(system_variant="short"))
 
@@ -371,6 +372,7 @@ def test_no_median_choice_where_buckets_overlap(frames):
     assert grammar.median_choice(state, allowed, p) is None
 
 
+@pytest.mark.slow  # decodes with the shipped checkpoint or trains
 def test_median_numbers_write_the_median_of_a_wide_belief(paper_tokenizer, frames):
     """A model that puts 40 % on "8", 30 % on "9" and 30 % on "12", then "03": its most likely
     integer is 8, but half its belief lies at 9 or above. Mode decoding writes 8.03, median

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset
@@ -15,6 +14,8 @@ from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.run import load_language_planner, read_run_config
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 def save_tiny_llama(path, with_chat_template: bool = True):
@@ -53,6 +54,7 @@ def plan_val(run_or_spec, data):
     return planner, planner.plan([f.observation for f in frames])
 
 
+@pytest.mark.slow  # fine-tunes
 def test_lora_fine_tuning_saves_an_adapter_that_plans(base, data, tmp_path):
     result = train_language_model(data, tmp_path / "run", replace(CONFIG, model=f"hf:{base}"))
     model_dir = tmp_path / "run" / "model"
@@ -65,6 +67,7 @@ def test_lora_fine_tuning_saves_an_adapter_that_plans(base, data, tmp_path):
     assert all(p.valid for p in plans) and planner.reasoning is False
 
 
+@pytest.mark.slow  # fine-tunes
 def test_full_fine_tuning_saves_the_whole_model(base, data, tmp_path):
     result = train_language_model(data, tmp_path / "run", replace(CONFIG, model=f"hf:{base}", lora=False))
     assert (tmp_path / "run" / "model" / "model.safetensors").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
@@ -16,13 +17,10 @@ from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, Tr
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
-from lm_support import (
-    TINY_MODEL,
-    TINY_WORD_VOCAB,
-    corpus,
-    one_torch_thread,  # noqa: F401  (an autouse fixture)
     varied_frames,
 )
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 THOUGHTS = (
     "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"
@@ -185,6 +183,7 @@ def _weighed(model, tokenizer, prompts, prefix=None, **options):
     return answers
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("scored_logits", [None, 1])
 @pytest.mark.parametrize("with_prefix", [False, True])
 def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, tokenizer, monkeypatch, scored_logits, with_prefix):
@@ -206,6 +205,7 @@ def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, toke
         assert [(a, pytest.approx(w)) for a, w, _ in answer.branches] == answer.belief.likely()
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_the_two_minded_model_believes_what_it_was_fitted_to(two_minded, tokenizer):
     (answer,) = _weighed(two_minded, tokenizer, [prompt_ids(tokenizer, PROMPTS[0])])
     p = dict(zip(answer.belief.actions, answer.belief.probabilities))
@@ -239,6 +239,7 @@ def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
     return texts
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("samples", [1, 3])
 @pytest.mark.parametrize("which", ["embedded", "hf"])
 def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minded_hf, tokenizer, samples, which):
@@ -254,6 +255,7 @@ def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minde
     assert [c.text for c in completions] == _reference_weighed_answers(model, tokenizer, prompts, sampling)
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
     answers, _ = decode(two_minded, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
@@ -264,6 +266,7 @@ def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
         decode(two_minded, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=9, stop_texts=("x",))
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, tokenizer):
     """Greedy follows MOVE FORWARD and writes 1.00 everywhere; weighing the meta actions writes
     about 0.6 x 1.00 + 0.4 x 3.00, exactly the belief's mean of the two trajectories, and the text
@@ -301,6 +304,7 @@ def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
     LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)
 
 
+@pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("weigh", [True, False])
 def test_prompt_lookup_changes_no_answer_and_saves_calls(two_minded, tokenizer, monkeypatch, weigh):
     """Greedy free text checks the tokens prompt lookup proposes (what followed the last earlier

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.chat import ChatPrompt
@@ -14,12 +15,10 @@ from gptdriver.planners.lm.templates import (
     shared_prefix_ids,
 )
 from gptdriver.planners.lm.tokenizer import END_TOKEN, TokenizerConfig, train_tokenizer
-from lm_support import (
-    TINY_WORD_VOCAB,
-    corpus,
-    one_torch_thread,  # noqa: F401  (an autouse fixture)
     varied_frames,
 )
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,6 @@ from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.language.chat import chat_prompt
-    write_varied_dataset,
-)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 

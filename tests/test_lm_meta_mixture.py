@@ -17,8 +17,6 @@ from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, Tr
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
-    varied_frames,
-)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 

@@ -15,8 +15,6 @@ from gptdriver.planners.lm.templates import (
     shared_prefix_ids,
 )
 from gptdriver.planners.lm.tokenizer import END_TOKEN, TokenizerConfig, train_tokenizer
-    varied_frames,
-)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 

@@ -50,13 +50,13 @@ class Convention(str, Enum):
 
 def _per_frame_by_horizon(values: np.ndarray, convention: Convention, reduce_any: bool) -> np.ndarray:
     """(F, 3): each frame's value at 1, 2 and 3 s under the convention."""
-    columns = []
+    columns: list[np.ndarray] = []
     for seconds in HORIZONS_S:
         steps = 2 * seconds
         if convention is Convention.UNIAD:
             columns.append(values[:, steps - 1])
         elif reduce_any:
-            columns.append(values[:, :steps].any(axis=1))
+            columns.append(np.any(values[:, :steps], axis=1))
         else:
             columns.append(values[:, :steps].mean(axis=1))
     return np.stack(columns, axis=1).astype(np.float64) if columns else np.zeros((len(values), 0))

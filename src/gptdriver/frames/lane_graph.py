@@ -72,8 +72,8 @@ class LaneGraph:
         successors is None they are found by geometry (lanes starting within 1 m of the end)."""
         kept: dict[str, tuple[np.ndarray, float, tuple[str, ...] | None]] = {}
         skipped = 0
-        for lane_id, points, width, successors in lanes:
-            points = _clean_polyline(points)
+        for lane_id, raw_points, width, successors in lanes:
+            points = _clean_polyline(raw_points)
             if points is None or not np.isfinite(width) or width <= 0:
                 skipped += 1
                 continue

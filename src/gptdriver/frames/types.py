@@ -59,9 +59,11 @@ def _array(token: str, name: str, value, shape: tuple[int | None, ...], dtype=np
     return array
 
 
-def _scalar(token: str, name: str, value, optional: bool = False) -> float | None:
-    if value is None and optional:
-        return None
+def _optional_scalar(token: str, name: str, value) -> float | None:
+    return None if value is None else _scalar(token, name, value)
+
+
+def _scalar(token: str, name: str, value) -> float:
     try:
         number = float(value)
     except (TypeError, ValueError):
@@ -101,8 +103,8 @@ class EgoState:
             yaw_rate=_scalar(token, "ego.yaw_rate", self.yaw_rate),
             length=_positive(token, "ego.length", self.length),
             width=_positive(token, "ego.width", self.width),
-            can_speed=_scalar(token, "ego.can_speed", self.can_speed, optional=True),
-            steering_curvature=_scalar(token, "ego.steering_curvature", self.steering_curvature, optional=True),
+            can_speed=_optional_scalar(token, "ego.can_speed", self.can_speed),
+            steering_curvature=_optional_scalar(token, "ego.steering_curvature", self.steering_curvature),
         )
 
 

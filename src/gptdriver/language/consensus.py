@@ -28,7 +28,7 @@ def median_answer(texts: Sequence[str]) -> str:
     """The first answer's reasoning, then ``Trajectory:`` and the median of the trajectories that
     parse. With none that parses, the first answer as it is (so the
     planner reports its failure)."""
-    trajectories = [parsed.trajectory for parsed in map(parse_output, texts) if parsed.ok]
+    trajectories = [parsed.trajectory for parsed in map(parse_output, texts) if parsed.trajectory is not None]
     if not trajectories:
         return texts[0]
     trajectory = formatting.point_list(median_trajectory(trajectories))

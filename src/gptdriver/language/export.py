@@ -12,7 +12,7 @@ and 3 per example, so the totals estimate what one training epoch is billed.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -109,7 +109,7 @@ def export_chat_jsonl(
         skipped_incomplete=[f.token for f in frames if not np.all(f.truth.future_mask)],
         tokens=TokenTotals() if tokenizer else None,
     )
-    iterable = complete
+    iterable: Iterable[Frame] = complete
     if progress:
         from rich.progress import track
 
@@ -123,7 +123,7 @@ def export_chat_jsonl(
                 if fmt == "hf":
                     row.update(token=frame.token, scene_id=frame.scene_id)
                 handle.write(json.dumps(row, ensure_ascii=False) + "\n")
-                if summary.tokens is not None:
+                if tokenizer is not None and summary.tokens is not None:
                     if example.system not in system_tokens:  # the same for every frame: count it once
                         system_tokens[example.system] = len(tokenizer.encode(example.system))
                     summary.tokens.system += system_tokens[example.system]

@@ -18,6 +18,7 @@ def pick_frame(dataset: Dataset, index: int | None = None, token: str | None = N
             if frame.token == token:
                 return frame
         raise GptDriverError(f"{where}: no frame with token {token!r}")
+    assert index is not None  # exactly one of the two, checked above
     if not frames:
         raise GptDriverError(f"{where}: no frames")
     if not 0 <= index < len(frames):

@@ -67,7 +67,7 @@ class ParseResult:
         return self.trajectory is not None
 
 
-def parse_output(text: str, strict: bool = False) -> ParseResult:
+def parse_output(text: object, strict: bool = False) -> ParseResult:
     """Parse a model's answer (see the module docstring for the formats and failure codes)."""
     if not isinstance(text, str):
         return ParseResult(None, failure="not_text", detail=f"got {type(text).__name__}")

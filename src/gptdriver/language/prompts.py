@@ -236,6 +236,7 @@ class PromptEncoder:
         )
 
     def _memory_section(self, observation: Observation) -> str:
+        assert self.experiences is not None  # the constructor demands them when memory_k > 0
         lines = [
             f"{MEMORY_LINE} {formatting.point_list(future)} ({action})\n"
             for future, action in self.experiences(observation, self.config.memory_k)

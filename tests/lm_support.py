@@ -11,6 +11,7 @@ import pytest
 from gptdriver.dataset import write_dataset
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig
 from gptdriver.testing import make_frame
 
@@ -66,3 +67,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def decoding_config(sampling=None, **fields) -> DecodingConfig:
+    """A DecodingConfig of other ``fields`` and a generation TrajectorySampling (None: greedy), for
+    tests that decode with :func:`~gptdriver.planners.lm.generation.decode` the same way."""
+    if sampling is not None:
+        fields.update(
+            samples=sampling.samples, temperature=sampling.temperature, seed=sampling.seed, sample_reasoning=sampling.reasoning
+        )
+    return DecodingConfig(**fields)

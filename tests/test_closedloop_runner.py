@@ -128,7 +128,7 @@ def test_cli_drives_and_reports(tmp_path, capsys):
     "args, message",
     [
         (["--planner", "idm", "--env", "motorway"], "unknown environment 'motorway'"),
-        (["--planner", "autopilot", "--env", "highway"], "unknown planner 'autopilot'"),
+        (["--planner", "autopilot", "--env", "highway"], "autopilot: no such run directory"),
         (["--planner", "baseline:nope", "--env", "highway"], "unknown baseline 'nope'"),
         (["--planner", "baseline:ego-mlp", "--env", "highway"], "must be trained first"),
         (["--planner", "idm", "--preset", "dilu", "--env", "merge"], "drives in highway"),

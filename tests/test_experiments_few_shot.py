@@ -293,7 +293,6 @@ def test_few_shot_can_plan_with_the_median_of_samples(tmp_path, data, monkeypatc
     from types import SimpleNamespace
 
     from gptdriver.experiments import few_shot
-    from gptdriver.planners.lm.generation import TrajectorySampling
 
     seen = []
 
@@ -305,7 +304,7 @@ def test_few_shot_can_plan_with_the_median_of_samples(tmp_path, data, monkeypatc
     args = ["experiment", "few-shot", "--data", str(data), "--out", str(tmp_path / "o"), "--seed", "4"]
     assert main(args) == 0 and main(args + ["--samples", "8", "--temperature", "0.5"]) == 0
     greedy, sampled = seen
-    assert greedy.sampling() is None and "samples" not in greedy.settings()  # older studies still resume
-    assert sampled.sampling() == TrajectorySampling(8, 0.5, seed=4)
+    assert greedy.decoding().sampling() is None and "samples" not in greedy.settings()  # older studies still resume
+    assert (sampled.decoding().samples, sampled.decoding().temperature, sampled.decoding().seed) == (8, 0.5, 4)
     assert (sampled.settings()["samples"], sampled.settings()["temperature"]) == (8, 0.5)
     assert few_shot.language_model_label(sampled.language_model, sampled.samples) == "GPT-Driver (embedded, median of 8 samples)"

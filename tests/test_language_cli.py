@@ -143,7 +143,6 @@ def test_export_system_prompt_file_replaces_the_system_message(dataset_dir, tmp_
         (["--system-prompt", "/nonexistent.txt"], "system prompt file not found"),
         (["--system-variant", "long"], "unknown system prompt variant"),
         (["--price-per-million", "-1"], "--price-per-million"),
-        (["--answer-offsets"], "turn the motion hint on"),
     ],
 )
 def test_export_errors_are_one_line(dataset_dir, tmp_path, capsys, extra, message):
@@ -173,18 +172,23 @@ def test_prompt_prints_the_three_messages(dataset_dir, capsys):
     assert by_index == stdout
 
 
-def test_prompt_shows_both_hints_and_offset_targets_when_asked(dataset_dir, capsys):
+def test_prompt_shows_the_motion_hint_when_asked(dataset_dir, capsys):
     frame = load_dataset(dataset_dir).frames[4]
-    config = PromptConfig(motion_hint=True, answer_offsets=True, acceleration_hint=True)
-    example = build_chat(frame, PromptEncoder(config))
-    stdout = _run(
-        capsys, "prompt", dataset_dir, "--token", frame.token, "--motion-hint", "--answer-offsets", "--acceleration-hint"
-    )[1]
-    assert "Constant-Velocity Rollout" in example.user and "offsets from" in example.system
-    assert "Constant-Acceleration Rollout" in example.user
+    example = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True)))
+    stdout = _run(capsys, "prompt", dataset_dir, "--token", frame.token, "--motion-hint")[1]
+    assert "Constant-Velocity Rollout" in example.user
     for role, text in (("system", example.system), ("user", example.user), ("assistant", example.assistant)):
         assert f"===== {role} ({frame.token}) =====\n{text}\n" in stdout
-    assert example.assistant != build_chat(frame, PromptEncoder()).assistant
+    assert "Constant-Velocity Rollout" not in _run(capsys, "prompt", dataset_dir, "--token", frame.token)[1]
+
+
+@pytest.mark.parametrize("command", ["export", "prompt", "tokens"])
+@pytest.mark.parametrize("retired", [["--acceleration-hint"], ["--answer-offsets"], ["--decimals", "1"]])
+def test_retired_prompt_options_are_usage_errors(dataset_dir, tmp_path, capsys, command, retired):
+    which = ["--out", tmp_path / "x.jsonl"] if command == "export" else ["--index", 0]
+    code, _, stderr = _run(capsys, command, dataset_dir, *which, *retired)
+    assert code == 2 and "No such option" in stderr
+    assert not (tmp_path / "x.jsonl").exists()
 
 
 def test_prompt_of_a_frame_without_target_still_shows_the_prompt(dataset_dir, capsys):
@@ -204,7 +208,6 @@ def test_prompt_of_a_frame_without_target_still_shows_the_prompt(dataset_dir, ca
         ("tokens", ["--index", "99"], "index 99 out of range"),
         ("tokens", ["--token", "nope"], "no frame with token 'nope'"),
         ("tokens", ["--index", "0", "--tokenizer", "/nonexistent/tok"], "neither 'cl100k' nor"),
-        ("prompt", ["--index", "0", "--decimals", "3"], "1 or 2 decimals"),
     ],
 )
 def test_inspection_errors_are_one_line(dataset_dir, capsys, command, extra, message):
@@ -272,9 +275,6 @@ def test_tokens_command_with_a_hugging_face_tokenizer(dataset_dir, tmp_path, cap
     assert str(directory) in stdout.replace("\n", "")
     # Digits one by one: the last waypoint of scene 0 (6 m/s for 3 s) is 18.00.
     assert '18.00 -> "1" "8" "." "0" "0"' in stdout
-    # One decimal: a token fewer per number.
-    _, one_decimal, _ = _run(capsys, "tokens", dataset_dir, "--index", 0, "--tokenizer", directory, "--decimals", 1)
-    assert '18.0 -> "1" "8" "." "0"' in one_decimal and "18.00" not in one_decimal
 
     loaded = load_tokenizer(str(directory))
     counts = section_token_counts(loaded, example)

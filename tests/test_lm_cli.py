@@ -14,6 +14,7 @@ from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.language.chat import chat_prompt
 from gptdriver.evaluation.predictions import read_predictions
+from gptdriver.planners.spec import load_language_planner
 
 
 @pytest.fixture(scope="module")
@@ -77,8 +78,6 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["train", "--init-from", "{tmp}/nowhere", "--out", "{tmp}/r"], "no such run directory"),
         (["train", "--fraction", "2", "--out", "{tmp}/r"], "--fraction"),
         (["train", "--fit-to-time", "--out", "{tmp}/r"], "give --max-minutes too"),
-        (["train", "--meta-action-weight", "0", "--out", "{tmp}/r"], "--meta-action-weight must be positive"),
-        (["train", "--meta-action-weight", "3", "--no-reasoning", "--out", "{tmp}/r"], "--no-reasoning answers lack"),
         (["train", "--number-loss", "-1", "--out", "{tmp}/r"], "--number-loss must be 0 or more"),
     ],
 )
@@ -168,9 +167,7 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     monkeypatch.setattr(runs, "packaged_embedded_dir", lambda: run_dir)
     hinted, inherited = tmp_path / "hinted", tmp_path / "inherited"
     common = ["--data", str(data), "--max-steps", "2", "--no-reasoning", "--batch-size", "4"]
-    assert main(
-        ["train", "--out", str(hinted), "--motion-hint", "--answer-offsets", "--acceleration-hint", "--decimals", "1", *common]
-    ) == 0
+    assert main(["train", "--out", str(hinted), "--motion-hint", *common]) == 0
     assert main(["train", "--out", str(inherited), "--init-from", str(hinted), *common]) == 0
 
     assert json.loads((hinted / "metrics.json").read_text())["steps"] == 2
@@ -181,31 +178,20 @@ def test_train_starts_from_the_shipped_checkpoint_and_inherits_its_prompt(run_di
     assert json.loads((inherited / "model" / "tokenizer.json").read_text())["model"]["vocab"] == shipped_vocab
     assert not runs.read_run_config(run_dir).prompt["motion_hint"]
     assert first.prompt["motion_hint"] and second.prompt["motion_hint"]  # None inherits from init_from
-    assert first.prompt["answer_offsets"] and second.prompt["answer_offsets"]
-    assert first.prompt["acceleration_hint"] and second.prompt["acceleration_hint"]
-    assert first.prompt["decimals"] == second.prompt["decimals"] == 1
-    planner = runs.load_language_planner(inherited)
+    planner = load_language_planner(inherited)
     observation = load_dataset(data).split("val")[0].observation
     assert "Constant-Velocity Rollout" in planner.encoder.user_message(observation)
-    assert "Constant-Acceleration Rollout" in planner.encoder.user_message(observation)
-    assert planner.encoder.trajectory_origin(observation) is not None
-    # The planner decodes the trajectory as the run was trained to write it: one decimal.
+    # The planner decodes the trajectory as the run was trained to write it: absolute, two decimals.
     answer = planner.backend.complete([chat_prompt(observation, planner.encoder, reasoning=False)], reasoning=False)[0]
-    assert re.fullmatch(r"\[(\(-?\d+\.\d,-?\d+\.\d\)(, )?){6}\]", answer.text.strip()), answer.text
+    assert re.fullmatch(r"\[(\(-?\d+\.\d\d,-?\d+\.\d\d\)(, )?){6}\]", answer.text.strip()), answer.text
 
 
-def test_train_decimals_other_than_one_or_two_is_a_one_line_error(run_dir, data, tmp_path, capsys):
-    common = ["train", "--data", str(data), "--max-steps", "1", "--init-from", str(run_dir), "--out", str(tmp_path / "r")]
-    assert main([*common, "--decimals", "3"]) != 0
-    err = capsys.readouterr().err
-    assert "--decimals must be 1 or 2" in err and "Traceback" not in err
-
-
-def test_train_answer_offsets_without_the_hint_is_a_one_line_error(run_dir, data, tmp_path, capsys):
-    common = ["train", "--data", str(data), "--max-steps", "1", "--init-from", str(run_dir), "--out", str(tmp_path / "r")]
-    assert main([*common, "--no-motion-hint", "--answer-offsets"]) != 0
-    err = capsys.readouterr().err
-    assert "turn the motion hint on" in err and "Traceback" not in err
+@pytest.mark.parametrize("retired", ["--acceleration-hint", "--answer-offsets", "--meta-action-weight", "--decimals"])
+def test_retired_train_options_are_usage_errors(retired, data, tmp_path, capsys):
+    value = [] if retired in ("--acceleration-hint", "--answer-offsets") else ["1"]
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "r"), retired, *value]) == 2
+    assert "No such option" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 def test_help_teaches_with_examples(capsys):

@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pytest
+from lm_support import decoding_config
 from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
@@ -70,7 +71,7 @@ def test_one_decimal_grammar_offers_ten_decimals_and_answers_in_them(frames):
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:2]]
     one_decimal = re.compile(r"\[(\(-?\d+\.\d,-?\d+\.\d\)(, )?){6}\]")
     for sampling in (None, TrajectorySampling(samples=3, temperature=1.0, seed=0)):
-        backend = LocalBackend(model, tokenizer, max_new_tokens=4, sampling=sampling, decimals=1)
+        backend = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=4, sampling=sampling), decimals=1)
         for completion in backend.complete(prompts, reasoning=False):
             assert one_decimal.fullmatch(completion.text.strip()), completion.text
 
@@ -101,7 +102,7 @@ def test_a_tokenizer_that_cannot_spell_the_pieces_is_refused():
 
 @pytest.mark.parametrize("reasoning", [False, True])
 def test_untrained_model_always_gives_a_parseable_trajectory(model, tokenizer, frames, reasoning):
-    backend = LocalBackend(model, tokenizer, batch_size=4, max_new_tokens=12)
+    backend = LocalBackend(model, tokenizer, decoding_config(batch_size=4, max_new_tokens=12))
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=reasoning) for f in frames]
     completions = backend.complete(prompts, reasoning=reasoning)
     for completion in completions:
@@ -118,8 +119,8 @@ def test_untrained_model_always_gives_a_parseable_trajectory(model, tokenizer, f
 
 def test_without_constraints_an_untrained_model_rarely_parses(model, tokenizer, frames):
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames]
-    free = LocalBackend(model, tokenizer, constrained=False, max_new_tokens=40).complete(prompts, reasoning=False)
-    constrained = LocalBackend(model, tokenizer, max_new_tokens=40).complete(prompts, reasoning=False)
+    free = LocalBackend(model, tokenizer, decoding_config(constrained=False, max_new_tokens=40)).complete(prompts, reasoning=False)
+    constrained = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=40)).complete(prompts, reasoning=False)
     free_valid = np.mean([parse_output(c.text).ok for c in free])
     constrained_valid = np.mean([parse_output(c.text).ok for c in constrained])
     assert constrained_valid == 1.0 and free_valid < constrained_valid
@@ -165,7 +166,7 @@ def test_prompt_lookup_proposals_change_no_free_text(model, tokenizer, frames, m
 def test_long_prompts_get_less_free_text_or_an_error(model, tokenizer, frames):
     prompt = chat_prompt(frames[0].observation, ENCODER)
     length = len(prompt_ids(tokenizer, prompt))
-    backend = LocalBackend(model, tokenizer, max_new_tokens=TINY_MODEL.max_positions)
+    backend = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=TINY_MODEL.max_positions))
     # The free text shrinks to what fits; the trajectory still gets its room.
     completion = backend.complete([prompt], reasoning=True)[0]
     assert completion.error is None and parse_output(completion.text).ok
@@ -229,7 +230,7 @@ def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, fr
 
     sampling = TrajectorySampling(samples=5, temperature=1.0, seed=0)
     prompts = [chat_prompt(f.observation, ENCODER) for f in frames[:2]]
-    completions = LocalBackend(model, tokenizer, max_new_tokens=10, sampling=sampling).complete(prompts)
+    completions = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=10, sampling=sampling)).complete(prompts)
     options = dict(grammar=TrajectoryGrammar(tokenizer), reasoning=True, max_new_tokens=10, sampling=sampling)
     for prompt, completion in zip(prompts, completions, strict=True):
         samples = decode(model, tokenizer, [prompt_ids(tokenizer, prompt)], **options)[0]
@@ -238,7 +239,7 @@ def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, fr
         # The reasoning was written once: the tokens count it once.
         assert len(samples[0]) < completion.completion_tokens < sum(len(ids) for ids in samples)
     with pytest.raises(GptDriverError, match="constrained"):
-        LocalBackend(model, tokenizer, constrained=False, sampling=sampling)
+        LocalBackend(model, tokenizer, decoding_config(constrained=False, sampling=sampling))
     for bad in (dict(samples=0), dict(temperature=0.0)):
         with pytest.raises(GptDriverError):
             TrajectorySampling(**bad)
@@ -344,7 +345,7 @@ def test_decoding_with_consistent_numbers_writes_the_boundary_value(paper_tokeni
 
     def trajectories(consistent):
         # Mode numbers: "93" holds 30 % above "9", so a median would look past the 8/9 split.
-        backend = LocalBackend(model, paper_tokenizer, sampling=sampling, consistent_numbers=consistent, median_numbers=False)
+        backend = LocalBackend(model, paper_tokenizer, decoding_config(sampling=sampling, consistent_numbers=consistent, median_numbers=False))
         return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)], backend.stats
 
     plain, plain_stats = trajectories(False)
@@ -401,7 +402,7 @@ def test_median_numbers_write_the_median_of_a_wide_belief(paper_tokenizer, frame
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:3]]
 
     def trajectories(median, sampling=None):
-        backend = LocalBackend(model, paper_tokenizer, consistent_numbers=False, median_numbers=median, sampling=sampling)
+        backend = LocalBackend(model, paper_tokenizer, decoding_config(consistent_numbers=False, median_numbers=median, sampling=sampling))
         return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)]
 
     assert all(np.allclose(t, 8.03) for t in trajectories(False))

@@ -12,7 +12,9 @@ from lm_support import corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.run import load_language_planner, read_run_config
+from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.run import read_run_config
+from gptdriver.planners.spec import load_language_planner
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
 
@@ -49,7 +51,7 @@ CONFIG = TrainingConfig(max_steps=3, batch_size=4, evaluations=1, eval_frames=2,
 
 def plan_val(run_or_spec, data):
     frames = load_dataset(data).split("val")
-    planner = load_language_planner(run_or_spec, batch_size=8, max_new_tokens=8)
+    planner = load_language_planner(run_or_spec, DecodingConfig(batch_size=8, max_new_tokens=8))
     return planner, planner.plan([f.observation for f in frames])
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from lm_support import decoding_config
 from lm_support import one_torch_thread  # noqa: F401  (an autouse fixture)
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
@@ -216,7 +217,7 @@ def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
     """Weighed answers the slow way, as the decoder wrote them before it reused each answer's cache:
     the thoughts decoded up to "Meta Action:", every meta action scored by full passes, and one
     trajectory decoded from scratch after each likely one, from the whole re-tokenized text."""
-    backend = LocalBackend(model, tokenizer, sampling=sampling)
+    backend = LocalBackend(model, tokenizer, decoding_config(sampling=sampling))
     thoughts, _ = decode(model, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
     texts = []
     for prompt, ids in zip(prompts, thoughts):
@@ -243,7 +244,7 @@ def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minde
     Hugging Face model of another shape."""
     model = two_minded if which == "embedded" else two_minded_hf
     sampling = TrajectorySampling(samples, temperature=1.0, seed=5) if samples > 1 else None
-    backend = LocalBackend(model, tokenizer, sampling=sampling)
+    backend = LocalBackend(model, tokenizer, decoding_config(sampling=sampling))
     completions = backend.complete(PROMPTS)
     assert backend.stats.weighed_answers == len(PROMPTS)
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
@@ -266,7 +267,7 @@ def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, t
     still names the most likely action."""
     weighed_backend = LocalBackend(two_minded, tokenizer)
     weighed = weighed_backend.complete(PROMPTS)
-    greedy = LocalBackend(two_minded, tokenizer, weigh_meta_actions=False).complete(PROMPTS)
+    greedy = LocalBackend(two_minded, tokenizer, decoding_config(weigh_meta_actions=False)).complete(PROMPTS)
     assert weighed_backend.stats.weighed_answers == len(PROMPTS)
     for prompt, weighed_answer, greedy_answer in zip(PROMPTS, weighed, greedy):
         assert greedy_answer.text == scripted_answer(FORWARD, 1.0)
@@ -283,9 +284,9 @@ def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, t
 
 def test_answers_without_a_meta_action_are_decoded_as_before(untrained, tokenizer):
     """An untrained model never writes "Meta Action:": weighing changes nothing for it."""
-    weighed_backend = LocalBackend(untrained, tokenizer, max_new_tokens=24)
+    weighed_backend = LocalBackend(untrained, tokenizer, decoding_config(max_new_tokens=24))
     weighed = weighed_backend.complete(PROMPTS)
-    plain = LocalBackend(untrained, tokenizer, max_new_tokens=24, weigh_meta_actions=False).complete(PROMPTS)
+    plain = LocalBackend(untrained, tokenizer, decoding_config(max_new_tokens=24, weigh_meta_actions=False)).complete(PROMPTS)
     assert [c.text for c in weighed] == [c.text for c in plain]
     assert weighed_backend.stats.weighed_answers == 0
     assert all(parse_output(c.text).ok for c in weighed)
@@ -293,8 +294,8 @@ def test_answers_without_a_meta_action_are_decoded_as_before(untrained, tokenize
 
 def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
     with pytest.raises(GptDriverError, match="choose one"):
-        LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True))
-    LocalBackend(untrained, tokenizer, sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)
+        decoding_config(sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=True)
+    LocalBackend(untrained, tokenizer, decoding_config(sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False))
 
 
 @pytest.mark.parametrize("weigh", [True, False])
@@ -302,10 +303,10 @@ def test_prompt_lookup_changes_no_answer_and_saves_calls(two_minded, tokenizer, 
     """Greedy free text checks the tokens prompt lookup proposes (what followed the last earlier
     occurrence of the latest tokens) in one call: the answers are the ones decoded a token a call,
     in fewer calls."""
-    drafted = LocalBackend(two_minded, tokenizer, batch_size=1, weigh_meta_actions=weigh)
+    drafted = LocalBackend(two_minded, tokenizer, decoding_config(batch_size=1, weigh_meta_actions=weigh))
     with_lookup = [c.text for c in drafted.complete(PROMPTS)]
     monkeypatch.setattr(generation, "_DRAFT_POSITIONS", 0)
-    plain = LocalBackend(two_minded, tokenizer, batch_size=1, weigh_meta_actions=weigh)
+    plain = LocalBackend(two_minded, tokenizer, decoding_config(batch_size=1, weigh_meta_actions=weigh))
     assert with_lookup == [c.text for c in plain.complete(PROMPTS)]
     assert drafted.stats.accepted_tokens > 0 and plain.stats.accepted_tokens == 0
     assert drafted.stats.model_calls < plain.stats.model_calls

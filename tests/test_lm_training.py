@@ -21,7 +21,9 @@ from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm.run import load_language_planner, read_run_config
+from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.run import read_run_config
+from gptdriver.planners.spec import load_language_planner
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import (
     IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model, weighted_token_loss,
@@ -159,7 +161,7 @@ def test_train_save_load_plan_evaluate(trained, data):
     assert metrics["steps"] == 4 and metrics["parameters"] > 0 and metrics["train_tokens_per_second"] > 0
     assert np.isfinite(metrics["eval_loss"]) and np.isfinite(metrics["eval_l2"])
 
-    planner = load_language_planner(run_dir, batch_size=4)
+    planner = load_language_planner(run_dir, DecodingConfig(batch_size=4))
     assert planner.reasoning is False  # as trained
     val = load_dataset(data).split("val")
     plans = planner.plan([f.observation for f in val])

@@ -13,6 +13,7 @@ from functools import partial
 
 import numpy as np
 import pytest
+from lm_support import decoding_config
 from lm_support import TINY_MODEL, corpus, varied_frames, write_varied_dataset
 
 from gptdriver.cli import main
@@ -144,13 +145,13 @@ def test_small_models_decode_on_one_thread_and_leave_torch_as_it_was():
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        LocalBackend(model, tokenizer, max_new_tokens=4).complete([ChatPrompt(system="s", user="u")])
+        LocalBackend(model, tokenizer, decoding_config(max_new_tokens=4)).complete([ChatPrompt(system="s", user="u")])
         assert seen and set(seen) == {1}
         assert torch.get_num_threads() == 2
         seen.clear()
-        LocalBackend(model, tokenizer, max_new_tokens=4, threads=2).complete([ChatPrompt(system="s", user="u")])
+        LocalBackend(model, tokenizer, decoding_config(max_new_tokens=4, threads=2)).complete([ChatPrompt(system="s", user="u")])
         assert set(seen) == {2}
         with pytest.raises(GptDriverError, match="threads must be at least 1"):
-            LocalBackend(model, tokenizer, threads=0)
+            LocalBackend(model, tokenizer, decoding_config(threads=0))
     finally:
         torch.set_num_threads(before)

@@ -12,6 +12,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from lm_support import decoding_config
 from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
@@ -35,7 +36,7 @@ def local_planner() -> LanguageModelPlanner:
 
     tokenizer = train_tokenizer(corpus(FRAMES, reasoning=False), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
     model = build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
-    backend = LocalBackend(model, tokenizer, name="local:tiny", max_new_tokens=8, batch_size=4)
+    backend = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=8, batch_size=4), name="local:tiny")
     return LanguageModelPlanner(backend, PromptEncoder(PromptConfig(system_variant="short")), reasoning=False)
 
 
@@ -114,16 +115,16 @@ def test_a_run_directory_is_served_under_its_name(run_dir, local_planner):
 
 
 def test_a_sampling_server_answers_the_median_of_its_samples(run_dir):
-    from gptdriver.planners.lm.generation import TrajectorySampling
-    from gptdriver.planners.lm.run import load_language_planner
+    from gptdriver.planners.lm.decoding import DecodingConfig
+    from gptdriver.planners.spec import load_language_planner
 
-    sampling = TrajectorySampling(samples=3, temperature=0.6, seed=4)
+    sampling = DecodingConfig(samples=3, temperature=0.6, seed=4)
     observation = FRAMES[2].observation
     body = {"observation": ObservationModel.from_observation(observation).model_dump(mode="json")}
-    with ServerThread(app_for_run(run_dir, sampling=sampling)) as running:
+    with ServerThread(app_for_run(run_dir, decoding=sampling)) as running:
         assert httpx.get(running.base_url + "/health").json()["samples"] == 3
         answer = httpx.post(running.base_url + "/v1/plan", json=body, timeout=120).json()
-    (sampled,) = load_language_planner(run_dir, sampling=sampling).plan([observation])
+    (sampled,) = load_language_planner(run_dir, sampling).plan([observation])
     (greedy,) = load_language_planner(run_dir).plan([observation])
     np.testing.assert_allclose(np.array(answer["trajectory"]), sampled.trajectory)
     assert answer["text"] == sampled.text != greedy.text  # it sampled, and did not fall back to greedy

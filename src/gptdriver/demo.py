@@ -186,8 +186,9 @@ def run_demo(
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.evaluation.predictions import read_predictions
     from gptdriver.language.prompts import PromptEncoder
-    from gptdriver.planners.lm.generation import sampling_for
-    from gptdriver.planners.lm.run import default_device, embedded_start, language_planner_loader, load_language_planner
+    from gptdriver.planners.lm.decoding import DecodingConfig
+    from gptdriver.planners.lm.run import default_device, embedded_start
+    from gptdriver.planners.spec import language_planner_loader, load_language_planner
     from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
@@ -238,13 +239,13 @@ def run_demo(
     _stage(console, 4, "plan the val split with the language model")
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
-    sampling = sampling_for(preset.samples, seed=preset.seed)
+    decoding = DecodingConfig(samples=preset.samples, seed=preset.seed)
     workers = default_workers(default_device(), len(frames), PLAN_BATCH)
     if workers > 1:  # one planning process per core (see gptdriver.planners.workers)
-        with PlannerPool(language_planner_loader(run_dir, sampling=sampling), workers) as pool:
+        with PlannerPool(language_planner_loader(run_dir, decoding), workers) as pool:
             _plan_with_progress(pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH * workers)
     else:
-        planner = load_language_planner(run_dir, sampling=sampling)
+        planner = load_language_planner(run_dir, decoding)
         _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH)
     lap("plan")
 

@@ -32,7 +32,8 @@ from gptdriver import safejson
 from gptdriver.errors import GptDriverError
 from gptdriver.partials import partial_prefix, sweep_stale_partials_in
 from gptdriver.planners.base import Planner
-from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
+from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.spec import ModelSpec, load_spec_planner, parse_model_spec
 from gptdriver.workers import process_pool
 
 IDM_PLANNER = "idm"
@@ -51,70 +52,39 @@ DILU_REFERENCE = {"DiLu (40 memories)": 0.70, "RL baseline (DiLu paper)": 0.69}
 # --- planners -----------------------------------------------------------------------------------
 
 
-def resolve_planner(spec: str, sampling=None) -> Planner | None:
+# What --planner takes besides idm; openai: models answer too slowly to drive at 2 Hz.
+PLANNER_KINDS = ("embedded", "run", "hf", "baseline", "saved")
+
+
+def resolve_planner(spec: str, decoding: DecodingConfig | None = None) -> Planner | None:
     """The planner named by a ``--planner`` value; None for ``idm`` (the human driver drives).
 
-    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` for a language
-    model (the median of sampled trajectories); None decodes greedily. Other planners refuse it.
-
-    ``embedded`` (the packaged checkpoint), a language-model run directory and ``hf:PATH`` load as
-    the ``plan`` command loads them (:func:`~gptdriver.planners.lm.run.load_language_planner`);
-    ``baseline:NAME`` is an analytic baseline; another directory is a saved planner (a
-    ``config.json`` naming it, e.g. an ego-mlp saved by ``gptdriver baseline ... --save``).
+    Every other value is a model spec (:mod:`gptdriver.planners.spec`): ``embedded``, a
+    language-model run directory or ``hf:PATH`` load as the ``plan`` command loads them, decoding
+    with ``decoding`` (default: greedy, one frame at a time); ``baseline:NAME`` is an analytic
+    baseline; another directory is a saved planner (e.g. an ego-mlp saved by ``gptdriver baseline
+    ... --save``).
     """
-    check_planner_spec(spec)
-    check_sampling(spec, sampling)
-    if spec == IDM_PLANNER:
+    parsed = check_planner_spec(spec, decoding)
+    if parsed is None:
         return None
-    from gptdriver.planners.registry import load_planner, make_planner
-
-    if spec.startswith("baseline:"):
-        return make_planner(spec.removeprefix("baseline:"))
-    if is_language_model_spec(spec):
+    if parsed.is_language_model:
         from transformers.utils import logging as hf_logging
 
-        from gptdriver.planners.lm.run import load_language_planner
-
         hf_logging.disable_progress_bar()  # one bar per worker would garble the episode bar
-        return load_language_planner(spec, batch_size=1, sampling=sampling)
-    return load_planner(spec)
+    return load_spec_planner(parsed, decoding or DecodingConfig(batch_size=1))
 
 
-def is_language_model_spec(spec: str) -> bool:
-    """Whether a (checked) ``--planner`` value names a language model."""
-    if spec == IDM_PLANNER or spec.startswith("baseline:"):
-        return False
-    from gptdriver.planners.lm.run import PLANNER_NAME
-    from gptdriver.planners.registry import read_saved_config
-
-    return spec == "embedded" or spec.startswith("hf:") or read_saved_config(spec)["planner"] == PLANNER_NAME
-
-
-def check_sampling(spec: str, sampling) -> None:
-    if sampling is not None and not is_language_model_spec(spec):
+def check_planner_spec(spec: str, decoding: DecodingConfig | None = None) -> ModelSpec | None:
+    """Fail fast, without loading any model, on a ``--planner`` value that cannot work (or on
+    sampling asked of a planner that does not decode); the parsed spec, None for ``idm``."""
+    if spec == IDM_PLANNER:
+        parsed = None
+    else:
+        parsed = parse_model_spec(spec, PLANNER_KINDS)
+    if decoding is not None and decoding.samples > 1 and not (parsed is not None and parsed.is_language_model):
         raise GptDriverError(f"--samples applies to language-model planners, not {spec}")
-
-
-def check_planner_spec(spec: str) -> None:
-    """Fail fast, without loading any model, on a ``--planner`` value that cannot work."""
-    if spec in (IDM_PLANNER, "embedded") or spec.startswith("hf:"):
-        return
-    if spec.startswith("baseline:"):
-        from gptdriver.planners.registry import baseline_names, planner_spec
-
-        name = spec.removeprefix("baseline:")
-        if name not in baseline_names():
-            raise GptDriverError(f"unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
-        if planner_spec(name).trainable:
-            raise GptDriverError(
-                f"baseline {name} must be trained first (gptdriver baseline {name} --data DATA --out PLANS --save DIR); "
-                f"then pass --planner DIR"
-            )
-    elif not Path(spec).is_dir():
-        raise GptDriverError(
-            f"unknown planner {spec!r}: use idm, embedded, baseline:NAME, hf:PATH or a run/model directory "
-            f"(there is none at {spec})"
-        )
+    return parsed
 
 
 # --- settings -----------------------------------------------------------------------------------
@@ -162,11 +132,11 @@ class RunSettings:
     episode: EpisodeSettings
     seed: int = 0
     samples: int = 1  # a language model plans with the median of this many sampled trajectories
-    temperature: float = TrajectorySampling.temperature
+    temperature: float = DecodingConfig.temperature
 
-    def sampling(self):
-        """The planner's TrajectorySampling (seeded with the run's seed), None for greedy decoding."""
-        return sampling_for(self.samples, self.temperature, self.seed)
+    def decoding(self) -> DecodingConfig:
+        """How a language model decodes here: one frame at a time, its samples seeded with the run's seed."""
+        return DecodingConfig(batch_size=1, samples=self.samples, temperature=self.temperature, seed=self.seed)
 
     def to_json(self) -> dict:
         # Greedy decoding records nothing, so a run made before sampling existed still resumes.
@@ -242,7 +212,7 @@ def _init_worker(settings: RunSettings) -> None:
     # A user's mistake here must reach the parent as that error, not as a broken process pool.
     global _worker_planner, _worker_error
     try:
-        _worker_planner = resolve_planner(settings.planner, settings.sampling())
+        _worker_planner = resolve_planner(settings.planner, settings.decoding())
     except GptDriverError as exc:
         _worker_error = exc
 
@@ -276,10 +246,9 @@ def run_closed_loop(
         raise GptDriverError(f"--workers must be positive, got {workers}")
     if settings.seed < 0:
         raise GptDriverError(f"--seed must be >= 0, got {settings.seed}")
-    sampling = settings.sampling()  # checks samples and temperature
+    decoding = settings.decoding()  # checks samples and temperature
     if planner is None:
-        check_planner_spec(settings.planner)
-        check_sampling(settings.planner, sampling)
+        check_planner_spec(settings.planner, decoding)
     out = Path(out)
     sweep_stale_partials_in(out)
     _check_run_file(out, settings)
@@ -311,7 +280,7 @@ def run_closed_loop(
         progress.update(task, crashes=sum(m.collided for m, _ in done.values()))
         if todo and workers == 1:
             global _worker_planner
-            _worker_planner = planner if planner is not None else resolve_planner(settings.planner, sampling)
+            _worker_planner = planner if planner is not None else resolve_planner(settings.planner, decoding)
             for seed in todo:
                 finished(seed, _worker_episode(settings, seed, out, render_gif))
         elif todo:

@@ -38,7 +38,7 @@ from gptdriver.evaluation.predictions import read_predictions, write_predictions
 from gptdriver.experiments.common import WEIGHED, CellStore, check_settings, fraction_key, fraction_label, progress_counter
 from gptdriver.frames.types import Frame
 from gptdriver.partials import sweep_stale_partials_in
-from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
+from gptdriver.planners.lm.decoding import DEFAULT_MAX_NEW_TOKENS, DecodingConfig
 from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.planners.registry import baseline_names, fit_baseline, planner_spec
 
@@ -78,7 +78,7 @@ class FewShotConfig:
     plan_batch_size: int = 32
     max_new_tokens: int | None = None
     samples: int = 1
-    temperature: float = TrajectorySampling.temperature
+    temperature: float = DecodingConfig.temperature
 
     def __post_init__(self):
         if not self.fractions:
@@ -97,15 +97,20 @@ class FewShotConfig:
             raise GptDriverError(f"--mlp-epochs must be at least 1, got {self.mlp_epochs}")
         if self.plan_batch_size < 1:
             raise GptDriverError(f"the planning batch size must be at least 1, got {self.plan_batch_size}")
-        self.sampling()  # checks samples and temperature
+        self.decoding()  # checks samples and temperature
 
     def baseline_list(self) -> list[str]:
         return list(baseline_names() if self.baselines is None else self.baselines)
 
-    def sampling(self):
-        """The language model's :class:`~gptdriver.planners.lm.generation.TrajectorySampling`, or
-        None for greedy decoding."""
-        return sampling_for(self.samples, self.temperature, self.seed)
+    def decoding(self) -> DecodingConfig:
+        """How the language model decodes when it plans val (its samples seeded with the study's seed)."""
+        return DecodingConfig(
+            batch_size=self.plan_batch_size,
+            max_new_tokens=self.max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
+            samples=self.samples,
+            temperature=self.temperature,
+            seed=self.seed,
+        )
 
     def training_config(self) -> TrainingConfig | None:
         """The language model's training settings for one fraction's subset dataset (used whole)."""
@@ -294,8 +299,8 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     """Train (or resume) the language model on ``frames``, plan val resumably, evaluate."""
     from gptdriver.planners.lm import run as runs
     from gptdriver.planners.planning import plan_to_file
-    from gptdriver.planners.lm.run import load_language_planner
     from gptdriver.planners.lm.training import train_language_model
+    from gptdriver.planners.spec import load_language_planner
 
     run_dir = cell_dir / "run"
     predictions = cell_dir / PREDICTIONS_FILE
@@ -308,9 +313,7 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
         predictions.unlink(missing_ok=True)  # planned by an earlier (time-limited) state of the model
     trained = time.perf_counter()
     status = runs.read_run_config(run_dir).status
-    planner = load_language_planner(
-        run_dir, batch_size=config.plan_batch_size, max_new_tokens=config.max_new_tokens, sampling=config.sampling()
-    )
+    planner = load_language_planner(run_dir, config.decoding())
     to_plan = complete_future(val)  # evaluation scores only these; planning the rest would be wasted
     with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
         plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))

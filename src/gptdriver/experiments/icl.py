@@ -32,12 +32,15 @@ from gptdriver.experiments.common import WEIGHED, check_settings, file_name, pro
 from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exemplar_pairs, select_exemplars
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.partials import sweep_stale_partials_in
+from gptdriver.planners.lm.decoding import DEFAULT_MAX_NEW_TOKENS, DecodingConfig
+from gptdriver.planners.lm import run as run_dirs
+from gptdriver.planners.spec import EMBEDDED, HF_PREFIX, LANGUAGE_MODELS, OPENAI_PREFIX, load_spec_planner, parse_model_spec
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
 EXPERIMENT = "icl"
+MODEL_KINDS = LANGUAGE_MODELS  # --model and --finetuned: openai:MODEL, hf:PATH, a run directory, embedded
 ICL_FILE = "icl.jsonl"
-OPENAI_PREFIX = "openai:"
 EMBEDDED_WARNING = (
     "the embedded model is small and trained from scratch on planning answers alone: it has no in-context "
     "ability, so its in-context numbers show a model that cannot use exemplars (and prompts longer than its "
@@ -111,28 +114,19 @@ class ICLResult:
 
 
 def is_embedded_spec(spec: str) -> bool:
-    """Whether ``spec`` names the embedded model: ``embedded`` or a run directory trained from it."""
-    from gptdriver.planners.lm import run as runs
-
-    if spec == runs.EMBEDDED:
+    """Whether ``spec`` names the embedded model: ``embedded`` or a run directory trained from it
+    (False for anything else, even a spec that names nothing: the planner may come ready-made)."""
+    if spec == EMBEDDED:
         return True
     path = Path(spec)
-    return not spec.startswith((OPENAI_PREFIX, runs.HF_PREFIX)) and runs.is_run_dir(path) and runs.read_run_config(path).model == runs.EMBEDDED
+    return not spec.startswith((OPENAI_PREFIX, HF_PREFIX)) and run_dirs.is_run_dir(path) and run_dirs.read_run_config(path).model == EMBEDDED
 
 
 def language_planner(spec: str, config: ICLConfig, ledger: Path | None = None):
     """A LanguageModelPlanner for any model spec this experiment takes."""
-    if spec.startswith(OPENAI_PREFIX):
-        from gptdriver.language.prompts import PromptEncoder
-        from gptdriver.planners.lm.openai_backend import backend_from_spec
-        from gptdriver.planners.lm.planner import LanguageModelPlanner
-
-        backend = backend_from_spec(spec, base_url=config.base_url, ledger=ledger)
-        return LanguageModelPlanner(backend, PromptEncoder(), reasoning=True if config.reasoning is None else config.reasoning)
-    from gptdriver.planners.lm.run import load_language_planner
-
-    return load_language_planner(
-        spec, batch_size=config.batch_size, reasoning=config.reasoning, max_new_tokens=config.max_new_tokens
+    decoding = DecodingConfig(batch_size=config.batch_size, max_new_tokens=config.max_new_tokens or DEFAULT_MAX_NEW_TOKENS)
+    return load_spec_planner(
+        parse_model_spec(spec, MODEL_KINDS), decoding, reasoning=config.reasoning, base_url=config.base_url, ledger=ledger
     )
 
 

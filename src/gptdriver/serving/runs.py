@@ -7,6 +7,7 @@ from pathlib import Path
 from fastapi import FastAPI
 
 from gptdriver.planners.lm.backend import TextBackend
+from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.serving.app import create_app
 from gptdriver.serving.faults import FaultInjector
 
@@ -17,22 +18,22 @@ def app_for_run(
     faults: FaultInjector | None = None,
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
-    sampling=None,
+    decoding: DecodingConfig = DecodingConfig(),
     api_key: str | None = None,
 ) -> FastAPI:
-    """Load a language planner (a run directory, ``embedded`` or ``hf:PATH``) and serve it: chat
-    completions through its backend, ``/v1/plan`` through the planner, both batched. Clients see
-    a run directory's name as the model's.
+    """Load a local language planner (a model spec: a run directory, ``embedded`` or ``hf:PATH``)
+    and serve it: chat completions through its backend, ``/v1/plan`` through the planner, both
+    batched. Clients see a run directory's name as the model's.
 
-    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling`; every answer then
-    carries the median of its sampled trajectories. None decodes greedily.
+    decoding: how the model decodes; with ``decoding.samples`` K > 1 every answer carries the
+    median of K sampled trajectories.
     api_key: the bearer token clients must send (None: none needed).
     """
     from gptdriver.planners.lm.planner import LanguageModelPlanner
-    from gptdriver.planners.lm.run import load_language_planner
+    from gptdriver.planners.spec import load_language_planner
     from gptdriver.serving.context import local_prompt_budget
 
-    loaded = load_language_planner(spec, sampling=sampling)
+    loaded = load_language_planner(spec, decoding)
 
     def around(backend: TextBackend) -> LanguageModelPlanner:
         # The same prompts, parser and reasoning setting, answering through the batching backend.
@@ -48,7 +49,7 @@ def app_for_run(
         faults=faults,
         max_batch=max_batch,
         batch_wait_s=batch_wait_s,
-        samples=sampling.samples if sampling is not None else 1,
+        samples=decoding.samples,
         prompt_budget=local_prompt_budget(loaded.backend),
         api_key=api_key,
     )

@@ -5,13 +5,13 @@ tokenizer's chat template (:mod:`gptdriver.planners.lm.templates`), are sorted b
 decoded in batches (:mod:`gptdriver.planners.lm.generation`), greedily, with the trajectory
 constrained unless asked otherwise.
 
-With a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` of K samples, each answer
+With ``DecodingConfig.samples`` K > 1, each answer
 keeps its greedy reasoning and writes the coordinate-wise median of K sampled trajectories: the
 model's per-token choices are a mode, not an estimate of where the car will be, and a median of
 samples is a better estimate (on the shipped checkpoint, 16 samples at temperature 0.6 cut the
 average L2 by a tenth; see the checkpoint's README).
 
-With ``weigh_meta_actions`` (the default), an answer's greedy thoughts are followed by every likely
+With ``DecodingConfig.weigh_meta_actions`` (the default), an answer's greedy thoughts are followed by every likely
 meta action in turn, and the answer writes the mean of their trajectories weighted by the model's
 belief in each (:mod:`gptdriver.planners.lm.meta_mixture`).
 """
@@ -21,24 +21,22 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer
 from gptdriver.language.parser import parse_output
 from gptdriver.language.reasoning import typical_thoughts
 from gptdriver.planners.lm import meta_mixture
 from gptdriver.planners.lm.backend import ChatPrompt, Completion
+from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.generation import (
     DecodeStats,
     MetaActionWeighing,
     PrefixCache,
-    TrajectorySampling,
     WeighedAnswer,
     decode,
 )
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids, text_ids
 
-DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 # Below this size a model's operations are too small to split over CPU threads: decoding runs on
 # one (see gptdriver.planners.workers for why, and for using the other cores).
 SMALL_MODEL_PARAMETERS = 50_000_000
@@ -50,66 +48,29 @@ class LocalBackend:
 
     model, tokenizer: a ``transformers`` causal LM (in eval mode) and its tokenizer, which must have
         a chat template (see :func:`~gptdriver.planners.lm.templates.ensure_chat_template`).
-    batch_size: prompts decoded together.
-    constrained: force the trajectory's format (the text always parses); False lets the model write
-        freely until it ends its answer.
-    max_new_tokens: the budget of free tokens per answer.
-    sampling: sample the trajectory (the median of ``sampling.samples``); None: greedy.
+    decoding: every decoding setting (:class:`~gptdriver.planners.lm.decoding.DecodingConfig`),
+        kept whole as ``self.decoding``; its ``dtype`` is the loader's business, not this class's.
     decimals: of the trajectory's numbers, as the model was trained to write them
         (``PromptConfig.decimals``).
-    consistent_numbers: with constrained decoding, keep a number whose integer the model split
-        between two neighbours near their boundary (see :mod:`~gptdriver.planners.lm.constrained`).
-    median_numbers: with greedy constrained decoding, write each part of a number at the median of
-        the model's belief over its values rather than at its most likely token.
-    weigh_meta_actions: with constrained decoding and reasoning, write the mean of the trajectories
-        after each likely meta action, weighted by the model's belief in it (the text keeps the most
-        likely one); False follows the greedy meta action alone.
-    threads: torch CPU threads while decoding; None: one for models under
-        ``SMALL_MODEL_PARAMETERS``, torch's setting for larger ones (and on GPUs).
     """
 
     def __init__(
         self,
         model,
         tokenizer,
+        decoding: DecodingConfig = DecodingConfig(),
         *,
         name: str = "local",
-        batch_size: int = 32,
-        constrained: bool = True,
-        max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
-        sampling: TrajectorySampling | None = None,
         decimals: int = formatting.DECIMALS,
-        consistent_numbers: bool = True,
-        median_numbers: bool = True,
-        weigh_meta_actions: bool = True,
-        threads: int | None = None,
     ):
-        if batch_size < 1:
-            raise GptDriverError(f"batch size must be at least 1, got {batch_size}")
-        if max_new_tokens < 1:
-            raise GptDriverError(f"max new tokens must be at least 1, got {max_new_tokens}")
-        if threads is not None and threads < 1:
-            raise GptDriverError(f"threads must be at least 1, got {threads}")
-        if sampling is not None and not constrained:
-            raise GptDriverError("sampled trajectories need constrained decoding")
-        if weigh_meta_actions and sampling is not None and sampling.reasoning:
-            raise GptDriverError(
-                "sampled reasoning and weighed meta actions both span the meta actions; choose one "
-                "(weighing is on by default: turn it off to sample the reasoning)"
-            )
         self.name = name
         self.model = model
         self.tokenizer = tokenizer
-        self.batch_size = batch_size
-        self.constrained = constrained
-        self.max_new_tokens = max_new_tokens
-        self.sampling = sampling
+        self.decoding = decoding
+        self.sampling = decoding.sampling()
         self.decimals = decimals
-        self.consistent_numbers = consistent_numbers
-        self.median_numbers = median_numbers
-        self.weigh_meta_actions = weigh_meta_actions
-        self.threads = threads
-        if threads is None and model.device.type == "cpu" and sum(p.numel() for p in model.parameters()) < SMALL_MODEL_PARAMETERS:
+        self.threads = decoding.threads
+        if self.threads is None and model.device.type == "cpu" and sum(p.numel() for p in model.parameters()) < SMALL_MODEL_PARAMETERS:
             self.threads = 1
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
@@ -131,6 +92,10 @@ class LocalBackend:
 
             self._grammar = TrajectoryGrammar(self.tokenizer, decimals=self.decimals)
         return self._grammar
+
+    @property
+    def constrained(self) -> bool:
+        return self.decoding.constrained
 
     def weights_changed(self) -> None:
         """Forget the cached prompt prefix (its keys and values came from the old weights)."""
@@ -169,8 +134,8 @@ class LocalBackend:
             torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
-                for start in range(0, len(runnable), self.batch_size):
-                    batch = runnable[start : start + self.batch_size]
+                for start in range(0, len(runnable), self.decoding.batch_size):
+                    batch = runnable[start : start + self.decoding.batch_size]
                     started = time.perf_counter()
                     budget = min(budgets[i] for i in batch)
                     answers = self._answers([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
@@ -188,13 +153,13 @@ class LocalBackend:
         """The free-token budget a prompt of this length leaves (below 1: it does not fit)."""
         limit = self.max_positions()
         if limit is None:
-            return self.max_new_tokens
+            return self.decoding.max_new_tokens
         room = limit - prompt_tokens - (TRAJECTORY_ROOM if self.constrained else 0)
-        return min(self.max_new_tokens, room)
+        return min(self.decoding.max_new_tokens, room)
 
     def _answers(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[tuple[str, int]]:
         """Per prompt of the batch, its answer's text and the tokens the decoder wrote for it."""
-        weighing = MetaActionWeighing() if self.weigh_meta_actions and reasoning and self.constrained else None
+        weighing = MetaActionWeighing() if self.decoding.weighs_meta_actions and reasoning and self.constrained else None
         answers, stats = decode(
             self.model,
             self.tokenizer,
@@ -205,8 +170,8 @@ class LocalBackend:
             prefix=self._shared_prefix(batch, systems),
             prefix_cache=self._prefix_cache,
             sampling=self.sampling,
-            consistent_numbers=self.consistent_numbers,
-            median_numbers=self.median_numbers,
+            consistent_numbers=self.decoding.consistent_numbers,
+            median_numbers=self.decoding.median_numbers,
             weighing=weighing,
             proposals=self._typical_answers if reasoning else (),
         )

@@ -40,7 +40,7 @@ from gptdriver.planners.lm.ledger import Ledger, LedgerEntry, LedgerSummary, Pri
 
 log = logging.getLogger(__name__)
 
-OPENAI_SPEC_PREFIX = "openai:"
+OPENAI_PREFIX = "openai:"
 API_KEY_VARIABLE = "OPENAI_API_KEY"
 # Local OpenAI-compatible servers ignore the key, but the SDK insists on one.
 PLACEHOLDER_KEY = "no-key-needed"
@@ -192,7 +192,7 @@ class OpenAIBackend:
             raise GptDriverError(f"timeout must be positive, got {timeout}")
         self._key = resolve_api_key(base_url)
         self.model = model
-        self.name = f"{OPENAI_SPEC_PREFIX}{model}"
+        self.name = f"{OPENAI_PREFIX}{model}"
         self.base_url = base_url
         self.max_concurrency = max_concurrency
         self.timeout = timeout
@@ -338,6 +338,6 @@ def backend_from_spec(spec: str, **options: Any) -> TextBackend:
     max_retries, timeout, temperature, max_tokens, price_in, price_out, ledger, ...); those set to
     None are left at their defaults, so a CLI can pass its options through unchanged.
     """
-    if not spec.startswith(OPENAI_SPEC_PREFIX) or not spec[len(OPENAI_SPEC_PREFIX) :]:
+    if not spec.startswith(OPENAI_PREFIX) or not spec[len(OPENAI_PREFIX) :]:
         raise GptDriverError(f"model spec {spec!r}: expected openai:MODEL, e.g. openai:gpt-4o-mini")
-    return OpenAIBackend(spec[len(OPENAI_SPEC_PREFIX) :], **{k: v for k, v in options.items() if v is not None})
+    return OpenAIBackend(spec[len(OPENAI_PREFIX) :], **{k: v for k, v in options.items() if v is not None})

@@ -92,8 +92,10 @@ class LanguageModelPlanner(Planner):
         return constant_velocity_rollout(observation.ego)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, **options) -> "LanguageModelPlanner":
-        """Load a run directory made by ``gptdriver train`` (see :mod:`gptdriver.planners.lm.run`)."""
-        from gptdriver.planners.lm.run import load_language_planner
+    def from_pretrained(cls, directory: str | Path, decoding=None) -> "LanguageModelPlanner":
+        """Load a run directory made by ``gptdriver train`` (what the planner registry calls); see
+        :func:`gptdriver.planners.spec.load_language_planner`, the loader of every local model spec."""
+        from gptdriver.planners.lm.decoding import DecodingConfig
+        from gptdriver.planners.spec import load_language_planner
 
-        return load_language_planner(directory, **options)
+        return load_language_planner(directory, decoding or DecodingConfig())

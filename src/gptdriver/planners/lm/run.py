@@ -11,9 +11,9 @@ Layout::
       logs/          TensorBoard logs
       metrics.json   training metrics: losses, validation L2, tokens per second, parameters
 
-Model specs (``--model``): ``RUN`` (a run directory), ``hf:PATH`` (a local causal-LM directory or a
-hub id, untrained for planning; the base for training) and ``embedded`` (training: a new embedded
-model; planning: the packaged checkpoint ``gptdriver/checkpoints/embedded/`` when installed).
+A run's ``model`` is ``embedded`` or ``hf:PATH`` (the base it was trained from). Model specs in
+general (``--model``, ``--planner``) are read by :mod:`gptdriver.planners.spec`, which loads runs
+with the functions here.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ from pathlib import Path
 from gptdriver import __version__
 from gptdriver import safejson
 from gptdriver.errors import GptDriverError
-from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.prompts import PromptConfig
+from gptdriver.planners.lm.decoding import DTYPES
 
 PLANNER_NAME = "language-model"
 RUN_FORMAT = 1
@@ -150,26 +151,16 @@ def hf_path(spec: str) -> str:
     return path
 
 
-def resolve_run_spec(spec: str | Path) -> Path | str:
-    """A run directory for ``RUN`` or ``embedded``; the ``hf:`` PATH for a Hugging Face model."""
-    text = str(spec)
-    if text.startswith(HF_PREFIX):
-        return hf_path(text)
-    if text == EMBEDDED:
-        packaged = packaged_embedded_dir()
-        if not is_run_dir(packaged):
-            raise GptDriverError(
-                "no packaged embedded checkpoint is installed (gptdriver/checkpoints/embedded/); train one first: "
-                "'gptdriver train --data DIR --model embedded --out RUN', then plan with '--model RUN'"
-            )
-        return packaged
-    path = Path(text)
-    if not path.exists():
-        raise GptDriverError(f"{path}: no such run directory (or use 'hf:PATH' for a Hugging Face model)")
-    return path
+def configure_torch(threads: int | None = None) -> None:
+    """Before a command trains or plans: torch's CPU threads (None: torch's choice), and no
+    transformers progress bars (gptdriver shows its own)."""
+    from transformers.utils import logging as hf_logging
 
+    if threads is not None:
+        import torch
 
-DTYPES = ("auto", "float32", "bfloat16")
+        torch.set_num_threads(threads)
+    hf_logging.disable_progress_bar()
 
 
 def default_device() -> str:
@@ -242,77 +233,3 @@ def load_run_model(run_dir: Path, config: RunConfig, device: str | None = None, 
     except (OSError, ValueError) as exc:
         raise GptDriverError(f"{model_dir}: cannot load the run's model ({exc})") from None
     return _placed(model, device, dtype), tokenizer
-
-
-def load_language_planner(
-    spec: str | Path,
-    *,
-    batch_size: int = 32,
-    constrained: bool = True,
-    reasoning: bool | None = None,
-    max_new_tokens: int | None = None,
-    device: str | None = None,
-    dtype: str = "auto",
-    sampling=None,
-    consistent_numbers: bool = True,
-    median_numbers: bool = True,
-    weigh_meta_actions: bool | None = None,
-    threads: int | None = None,
-):
-    """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a run directory,
-    ``hf:PATH`` or ``embedded`` (see the module docstring).
-
-    reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
-    sampling: a :class:`~gptdriver.planners.lm.generation.TrajectorySampling` (the median of
-    sampled trajectories); None decodes greedily.
-    consistent_numbers, median_numbers, weigh_meta_actions: see
-    :class:`~gptdriver.planners.lm.local_backend.LocalBackend`; weigh_meta_actions None weighs them
-    unless the sampling samples the reasoning (the two are alternatives).
-    threads: torch CPU threads while decoding (see :class:`~gptdriver.planners.lm.local_backend.LocalBackend`).
-    device: ``cuda`` when available, else ``cpu``; dtype: ``auto`` (bfloat16 where the hardware
-    makes it fast), ``float32`` or ``bfloat16``.
-    """
-    from gptdriver.planners.lm.local_backend import DEFAULT_MAX_NEW_TOKENS, LocalBackend
-    from gptdriver.planners.lm.planner import LanguageModelPlanner
-
-    target = resolve_run_spec(spec)
-    if isinstance(target, Path):
-        config = read_run_config(target)
-        model, tokenizer = load_run_model(target, config, device, dtype)
-        encoder = PromptEncoder(config.prompt_config(target))
-        trained_reasoning, name, run_dir = config.reasoning, f"local:{target.name}", target
-    else:
-        model, tokenizer = load_hf_model(target, device, dtype)
-        encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, f"hf:{target}", None
-    backend = LocalBackend(
-        model,
-        tokenizer,
-        name=name,
-        batch_size=batch_size,
-        constrained=constrained,
-        max_new_tokens=max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
-        sampling=sampling,
-        decimals=encoder.config.decimals,
-        consistent_numbers=consistent_numbers,
-        median_numbers=median_numbers,
-        weigh_meta_actions=not (sampling is not None and sampling.reasoning) if weigh_meta_actions is None else weigh_meta_actions,
-        threads=threads,
-    )
-    return LanguageModelPlanner(
-        backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir
-    )
-
-
-def language_planner_loader(spec: str | Path, **options):
-    """A picklable function that loads :func:`load_language_planner` ``(spec, **options)``
-    quietly: what a planning worker process calls (see :mod:`gptdriver.planners.workers`)."""
-    from functools import partial
-
-    return partial(_load_quietly, spec, options)
-
-
-def _load_quietly(spec, options):
-    from transformers.utils import logging as hf_logging
-
-    hf_logging.disable_progress_bar()  # one bar per worker would garble the planning bar
-    return load_language_planner(spec, **options)

@@ -680,14 +680,13 @@ def _trainer(
             metrics = super().evaluate(*args, **kwargs)
             if l2_frames and self.is_world_process_zero():
                 if planner is None:
+                    from gptdriver.planners.lm.decoding import DecodingConfig
                     from gptdriver.planners.lm.local_backend import LocalBackend
                     from gptdriver.planners.lm.planner import LanguageModelPlanner
 
                     unwrapped = self.accelerator.unwrap_model(self.model)
-                    backend = LocalBackend(
-                        unwrapped, tokenizer, batch_size=len(l2_frames), max_new_tokens=budget,
-                        decimals=encoder.config.decimals,
-                    )
+                    decoding = DecodingConfig(batch_size=len(l2_frames), max_new_tokens=budget)
+                    backend = LocalBackend(unwrapped, tokenizer, decoding, decimals=encoder.config.decimals)
                     planner = LanguageModelPlanner(backend, encoder, reasoning=config.reasoning)
                 extra = {"eval_l2": validation_l2(planner, l2_frames)}
                 self.log(extra)

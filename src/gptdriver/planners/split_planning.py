@@ -1,0 +1,133 @@
+"""Plan a dataset split with a language model into a predictions file: the ``plan`` command's work.
+
+The model is a spec (:mod:`gptdriver.planners.spec`). A local model decodes with a
+:class:`~gptdriver.planners.lm.decoding.DecodingConfig`, in this process or, on a CPU with
+enough batches, in a :class:`~gptdriver.planners.workers.PlannerPool` of processes that each hold
+a copy; an ``openai:`` model answers through its API, with a ledger beside the predictions
+(``OUT.ledger.jsonl``) so that a rerun never pays twice. The file is resumable either way
+(:func:`~gptdriver.planners.planning.plan_to_file`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from gptdriver.errors import GptDriverError
+from gptdriver.frames.types import Frame
+from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.spec import ModelSpec, language_planner_loader, load_spec_planner
+
+
+def planned_frames(data: str | Path, split: str, *, limit: int | None = None, sample: int | None = None) -> list[Frame]:
+    """The frames of ``split`` to plan: the first ``limit``, or an even spread of ``sample``
+    (the frames ``evaluate --sample`` scores), or all."""
+    from gptdriver.dataset import even_spread, load_dataset
+
+    if limit is not None and sample is not None:
+        raise GptDriverError("choose --limit (the first N frames) or --sample (an even spread of N), not both")
+    frames = load_dataset(data).split(split)[:limit]
+    if sample is not None:
+        frames = even_spread(frames, sample)
+    if not frames:
+        raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
+    return frames
+
+
+@dataclass
+class SplitPlanning:
+    """What a planning run did. outcome: the :class:`~gptdriver.planners.planning.PlanningOutcome`;
+    out: the predictions file; valid: plans of this run that parsed; decoding: None for an ``openai:`` model."""
+
+    planner: object
+    outcome: object
+    out: Path
+    valid: int
+    seconds: float
+    decoding: DecodingConfig | None
+
+    def summary(self) -> str:
+        """One line: what was planned, how fast, and how the model decoded."""
+        planned, decoding = self.outcome.planned, self.decoding
+        rate = f", {planned / self.seconds:.1f} plans/s" if planned else ""
+        retried = f"; {self.outcome.retried} of them retried after failing in transit" if self.outcome.retried else ""
+        local_constrained = decoding is not None and decoding.constrained
+        stats = self.planner.backend.stats if decoding is not None else None
+        parts = [
+            f"planned {planned} frames ({self.valid} valid{retried}){rate}; {self.outcome.skipped} already in "
+            f"{self.out}; reasoning {'on' if self.planner.reasoning else 'off'}, "
+            f"constrained {'on' if local_constrained else 'off'}"
+        ]
+        if local_constrained and decoding.consistent_numbers:
+            parts.append(f", {stats.windowed_numbers} numbers kept near a boundary")
+        if local_constrained and decoding.weighs_meta_actions and self.planner.reasoning:
+            parts.append(f", {stats.weighed_answers} answers weighed over several meta actions")
+        if local_constrained and decoding.median_numbers and decoding.samples == 1:
+            parts.append(", numbers at the median of the model's belief")
+        if decoding is not None and decoding.samples > 1:
+            parts.append(f", median of {decoding.samples} sampled trajectories at temperature {decoding.temperature}")
+            if decoding.sample_reasoning:
+                parts.append(" (reasoning sampled too)")
+        return "".join(parts)
+
+    def usage(self) -> str | None:
+        """An ``openai:`` model's tokens and cost, None for a local one."""
+        return None if self.decoding is not None else self.planner.backend.usage_summary().line()
+
+
+def plan_split(
+    spec: ModelSpec,
+    frames: Sequence[Frame],
+    out: Path,
+    decoding: DecodingConfig = DecodingConfig(),
+    *,
+    reasoning: bool | None = None,
+    workers: int | None = None,
+    base_url: str | None = None,
+    concurrency: int | None = None,
+    retry_failed: bool = True,
+    on_batch: Callable[[list], None] | None = None,
+) -> SplitPlanning:
+    """Plan ``frames`` with the model ``spec`` names into ``out`` (resumably).
+
+    workers: planning processes for a local model (None: one per CPU core when there are enough
+    batches; see :func:`~gptdriver.planners.workers.default_workers`). base_url, concurrency: an
+    ``openai:`` model's server and requests in flight. on_batch: called with each batch of new plans.
+    """
+    from gptdriver.planners.planning import plan_to_file
+    from gptdriver.planners.workers import PlannerPool, default_workers
+
+    out = Path(out)
+    ledger = out.with_suffix(".ledger.jsonl") if spec.is_openai else None
+    # Loaded here even when workers plan: it checks the model and names its settings before they start.
+    planner = load_spec_planner(
+        spec, decoding, reasoning=reasoning, base_url=base_url, concurrency=concurrency, ledger=ledger
+    )
+    pool = None
+    if not spec.is_openai:
+        workers = workers or default_workers(planner.backend.model.device.type, len(frames), decoding.batch_size)
+        if workers > 1:
+            loader = language_planner_loader(spec, decoding, reasoning=reasoning)
+            pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
+    valid = 0
+
+    def counted(plans: list) -> None:
+        nonlocal valid
+        valid += sum(plan.valid for plan in plans)
+        if on_batch is not None:
+            on_batch(plans)
+
+    started = time.perf_counter()
+    try:
+        outcome = plan_to_file(
+            pool or planner, frames, out, batch_size=decoding.batch_size * (pool.workers if pool else 1),
+            retry_failed=retry_failed, on_batch=counted,
+        )
+    finally:
+        if pool is not None:
+            pool.close()
+    if pool is not None:
+        planner.backend.stats = pool.stats
+    return SplitPlanning(planner, outcome, out, valid, time.perf_counter() - started, None if spec.is_openai else decoding)

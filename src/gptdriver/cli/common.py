@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.prompts import PromptConfig
 from gptdriver.planners.lm.decoding import DecodingConfig
 
 console = Console()
@@ -60,46 +60,57 @@ SPLIT_ALL = typer.Option(None, "--split", help="Look in this split only (default
 
 # --- prompts: the options of PromptConfig (each named as its field) ------------------------------
 
-SYSTEM_PROMPT = typer.Option(PromptConfig.system_prompt_path, "--system-prompt", help="A text file that replaces the system message.")
+SYSTEM_PROMPT = typer.Option(
+    PromptConfig.system_prompt_path, "--system-prompt", help="A text file that replaces the system message."
+)
 SYSTEM_VARIANT = typer.Option(
-    PromptConfig.system_variant, "--system-variant", help="full: role, coordinates, inputs, task and output; short: role and output."
+    PromptConfig.system_variant,
+    "--system-variant",
+    help="full: role, coordinates, inputs, task and output; short: role and output.",
 )
 PERCEPTION_RANGE = typer.Option(
-    PromptConfig.perception_range_m, "--perception-range",
+    PromptConfig.perception_range_m,
+    "--perception-range",
     help="Leave out objects with any coordinate beyond this many metres (now or predicted).",
 )
 FULL_PREDICTION = typer.Option(
-    PromptConfig.full_prediction, "--full-prediction", help="List all 6 predicted positions of each object, not only where it ends up."
+    PromptConfig.full_prediction,
+    "--full-prediction",
+    help="List all 6 predicted positions of each object, not only where it ends up.",
 )
 MOTION_HINT = typer.Option(
-    PromptConfig.motion_hint, "--motion-hint", help="Add the ego's constant-velocity rollout to the prompt (not in the paper)."
+    PromptConfig.motion_hint,
+    "--motion-hint",
+    help="Add the ego's constant-velocity rollout to the prompt (not in the paper).",
 )
 MAP = typer.Option(
-    PromptConfig.map_section, "--map",
+    PromptConfig.map_section,
+    "--map",
     help="Add the map section: the route's lane-following rollout and the adjacent lanes' offsets (not in the paper).",
 )
 MEMORY = typer.Option(
-    PromptConfig.memory_k, "--memory", min=0, help="Add the K past scenes of the dataset's train split most similar by "
-    "ego status (never the frame's own scene) and what the human drove in each (Agent-Driver's memory; not in the paper).",
+    PromptConfig.memory_k,
+    "--memory",
+    min=0,
+    help="Add the K past scenes of the dataset's train split most similar by ego status (never the frame's own "
+    "scene) and what the human drove in each (Agent-Driver's memory; not in the paper).",
 )
-NO_REASONING = typer.Option(False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action.")
-
-
-def prompt_encoder(config: PromptConfig, dataset=None) -> PromptEncoder:
-    """The encoder of ``config``; with ``memory_k`` it remembers ``dataset``'s train split."""
-    if not config.memory_k:
-        return PromptEncoder(config)
-    from gptdriver.planners.memory import ExperienceMemory
-
-    return PromptEncoder(config, ExperienceMemory.build(dataset.split("train")).experiences)
+NO_REASONING = typer.Option(
+    False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
+)
 
 
 # --- decoding: the options of DecodingConfig ------------------------------------------------------
 
 SAMPLES = typer.Option(
-    DecodingConfig.samples, "--samples", min=1, help="Local language models: plan with the coordinate-wise median of "
-    "this many sampled trajectories (the reasoning stays greedy; 1: greedy decoding)."
+    DecodingConfig.samples,
+    "--samples",
+    min=1,
+    help="Local language models: plan with the coordinate-wise median of "
+    "this many sampled trajectories (the reasoning stays greedy; 1: greedy decoding).",
 )
 TEMPERATURE = typer.Option(
-    DecodingConfig.temperature, "--temperature", help="Sampling temperature for --samples (0.6 scored best of those measured)."
+    DecodingConfig.temperature,
+    "--temperature",
+    help="Sampling temperature for --samples (0.6 scored best of those measured).",
 )

@@ -35,16 +35,22 @@ def simulate(
         None, "--vehicles", help="Traffic vehicles at the start (highway 50, merge 30, roundabout 20, intersection 15)."
     ),
     density: float | None = typer.Option(
-        None, "--density", help="highway-env vehicles_density (highway, default 1.5) or spawn-rate multiplier (intersection, 1.0)."
+        None,
+        "--density",
+        help="highway-env vehicles_density (highway, default 1.5) or spawn-rate multiplier (intersection, 1.0).",
     ),
     duration: float | None = typer.Option(
-        None, "--duration", help="Seconds per scene (highway 40, others 20); scenes end early when the ego leaves the map."
+        None,
+        "--duration",
+        help="Seconds per scene (highway 40, others 20); scenes end early when the ego leaves the map.",
     ),
     simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Physics rate in Hz, a multiple of 2."),
     prediction: str = typer.Option(
         "constant-velocity", "--prediction", help="Objects' predicted futures: constant-velocity or noisy-gt."
     ),
-    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt: position error, m per s of horizon."),
+    prediction_noise: float = typer.Option(
+        0.3, "--prediction-noise", help="noisy-gt: position error, m per s of horizon."
+    ),
     miss_rate: float = typer.Option(0.05, "--miss-rate", help="noisy-gt: share of objects with no prediction."),
     val_fraction: float = typer.Option(0.2, "--val-fraction", help="Share of scenes in the val split."),
     workers: int | None = typer.Option(None, "--workers", help="Parallel processes (default min(2, CPUs))."),
@@ -94,7 +100,9 @@ def kinematics(
     min_acceleration: float = typer.Option(-5.0, "--min-acceleration", help="Hardest braking drawn, m/s^2."),
     max_acceleration: float = typer.Option(3.0, "--max-acceleration", help="Hardest acceleration drawn, m/s^2."),
     max_yaw_rate: float = typer.Option(
-        0.5, "--max-yaw-rate", help="Largest |yaw rate| drawn, rad/s; capped so lateral acceleration stays under 4 m/s^2."
+        0.5,
+        "--max-yaw-rate",
+        help="Largest |yaw rate| drawn, rad/s; capped so lateral acceleration stays under 4 m/s^2.",
     ),
     straight_fraction: float = typer.Option(0.5, "--straight-fraction", help="Share of frames with yaw rate 0."),
     val_fraction: float = typer.Option(0.05, "--val-fraction", help="Share of frames in the val split."),
@@ -127,18 +135,31 @@ def kinematics(
 
 def import_commonroad(
     paths: list[Path] = typer.Argument(
-        ..., help="CommonRoad scenario files (.xml or .xml.gz) or directories holding them, e.g. shared/data/ngsim/us101."
+        ...,
+        help="CommonRoad scenario files (.xml or .xml.gz) or directories holding them, e.g. shared/data/ngsim/us101.",
     ),
     out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
-    radius: float = typer.Option(50.0, "--radius", help="Other vehicles within this many metres become the ego's objects."),
-    min_speed: float = typer.Option(0.0, "--min-speed", help="Skip egos slower than this (m/s), e.g. 1 to drop standstills."),
-    prediction: str = typer.Option(
-        "noisy-gt", "--prediction", help="Objects' predicted futures: noisy-gt (recorded future plus error) or constant-velocity."
+    radius: float = typer.Option(
+        50.0, "--radius", help="Other vehicles within this many metres become the ego's objects."
     ),
-    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."),
-    prediction_miss_rate: float = typer.Option(0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."),
+    min_speed: float = typer.Option(
+        0.0, "--min-speed", help="Skip egos slower than this (m/s), e.g. 1 to drop standstills."
+    ),
+    prediction: str = typer.Option(
+        "noisy-gt",
+        "--prediction",
+        help="Objects' predicted futures: noisy-gt (recorded future plus error) or constant-velocity.",
+    ),
+    prediction_noise: float = typer.Option(
+        0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."
+    ),
+    prediction_miss_rate: float = typer.Option(
+        0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed for the predictions and the split."),
-    val_fraction: float = typer.Option(0.2, "--val-fraction", help="Most share of frames in val (whole recording groups go there)."),
+    val_fraction: float = typer.Option(
+        0.2, "--val-fraction", help="Most share of frames in val (whole recording groups go there)."
+    ),
     workers: int = typer.Option(2, "--workers", help="Processes reading files (1: read in this process)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
 ) -> None:
@@ -166,7 +187,11 @@ def import_commonroad(
     stats = import_commonroad(paths, out, config, overwrite=overwrite, progress=True).stats
     if stats["files_without_trajectories"]:
         names = ", ".join(stats["files_without_trajectories"])
-        console.print(f"no trajectories (no frames) in {len(stats['files_without_trajectories'])} files: {names}", highlight=False, markup=False)
+        console.print(
+            f"no trajectories (no frames) in {len(stats['files_without_trajectories'])} files: {names}",
+            highlight=False,
+            markup=False,
+        )
     objects = stats["objects_per_frame"]
     console.print(
         f"{stats['files']} files, {stats['tracks']} tracks of {stats['distinct_vehicles']} distinct vehicles; "
@@ -185,7 +210,9 @@ def import_commonroad(
 
 
 def import_nuscenes(
-    dataroot: Path = typer.Option(..., "--dataroot", help="The nuScenes folder: holds VERSION/ (the tables) and maps/."),
+    dataroot: Path = typer.Option(
+        ..., "--dataroot", help="The nuScenes folder: holds VERSION/ (the tables) and maps/."
+    ),
     version: str = typer.Option("v1.0-mini", "--version", help="v1.0-mini, v1.0-trainval or v1.0-test."),
     out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
     cache_out: Path | None = typer.Option(
@@ -195,10 +222,16 @@ def import_nuscenes(
         None, "--can-bus", help="Folder holding the CAN bus expansion's can_bus/ (default: --dataroot); optional."
     ),
     prediction: str = typer.Option(
-        "noisy-gt", "--prediction", help="Objects' predicted futures: noisy-gt (annotated future plus error) or constant-velocity."
+        "noisy-gt",
+        "--prediction",
+        help="Objects' predicted futures: noisy-gt (annotated future plus error) or constant-velocity.",
     ),
-    prediction_noise: float = typer.Option(0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."),
-    prediction_miss_rate: float = typer.Option(0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."),
+    prediction_noise: float = typer.Option(
+        0.3, "--prediction-noise", help="noisy-gt position error, metres per second of horizon."
+    ),
+    prediction_miss_rate: float = typer.Option(
+        0.05, "--prediction-miss-rate", help="noisy-gt share of objects without a prediction."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed for the predictions."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
 ) -> None:
@@ -223,7 +256,11 @@ def import_nuscenes(
     )
     stats = import_nuscenes(config, out, cache_out=cache_out, overwrite=overwrite, progress=True).stats
     if stats["scenes_outside_splits"]:
-        console.print(f"skipped {len(stats['scenes_outside_splits'])} scenes outside the official splits", highlight=False, markup=False)
+        console.print(
+            f"skipped {len(stats['scenes_outside_splits'])} scenes outside the official splits",
+            highlight=False,
+            markup=False,
+        )
     console.print(
         f"wrote {stats['frames']} frames of {stats['scenes']} scenes to {out} "
         f"({stats['frames_with_full_future']} with all 6 future steps, {stats['frames_with_can_bus']} with CAN bus data); "
@@ -236,11 +273,15 @@ def import_nuscenes(
 
 
 def import_gptdriver_cache(
-    pkl: Path = typer.Option(..., "--pkl", help="GPT-Driver's cached_nuscenes_info.pkl: {sample token: dict of arrays}."),
+    pkl: Path = typer.Option(
+        ..., "--pkl", help="GPT-Driver's cached_nuscenes_info.pkl: {sample token: dict of arrays}."
+    ),
     split: Path = typer.Option(..., "--split", help='GPT-Driver\'s split.json: {"train": [tokens], "val": [tokens]}.'),
     out: Path = typer.Option(..., "--out", help="Dataset directory to write."),
     scene_map: Path | None = typer.Option(
-        None, "--scene-map", help="JSON {token: scene name} to group frames by scene (default: each token is its own scene)."
+        None,
+        "--scene-map",
+        help="JSON {token: scene name} to group frames by scene (default: each token is its own scene).",
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
 ) -> None:

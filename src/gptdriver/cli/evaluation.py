@@ -25,13 +25,17 @@ from gptdriver.reports.scoring import ScoredFrames, read_plans_for, score_predic
 def _scored_frames(data: Path, split: str, sample: int | None) -> ScoredFrames:
     scored = split_frames(data, split, sample)
     if scored.left_out:
-        say(f"scoring an even spread of {len(scored.frames)} of the {scored.split_size} frames of split {split!r} (--sample)")
+        say(
+            f"scoring an even spread of {len(scored.frames)} of the {scored.split_size} frames of split {split!r} (--sample)"
+        )
     return scored
 
 
 def evaluate(
     data: Path = typer.Option(..., "--data", help="Dataset directory with the ground truth."),
-    pred: Path = typer.Option(..., "--pred", help="Predictions: JSON lines (.jsonl, as planners write) or GPT-Driver's .pkl."),
+    pred: Path = typer.Option(
+        ..., "--pred", help="Predictions: JSON lines (.jsonl, as planners write) or GPT-Driver's .pkl."
+    ),
     split: str = typer.Option("val", "--split", help="Split to evaluate ('all' for every frame)."),
     convention: str = typer.Option("uniad", "--convention", help=CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=COLLISION_HELP),
@@ -49,7 +53,9 @@ def evaluate(
     from gptdriver.reports.report import write_json
     from gptdriver.reports.tables import result_tables
 
-    result = score_predictions(_scored_frames(data, split, sample), pred, convention=convention, collision=collision, snap_below_m=snap_small)
+    result = score_predictions(
+        _scored_frames(data, split, sample), pred, convention=convention, collision=collision, snap_below_m=snap_small
+    )
     for table in result_tables(result):
         console.print(table)
     if result.unmatched_predictions:
@@ -65,8 +71,12 @@ def evaluate(
 
 def report(
     data: Path = typer.Option(..., "--data", help="Dataset directory with the ground truth."),
-    pred: list[Path] = typer.Option(..., "--pred", help="A predictions file per planner (.jsonl or .pkl); repeat the option."),
-    name: list[str] = typer.Option([], "--name", help="Planner names, one per --pred in order (default: the file names)."),
+    pred: list[Path] = typer.Option(
+        ..., "--pred", help="A predictions file per planner (.jsonl or .pkl); repeat the option."
+    ),
+    name: list[str] = typer.Option(
+        [], "--name", help="Planner names, one per --pred in order (default: the file names)."
+    ),
     split: str = typer.Option("val", "--split", help="Split to evaluate ('all' for every frame)."),
     convention: str = typer.Option("uniad", "--convention", help=CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=COLLISION_HELP),
@@ -125,7 +135,9 @@ def viz(
     token: str | None = TOKEN,
     index: int | None = INDEX,
     auto: int | None = typer.Option(
-        None, "--auto", help="Draw the N most telling frames: notable objects, turns, invalid outputs, collisions, largest errors."
+        None,
+        "--auto",
+        help="Draw the N most telling frames: notable objects, turns, invalid outputs, collisions, largest errors.",
     ),
     split: str | None = SPLIT_ALL,
 ) -> None:

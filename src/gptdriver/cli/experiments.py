@@ -10,9 +10,15 @@ from gptdriver.cli.common import COLLISION_HELP, CONVENTION_HELP, SAMPLES, TEMPE
 
 
 def few_shot(
-    data: Path = typer.Option(..., "--data", help="Dataset directory; methods train on shares of its train split, plan its val split."),
-    out: Path = typer.Option(..., "--out", help="Experiment directory; rerunning into it resumes (finished cells are kept)."),
-    fractions: str = typer.Option("0.01,0.1,0.5,1.0", "--fractions", help="Shares of the train scenes, comma-separated, each in (0, 1]."),
+    data: Path = typer.Option(
+        ..., "--data", help="Dataset directory; methods train on shares of its train split, plan its val split."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", help="Experiment directory; rerunning into it resumes (finished cells are kept)."
+    ),
+    fractions: str = typer.Option(
+        "0.01,0.1,0.5,1.0", "--fractions", help="Shares of the train scenes, comma-separated, each in (0, 1]."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the scene samples and of every method's training."),
     model: str = typer.Option(
         "embedded", "--model", help="The language model to fine-tune: 'embedded', hf:PATH, or 'none' (baselines only)."
@@ -25,22 +31,38 @@ def few_shot(
         None, "--max-minutes-per-run", help="Stop each language-model training after this long (a rerun continues it)."
     ),
     fit_to_time: bool = typer.Option(
-        False, "--fit-to-time", help="Fit each language-model training's schedule to --max-minutes-per-run, so it ends "
-        "annealed at its deadline (as train --fit-to-time)."
+        False,
+        "--fit-to-time",
+        help="Fit each language-model training's schedule to --max-minutes-per-run, so it ends "
+        "annealed at its deadline (as train --fit-to-time).",
     ),
     baselines: str | None = typer.Option(
-        None, "--baselines", help="Baselines to include, comma-separated (default: all; analytic ones are reference rows)."
+        None,
+        "--baselines",
+        help="Baselines to include, comma-separated (default: all; analytic ones are reference rows).",
     ),
-    mlp_epochs: int | None = typer.Option(None, "--mlp-epochs", min=1, help="Most epochs of the MLP baselines (default 200, early stopping)."),
-    reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Language-model targets with thoughts and meta action, or the trajectory alone."),
+    mlp_epochs: int | None = typer.Option(
+        None, "--mlp-epochs", min=1, help="Most epochs of the MLP baselines (default 200, early stopping)."
+    ),
+    reasoning: bool = typer.Option(
+        True,
+        "--reasoning/--no-reasoning",
+        help="Language-model targets with thoughts and meta action, or the trajectory alone.",
+    ),
     batch_size: int = typer.Option(8, "--batch-size", min=1, help="Language-model training examples per step."),
-    plan_batch_size: int = typer.Option(32, "--plan-batch-size", min=1, help="Frames the language model plans together."),
-    max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Language-model free-text budget per answer (default 384)."),
+    plan_batch_size: int = typer.Option(
+        32, "--plan-batch-size", min=1, help="Frames the language model plans together."
+    ),
+    max_new_tokens: int | None = typer.Option(
+        None, "--max-new-tokens", min=1, help="Language-model free-text budget per answer (default 384)."
+    ),
     convention: str = typer.Option("uniad", "--convention", help=CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=COLLISION_HELP),
     samples: int = SAMPLES,
     temperature: float = TEMPERATURE,
-    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."
+    ),
 ) -> None:
     """The paper's few-shot study (Table 2): the language model and the baselines trained on the same shares of the data.
 
@@ -66,7 +88,11 @@ def few_shot(
         start = embedded_start(from_scratch) if model == "embedded" else None
         # eval_frames=0: no planning during training; the experiment plans the whole val split after it.
         language_model = TrainingConfig(
-            model=model, epochs=epochs, reasoning=reasoning, batch_size=batch_size, eval_frames=0,
+            model=model,
+            epochs=epochs,
+            reasoning=reasoning,
+            batch_size=batch_size,
+            eval_frames=0,
             init_from=start,
         )
     names = None if baselines is None else tuple(n.strip() for n in baselines.split(",") if n.strip())
@@ -85,32 +111,56 @@ def few_shot(
         samples=samples,
         temperature=temperature,
     )
-    result = run_few_shot(data, out, config, console=err_console, echo=_say)
-    say(f"{result.computed} cells computed, {result.reused} done before; wrote {result.markdown}, {result.metrics} and {result.chart}")
+    result = run_few_shot(data, out, config, console=err_console, echo=say)
+    say(
+        f"{result.computed} cells computed, {result.reused} done before; wrote {result.markdown}, {result.metrics} and {result.chart}"
+    )
 
 
 def icl(
     data: Path = typer.Option(..., "--data", help="Dataset directory: exemplars come from its train split."),
     model: str = typer.Option(
-        ..., "--model", help="The model prompted with exemplars: openai:MODEL (with --base-url for a compatible server), "
-        "hf:PATH, a run directory of 'gptdriver train', or 'embedded'."
+        ...,
+        "--model",
+        help="The model prompted with exemplars: openai:MODEL (with --base-url for a compatible server), "
+        "hf:PATH, a run directory of 'gptdriver train', or 'embedded'.",
     ),
-    out: Path = typer.Option(..., "--out", help="Experiment directory; rerunning into it skips the frames already planned."),
-    k: int = typer.Option(3, "--k", min=1, help="Exemplars per prompt (GPT-3.5's context held at most 5 in the paper)."),
+    out: Path = typer.Option(
+        ..., "--out", help="Experiment directory; rerunning into it skips the frames already planned."
+    ),
+    k: int = typer.Option(
+        3, "--k", min=1, help="Exemplars per prompt (GPT-3.5's context held at most 5 in the paper)."
+    ),
     selection: str = typer.Option(
-        "nearest", "--selection", help="nearest: the train frames nearest in ego status (Agent-Driver's memory); random: seeded draws."
+        "nearest",
+        "--selection",
+        help="nearest: the train frames nearest in ego status (Agent-Driver's memory); random: seeded draws.",
     ),
-    finetuned: str | None = typer.Option(None, "--finetuned", help="A fine-tuned model to compare with (the same kinds of spec as --model)."),
+    finetuned: str | None = typer.Option(
+        None, "--finetuned", help="A fine-tuned model to compare with (the same kinds of spec as --model)."
+    ),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the first N frames of the split."),
-    base_url: str | None = typer.Option(None, "--base-url", help="OpenAI-compatible server for openai: models, e.g. http://127.0.0.1:8000/v1."),
+    base_url: str | None = typer.Option(
+        None, "--base-url", help="OpenAI-compatible server for openai: models, e.g. http://127.0.0.1:8000/v1."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random exemplar draws."),
     split: str = typer.Option("val", "--split", help="Split to plan."),
-    reasoning: bool | None = typer.Option(None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as a run was trained; on for openai:)."),
-    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Frames per batch of requests; each batch is saved when answered."),
-    max_new_tokens: int | None = typer.Option(None, "--max-new-tokens", min=1, help="Local models' free-text budget per answer (default 384)."),
+    reasoning: bool | None = typer.Option(
+        None,
+        "--reasoning/--no-reasoning",
+        help="Ask for reasoning first (default: as a run was trained; on for openai:).",
+    ),
+    batch_size: int = typer.Option(
+        8, "--batch-size", min=1, help="Frames per batch of requests; each batch is saved when answered."
+    ),
+    max_new_tokens: int | None = typer.Option(
+        None, "--max-new-tokens", min=1, help="Local models' free-text budget per answer (default 384)."
+    ),
     convention: str = typer.Option("uniad", "--convention", help=CONVENTION_HELP),
     collision: str = typer.Option("grid", "--collision", help=COLLISION_HELP),
-    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."
+    ),
 ) -> None:
     """The paper's in-context learning study (Table 3): a model prompted with k solved train frames, against fine-tuning.
 

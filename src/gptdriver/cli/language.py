@@ -22,10 +22,9 @@ from gptdriver.cli.common import (
     TOKEN,
     config_from,
     console,
-    prompt_encoder,
 )
 from gptdriver.errors import GptDriverError
-from gptdriver.language.prompts import PromptConfig
+from gptdriver.language.prompts import PromptConfig, PromptEncoder
 
 
 def export(
@@ -65,7 +64,7 @@ def export(
     check_format(fmt)
     if price_per_million < 0:
         raise GptDriverError(f"--price-per-million must be zero or more, got {price_per_million}")
-    encoder = prompt_encoder(config_from(PromptConfig, options))
+    encoder = PromptEncoder(config_from(PromptConfig, options))
     frames = training_frames(load_dataset(data), split, fraction, seed)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to export")
@@ -79,7 +78,9 @@ def export(
         highlight=False,
     )
     if summary.skipped_incomplete:
-        console.print(f"skipped {len(summary.skipped_incomplete)} frames whose human future is incomplete", highlight=False)
+        console.print(
+            f"skipped {len(summary.skipped_incomplete)} frames whose human future is incomplete", highlight=False
+        )
     t = summary.tokens
     console.print(
         f"tokens ({tokenizer.name}): system {t.system:,}, user {t.user:,}, assistant {t.assistant:,}, "
@@ -113,10 +114,11 @@ def prompt(
     from gptdriver.errors import FrameError
     from gptdriver.language.chat import build_chat, chat_prompt
     from gptdriver.language.lookup import pick_frame
+    from gptdriver.planners.memory import remembering_encoder
 
     dataset = load_dataset(data)
     frame = pick_frame(dataset, index=index, token=token, split=split)
-    encoder = prompt_encoder(config_from(PromptConfig, options), dataset)
+    encoder = remembering_encoder(config_from(PromptConfig, options), dataset)
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
         assistant = build_chat(frame, encoder, reasoning=not no_reasoning).assistant
@@ -135,7 +137,9 @@ def tokens(
     tokenizer: str = typer.Option(
         "cl100k", "--tokenizer", help="cl100k (GPT-3.5's tokenizer, offline) or a directory holding tokenizer.json."
     ),
-    show_pieces: bool = typer.Option(False, "--pieces", help="Also print each message cut into tokens, with | between."),
+    show_pieces: bool = typer.Option(
+        False, "--pieces", help="Also print each message cut into tokens, with | between."
+    ),
     no_reasoning: bool = NO_REASONING,
     system_prompt_path: Path | None = SYSTEM_PROMPT,
     system_variant: str = SYSTEM_VARIANT,
@@ -155,12 +159,13 @@ def tokens(
     from gptdriver.dataset import load_dataset
     from gptdriver.language.chat import build_chat
     from gptdriver.language.lookup import pick_frame
+    from gptdriver.planners.memory import remembering_encoder
     from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
 
     text_tokenizer = load_tokenizer(tokenizer)
     dataset = load_dataset(data)
     frame = pick_frame(dataset, index=index, token=token, split=split)
-    encoder = prompt_encoder(config_from(PromptConfig, options), dataset)
+    encoder = remembering_encoder(config_from(PromptConfig, options), dataset)
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
     for column in ("role", "section", "tokens", "characters"):

@@ -29,11 +29,16 @@ def baseline(
     split: str = typer.Option("val", "--split", help="Split to predict ('all' for every frame)."),
     train_split: str = typer.Option("train", "--train-split", help="Split the MLPs train on and the memory remembers."),
     save: Path | None = typer.Option(
-        None, "--save", help="Save the trained MLP (config.json + model.safetensors) or the memory (config.json + memory.*) here."
+        None,
+        "--save",
+        help="Save the trained MLP (config.json + model.safetensors) or the memory (config.json + memory.*) here.",
     ),
     load: Path | None = typer.Option(None, "--load", help="Plan with a model saved by --save instead of training one."),
     k: int | None = typer.Option(
-        None, "--k", min=1, help="memory: plan with the mean future of the K nearest experiences (default 1: the nearest alone)."
+        None,
+        "--k",
+        min=1,
+        help="memory: plan with the mean future of the K nearest experiences (default 1: the nearest alone).",
     ),
     seed: int = typer.Option(0, "--seed", help="Seed for weights, batches and the held-out scenes."),
     epochs: int | None = typer.Option(
@@ -46,32 +51,20 @@ def baseline(
     """
     from gptdriver.dataset import load_dataset
     from gptdriver.evaluation.predictions import write_predictions
-    from gptdriver.planners.registry import baseline_names, fit_baseline, load_planner, planner_spec
+    from gptdriver.planners.registry import baseline_names, planner_spec
+    from gptdriver.planners.split_planning import ready_baseline
 
     if name not in baseline_names():
         raise GptDriverError(f"unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
-    trainable = planner_spec(name).trainable
     if save and load:
         raise GptDriverError("--save and --load exclude each other: --load plans with a model that is already trained")
-    if (save or load) and not trainable:
+    if (save or load) and not planner_spec(name).trainable:
         raise GptDriverError(f"{name} has nothing to train, save or load; drop --save/--load")
-    if k is not None and name != "memory":
-        raise GptDriverError(f"--k is the memory baseline's; {name} takes no K")
     dataset = load_dataset(data)
     frames = dataset.split(split)
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to predict")
-    if load:
-        planner = load_planner(load)
-        if planner.name != name:
-            raise GptDriverError(f"{load} holds a {planner.name!r} model, not {name!r}")
-        if k is not None:
-            planner.config = planner.config.model_copy(update={"k": k})
-    else:
-        train_frames = dataset.split(train_split) if trainable else []
-        if trainable and not train_frames:
-            raise GptDriverError(f"{data}: training split {train_split!r} is empty; {name} has nothing to learn from")
-        planner = fit_baseline(name, train_frames, seed=seed, max_epochs=epochs, progress=True, settings={} if k is None else {"k": k})
+    planner = ready_baseline(name, dataset, train_split=train_split, load=load, k=k, seed=seed, max_epochs=epochs)
     summary = getattr(planner, "training", None)
     if summary is not None and not load:
         console.print(
@@ -91,61 +84,94 @@ def baseline(
 
 def plan(
     model: str = typer.Option(
-        ..., "--model", help="A run directory (gptdriver train), 'embedded' (the packaged checkpoint), hf:PATH or openai:MODEL."
+        ...,
+        "--model",
+        help="A run directory (gptdriver train), 'embedded' (the packaged checkpoint), hf:PATH or openai:MODEL.",
     ),
     data: Path = typer.Option(..., "--data", help="Dataset directory."),
-    out: Path = typer.Option(..., "--out", help="Predictions file (JSON lines); a rerun skips the frames already in it."),
+    out: Path = typer.Option(
+        ..., "--out", help="Predictions file (JSON lines); a rerun skips the frames already in it."
+    ),
     split: str = typer.Option("val", "--split", help="Split to plan ('all' for every frame)."),
-    reasoning: bool | None = typer.Option(None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as the run was trained)."),
+    reasoning: bool | None = typer.Option(
+        None, "--reasoning/--no-reasoning", help="Ask for reasoning first (default: as the run was trained)."
+    ),
     batch_size: int = typer.Option(DecodingConfig.batch_size, "--batch-size", min=1, help="Frames decoded together."),
     constrained: bool = typer.Option(
-        DecodingConfig.constrained, "--constrained/--no-constrained", help="Force the trajectory's format, so every answer parses."
+        DecodingConfig.constrained,
+        "--constrained/--no-constrained",
+        help="Force the trajectory's format, so every answer parses.",
     ),
     consistent_numbers: bool = typer.Option(
-        DecodingConfig.consistent_numbers, "--consistent-numbers/--no-consistent-numbers",
+        DecodingConfig.consistent_numbers,
+        "--consistent-numbers/--no-consistent-numbers",
         help="Constrained decoding: where the model splits a number's integer between two neighbours (8 or 9), keep "
         "its decimals near their boundary (9.01, not 9.97).",
     ),
     median_numbers: bool = typer.Option(
-        DecodingConfig.median_numbers, "--median-numbers/--mode-numbers",
+        DecodingConfig.median_numbers,
+        "--median-numbers/--mode-numbers",
         help="Greedy constrained decoding: write each part of a number (sign, integer, decimals) at the median of the "
         "model's belief over its values, not at its most likely token (with 40 % on 8, 30 % on 9 and 30 % on 12: 9).",
     ),
     weigh_meta_actions: bool | None = typer.Option(
-        DecodingConfig.weigh_meta_actions, "--weigh-meta-actions/--greedy-meta-action",
+        DecodingConfig.weigh_meta_actions,
+        "--weigh-meta-actions/--greedy-meta-action",
         help="Constrained decoding with reasoning: after the thoughts, score every meta action, write a trajectory after "
         "each likely one and answer their mean weighted by the model's belief (the text names the most likely); "
         "--greedy-meta-action follows the greedy one alone. Default: weigh, unless --sample-reasoning.",
     ),
     limit: int | None = typer.Option(None, "--limit", min=1, help="Plan only the split's first N frames."),
     sample: int | None = typer.Option(
-        None, "--sample", min=1, help="Plan only an even spread of N frames of the split (score them with evaluate --sample N)."
+        None,
+        "--sample",
+        min=1,
+        help="Plan only an even spread of N frames of the split (score them with evaluate --sample N).",
     ),
-    max_new_tokens: int = typer.Option(DecodingConfig.max_new_tokens, "--max-new-tokens", min=1, help="Free-text budget per answer."),
+    max_new_tokens: int = typer.Option(
+        DecodingConfig.max_new_tokens, "--max-new-tokens", min=1, help="Free-text budget per answer."
+    ),
     samples: int = SAMPLES,
     temperature: float = TEMPERATURE,
     sample_reasoning: bool = typer.Option(
-        DecodingConfig.sample_reasoning, "--sample-reasoning", help="With --samples: sample each answer's reasoning too, so "
-        "samples may choose other meta actions (default: one greedy reasoning that all sampled trajectories follow)."
+        DecodingConfig.sample_reasoning,
+        "--sample-reasoning",
+        help="With --samples: sample each answer's reasoning too, so "
+        "samples may choose other meta actions (default: one greedy reasoning that all sampled trajectories follow).",
     ),
     seed: int = typer.Option(
-        DecodingConfig.seed, "--seed", help="Seed of the sampled trajectories (with each prompt, so batches do not matter)."
+        DecodingConfig.seed,
+        "--seed",
+        help="Seed of the sampled trajectories (with each prompt, so batches do not matter).",
     ),
     dtype: str = typer.Option(
-        DecodingConfig.dtype, "--dtype", help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16."
+        DecodingConfig.dtype,
+        "--dtype",
+        help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16.",
     ),
     threads: int | None = typer.Option(
-        DecodingConfig.threads, "--threads", min=1, help="CPU threads for torch while decoding, per worker (default: one for "
-        "small models such as the embedded one, whose operations are too small to split; torch's choice for larger ones)."
+        DecodingConfig.threads,
+        "--threads",
+        min=1,
+        help="CPU threads for torch while decoding, per worker (default: one for "
+        "small models such as the embedded one, whose operations are too small to split; torch's choice for larger ones).",
     ),
     workers: int | None = typer.Option(
-        None, "--workers", min=1, help="Local models on a CPU: planning processes, each with its own copy of the model, each "
-        "decoding whole batches (default: one per CPU core, when there are at least that many batches)."
+        None,
+        "--workers",
+        min=1,
+        help="Local models on a CPU: planning processes, each with its own copy of the model, each "
+        "decoding whole batches (default: one per CPU core, when there are at least that many batches).",
     ),
-    base_url: str | None = typer.Option(None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."),
-    concurrency: int | None = typer.Option(None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."),
+    base_url: str | None = typer.Option(
+        None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."
+    ),
+    concurrency: int | None = typer.Option(
+        None, "--concurrency", min=1, help="openai: models: requests in flight at once (default 8)."
+    ),
     retry_failed: bool = typer.Option(
-        True, "--retry-failed/--keep-failed",
+        True,
+        "--retry-failed/--keep-failed",
         help="A rerun plans again the frames whose request failed in transit (network, HTTP 5xx, timeout, refused key); "
         "--keep-failed leaves them as failures. Failures of the model's answer are always final.",
     ),
@@ -189,8 +215,16 @@ def plan(
         task = progress.add_task("planning", total=len(frames))
         progress.advance(task, 0)
         run = plan_split(
-            spec, frames, out, decoding, reasoning=reasoning, workers=workers, base_url=base_url,
-            concurrency=concurrency, retry_failed=retry_failed, on_batch=lambda plans: progress.advance(task, len(plans)),
+            spec,
+            frames,
+            out,
+            decoding,
+            reasoning=reasoning,
+            workers=workers,
+            base_url=base_url,
+            concurrency=concurrency,
+            retry_failed=retry_failed,
+            on_batch=lambda plans: progress.advance(task, len(plans)),
         )
     console.print(run.summary(), highlight=False, soft_wrap=True)
     if run.usage() is not None:

@@ -22,7 +22,10 @@ def serve(
         5.0, "--batch-wait-ms", min=0.0, help="How long a request waits for others to join its batch."
     ),
     faults: str | None = typer.Option(
-        None, "--faults", envvar="GPTDRIVER_SERVE_FAULTS", hidden=True,
+        None,
+        "--faults",
+        envvar="GPTDRIVER_SERVE_FAULTS",
+        hidden=True,
         help="Testing only: faults for the next requests, e.g. status:429:1,status:500,slow:5,malformed.",
     ),
     samples: int = SAMPLES,
@@ -31,7 +34,10 @@ def serve(
         DecodingConfig.seed, "--seed", help="Seed of the sampled trajectories (with each prompt, so answers repeat)."
     ),
     api_key: str | None = typer.Option(
-        None, "--api-key", envvar="GPTDRIVER_API_KEY", show_default=False,
+        None,
+        "--api-key",
+        envvar="GPTDRIVER_API_KEY",
+        show_default=False,
         help="Require 'Authorization: Bearer KEY' on /v1/ requests (clients: OPENAI_API_KEY=KEY). Prefer the variable: "
         "a command line is visible to other users.",
     ),
@@ -61,16 +67,22 @@ def serve(
     from gptdriver.serving.server import is_loopback, listen
     from gptdriver.serving.server import serve as serve_app
 
-    parse_model_spec(model, LOCAL_LANGUAGE_MODELS)
     injector = FaultInjector.parse(faults) if faults else None
     listener = listen(host, port)
     if not api_key and not is_loopback(host):
-        warn(f"serving on {host} without --api-key: anyone who can reach this machine can use the model; "
-              "set GPTDRIVER_API_KEY to require a key")
+        warn(
+            f"serving on {host} without --api-key: anyone who can reach this machine can use the model; "
+            "set GPTDRIVER_API_KEY to require a key"
+        )
     try:
+        parse_model_spec(model, LOCAL_LANGUAGE_MODELS)  # a bad spec fails before any loading
         console.print(f"loading {model}", highlight=False, soft_wrap=True)
         app_ = app_for_run(
-            model, faults=injector, max_batch=max_batch, batch_wait_s=batch_wait_ms / 1000, decoding=decoding,
+            model,
+            faults=injector,
+            max_batch=max_batch,
+            batch_wait_s=batch_wait_ms / 1000,
+            decoding=decoding,
             api_key=api_key or None,
         )
         if injector is not None:
@@ -93,11 +105,17 @@ def closed_loop(
     ),
     out: Path = typer.Option(..., "--out", help="Output directory; rerunning into it resumes the run."),
     env: str | None = typer.Option(None, "--env", help="highway, merge, roundabout or intersection."),
-    episodes: int = typer.Option(10, "--episodes", help="Episodes to drive (episode i has the same scene in every run)."),
+    episodes: int = typer.Option(
+        10, "--episodes", help="Episodes to drive (episode i has the same scene in every run)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the scenes; the same seed gives the same episodes."),
-    duration: float | None = typer.Option(None, "--duration", help="Seconds the planner drives per episode (default 30)."),
+    duration: float | None = typer.Option(
+        None, "--duration", help="Seconds the planner drives per episode (default 30)."
+    ),
     lanes: int | None = typer.Option(None, "--lanes", help="Lanes of the main road (default: the data source's)."),
-    density: float | None = typer.Option(None, "--density", help="highway-env vehicles_density (highway, intersection)."),
+    density: float | None = typer.Option(
+        None, "--density", help="highway-env vehicles_density (highway, intersection)."
+    ),
     vehicles: int | None = typer.Option(None, "--vehicles", help="Traffic vehicles at the start."),
     preset: str | None = typer.Option(
         None, "--preset", help="dilu: DiLu's setting, highway-v0 with 4 lanes, density 2.0, 15 vehicles, 30 s."

@@ -27,52 +27,88 @@ from gptdriver.language.prompts import PromptConfig
 def train(
     data: Path = typer.Option(..., "--data", help="Dataset directory; trains on its train split."),
     model: str = typer.Option(
-        "embedded", "--model", help="'embedded' (the small embedded model: fine-tunes the shipped checkpoint, or "
-        "--from-scratch) or hf:PATH (a local causal-LM directory or hub id, fine-tuned)."
+        "embedded",
+        "--model",
+        help="'embedded' (the small embedded model: fine-tunes the shipped checkpoint, or "
+        "--from-scratch) or hf:PATH (a local causal-LM directory or hub id, fine-tuned).",
     ),
     out: Path = typer.Option(..., "--out", help="Run directory: model, tokenizer, config, checkpoints, logs, metrics."),
     fraction: float = typer.Option(1.0, "--fraction", help="Share of train scenes to use (sampled by scene, seeded)."),
     epochs: float = typer.Option(3.0, "--epochs", help="Passes over the training frames."),
-    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Optimizer steps in all (wins over --epochs)."),
-    max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop cleanly after this long, saving a usable model."),
+    max_steps: int | None = typer.Option(
+        None, "--max-steps", min=1, help="Optimizer steps in all (wins over --epochs)."
+    ),
+    max_minutes: float | None = typer.Option(
+        None, "--max-minutes", help="Stop cleanly after this long, saving a usable model."
+    ),
     fit_to_time: bool = typer.Option(
-        False, "--fit-to-time", help="Fit the learning-rate schedule to --max-minutes, so the run ends annealed at its "
-        "deadline (measured speed; the fitted step count is saved, and a resume finishes it)."
+        False,
+        "--fit-to-time",
+        help="Fit the learning-rate schedule to --max-minutes, so the run ends annealed at its "
+        "deadline (measured speed; the fitted step count is saved, and a resume finishes it).",
     ),
     seed: int = typer.Option(0, "--seed", help="Seed for the scene sample, weights and batches."),
-    reasoning: bool = typer.Option(True, "--reasoning/--no-reasoning", help="Targets with thoughts and meta action, or the trajectory alone."),
+    reasoning: bool = typer.Option(
+        True, "--reasoning/--no-reasoning", help="Targets with thoughts and meta action, or the trajectory alone."
+    ),
     lora: bool = typer.Option(True, "--lora/--full", help="hf: models: LoRA adapters or full fine-tuning."),
     batch_size: int = typer.Option(8, "--batch-size", help="Examples per step (per device)."),
-    learning_rate: float | None = typer.Option(None, "--lr", help="Learning rate (default 1e-3 a new embedded model, 3e-4 the embedded model fine-tuned from a checkpoint, 2e-4 LoRA, 5e-5 full)."),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."),
-    init_from: str | None = typer.Option(
-        None, "--init-from", help="Embedded: a finished run to start from ('embedded', the shipped checkpoint, is the default)."
+    learning_rate: float | None = typer.Option(
+        None,
+        "--lr",
+        help="Learning rate (default 1e-3 a new embedded model, 3e-4 the embedded model fine-tuned from a checkpoint, 2e-4 LoRA, 5e-5 full).",
     ),
-    from_scratch: bool = typer.Option(False, "--from-scratch", help="Embedded: start from random weights and a new tokenizer."),
+    resume: bool = typer.Option(
+        True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."
+    ),
+    init_from: str | None = typer.Option(
+        None,
+        "--init-from",
+        help="Embedded: a finished run to start from ('embedded', the shipped checkpoint, is the default).",
+    ),
+    from_scratch: bool = typer.Option(
+        False, "--from-scratch", help="Embedded: start from random weights and a new tokenizer."
+    ),
     number_split: str | None = typer.Option(
-        None, "--number-split", help="New embedded tokenizer (with --from-scratch): 'paper' (23.17 -> 23 . 17, the default) or "
-        "'digits' (one token per digit)."
+        None,
+        "--number-split",
+        help="New embedded tokenizer (with --from-scratch): 'paper' (23.17 -> 23 . 17, the default) or "
+        "'digits' (one token per digit).",
     ),
     size: str | None = typer.Option(
-        None, "--size", help="New embedded model (with --from-scratch): tiny (smoke tests), small (3.6 M parameters, the "
-        "default) or medium (11 M)."
+        None,
+        "--size",
+        help="New embedded model (with --from-scratch): tiny (smoke tests), small (3.6 M parameters, the "
+        "default) or medium (11 M).",
     ),
     motion_hint: bool | None = typer.Option(
-        None, "--motion-hint/--no-motion-hint", help="Put the constant-velocity rollout in the prompt (not in the paper; "
-        "default: as the starting run was trained, else off)."
+        None,
+        "--motion-hint/--no-motion-hint",
+        help="Put the constant-velocity rollout in the prompt (not in the paper; "
+        "default: as the starting run was trained, else off).",
     ),
     map_section: bool | None = typer.Option(
-        None, "--map/--no-map", help="Put the map section (the route's lane-following rollout, the adjacent lanes' "
-        "offsets) in the prompt (not in the paper; default: as the starting run was trained, else off)."
+        None,
+        "--map/--no-map",
+        help="Put the map section (the route's lane-following rollout, the adjacent lanes' "
+        "offsets) in the prompt (not in the paper; default: as the starting run was trained, else off).",
     ),
     number_loss_weight: float = typer.Option(
-        0.0, "--number-loss", help="Add this weight times a regression loss on the trajectory's number tokens: the "
+        0.0,
+        "--number-loss",
+        help="Add this weight times a regression loss on the trajectory's number tokens: the "
         "Huber loss, in metres, of each number token's expected value under the model's belief against the truth "
-        "(not in the paper; 0: cross entropy alone; the validation loss stays the cross entropy)."
+        "(not in the paper; 0: cross entropy alone; the validation loss stays the cross entropy).",
     ),
-    bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."),
-    system_variant: str | None = typer.Option(None, "--system", help="System message: full or short (default short for embedded, full for hf:)."),
-    threads: int | None = typer.Option(None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."),
+    bf16: bool | None = typer.Option(
+        None, "--bf16/--no-bf16", help="bfloat16 mixed precision (default: where the GPU or CPU makes it fast)."
+    ),
+    system_variant: str | None = typer.Option(
+        None, "--system", help="System message: full or short (default short for embedded, full for hf:)."
+    ),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."
+    ),
 ) -> None:
     """Fine-tune a local language model to plan (LM loss on the answers, prompt tokens masked).
 
@@ -102,7 +138,11 @@ def train(
             f"--size and --number-split describe a new model, but training starts from {start}; add --from-scratch"
         )
     config = config_from(
-        TrainingConfig, options, number_split=number_split or "paper", embedded=embedded_size(size or "small"), init_from=start
+        TrainingConfig,
+        options,
+        number_split=number_split or "paper",
+        embedded=embedded_size(size or "small"),
+        init_from=start,
     )
     result = train_language_model(data, out, config, resume=resume, console=err_console)
     m = result.metrics

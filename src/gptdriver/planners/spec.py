@@ -97,7 +97,9 @@ def _parsed(text: str, accepted: Collection[str]) -> ModelSpec:
             if not target:
                 # "hf:PATH needs a path" is what users of hf: have always read.
                 wanted = "a path or hub id" if kind == "hf" else "a name"
-                raise GptDriverError(f"model spec {text!r}: {_FORMS[kind]} needs {wanted} after {prefix!r}, e.g. {example}")
+                raise GptDriverError(
+                    f"model spec {text!r}: {_FORMS[kind]} needs {wanted} after {prefix!r}, e.g. {example}"
+                )
             if kind == "baseline":
                 _check_baseline(text, target)
             return ModelSpec(text, kind, target)
@@ -123,7 +125,9 @@ def _check_baseline(text: str, name: str) -> None:
     from gptdriver.planners.registry import baseline_names, planner_spec
 
     if name not in baseline_names():
-        raise GptDriverError(f"model spec {text!r}: unknown baseline {name!r}; choose one of {', '.join(baseline_names())}")
+        raise GptDriverError(
+            f"model spec {text!r}: unknown baseline {name!r}; choose one of {', '.join(baseline_names())}"
+        )
     if planner_spec(name).trainable:
         raise GptDriverError(
             f"model spec {text!r}: baseline {name} must be trained first "
@@ -133,7 +137,7 @@ def _check_baseline(text: str, name: str) -> None:
 
 def load_spec_planner(
     spec: ModelSpec | str | Path,
-    decoding: DecodingConfig = DecodingConfig(),
+    decoding: DecodingConfig | None = None,
     *,
     reasoning: bool | None = None,
     base_url: str | None = None,
@@ -144,14 +148,16 @@ def load_spec_planner(
     """The planner a spec names. Local language models decode with ``decoding``; ``openai:``
     models talk to ``base_url`` (None: OpenAI's), ``concurrency`` requests at once, and keep their
     answers in ``ledger``. reasoning: None plans as a run was trained (with reasoning for ``hf:``
-    and ``openai:`` models)."""
+    and ``openai:`` models). decoding None: the defaults."""
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, accepted)
     if spec.kind == "openai":
         from gptdriver.planners.lm.openai_backend import backend_from_spec
         from gptdriver.planners.lm.planner import LanguageModelPlanner
 
-        backend = backend_from_spec(spec.text, base_url=base_url, max_concurrency=concurrency, ledger=ledger, progress=False)
+        backend = backend_from_spec(
+            spec.text, base_url=base_url, max_concurrency=concurrency, ledger=ledger, progress=False
+        )
         return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
     if spec.kind in LOCAL_LANGUAGE_MODELS:
         return load_language_planner(spec, decoding, reasoning=reasoning)
@@ -164,13 +170,14 @@ def load_spec_planner(
 
 def load_language_planner(
     spec: ModelSpec | str | Path,
-    decoding: DecodingConfig = DecodingConfig(),
+    decoding: DecodingConfig | None = None,
     *,
     reasoning: bool | None = None,
     device: str | None = None,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a local model: a run
-    directory, ``hf:PATH`` or ``embedded`` (the packaged checkpoint), decoding with ``decoding``.
+    directory, ``hf:PATH`` or ``embedded`` (the packaged checkpoint), decoding with ``decoding``
+    (None: the defaults).
 
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
     device: ``cuda`` when available, else ``cpu``.
@@ -179,6 +186,7 @@ def load_language_planner(
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
 
+    decoding = decoding or DecodingConfig()
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, LOCAL_LANGUAGE_MODELS)
     if spec.kind == "hf":
@@ -206,10 +214,10 @@ def _embedded_run_dir() -> Path:
     return packaged
 
 
-def language_planner_loader(spec: ModelSpec | str | Path, decoding: DecodingConfig = DecodingConfig(), **options):
+def language_planner_loader(spec: ModelSpec | str | Path, decoding: DecodingConfig | None = None, **options):
     """A picklable function that loads :func:`load_language_planner` ``(spec, decoding, **options)``
     quietly: what a planning worker process calls (see :mod:`gptdriver.planners.workers`)."""
-    return partial(_load_quietly, spec, decoding, options)
+    return partial(_load_quietly, spec, decoding or DecodingConfig(), options)
 
 
 def _load_quietly(spec, decoding, options):

@@ -1,11 +1,12 @@
-"""Plan a dataset split with a language model into a predictions file: the ``plan`` command's work.
+"""Plan a dataset split into a predictions file: the work of the ``plan`` and ``baseline`` commands.
 
 The model is a spec (:mod:`gptdriver.planners.spec`). A local model decodes with a
 :class:`~gptdriver.planners.lm.decoding.DecodingConfig`, in this process or, on a CPU with
 enough batches, in a :class:`~gptdriver.planners.workers.PlannerPool` of processes that each hold
 a copy; an ``openai:`` model answers through its API, with a ledger beside the predictions
 (``OUT.ledger.jsonl``) so that a rerun never pays twice. The file is resumable either way
-(:func:`~gptdriver.planners.planning.plan_to_file`).
+(:func:`~gptdriver.planners.planning.plan_to_file`). A baseline is made ready to plan by
+:func:`ready_baseline`: loaded from where it was saved, or trained on the dataset's train split.
 """
 
 from __future__ import annotations
@@ -19,6 +20,38 @@ from gptdriver.errors import GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.spec import ModelSpec, language_planner_loader, load_spec_planner
+
+
+def ready_baseline(
+    name: str,
+    dataset,
+    *,
+    train_split: str = "train",
+    load: Path | None = None,
+    k: int | None = None,
+    seed: int = 0,
+    max_epochs: int | None = None,
+):
+    """The baseline ``name`` ready to plan: loaded from ``load`` (a directory it saved), else trained
+    on ``dataset``'s ``train_split`` where it learns (analytic ones come as they are), with a
+    progress bar. k: the memory baseline's neighbours (None: as saved, or 1)."""
+    from gptdriver.planners.registry import fit_baseline, load_planner, planner_spec
+
+    if k is not None and name != "memory":
+        raise GptDriverError(f"--k is the memory baseline's; {name} takes no K")
+    if load is not None:
+        planner = load_planner(load)
+        if planner.name != name:
+            raise GptDriverError(f"{load} holds a {planner.name!r} model, not {name!r}")
+        if k is not None:
+            planner.config = planner.config.model_copy(update={"k": k})
+        return planner
+    trainable = planner_spec(name).trainable
+    train_frames = dataset.split(train_split) if trainable else []
+    if trainable and not train_frames:
+        raise GptDriverError(f"{dataset.path}: training split {train_split!r} is empty; {name} has nothing to learn from")
+    settings = {} if k is None else {"k": k}
+    return fit_baseline(name, train_frames, seed=seed, max_epochs=max_epochs, progress=True, settings=settings)
 
 
 def planned_frames(data: str | Path, split: str, *, limit: int | None = None, sample: int | None = None) -> list[Frame]:
@@ -81,7 +114,7 @@ def plan_split(
     spec: ModelSpec,
     frames: Sequence[Frame],
     out: Path,
-    decoding: DecodingConfig = DecodingConfig(),
+    decoding: DecodingConfig | None = None,
     *,
     reasoning: bool | None = None,
     workers: int | None = None,
@@ -99,7 +132,7 @@ def plan_split(
     from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.workers import PlannerPool, default_workers
 
-    out = Path(out)
+    out, decoding = Path(out), decoding or DecodingConfig()
     ledger = out.with_suffix(".ledger.jsonl") if spec.is_openai else None
     # Loaded here even when workers plan: it checks the model and names its settings before they start.
     planner = load_spec_planner(
@@ -122,12 +155,18 @@ def plan_split(
     started = time.perf_counter()
     try:
         outcome = plan_to_file(
-            pool or planner, frames, out, batch_size=decoding.batch_size * (pool.workers if pool else 1),
-            retry_failed=retry_failed, on_batch=counted,
+            pool or planner,
+            frames,
+            out,
+            batch_size=decoding.batch_size * (pool.workers if pool else 1),
+            retry_failed=retry_failed,
+            on_batch=counted,
         )
     finally:
         if pool is not None:
             pool.close()
     if pool is not None:
         planner.backend.stats = pool.stats
-    return SplitPlanning(planner, outcome, out, valid, time.perf_counter() - started, None if spec.is_openai else decoding)
+    return SplitPlanning(
+        planner, outcome, out, valid, time.perf_counter() - started, None if spec.is_openai else decoding
+    )

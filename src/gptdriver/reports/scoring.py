@@ -49,10 +49,15 @@ def read_plans_for(pred: str | Path, frames) -> dict:
     plans = read_any_predictions(pred)
     scored = {frame.token for frame in frames}
     if not plans:
-        warnings.warn(f"{pred}: holds no plans; all {len(scored)} frames count as invalid (missing)", GptDriverWarning, stacklevel=2)
+        warnings.warn(
+            f"{pred}: holds no plans; all {len(scored)} frames count as invalid (missing)",
+            GptDriverWarning,
+            stacklevel=2,
+        )
     elif scored.isdisjoint(plans):
         warnings.warn(
-            f"{pred}: none of its {len(plans)} plans is for one of the {len(scored)} frames; they all count as invalid (missing)",
+            f"{pred}: none of its {len(plans)} plans is for one of the {len(scored)} frames; "
+            "they all count as invalid (missing)",
             GptDriverWarning,
             stacklevel=2,
         )
@@ -60,7 +65,12 @@ def read_plans_for(pred: str | Path, frames) -> dict:
 
 
 def score_predictions(
-    scored: ScoredFrames, pred: str | Path, *, convention: str = "uniad", collision: str = "grid", snap_below_m: float = 0.0
+    scored: ScoredFrames,
+    pred: str | Path,
+    *,
+    convention: str = "uniad",
+    collision: str = "grid",
+    snap_below_m: float = 0.0,
 ):
     """The :class:`~gptdriver.evaluation.evaluate.EvaluationResult` of a predictions file on ``scored``."""
     from gptdriver.evaluation.evaluate import evaluate_plans

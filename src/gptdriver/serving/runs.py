@@ -18,7 +18,7 @@ def app_for_run(
     faults: FaultInjector | None = None,
     max_batch: int = 8,
     batch_wait_s: float = 0.005,
-    decoding: DecodingConfig = DecodingConfig(),
+    decoding: DecodingConfig | None = None,
     api_key: str | None = None,
 ) -> FastAPI:
     """Load a local language planner (a model spec: a run directory, ``embedded`` or ``hf:PATH``)
@@ -33,6 +33,7 @@ def app_for_run(
     from gptdriver.planners.spec import load_language_planner
     from gptdriver.serving.context import local_prompt_budget
 
+    decoding = decoding or DecodingConfig()
     loaded = load_language_planner(spec, decoding)
 
     def around(backend: TextBackend) -> LanguageModelPlanner:

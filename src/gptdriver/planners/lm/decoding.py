@@ -65,7 +65,9 @@ class DecodingConfig:
             raise GptDriverError("decoding sample_reasoning needs samples > 1 (--sample-reasoning needs --samples K)")
         sampling = self.sampling()  # checks the temperature
         if sampling is not None and not self.constrained:
-            raise GptDriverError("sampled trajectories need constrained decoding (decoding samples > 1, constrained off)")
+            raise GptDriverError(
+                "sampled trajectories need constrained decoding (decoding samples > 1, constrained off)"
+            )
         if self.weigh_meta_actions and self.sample_reasoning:
             raise GptDriverError(
                 "sampled reasoning and weighed meta actions both span the meta actions; choose one "

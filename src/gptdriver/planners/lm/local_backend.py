@@ -48,8 +48,8 @@ class LocalBackend:
 
     model, tokenizer: a ``transformers`` causal LM (in eval mode) and its tokenizer, which must have
         a chat template (see :func:`~gptdriver.planners.lm.templates.ensure_chat_template`).
-    decoding: every decoding setting (:class:`~gptdriver.planners.lm.decoding.DecodingConfig`),
-        kept whole as ``self.decoding``; its ``dtype`` is the loader's business, not this class's.
+    decoding: every decoding setting (:class:`~gptdriver.planners.lm.decoding.DecodingConfig`; None:
+        the defaults), kept whole as ``self.decoding``; its ``dtype`` is the loader's, not this class's.
     decimals: of the trajectory's numbers, as the model was trained to write them
         (``PromptConfig.decimals``).
     """
@@ -58,7 +58,7 @@ class LocalBackend:
         self,
         model,
         tokenizer,
-        decoding: DecodingConfig = DecodingConfig(),
+        decoding: DecodingConfig | None = None,
         *,
         name: str = "local",
         decimals: int = formatting.DECIMALS,
@@ -66,7 +66,7 @@ class LocalBackend:
         self.name = name
         self.model = model
         self.tokenizer = tokenizer
-        self.decoding = decoding
+        self.decoding = decoding = decoding or DecodingConfig()
         self.sampling = decoding.sampling()
         self.decimals = decimals
         self.threads = decoding.threads

@@ -143,7 +143,8 @@ def test_few_shot_cli_runs_and_resumes(tmp_path, data, capsys):
         (["--baselines", "nope"], "unknown planner 'nope'"),
         (["--max-minutes-per-run", "0"], "must be positive"),
         (["--fit-to-time"], "give it too"),
-        (["--model", "gpt"], "must be 'embedded' or 'hf:PATH'"),
+        (["--model", "gpt"], "model spec 'gpt': here it must be embedded, hf:PATH"),
+        (["--model", "hf:"], "hf:PATH needs a path"),
         (["--samples", "2", "--temperature", "0"], "temperature must be positive"),
     ],
 )

@@ -118,7 +118,7 @@ def test_embedded_model_gets_a_warning_in_console_and_report(tmp_path, data):
     ],
 )
 def test_icl_cli_errors_are_one_line(tmp_path, data, capsys, extra, message):
-    args = ["experiment", "icl", "--data", str(data), "--model", "missing-run", "--out", str(tmp_path / "o")]
+    args = ["experiment", "icl", "--data", str(data), "--model", "embedded", "--out", str(tmp_path / "o")]
     assert main(args + extra) == 1
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err

@@ -70,7 +70,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["plan", "--model", "openai:gpt-4o", "--samples", "4"], "--samples works with local models"),
         (["plan", "--model", "{run}", "--sample-reasoning"], "--sample-reasoning needs --samples"),
         (["plan", "--model", "{run}", "--samples", "2", "--sample-reasoning", "--weigh-meta-actions"], "choose one"),
-        (["train", "--model", "gpt2", "--out", "{tmp}/r"], "'embedded' or 'hf:PATH'"),
+        (["train", "--model", "gpt2", "--out", "{tmp}/r"], "model spec 'gpt2': here it must be embedded, hf:PATH"),
         (["train", "--from-scratch", "--number-split", "words", "--out", "{tmp}/r"], "number split"),
         (["train", "--from-scratch", "--size", "huge", "--out", "{tmp}/r"], "embedded model size"),
         (["train", "--init-from", "{run}", "--size", "tiny", "--out", "{tmp}/r"], "add --from-scratch"),

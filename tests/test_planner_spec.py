@@ -13,6 +13,7 @@ from gptdriver.planners.lm import run as runs
 from gptdriver.planners.spec import (
     LANGUAGE_MODELS,
     LOCAL_LANGUAGE_MODELS,
+    TRAINABLE,
     ModelSpec,
     load_spec_planner,
     parse_model_spec,
@@ -43,6 +44,8 @@ def test_each_form_of_spec_is_read_as_its_kind(tmp_path):
         ("baseline:nope", ("baseline",), "model spec 'baseline:nope': unknown baseline 'nope'"),
         ("baseline:ego-mlp", ("baseline",), "baseline ego-mlp must be trained first"),
         ("nowhere", LANGUAGE_MODELS, "nowhere: no such run directory"),
+        ("gpt2", TRAINABLE, "model spec 'gpt2': here it must be embedded, hf:PATH"),
+        ("openai:gpt-4o", TRAINABLE, "is openai:MODEL; here it must be embedded, hf:PATH"),
         (
             "openai:gpt-4o",
             LOCAL_LANGUAGE_MODELS,
@@ -99,3 +102,4 @@ def test_commands_refuse_specs_they_cannot_use_in_one_line(arguments, message, t
     assert main(arguments + extra) == 1
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "icl").exists()  # nothing written before the spec is refused

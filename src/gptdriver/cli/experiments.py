@@ -80,10 +80,12 @@ def few_shot(
     from gptdriver.experiments.few_shot import FewShotConfig, run_few_shot
     from gptdriver.planners.lm.run import configure_torch, embedded_start
     from gptdriver.planners.lm.training import TrainingConfig
+    from gptdriver.planners.spec import TRAINABLE, parse_model_spec
 
     configure_torch(threads)
     language_model = None
     if model != "none":
+        parse_model_spec(model, TRAINABLE)
         # As the paper fine-tunes a pretrained GPT on each share, the embedded model starts from the shipped checkpoint.
         start = embedded_start(from_scratch) if model == "embedded" else None
         # eval_frames=0: no planning during training; the experiment plans the whole val split after it.

@@ -130,7 +130,9 @@ def train(
     from gptdriver.planners.lm.embedded import embedded_size
     from gptdriver.planners.lm.run import configure_torch, embedded_start
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+    from gptdriver.planners.spec import TRAINABLE, parse_model_spec
 
+    parse_model_spec(model, TRAINABLE)
     configure_torch(threads)
     start = embedded_start(from_scratch, init_from) if model == "embedded" else None
     if start is not None and (size is not None or number_split is not None):

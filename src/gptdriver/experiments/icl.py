@@ -145,6 +145,10 @@ def run_icl(
     from gptdriver.planners.planning import plan_to_file
 
     out = Path(out)
+    # A spec that cannot work fails before any file is written.
+    for spec, ready in ((config.model, planner), (config.finetuned, finetuned_planner)):
+        if spec is not None and ready is None:
+            parse_model_spec(spec, MODEL_KINDS)
     sweep_stale_partials_in(out)
     say = echo or (lambda line: None)
     dataset = load_dataset(data)

@@ -36,6 +36,7 @@ BASELINE_PREFIX = "baseline:"
 KINDS = ("embedded", "run", "hf", "openai", "baseline", "saved")
 LOCAL_LANGUAGE_MODELS = ("embedded", "run", "hf")
 LANGUAGE_MODELS = (*LOCAL_LANGUAGE_MODELS, "openai")
+TRAINABLE = ("embedded", "hf")  # what training starts from: a new (or the shipped) embedded model, or hf:PATH
 _FORMS = {
     "embedded": "embedded",
     "run": "a run directory",
@@ -105,10 +106,12 @@ def _parsed(text: str, accepted: Collection[str]) -> ModelSpec:
             return ModelSpec(text, kind, target)
     if text == EMBEDDED:
         return ModelSpec(text, "embedded", text)
+    if not {"run", "saved"} & set(accepted):
+        raise GptDriverError(f"model spec {text!r}: here it must be {forms(accepted)}")
     directory = Path(text)
     if not directory.is_dir():
         raise GptDriverError(
-            f"{text}: no such run directory (a model spec is {forms(accepted)}; hf:PATH for a Hugging Face model)"
+            f"{text}: no such run directory (a model spec here is {forms(accepted)})"
         )
     if not (directory / runs.CONFIG_FILE).is_file():
         raise GptDriverError(

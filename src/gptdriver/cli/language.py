@@ -159,8 +159,8 @@ def tokens(
     from gptdriver.dataset import load_dataset
     from gptdriver.language.chat import build_chat
     from gptdriver.language.lookup import pick_frame
-    from gptdriver.planners.memory import remembering_encoder
     from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
+    from gptdriver.planners.memory import remembering_encoder
 
     text_tokenizer = load_tokenizer(tokenizer)
     dataset = load_dataset(data)

@@ -110,9 +110,7 @@ def _parsed(text: str, accepted: Collection[str]) -> ModelSpec:
         raise GptDriverError(f"model spec {text!r}: here it must be {forms(accepted)}")
     directory = Path(text)
     if not directory.is_dir():
-        raise GptDriverError(
-            f"{text}: no such run directory (a model spec here is {forms(accepted)})"
-        )
+        raise GptDriverError(f"{text}: no such run directory (a model spec here is {forms(accepted)})")
     if not (directory / runs.CONFIG_FILE).is_file():
         raise GptDriverError(
             f"{text}: no {runs.CONFIG_FILE}; not a run directory made by 'gptdriver train'"

@@ -92,7 +92,7 @@ class LanguageModelPlanner(Planner):
         return constant_velocity_rollout(observation.ego)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, decoding=None) -> "LanguageModelPlanner":
+    def from_pretrained(cls, directory: str | Path, decoding=None) -> LanguageModelPlanner:
         """Load a run directory made by ``gptdriver train`` (what the planner registry calls); see
         :func:`gptdriver.planners.spec.load_language_planner`, the loader of every local model spec."""
         from gptdriver.planners.lm.decoding import DecodingConfig

@@ -1,10 +1,11 @@
 """The ``gptdriver`` command line. Thin on purpose: parse arguments, call the library, print.
 
 One module per command group, in the order data flows: :mod:`.data` (info, simulate, kinematics,
-import, merge), :mod:`.language` (export, prompt, tokens), :mod:`.planners` (baseline, plan),
-:mod:`.training` (train, finetune-openai), :mod:`.evaluation` (evaluate, report, viz, demo),
-:mod:`.experiments` (experiment few-shot, experiment icl) and :mod:`.serving` (serve,
-closed-loop). :data:`COMMANDS` names them all, in the order ``--help`` lists them.
+merge), :mod:`.imports` (import commonroad, nuscenes, gptdriver-cache), :mod:`.language` (export,
+prompt, tokens), :mod:`.planners` (baseline, plan), :mod:`.training` (train, finetune-openai),
+:mod:`.evaluation` (evaluate, report, viz, demo), :mod:`.experiments` (experiment few-shot,
+experiment icl) and :mod:`.serving` (serve, closed-loop). :data:`COMMANDS` and the two groups'
+tables name them all, in the order ``--help`` lists them.
 
 Errors the user can fix (:class:`~gptdriver.errors.GptDriverError`) print as one line and exit 1;
 usage errors exit 2, as click does.
@@ -18,7 +19,7 @@ import warnings
 import typer
 from rich.markup import escape
 
-from gptdriver.cli import data, evaluation, experiments, language, planners, serving, training
+from gptdriver.cli import data, evaluation, experiments, imports, language, planners, serving, training
 from gptdriver.cli.common import err_console, warn
 from gptdriver.errors import GptDriverError, GptDriverWarning
 
@@ -59,9 +60,9 @@ COMMANDS = {
     "closed-loop": serving.closed_loop,
 }
 IMPORT_COMMANDS = {
-    "commonroad": data.import_commonroad,
-    "nuscenes": data.import_nuscenes,
-    "gptdriver-cache": data.import_gptdriver_cache,
+    "commonroad": imports.import_commonroad,
+    "nuscenes": imports.import_nuscenes,
+    "gptdriver-cache": imports.import_gptdriver_cache,
 }
 EXPERIMENT_COMMANDS = {"few-shot": experiments.few_shot, "icl": experiments.icl}
 for typer_app, commands in ((app, COMMANDS), (import_app, IMPORT_COMMANDS), (experiment_app, EXPERIMENT_COMMANDS)):

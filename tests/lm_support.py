@@ -10,6 +10,7 @@ import numpy as np
 from gptdriver.dataset import write_dataset
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig
 from gptdriver.testing import make_frame
 
@@ -54,3 +55,12 @@ def corpus(frames, reasoning: bool = True) -> list[str]:
     examples = [build_chat(frame, encoder, reasoning=reasoning) for frame in frames]
     return [text for e in examples for text in (e.system, e.user, e.assistant)]
 
+
+def decoding_config(sampling=None, **fields) -> DecodingConfig:
+    """A DecodingConfig of other ``fields`` and a generation TrajectorySampling (None: greedy), for
+    tests that decode with :func:`~gptdriver.planners.lm.generation.decode` the same way."""
+    if sampling is not None:
+        fields.update(
+            samples=sampling.samples, temperature=sampling.temperature, seed=sampling.seed, sample_reasoning=sampling.reasoning
+        )
+    return DecodingConfig(**fields)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +11,8 @@ import pytest
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
-from gptdriver.language.chat import Completion, build_chat
-from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.language.chat import Completion
+from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
 from gptdriver.testing import make_frame

@@ -20,7 +20,9 @@ from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm.run import load_language_planner, read_run_config
+from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.run import read_run_config
+from gptdriver.planners.spec import load_language_planner
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import (
     IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model,
@@ -75,59 +77,185 @@ def test_loss_mask_covers_only_the_answer():
 
 @pytest.mark.slow  # trains two runs
 def test_the_number_loss_trains_other_weights_is_recorded_and_leaves_the_validation_loss(data, tmp_path):
-def _weighted_example(weight: float):
-    frames = varied_frames(3)
-    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
-    examples = [build_chat(f, PromptEncoder(PromptConfig(system_variant="short"))) for f in frames[:2]]
-    return tokenizer, examples, [tokenize_example(tokenizer, e, meta_action_weight=weight) for e in examples]
-
-
-def test_the_meta_action_weight_falls_on_the_meta_action_line_alone():
-    tokenizer, examples, (features, _) = _weighted_example(4.0)
-    assert tokenize_example(tokenizer, examples[0]).loss_weights is None  # unweighted: as before
-    weights = np.array(features.loss_weights)
-    labels = np.array(features.labels)
-    assert len(weights) == len(features.input_ids)
-    assert (weights[labels == IGNORE_INDEX] == 0).all()  # the prompt
-    heavy = [token for token, w in zip(features.input_ids, weights) if w == 4.0]
-    meta_line = next(line for line in examples[0].assistant.splitlines() if line.startswith("Meta Action:"))
-    assert tokenizer.decode(heavy).strip() == meta_line
-    light = (weights == 1.0) & (labels != IGNORE_INDEX)
-    assert light.sum() == (labels != IGNORE_INDEX).sum() - len(heavy)  # the thoughts, trajectory and end token
-    assert weights[-1] == 1.0
-
-
-def test_the_weighted_loss_is_the_trainers_at_weight_1_and_scales_the_meta_action_tokens():
     import torch
+    from transformers import AutoModelForCausalLM
 
-    tokenizer, _, weighted = _weighted_example(4.0)
-    batch = collate(tokenizer.pad_token_id)([vars(f) for f in weighted])
-    weights = batch.pop("loss_weights")
-    assert (weights[batch["attention_mask"] == 0] == 0).all()  # padding weighs nothing
-    model = build_embedded_model(TINY_MODEL, tokenizer).eval()
-    logits = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).logits.detach().requires_grad_()
-    with torch.no_grad():
-        trainer_loss = model(**batch).loss
-    unit = torch.where(weights > 0, torch.ones_like(weights), weights)
-    assert torch.allclose(weighted_token_loss(logits, batch["labels"], unit), trainer_loss, atol=1e-5)
+    def trained_weights(name: str, value: float, **changes):
+        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, number_loss_weight=value, **changes)
+        result = train_language_model(data, tmp_path / name, config)
+        return result, AutoModelForCausalLM.from_pretrained(tmp_path / name / "model").state_dict()
 
-    # Each token's gradient is its weight times its unweighted one.
-    weighted_token_loss(logits, batch["labels"], weights).backward()
-    heavy_grad = logits.grad.clone()
-    logits.grad = None
-    weighted_token_loss(logits, batch["labels"], unit).backward()
-    scale = weights[:, 1:].unsqueeze(-1)
-    assert torch.allclose(heavy_grad[:, :-1], logits.grad[:, :-1] * scale, atol=1e-7)
-    assert (scale == 4.0).sum() > 0
-    assert torch.allclose(weighted_token_loss(logits, batch["labels"], weights, num_items_in_batch=10) * 10,
-                          weighted_token_loss(logits, batch["labels"], weights) * (batch["labels"][:, 1:] != IGNORE_INDEX).sum())
+    _, plain = trained_weights("plain", 0.0)
+    _, plain_again = trained_weights("plain-again", 0.0)
+    heavy_run, heavy = trained_weights("heavy", 5.0)
+    assert all(torch.equal(plain[k], plain_again[k]) for k in plain)  # seeded: only the option differs below
+    assert any(not torch.allclose(plain[k], heavy[k]) for k in plain)
+    assert read_run_config(heavy_run.run_dir).training["number_loss_weight"] == 5.0
+
+    # With a negligible learning rate both end with the same model, and the validation loss, the
+    # plain cross entropy, scores them alike (the train loss, with the number loss added, is higher).
+    still_plain, _ = trained_weights("still-plain", 0.0, learning_rate=1e-12)
+    still_heavy, _ = trained_weights("still-heavy", 5.0, learning_rate=1e-12)
+    assert still_heavy.metrics["eval_loss"] == pytest.approx(still_plain.metrics["eval_loss"], rel=1e-5)
+    assert still_heavy.metrics["train_loss"] > still_plain.metrics["train_loss"] * 1.05
 
 
-@pytest.mark.slow  # trains two runs
-@pytest.mark.parametrize("setting, plain_value, heavy_value", [("meta_action_weight", 1.0, 5.0), ("number_loss_weight", 0.0, 5.0)])
-def test_a_train_loss_option_trains_other_weights_records_it_and_leaves_the_validation_loss(
-    setting, plain_value, heavy_value, data, tmp_path
-):
+@pytest.mark.slow  # trains
+def test_train_save_load_plan_evaluate(trained, data):
+    run_dir = trained.run_dir
+    assert {p.name for p in run_dir.iterdir()} >= {"config.json", "model", "checkpoints", "logs", "metrics.json"}
+    assert (run_dir / "model" / "model.safetensors").exists() and (run_dir / "model" / "tokenizer.json").exists()
+    assert any((run_dir / "logs").iterdir())  # TensorBoard events
+    config = read_run_config(run_dir)
+    assert config.status == "done" and config.reasoning is False and config.prompt["system_variant"] == "short"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["steps"] == 4 and metrics["parameters"] > 0 and metrics["train_tokens_per_second"] > 0
+    assert np.isfinite(metrics["eval_loss"]) and np.isfinite(metrics["eval_l2"])
+
+    planner = load_language_planner(run_dir, DecodingConfig(batch_size=4))
+    assert planner.reasoning is False  # as trained
+    val = load_dataset(data).split("val")
+    plans = planner.plan([f.observation for f in val])
+    assert all(p.valid for p in plans)  # constrained decoding
+    assert all(p.prompt_tokens > 0 and p.completion_tokens > 0 and p.latency_s > 0 for p in plans)
+    result = evaluate_plans(val, {p.token: p for p in plans})
+    assert result.overall.invalid == 0 and np.isfinite(result.overall.l2["avg"])
+
+
+@pytest.mark.slow  # trains
+def test_fraction_samples_train_scenes(data, tmp_path):
+    result = train_language_model(data, tmp_path / "run", replace(TINY, fraction=0.5, max_steps=1, evaluations=1))
+    train = load_dataset(data).split("train")
+    scenes = set(sample_scenes([f.scene_id for f in train], 0.5, seed=0))
+    assert result.metrics["train_frames"] == sum(f.scene_id in scenes for f in train) < len(train)
+
+
+@pytest.mark.slow  # trains
+def test_time_limit_stops_cleanly_and_a_rerun_resumes(data, tmp_path):
+    out = tmp_path / "run"
+    stopped = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3, max_minutes=1e-6))
+    assert stopped.metrics["stopped_by_time_limit"] and stopped.metrics["steps"] < 6
+    # Evaluated where it stopped, though evaluations are due every 2 steps.
+    assert stopped.metrics["steps"] % 2 and "eval_loss" in stopped.metrics
+    assert read_run_config(out).status == "stopped"
+    load_language_planner(out)  # a stopped run is usable
+    resumed = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3))
+    assert resumed.resumed_from and resumed.resumed_from.endswith(f"checkpoint-{stopped.metrics['steps']}")
+    assert resumed.metrics["steps"] == 6 and read_run_config(out).status == "done"
+
+
+def test_the_cosine_schedule_is_transformers_cosine():
+    import torch
+    from transformers import get_cosine_schedule_with_warmup
+
+    from gptdriver.planners.lm.trainer import cosine_factor
+
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    reference = get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=4, num_training_steps=40)
+    for step in range(41):
+        assert cosine_factor(step, 4, 40) == pytest.approx(reference.lr_lambdas[0](step), abs=1e-12)
+    assert cosine_factor(55, 4, 40) == 0.0  # past its end it stays at 0 (transformers' rises again)
+
+
+def test_fitting_the_schedule_ends_it_where_the_time_runs_out():
+    from gptdriver.planners.lm.trainer import CosineSchedule
+
+    schedule = CosineSchedule()
+    schedule.start(300)
+    assert (schedule.warmup_steps, schedule.horizon) == (10, 300)
+    assert schedule.fit(step=20, steps_per_second=2.0, seconds_left=50.0) == 20 + 98  # 2 % kept for the save
+    assert schedule.fit(step=20, steps_per_second=100.0, seconds_left=50.0) == 300  # never past the run's steps
+    assert schedule.fit(step=20, steps_per_second=2.0, seconds_left=-5.0) == 20  # out of time: it ends now
+    resumed = CosineSchedule({"steps": 118, "warmup_steps": 10})
+    resumed.start(300)
+    assert (resumed.warmup_steps, resumed.cap) == (10, 118)  # a resume keeps the fitted schedule
+
+
+@pytest.mark.slow  # trains
+def test_fit_to_time_anneals_by_the_deadline_and_a_resume_keeps_that_end(data, tmp_path, monkeypatch):
+    from gptdriver.planners.lm import trainer
+
+    ticks = iter(range(0, 10_000, 10))  # every reading of the clock is 10 s later: a step takes 10 s
+    monkeypatch.setattr(trainer, "_clock", lambda: float(next(ticks)))
+    out = tmp_path / "run"
+    config = replace(TINY, max_steps=30, evaluations=3, max_minutes=1.0, fit_to_time=True)
+    fitted = train_language_model(data, out, config)
+    # 6 steps fit in the minute; the 2 % margin leaves 5, and the schedule ends there, finished.
+    assert fitted.metrics["steps"] == fitted.metrics["schedule_steps"] == 5
+    assert not fitted.metrics["stopped_by_time_limit"] and read_run_config(out).status == "done"
+    assert json.loads((out / "schedule.json").read_text()) == {"steps": 5, "warmup_steps": 1}
+    # Evaluations are due every 10 of the 30 planned steps; the fitted end is evaluated all the same.
+    assert [entry["step"] for entry in _trainer_log(out, 5) if "eval_loss" in entry] == [5]
+    assert fitted.metrics["eval_loss"] > 0
+    rates = [entry["learning_rate"] for entry in _trainer_log(out, 5) if "learning_rate" in entry]
+    # Each step's rate along a 5-step cosine: the last step is its smallest, where 30 steps would
+    # still be near the peak.
+    assert rates == pytest.approx([1e-3 * trainer.cosine_factor(step, 1, 5) for step in range(5)])
+
+    again = train_language_model(data, out, replace(config, max_minutes=None, fit_to_time=False))
+    assert again.resumed_from.endswith("checkpoint-5") and again.metrics["steps"] == 5  # not on to 30
+
+    with pytest.raises(GptDriverError, match="give --max-minutes"):
+        TrainingConfig(fit_to_time=True)
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1), resume=False)
+    assert not (out / "schedule.json").exists()  # starting over forgets the fit
+
+
+def _trainer_log(run_dir: Path, step: int) -> list[dict]:
+    state = run_dir / "checkpoints" / f"checkpoint-{step}" / "trainer_state.json"
+    return json.loads(state.read_text())["log_history"]
+
+
+@pytest.mark.slow  # trains
+def test_rerunning_a_finished_run_trains_nothing_more(data, tmp_path):
+    out = tmp_path / "run"
+    first = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    weights = (out / "model" / "model.safetensors").read_bytes()
+    again = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    assert again.metrics == first.metrics and again.resumed_from.endswith("checkpoint-2")
+    assert (out / "model" / "model.safetensors").read_bytes() == weights and read_run_config(out).status == "done"
+    longer = train_language_model(data, out, replace(TINY, max_steps=3, evaluations=1))
+    assert longer.metrics["steps"] == 3  # asking for more steps still continues it
+
+
+@pytest.mark.slow  # trains
+def test_a_torn_last_checkpoint_is_skipped_on_resume(data, tmp_path):
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=4, evaluations=2))
+    state = out / "checkpoints" / "checkpoint-4" / "trainer_state.json"
+    state.write_text(state.read_text()[:40])  # killed while writing the last file of the checkpoint
+    resumed = train_language_model(data, out, replace(TINY, max_steps=6, evaluations=3))
+    assert resumed.resumed_from.endswith("checkpoint-2") and resumed.metrics["steps"] == 6
+
+
+@pytest.mark.slow  # trains
+def test_resume_refuses_other_settings_and_no_resume_starts_over(data, tmp_path):
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
+    with pytest.raises(GptDriverError, match="other settings.*reasoning"):
+        train_language_model(data, out, replace(TINY, reasoning=True))
+    again = train_language_model(data, out, replace(TINY, reasoning=True, max_steps=1, evaluations=1), resume=False)
+    assert again.resumed_from is None and read_run_config(out).reasoning is True
+    with pytest.raises(GptDriverError, match="other settings.*motion_hint"):
+        train_language_model(data, out, replace(TINY, reasoning=True, motion_hint=True))
+    with pytest.raises(GptDriverError, match="other settings.*number_loss_weight"):
+        train_language_model(data, out, replace(TINY, reasoning=True, number_loss_weight=1.0))
+
+
+@pytest.mark.slow  # trains
+def test_a_run_from_before_the_motion_hint_existed_still_resumes(data, tmp_path):
+    from gptdriver.planners.lm import run as runs
+
+    out = tmp_path / "run"
+    train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
+    old = runs.read_run_config(out)
+    for key in ("motion_hint", "number_loss_weight"):
+        del old.training[key]  # as older gptdrivers wrote it
+    runs.write_run_config(out, old)
+    resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
+    assert resumed.resumed_from and resumed.metrics["steps"] == 2
+
+
 def _record_settings(run_dir: Path, **settings) -> None:
     """Write ``settings`` into the prompt and training settings of a run's config.json, as an
     earlier gptdriver recorded the settings it had."""
@@ -144,11 +272,12 @@ def test_a_run_recording_retired_settings_at_their_fixed_values_plans_and_resume
     train_language_model(data, out, replace(TINY, max_steps=1, evaluations=1))
     _record_settings(out, answer_offsets=False, acceleration_hint=False, decimals=2, meta_action_weight=1.0)
     assert "answer_offsets" not in read_run_config(out).prompt
-    load_language_planner(out, batch_size=2)
+    load_language_planner(out, DecodingConfig(batch_size=2))
     resumed = train_language_model(data, out, replace(TINY, max_steps=2, evaluations=1))
     assert resumed.resumed_from and resumed.metrics["steps"] == 2
 
 
+@pytest.mark.slow  # trains
 @pytest.mark.parametrize(
     "setting, value", [("answer_offsets", True), ("acceleration_hint", True), ("decimals", 1), ("meta_action_weight", 5.0)]
 )

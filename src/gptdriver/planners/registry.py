@@ -178,5 +178,5 @@ register_planner(
     "language-model",
     "gptdriver.planners.lm.planner:LanguageModelPlanner",
     trainable=True,
-    loader="gptdriver.planners.lm.run:load_language_planner",
+    loader="gptdriver.planners.spec:load_language_planner",
 )

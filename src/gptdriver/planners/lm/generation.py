@@ -612,7 +612,6 @@ def _greedy_free_steps(
     cache entry stands and the model's choice after it is written too. Returns the cache columns
     (of the ``columns`` the cache now has) of the proposals that were not taken, which the row must
     no longer see."""
-    import torch
 
     draft, row.draft = row.draft, []
     scores = checked.clone()

@@ -90,13 +90,13 @@ class ValidationL2:
 
     def __call__(self, model) -> float:
         from gptdriver.frames.geometry import l2_per_step
+        from gptdriver.planners.lm.decoding import DecodingConfig
         from gptdriver.planners.lm.local_backend import LocalBackend
         from gptdriver.planners.lm.planner import LanguageModelPlanner
 
         if self.planner is None:
-            backend = LocalBackend(
-                model, self.tokenizer, batch_size=len(self.frames), max_new_tokens=self.max_new_tokens
-            )
+            decoding = DecodingConfig(batch_size=len(self.frames), max_new_tokens=self.max_new_tokens)
+            backend = LocalBackend(model, self.tokenizer, decoding)
             self.planner = LanguageModelPlanner(backend, self.encoder, reasoning=self.reasoning)
         self.planner.backend.weights_changed()
         plans = self.planner.plan([f.observation for f in self.frames])

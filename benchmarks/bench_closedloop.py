@@ -41,7 +41,9 @@ def train_ego_mlp(out: Path, scenes: int, seed: int, workers: int) -> Path:
         return model_dir
     data_dir = out / "ego-mlp-data"
     if not data_dir.is_dir():
-        config = SimulationConfig(env="highway", scenes=scenes, seed=seed, lanes=4, vehicles_count=15, vehicles_density=2.0)
+        config = SimulationConfig(
+            env="highway", scenes=scenes, seed=seed, lanes=4, vehicles_count=15, vehicles_density=2.0
+        )
         simulate_dataset(config, data_dir, workers=workers)
     planner = fit_baseline("ego-mlp", load_dataset(data_dir).split("train"), seed=seed, progress=True)
     planner.save_pretrained(model_dir)
@@ -74,7 +76,9 @@ def main() -> None:
         reports[name] = run_closed_loop(run, args.episodes, args.out / name.split()[0], workers=args.workers)
         seconds[name] = time.perf_counter() - started
 
-    print(f"\n{args.episodes} episodes, DiLu preset ({settings.duration_s:g} s, highway, 4 lanes, density 2.0, 15 vehicles)\n")
+    print(
+        f"\n{args.episodes} episodes, DiLu preset ({settings.duration_s:g} s, highway, 4 lanes, density 2.0, 15 vehicles)\n"
+    )
     print(comparison_table(reports))
     print("Published (DiLu paper): " + ", ".join(f"{k} {v:.0%}" for k, v in DILU_REFERENCE.items()))
     print("\nwall time per planner (resumed runs count only the episodes driven now):")

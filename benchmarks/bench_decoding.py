@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from planning_setup import add_planning_options, planning_setup
 
 TARGETS = {  # issue targets on a 2-core CPU: (figure, direction, value)
@@ -80,7 +81,10 @@ def raw_forward_tokens_per_s(planner, observations) -> float:
     from gptdriver.language.chat import chat_prompt
     from gptdriver.planners.lm.templates import prompt_ids
 
-    ids = [prompt_ids(planner.backend.tokenizer, chat_prompt(o, planner.encoder, reasoning=True)) for o in observations[:32]]
+    ids = [
+        prompt_ids(planner.backend.tokenizer, chat_prompt(o, planner.encoder, reasoning=True))
+        for o in observations[:32]
+    ]
     batch = torch.tensor([i[: min(map(len, ids))] for i in ids])
     best = float("inf")
     with torch.inference_mode():
@@ -146,7 +150,11 @@ def measure(args) -> dict:
         planner.backend.threads = 1
     figures: dict = {"frames": len(observations), "load_before": os.getloadavg()[0]}
     planner.plan(observations[:2])  # warm-up: the shared prefix cache, the allocator
-    for name, reasoning, weigh in (("default", True, True), ("greedy_reasoning", True, False), ("trajectory", False, False)):
+    for name, reasoning, weigh in (
+        ("default", True, True),
+        ("greedy_reasoning", True, False),
+        ("trajectory", False, False),
+    ):
         configure(planner, reasoning, weigh, 32)
         batched = timed(planner, observations, 32)
         figures[f"{name}_plans_per_s"] = batched["plans_per_s"]
@@ -161,7 +169,9 @@ def measure(args) -> dict:
     figures["raw_forward_tokens_per_s"] = raw_forward_tokens_per_s(planner, observations)
     for name in ("default", "greedy_reasoning", "trajectory"):
         # Tokens a plan computes: its prompt and answer (the weighed branches only add to it).
-        figures[f"{name}_efficiency"] = figures[f"{name}_plans_per_s"] * figures[f"{name}_tokens_per_plan"] / figures["raw_forward_tokens_per_s"]
+        figures[f"{name}_efficiency"] = (
+            figures[f"{name}_plans_per_s"] * figures[f"{name}_tokens_per_plan"] / figures["raw_forward_tokens_per_s"]
+        )
     for threads in (1, 2):
         threaded, top = thread_profile(planner, observations, threads)
         figures[f"trajectory_{threads}_threads_plans_per_s"] = threaded["plans_per_s"]
@@ -177,7 +187,9 @@ def measure(args) -> dict:
 
 
 def report(figures: dict, against: dict | None) -> None:
-    print(f"{figures['frames']} val frames; load average {figures['load_before']:.2f} before, {figures['load_after']:.2f} after")
+    print(
+        f"{figures['frames']} val frames; load average {figures['load_before']:.2f} before, {figures['load_after']:.2f} after"
+    )
     print(f"{'figure':40s} {'value':>10s} {'target':>10s}" + ("   against   ratio" if against else ""))
     for key, value in figures.items():
         if key in ("frames", "load_before", "load_after") or isinstance(value, list) or value is None:
@@ -196,7 +208,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_planning_options(parser, frames=64)
     parser.add_argument("--single-frames", type=int, default=16, help="frames planned one at a time for the latencies")
-    parser.add_argument("--against", type=Path, default=None, help="package sources (a src/ folder) to measure too, for ratios")
+    parser.add_argument(
+        "--against", type=Path, default=None, help="package sources (a src/ folder) to measure too, for ratios"
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON only")
     args = parser.parse_args()
     figures = measure(args)
@@ -205,8 +219,19 @@ def main() -> None:
         return
     against = None
     if args.against is not None:
-        command = [sys.executable, __file__, "--data", str(args.data), "--run", args.run, "--frames", str(args.frames),
-                   "--single-frames", str(args.single_frames), "--json"]
+        command = [
+            sys.executable,
+            __file__,
+            "--data",
+            str(args.data),
+            "--run",
+            args.run,
+            "--frames",
+            str(args.frames),
+            "--single-frames",
+            str(args.single_frames),
+            "--json",
+        ]
         environment = {**os.environ, "PYTHONPATH": str(args.against.resolve())}
         printed = subprocess.run(command, env=environment, check=True, capture_output=True, text=True).stdout
         against = json.loads(printed.strip().splitlines()[-1])

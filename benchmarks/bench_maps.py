@@ -87,7 +87,9 @@ def compare(frames, planners: dict[str, Planner], reference: str, resamples: int
             continue
         difference = per_frame_l2[name] - per_frame_l2[reference]
         low, high = scene_bootstrap(difference, scenes, resamples, seed)
-        print(f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})")
+        print(
+            f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})"
+        )
 
 
 def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizers) -> None:

@@ -58,17 +58,23 @@ def synthetic_keys(count: int, rng: np.random.Generator) -> np.ndarray:
     return np.column_stack(
         [
             history,
-            np.zeros(count), speed,
-            rng.normal(0, 0.3, count), acceleration,
+            np.zeros(count),
+            speed,
+            rng.normal(0, 0.3, count),
+            acceleration,
             yaw_rate,
-            np.where(has_can, speed, 0.0), has_can,
-            np.where(has_can, yaw_rate / np.maximum(speed, 1.0), 0.0), has_can,
+            np.where(has_can, speed, 0.0),
+            has_can,
+            np.where(has_can, yaw_rate / np.maximum(speed, 1.0), 0.0),
+            has_can,
             np.eye(3)[rng.integers(0, 3, count)],
         ]
     )
 
 
-def numpy_scan(keys: np.ndarray, scenes: np.ndarray, queries: np.ndarray, query_scenes: np.ndarray, k: int) -> np.ndarray:
+def numpy_scan(
+    keys: np.ndarray, scenes: np.ndarray, queries: np.ndarray, query_scenes: np.ndarray, k: int
+) -> np.ndarray:
     """The exact block scan the exemplar selection used before the index: (M, k) indices."""
     norms = np.einsum("nd,nd->n", keys, keys)
     chosen = np.empty((len(queries), k), dtype=np.int64)
@@ -78,7 +84,9 @@ def numpy_scan(keys: np.ndarray, scenes: np.ndarray, queries: np.ndarray, query_
         distances[query_scenes[start : start + 512, None] == scenes[None, :]] = np.inf
         candidates = np.argpartition(distances, k - 1, axis=1)[:, :k]
         rows = np.arange(len(block))[:, None]
-        chosen[start : start + len(block)] = candidates[rows, np.lexsort((candidates, distances[rows, candidates]), axis=1)]
+        chosen[start : start + len(block)] = candidates[
+            rows, np.lexsort((candidates, distances[rows, candidates]), axis=1)
+        ]
     return chosen
 
 
@@ -97,7 +105,6 @@ def timed(function, *args) -> tuple[float, object]:
 def compare_planners(path: str, seed: int, resamples: int) -> None:
     """The memory baseline against constant velocity and the ego MLP on ``path``'s val split."""
     from bench_maps import compare
-
     from gptdriver.dataset import load_dataset
     from gptdriver.planners.registry import fit_baseline
 
@@ -106,13 +113,22 @@ def compare_planners(path: str, seed: int, resamples: int) -> None:
     val = [f for f in dataset.split("val") if f.truth.future_mask.all()]
     print(f"\n{path}: {len(train)} train frames, {len(val)} val frames in {len({f.scene_id for f in val})} scenes")
     planners = {"constant-velocity": fit_baseline("constant-velocity", [])}
-    for label, name, settings in (("ego-mlp", "ego-mlp", {}), ("memory k=1", "memory", {"k": 1}), ("memory k=16", "memory", {"k": 16})):
-        seconds, planners[label] = timed(lambda: fit_baseline(name, train, seed=seed, settings=settings))
+    for label, name, settings in (
+        ("ego-mlp", "ego-mlp", {}),
+        ("memory k=1", "memory", {"k": 1}),
+        ("memory k=16", "memory", {"k": 16}),
+    ):
+        seconds, planners[label] = timed(
+            lambda name=name, settings=settings: fit_baseline(name, train, seed=seed, settings=settings)
+        )
         print(f"  {label}: trained or built in {seconds:.2f} s")
     compare(val, planners, "constant-velocity", resamples, seed)
     memory = planners["memory k=1"].memory
     for name, (without, added) in memory_token_cost(val, memory).items():
-        print(f"  --memory K adds, per frame, to {without:.1f} user tokens ({name}): " + ", ".join(f"K={k}: {a:.1f}" for k, a in added.items()))
+        print(
+            f"  --memory K adds, per frame, to {without:.1f} user tokens ({name}): "
+            + ", ".join(f"K={k}: {a:.1f}" for k, a in added.items())
+        )
 
 
 # Key weights tried by --tune: the defaults, then more or less of each group that could matter.
@@ -131,7 +147,6 @@ TUNING_K = (1, 4, 16, 64)
 def tune(path: str, seed: int, resamples: int) -> None:
     """Choose the memory's k and weights on held-out train scenes, then score the choice on val."""
     from bench_maps import compare
-
     from gptdriver.dataset import load_dataset
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.planners.memory import MemoryPlanner
@@ -148,7 +163,9 @@ def tune(path: str, seed: int, resamples: int) -> None:
         cells = []
         for k in TUNING_K:
             planner = MemoryPlanner(k=k, weights=weights).fit(remembered)
-            result = evaluate_plans(tuning, {p.token: p for p in planner.plan([f.observation for f in tuning])}, convention="uniad")
+            result = evaluate_plans(
+                tuning, {p.token: p for p in planner.plan([f.observation for f in tuning])}, convention="uniad"
+            )
             scores[(k, tuple(weights.items()))] = result.l2["avg"]
             cells.append(f"k={k} {result.l2['avg']:.3f} / {result.collision['avg']:.2f}")
         print(f"  {str(weights or 'unit weights'):<38}" + "  ".join(cells))
@@ -166,13 +183,15 @@ def tune(path: str, seed: int, resamples: int) -> None:
 def memory_token_cost(frames, memory) -> dict[str, tuple[float, dict[int, float]]]:
     """Per tokenizer: the mean user tokens without the memory section, and what K = 1 and 3 add."""
     from bench_maps import EMBEDDED_TOKENIZER
-
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
     from gptdriver.language.tokens import load_tokenizer
 
     encoders = {k: PromptEncoder(PromptConfig(memory_k=k), memory.experiences) for k in (1, 3)}
     costs = {}
-    for name, tokenizer in (("cl100k", load_tokenizer("cl100k")), ("embedded", load_tokenizer(str(EMBEDDED_TOKENIZER)))):
+    for name, tokenizer in (
+        ("cl100k", load_tokenizer("cl100k")),
+        ("embedded", load_tokenizer(str(EMBEDDED_TOKENIZER))),
+    ):
         without = np.mean([len(tokenizer.encode(PromptEncoder().user_message(f.observation))) for f in frames])
         added = {
             k: float(np.mean([len(tokenizer.encode(encoder.user_message(f.observation))) for f in frames]) - without)
@@ -188,7 +207,9 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=2000)
     parser.add_argument("--keys", choices=["kinematic", "gaussian"], default="kinematic")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--data", nargs="+", help="datasets to compare the memory baseline on, instead of timing the index")
+    parser.add_argument(
+        "--data", nargs="+", help="datasets to compare the memory baseline on, instead of timing the index"
+    )
     parser.add_argument("--tune", nargs="+", help="datasets to choose k and the key weights on (held-out train scenes)")
     parser.add_argument("--resamples", type=int, default=2000)
     args = parser.parse_args()
@@ -204,7 +225,9 @@ def main() -> None:
     except ImportError:
         KDTree = None
 
-    print(f"{'entries':>8} {'method':<14}{'build s':>9}{'val k=1 ms/q':>14}{'val k=16 ms/q':>15}{'train k=16 ms/q':>17}{'one query ms':>14}")
+    print(
+        f"{'entries':>8} {'method':<14}{'build s':>9}{'val k=1 ms/q':>14}{'val k=16 ms/q':>15}{'train k=16 ms/q':>17}{'one query ms':>14}"
+    )
     for size in args.sizes:
         rng = np.random.default_rng(args.seed)
         raw = make_keys(size, rng)
@@ -226,10 +249,14 @@ def main() -> None:
         scan_1, _ = timed(numpy_scan, keys, scenes, val, val_scenes, 1)
         scan_16, scanned_16 = timed(numpy_scan, keys, scenes, val, val_scenes, 16)
         scan_train, scanned_train = timed(numpy_scan, keys, scenes, train, train_scenes, 16)
-        scan_one = np.median([timed(numpy_scan, keys, scenes, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)])
+        scan_one = np.median(
+            [timed(numpy_scan, keys, scenes, val[i : i + 1], val_scenes[:1], 16)[0] for i in range(50)]
+        )
         print_row(size, "numpy scan", 0.0, (scan_1, scan_16, scan_train), scan_one, args.queries)
         agree = (found_16 == scanned_16).all(axis=1).mean(), (found_train == scanned_train).all(axis=1).mean()
-        print(f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and {100 * agree[1]:.1f} % of train queries")
+        print(
+            f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and {100 * agree[1]:.1f} % of train queries"
+        )
 
         if KDTree is not None:
             # The tree cannot exclude a scene either: train queries ask for k + 200, as the memory does.

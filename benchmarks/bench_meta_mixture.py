@@ -20,6 +20,7 @@ import argparse
 import time
 
 import numpy as np
+
 from planning_setup import add_planning_options, planning_setup
 
 
@@ -43,7 +44,9 @@ def main() -> None:
         started = time.perf_counter()
         plans = planner.plan(observations)
         seconds = time.perf_counter() - started
-        trajectories = np.stack([p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)])
+        trajectories = np.stack(
+            [p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]
+        )
         return trajectories, seconds, backend.stats
 
     plan(False)  # warm-up: the shared prefix cache, the allocator
@@ -60,7 +63,9 @@ def main() -> None:
         ("greedy meta action", greedy, greedy_s, greedy_stats),
         ("weighed meta actions", weighed, weighed_s, weighed_stats),
     ):
-        print(f"{name:20s}  {n / seconds:7.2f}   {errors(trajectories).mean():10.3f}   {stats.model_calls:11d}   {stats.fed_tokens:10,d}")
+        print(
+            f"{name:20s}  {n / seconds:7.2f}   {errors(trajectories).mean():10.3f}   {stats.model_calls:11d}   {stats.fed_tokens:10,d}"
+        )
     print(
         f"weighed costs {weighed_s / greedy_s:.1f}x greedy's time; "
         f"{mixed} of {n} answers mixed several; better on {np.mean(errors(weighed) < errors(greedy)):.0%} of frames, "

@@ -67,14 +67,21 @@ def main() -> None:
     for split in ("paper", "digits"):
         run_dir = args.out / split
         config = TrainingConfig(
-            number_split=split, reasoning=False, epochs=args.epochs, max_minutes=args.minutes, seed=args.seed,
-            fraction=args.fraction, evaluations=4, eval_frames=8,
+            number_split=split,
+            reasoning=False,
+            epochs=args.epochs,
+            max_minutes=args.minutes,
+            seed=args.seed,
+            fraction=args.fraction,
+            evaluations=4,
+            eval_frames=8,
         )
         if not (run_dir / "metrics.json").exists():
             train_language_model(args.data, run_dir, config, resume=False)
         metrics = json.loads((run_dir / "metrics.json").read_text())
         row = {
-            "epochs": metrics["epochs"], "train_minutes": metrics["train_seconds"] / 60,
+            "epochs": metrics["epochs"],
+            "train_minutes": metrics["train_seconds"] / 60,
             "train_tokens_per_s": metrics["train_tokens_per_second"],
         }
         for constrained in (True, False):
@@ -102,7 +109,9 @@ def main() -> None:
 
     print(f"{len(val)} val frames of {args.data}; {args.epochs} epochs (at most {args.minutes} min) per split")
     print("L2: m, ST-P3 average; frames without a valid answer count with the constant-velocity fallback")
-    print("split    traj tokens (chosen+forced)  epochs  minutes  L2 constrained  L2 free  valid constrained/free  untrained valid c/f  plans/s")
+    print(
+        "split    traj tokens (chosen+forced)  epochs  minutes  L2 constrained  L2 free  valid constrained/free  untrained valid c/f  plans/s"
+    )
     for name in ("paper", "digits"):
         r = rows[name]
         print(

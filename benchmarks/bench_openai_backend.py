@@ -50,7 +50,11 @@ def main() -> None:
     args = parser.parse_args()
 
     if args.run is None:
-        app = create_app(FixedAnswerBackend(args.seconds_per_call, args.seconds_per_prompt), model_name="bench", max_batch=args.max_batch)
+        app = create_app(
+            FixedAnswerBackend(args.seconds_per_call, args.seconds_per_prompt),
+            model_name="bench",
+            max_batch=args.max_batch,
+        )
         served = f"test double ({args.seconds_per_call * 1e3:g} ms per call + {args.seconds_per_prompt * 1e3:g} ms per prompt)"
     else:
         from gptdriver.serving.runs import app_for_run
@@ -64,7 +68,9 @@ def main() -> None:
         for concurrency in args.concurrency:
             sizes = app.state.batching.batch_sizes
             sizes.clear()
-            backend = OpenAIBackend(app.state.model_name, base_url=server.base_url + "/v1", max_concurrency=concurrency, timeout=600)
+            backend = OpenAIBackend(
+                app.state.model_name, base_url=server.base_url + "/v1", max_concurrency=concurrency, timeout=600
+            )
             backend.complete(prompts[:2])  # warm the connection and the model
             sizes.clear()
             batch = prompts  # no ledger file: every prompt is requested at every concurrency

@@ -76,14 +76,17 @@ def main() -> None:
         encoder = PromptEncoder(PromptConfig(system_variant="short"))
         examples = [build_chat(f, encoder) for f in dataset.split("train")[:400]]
         tokenizer = train_tokenizer(
-            (t for e in examples for t in (e.system, e.user, e.assistant)), TokenizerConfig(number_split=args.number_split)
+            (t for e in examples for t in (e.system, e.user, e.assistant)),
+            TokenizerConfig(number_split=args.number_split),
         )
         model = build_embedded_model(EmbeddedModelConfig(), tokenizer).eval()
         thoughts = [e.assistant.split(TRAJECTORY_HEADER)[0] + TRAJECTORY_HEADER for e in examples[:64]]
         reasoning_budget = int(np.mean([len(tokenizer(t, add_special_tokens=False)["input_ids"]) for t in thoughts]))
         source = f"untrained default model, {args.number_split} tokenizer (reasoning budget {reasoning_budget} tokens)"
-    print(f"{source}: {parameter_count(model) / 1e6:.2f} M parameters, vocabulary {len(tokenizer)}, "
-          f"torch threads {torch.get_num_threads()}, {len(frames)} val frames of {args.data}")
+    print(
+        f"{source}: {parameter_count(model) / 1e6:.2f} M parameters, vocabulary {len(tokenizer)}, "
+        f"torch threads {torch.get_num_threads()}, {len(frames)} val frames of {args.data}"
+    )
     lengths = [len(prompt_ids(tokenizer, _prompt(encoder, o, False))) for o in observations]
     print(f"prompt tokens: mean {np.mean(lengths):.0f}, max {max(lengths)}")
 
@@ -92,9 +95,13 @@ def main() -> None:
     for dtype in dtypes:
         model = model.to(dtype)
         raw = raw_forward_tokens_per_s(model, tokenizer, encoder, observations)
-        print(f"\n== {str(dtype).removeprefix('torch.')}: raw forward {raw:,.0f} tokens/s (batch 32 x prompts, one pass)")
+        print(
+            f"\n== {str(dtype).removeprefix('torch.')}: raw forward {raw:,.0f} tokens/s (batch 32 x prompts, one pass)"
+        )
         baseline = generate_baseline(model, tokenizer, encoder, frames)
-        print(f"baseline: HF generate, greedy, batch 32, {baseline['tokens']} new tokens: {baseline['plans_per_s']:.1f} plans/s")
+        print(
+            f"baseline: HF generate, greedy, batch 32, {baseline['tokens']} new tokens: {baseline['plans_per_s']:.1f} plans/s"
+        )
         print("reasoning  batch  plans/s  p50 ms  p95 ms  valid  tokens/plan  efficiency  vs generate")
         for reasoning in (False, True):
             for batch in (1, 32):
@@ -129,7 +136,9 @@ def main() -> None:
     split = args.number_split if not args.run else read_run_config(args.run).tokenizer["number_split"]
     previous = PREVIOUS.get(split)
     if previous:
-        print(f"previously measured ({split} tokens, float32): {previous[0]:.0f} plans/s at batch 32, {previous[1]:.0f} ms at batch 1")
+        print(
+            f"previously measured ({split} tokens, float32): {previous[0]:.0f} plans/s at batch 32, {previous[1]:.0f} ms at batch 1"
+        )
 
 
 def _prompt(encoder, observation, reasoning):
@@ -178,8 +187,12 @@ def generate_baseline(model, tokenizer, encoder, frames) -> dict:
         for _ in range(2):
             started = time.perf_counter()
             model.generate(
-                input_ids=input_ids, attention_mask=mask, max_new_tokens=tokens, min_new_tokens=tokens,
-                do_sample=False, pad_token_id=tokenizer.pad_token_id,
+                input_ids=input_ids,
+                attention_mask=mask,
+                max_new_tokens=tokens,
+                min_new_tokens=tokens,
+                do_sample=False,
+                pad_token_id=tokenizer.pad_token_id,
             )
             best = min(best, time.perf_counter() - started)
     return {"plans_per_s": len(ids) / best, "tokens": tokens}

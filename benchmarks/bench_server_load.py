@@ -73,13 +73,31 @@ def requests_of(model: str, observation: dict) -> list[Request]:
         Request("valid", "plan", "/v1/plan", plan(), 200),
         Request("malformed", "deep chat", "/v1/chat/completions", deep, 400),
         Request("malformed", "deep plan", "/v1/plan", deep, 400),
-        Request("malformed", "5000-digit integer", "/v1/chat/completions", b'{"model": "m", "max_tokens": ' + b"9" * 5000 + b"}", 400),
-        Request("malformed", "NaN temperature", "/v1/chat/completions", chat("x", temperature=0.5).replace(b"0.5", b"NaN"), 400),
+        Request(
+            "malformed",
+            "5000-digit integer",
+            "/v1/chat/completions",
+            b'{"model": "m", "max_tokens": ' + b"9" * 5000 + b"}",
+            400,
+        ),
+        Request(
+            "malformed",
+            "NaN temperature",
+            "/v1/chat/completions",
+            chat("x", temperature=0.5).replace(b"0.5", b"NaN"),
+            400,
+        ),
         Request("malformed", "broken UTF-8", "/v1/chat/completions", b'{"model": "\xff\xfe"}', 400),
         Request("malformed", "cut-off body", "/v1/chat/completions", chat("Mission Goal")[:30], 400),
         Request("malformed", "content as a number", "/v1/chat/completions", chat(3), 400),
         Request("malformed", "unknown model", "/v1/chat/completions", chat("x", model_name="gpt-4o"), 404),
-        Request("malformed", "tool role", "/v1/chat/completions", json.dumps({"model": model, "messages": [{"role": "tool", "content": "x"}]}).encode(), 400),
+        Request(
+            "malformed",
+            "tool role",
+            "/v1/chat/completions",
+            json.dumps({"model": model, "messages": [{"role": "tool", "content": "x"}]}).encode(),
+            400,
+        ),
         Request("malformed", "1e308 history", "/v1/plan", plan(**{"ego.history.1.1": 1e308}), 422),
         Request("malformed", "boolean velocity", "/v1/plan", plan(**{"ego.velocity.0": True}), 422),
         Request("malformed", "257 objects", "/v1/plan", plan(**{"objects": cap}), 422),
@@ -115,7 +133,9 @@ async def send_all(base_url: str, requests: list[Request], concurrency: int, dea
                 index, request = queue.get_nowait()
                 started = time.perf_counter()
                 try:
-                    response = await client.post(request.path, content=request.body, headers={"content-type": "application/json"})
+                    response = await client.post(
+                        request.path, content=request.body, headers={"content-type": "application/json"}
+                    )
                     status = response.status_code
                 except httpx.HTTPError:
                     status = -1  # the connection failed: counted as a wrong answer
@@ -133,7 +153,9 @@ def main() -> None:
     parser.add_argument("--concurrency", type=int, default=16)
     parser.add_argument("--valid-share", type=float, default=0.3)
     parser.add_argument("--oversized-share", type=float, default=0.03)
-    parser.add_argument("--run", default=None, help="Serve this language-planner run (or 'embedded') instead of the test double.")
+    parser.add_argument(
+        "--run", default=None, help="Serve this language-planner run (or 'embedded') instead of the test double."
+    )
     parser.add_argument("--time-limit-s", type=float, default=600.0)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -149,15 +171,22 @@ def main() -> None:
 
     if args.run is None:
         # A 4,096-token context (words for tokens) stands in for a model's.
-        budget = PromptBudget(4096, lambda prompt: sum(len(m["content"].split()) for m in prompt.messages()), max_token_bytes=16)
+        budget = PromptBudget(
+            4096, lambda prompt: sum(len(m["content"].split()) for m in prompt.messages()), max_token_bytes=16
+        )
         app = create_app(
-            FixedAnswerBackend(), model_name="bench", planner_factory=lambda b: LanguageModelPlanner(b), prompt_budget=budget
+            FixedAnswerBackend(),
+            model_name="bench",
+            planner_factory=lambda b: LanguageModelPlanner(b),
+            prompt_budget=budget,
         )
         model = "bench"
     else:
         app = app_for_run(args.run)
         model = app.state.model_name
-    observation = ObservationModel.from_observation(make_frame(objects=[{"xy": (2.0, 12.0)}]).observation).model_dump(mode="json")
+    observation = ObservationModel.from_observation(make_frame(objects=[{"xy": (2.0, 12.0)}]).observation).model_dump(
+        mode="json"
+    )
     cases = requests_of(model, observation)
     memory = {"before": rss_mb()}
     with ServerThread(app) as server:
@@ -166,23 +195,33 @@ def main() -> None:
         memory["start"] = rss_mb()
         load = draw(cases, args.requests, args.valid_share, args.oversized_share, args.seed)
         started = time.perf_counter()
-        results = asyncio.run(send_all(server.base_url, load, args.concurrency, deadline, lambda: memory.update(middle=rss_mb())))
+        results = asyncio.run(
+            send_all(server.base_url, load, args.concurrency, deadline, lambda: memory.update(middle=rss_mb()))
+        )
         seconds = time.perf_counter() - started
         memory["end"] = rss_mb()
 
     wrong = [(r.name, status) for r, status, _ in warm + results if status != r.expected]
-    print(f"{len(results)} of {len(load)} requests in {seconds:.1f} s at concurrency {args.concurrency} "
-          f"({'test double' if args.run is None else args.run}); {len(results) / seconds:.0f} requests/s")
+    print(
+        f"{len(results)} of {len(load)} requests in {seconds:.1f} s at concurrency {args.concurrency} "
+        f"({'test double' if args.run is None else args.run}); {len(results) / seconds:.0f} requests/s"
+    )
     for kind in ("valid", "malformed", "oversized"):
         latencies = np.array([latency for r, _, latency in results if r.kind == kind])
         if len(latencies):
-            print(f"  {kind:9s} {len(latencies):4d} requests: p50 {1000 * np.percentile(latencies, 50):7.1f} ms, "
-                  f"p95 {1000 * np.percentile(latencies, 95):7.1f} ms")
-    print(f"5xx answers: {sum(1 for _, status, _ in warm + results if status >= 500)}; "
-          f"answers other than expected: {len(wrong)}" + (f" (e.g. {sorted(set(wrong))[:5]})" if wrong else ""))
+            print(
+                f"  {kind:9s} {len(latencies):4d} requests: p50 {1000 * np.percentile(latencies, 50):7.1f} ms, "
+                f"p95 {1000 * np.percentile(latencies, 95):7.1f} ms"
+            )
+    print(
+        f"5xx answers: {sum(1 for _, status, _ in warm + results if status >= 500)}; "
+        f"answers other than expected: {len(wrong)}" + (f" (e.g. {sorted(set(wrong))[:5]})" if wrong else "")
+    )
     growth = 100 * (memory["end"] - memory["start"]) / memory["start"]
-    print(f"RSS MB: before {memory['before']:.0f}, start {memory['start']:.0f}, middle {memory.get('middle', float('nan')):.0f}, "
-          f"end {memory['end']:.0f} (growth start -> end {growth:+.1f} %)")
+    print(
+        f"RSS MB: before {memory['before']:.0f}, start {memory['start']:.0f}, middle {memory.get('middle', float('nan')):.0f}, "
+        f"end {memory['end']:.0f} (growth start -> end {growth:+.1f} %)"
+    )
 
 
 if __name__ == "__main__":

@@ -53,18 +53,30 @@ def main() -> None:
     from gptdriver.dataset import load_dataset
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
     from gptdriver.planners.lm.embedded import build_embedded_model, embedded_size, parameter_count
-    from gptdriver.planners.lm.training import TrainingConfig, chat_examples, collate, tokenize_example, train_language_model
+    from gptdriver.planners.lm.training import (
+        TrainingConfig,
+        chat_examples,
+        collate,
+        tokenize_example,
+        train_language_model,
+    )
 
     hf_logging.disable_progress_bar()
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch threads {torch.get_num_threads()}, batch {args.batch_size}, {args.steps} steps, data {args.data}")
-    print("size    parameters  Trainer tok/s  plain fp32 tok/s  plain bf16-autocast tok/s  Trainer/plain (same precision)")
+    print(
+        "size    parameters  Trainer tok/s  plain fp32 tok/s  plain bf16-autocast tok/s  Trainer/plain (same precision)"
+    )
     for size in args.sizes.split(","):
         with tempfile.TemporaryDirectory() as scratch:
             config = TrainingConfig(
-                embedded=embedded_size(size), max_steps=args.steps, batch_size=args.batch_size,
-                reasoning=True, evaluations=1, eval_frames=1,
+                embedded=embedded_size(size),
+                max_steps=args.steps,
+                batch_size=args.batch_size,
+                reasoning=True,
+                evaluations=1,
+                eval_frames=1,
             )
             result = train_language_model(args.data, Path(scratch) / "run", config, resume=False)
             trainer_rate = result.metrics["train_tokens_per_second"]
@@ -76,7 +88,10 @@ def main() -> None:
         _, examples, _ = chat_examples(load_dataset(args.data).split("train"), encoder, reasoning=True)
         features = [vars(tokenize_example(tokenizer, e)) for e in examples[: (args.steps + 1) * args.batch_size]]
         features.sort(key=lambda f: len(f["input_ids"]))  # as length-grouped batches
-        batches = [collate(tokenizer.pad_token_id)(features[i : i + args.batch_size]) for i in range(0, len(features), args.batch_size)]
+        batches = [
+            collate(tokenizer.pad_token_id)(features[i : i + args.batch_size])
+            for i in range(0, len(features), args.batch_size)
+        ]
         rates = {}
         for autocast in (False, True):
             model = build_embedded_model(embedded_size(size), tokenizer)

@@ -66,8 +66,18 @@ def main() -> None:
         for index, (label, launcher, per_process_batch, threads) in enumerate(layouts):
             run_dir = Path(scratch) / f"run-{index}"
             command = [
-                *launcher, gptdriver, "train", "--data", str(args.data), "--out", str(run_dir),
-                "--epochs", f"{epochs:.6f}", "--batch-size", str(per_process_batch), "--no-resume",
+                *launcher,
+                gptdriver,
+                "train",
+                "--data",
+                str(args.data),
+                "--out",
+                str(run_dir),
+                "--epochs",
+                f"{epochs:.6f}",
+                "--batch-size",
+                str(per_process_batch),
+                "--no-resume",
             ]
             if threads:
                 command += ["--threads", str(threads)]

@@ -21,6 +21,7 @@ import argparse
 import time
 
 import numpy as np
+
 from planning_setup import add_planning_options, planning_setup
 
 
@@ -39,8 +40,10 @@ def main() -> None:
     setup = planning_setup(args)
     frames, observations, truth, planner = setup.frames, setup.observations, setup.truth, setup.planner
     backend = planner.backend
-    print(f"{args.run}: {len(frames)} val frames of {args.data}, {args.samples} samples at temperature "
-          f"{args.temperature}, torch threads {torch.get_num_threads()}")
+    print(
+        f"{args.run}: {len(frames)} val frames of {args.data}, {args.samples} samples at temperature "
+        f"{args.temperature}, torch threads {torch.get_num_threads()}"
+    )
 
     def plan(sampling) -> tuple[np.ndarray, float]:
         backend.sampling = sampling
@@ -49,7 +52,9 @@ def main() -> None:
         for i in range(0, len(observations), backend.batch_size):
             plans += planner.plan(observations[i : i + backend.batch_size])
         seconds = time.perf_counter() - started
-        return np.stack([p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]), seconds
+        return np.stack(
+            [p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]
+        ), seconds
 
     plan(None)  # warm-up: the shared prefix cache, the allocator
     greedy, greedy_s = plan(None)
@@ -69,8 +74,10 @@ def main() -> None:
     print("way                         plans/s   avg L2 (m)")
     print(f"greedy                      {n / greedy_s:7.2f}   {l2(greedy):.3f}")
     print(f"forked median of {args.samples:<3d}        {n / forked_s:7.2f}   {l2(forked):.3f}")
-    print(f"naive: {args.samples} separate decodes    {n / naive_s:7.2f}   {l2(median_trajectory(singles)):.3f} (median), "
-          f"{np.mean([l2(s) for s in singles]):.3f} (one sample)")
+    print(
+        f"naive: {args.samples} separate decodes    {n / naive_s:7.2f}   {l2(median_trajectory(singles)):.3f} (median), "
+        f"{np.mean([l2(s) for s in singles]):.3f} (one sample)"
+    )
     print(f"forked / naive speed: {naive_s / forked_s:.2f}x; forked costs {forked_s / greedy_s:.1f}x greedy's time")
 
 

@@ -11,7 +11,9 @@ import numpy as np
 
 
 def add_planning_options(parser: argparse.ArgumentParser, frames: int) -> None:
-    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; an even spread of its val split is planned")
+    parser.add_argument(
+        "--data", type=Path, required=True, help="a dataset directory; an even spread of its val split is planned"
+    )
     parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
     parser.add_argument("--frames", type=int, default=frames)
     parser.add_argument("--threads", type=int, default=None)

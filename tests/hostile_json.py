@@ -56,7 +56,8 @@ def _json_values(leaves):
 _NASTY_NUMBERS = st.one_of(
     st.booleans(),
     st.integers(min_value=10**29, max_value=10**40) | st.integers(min_value=-(10**40), max_value=-(10**29)),
-    st.floats(allow_nan=False, allow_infinity=False, min_value=1e5) | st.floats(max_value=-1e5, allow_nan=False, allow_infinity=False),
+    st.floats(allow_nan=False, allow_infinity=False, min_value=1e5)
+    | st.floats(max_value=-1e5, allow_nan=False, allow_infinity=False),
     st.sampled_from(["1.0", "nan", "", "0x10"]),
     st.none(),
 )
@@ -76,7 +77,7 @@ def hostile_json(draw) -> bytes:
     if kind == "overflow":
         return f'{{"x": {draw(st.sampled_from(["", "-"]))}1e{draw(st.integers(309, 100_000))}}}'.encode()
     if kind == "constant":
-        return f'[{draw(st.sampled_from(["NaN", "Infinity", "-Infinity"]))}]'.encode()
+        return f"[{draw(st.sampled_from(['NaN', 'Infinity', '-Infinity']))}]".encode()
     if kind == "bytes":
         return draw(st.binary(max_size=64))
     document = json.dumps(draw(_json_values(_NASTY_NUMBERS | st.text(max_size=8) | st.integers(-5, 5)))).encode()

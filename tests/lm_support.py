@@ -61,6 +61,9 @@ def decoding_config(sampling=None, **fields) -> DecodingConfig:
     tests that decode with :func:`~gptdriver.planners.lm.generation.decode` the same way."""
     if sampling is not None:
         fields.update(
-            samples=sampling.samples, temperature=sampling.temperature, seed=sampling.seed, sample_reasoning=sampling.reasoning
+            samples=sampling.samples,
+            temperature=sampling.temperature,
+            seed=sampling.seed,
+            sample_reasoning=sampling.reasoning,
         )
     return DecodingConfig(**fields)

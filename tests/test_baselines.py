@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
+from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.frames.types import STEP_SECONDS, Observation
 from gptdriver.planners.base import Planner
-from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.planners.baselines import ConstantAccelerationPlanner, ConstantVelocityPlanner, LaneVelocityPlanner
 from gptdriver.planners.features import EGO_FEATURES, OBJECT_FEATURES, ego_features, object_features
 from gptdriver.planners.registry import (
@@ -152,9 +152,14 @@ def test_lane_velocity_follows_the_route_where_constant_velocity_runs_straight_o
         ),
         route=("a", "b"),
     )
-    frames = [make_frame(token="bend", speed=10.0, road_map=bend), make_frame(token="straight", speed=10.0, road_map=straight_road_map())]
+    frames = [
+        make_frame(token="bend", speed=10.0, road_map=bend),
+        make_frame(token="straight", speed=10.0, road_map=straight_road_map()),
+    ]
     bent, straight = LaneVelocityPlanner().plan([f.observation for f in frames])
-    np.testing.assert_allclose(straight.trajectory, ConstantVelocityPlanner().plan([frames[1].observation])[0].trajectory)
+    np.testing.assert_allclose(
+        straight.trajectory, ConstantVelocityPlanner().plan([frames[1].observation])[0].trajectory
+    )
     # 30 m along the route: 20 m ahead, then 10 m along the 45 degree lane.
     np.testing.assert_allclose(bent.trajectory[-1], [10 / np.sqrt(2), 20 + 10 / np.sqrt(2)])
     np.testing.assert_allclose(np.linalg.norm(np.diff(bent.trajectory, axis=0), axis=1), 5.0)  # constant speed
@@ -163,7 +168,10 @@ def test_lane_velocity_follows_the_route_where_constant_velocity_runs_straight_o
 
 def test_lane_velocity_fails_frames_without_a_route_and_says_why():
     no_map, no_route = LaneVelocityPlanner().plan(
-        [make_frame(token="a").observation, make_frame(token="b", road_map=RoadMap(lanes=straight_road_map().lanes)).observation]
+        [
+            make_frame(token="a").observation,
+            make_frame(token="b", road_map=RoadMap(lanes=straight_road_map().lanes)).observation,
+        ]
     )
     assert (no_map.trajectory, no_map.failure) == (None, "no map")
     assert (no_route.trajectory, no_route.failure) == (None, "no route in the map")
@@ -174,7 +182,13 @@ def test_lane_velocity_fails_frames_without_a_route_and_says_why():
 
 def test_registry_names_and_makes_every_baseline():
     assert baseline_names() == [
-        "constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp", "memory"
+        "constant-velocity",
+        "constant-acceleration",
+        "lane-velocity",
+        "ego-mlp",
+        "object-mlp",
+        "context-mlp",
+        "memory",
     ]
     assert set(baseline_names()) <= set(planner_names())
     for name in baseline_names():

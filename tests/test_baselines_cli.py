@@ -102,7 +102,10 @@ def test_user_mistakes_are_one_line_errors(tmp_path, capsys, dataset, empty_trai
 def test_loading_a_model_of_another_baseline_is_an_error(tmp_path, capsys, dataset):
     data, _ = dataset
     model = tmp_path / "obj"
-    assert run(capsys, "object-mlp", "--data", data, "--out", tmp_path / "a.jsonl", "--save", model, "--epochs", "1")[0] == 0
+    assert (
+        run(capsys, "object-mlp", "--data", data, "--out", tmp_path / "a.jsonl", "--save", model, "--epochs", "1")[0]
+        == 0
+    )
     code, _, stderr = run(capsys, "ego-mlp", "--data", data, "--out", tmp_path / "b.jsonl", "--load", model)
     assert code == 1 and "holds a 'object-mlp' model, not 'ego-mlp'" in stderr
 
@@ -132,4 +135,6 @@ def test_memory_plans_with_the_nearest_train_future_saves_and_reloads(tmp_path, 
     assert code == 0
     averaged = predictions.read_predictions(mean)
     for frame, row in zip(val.values(), recall.indices):
-        np.testing.assert_allclose(averaged[frame.token].trajectory, np.mean([train[j].truth.future for j in row], axis=0), atol=1e-6)
+        np.testing.assert_allclose(
+            averaged[frame.token].trajectory, np.mean([train[j].truth.future for j in row], axis=0), atol=1e-6
+        )

@@ -122,7 +122,10 @@ def test_object_mlp_uses_the_objects_that_ego_mlp_cannot_see():
     train, test = lead_vehicle_frames(320, seed=6), lead_vehicle_frames(80, seed=7)
     with_objects = ObjectMLPPlanner(seed=0, num_objects=4, **SMALL).fit(train)
     ego_only = EgoMLPPlanner(seed=0, **SMALL).fit(train)
-    object_error, ego_error = mean_l2(trajectories(with_objects, test), test), mean_l2(trajectories(ego_only, test), test)
+    object_error, ego_error = (
+        mean_l2(trajectories(with_objects, test), test),
+        mean_l2(trajectories(ego_only, test), test),
+    )
     assert ego_error > 1.0  # braking or not is a coin toss from the ego state alone
     assert object_error < 0.4 * ego_error
 
@@ -132,7 +135,10 @@ def test_object_mlp_learns_the_objects_from_a_few_scenes():
     train, test = lead_vehicle_frames(48, seed=8), lead_vehicle_frames(80, seed=9)
     with_objects = ObjectMLPPlanner(seed=0, **SMALL).fit(train)
     ego_only = EgoMLPPlanner(seed=0, **SMALL).fit(train)
-    object_error, ego_error = mean_l2(trajectories(with_objects, test), test), mean_l2(trajectories(ego_only, test), test)
+    object_error, ego_error = (
+        mean_l2(trajectories(with_objects, test), test),
+        mean_l2(trajectories(ego_only, test), test),
+    )
     assert object_error < 0.1 * ego_error  # a braking ego or not, told apart from 12 scenes
 
 
@@ -284,7 +290,9 @@ def test_untrained_planner_and_too_few_frames_are_clear_errors():
     with pytest.raises(GptDriverError, match="not trained"):
         planner.save_pretrained("/nonexistent/never-written")
     no_future = make_frame(token="b")
-    no_future = dataclasses.replace(no_future, truth=dataclasses.replace(no_future.truth, future_mask=np.zeros(6, bool)))
+    no_future = dataclasses.replace(
+        no_future, truth=dataclasses.replace(no_future.truth, future_mask=np.zeros(6, bool))
+    )
     with pytest.raises(GptDriverError, match="at least 2 training frames.*got 1"):
         planner.fit([make_frame(token="a"), no_future])
 
@@ -304,8 +312,13 @@ def curving_road_frames(count: int, seed: int) -> list:
         future = route_rollout(road_map, speed, TIMES)
         frames.append(
             make_frame(
-                token=f"{seed}-{i}", scene_id=f"{seed}-scene-{i // 4}", speed=speed, future=future,
-                command="FORWARD", road_map=road_map, objects=[{"xy": (-3.5, rng.uniform(-20, 40))}],
+                token=f"{seed}-{i}",
+                scene_id=f"{seed}-scene-{i // 4}",
+                speed=speed,
+                future=future,
+                command="FORWARD",
+                road_map=road_map,
+                objects=[{"xy": (-3.5, rng.uniform(-20, 40))}],
             )
         )
     return frames

@@ -41,7 +41,9 @@ def park_car_ahead(distance_m):
         clear_road(env, ego)
         lane = ego.lane
         s, _ = lane.local_coordinates(ego.position)
-        env.road.vehicles.append(Vehicle(env.road, lane.position(s + distance_m, 0.0), lane.heading_at(s + distance_m), 0.0))
+        env.road.vehicles.append(
+            Vehicle(env.road, lane.position(s + distance_m, 0.0), lane.heading_at(s + distance_m), 0.0)
+        )
 
     return edit
 
@@ -75,7 +77,10 @@ def test_tracks_the_centre_of_the_next_lane_in_highway_env():
         return world_to_ego(points, y_down_to_y_up(ego.position), float(heading))
 
     result = run_episode(
-        EpisodeConfig(env="highway", duration_s=8.0, lanes=2, vehicles=2), FixedPlanner(next_lane_at_22), 5, edit_scene=stage
+        EpisodeConfig(env="highway", duration_s=8.0, lanes=2, vehicles=2),
+        FixedPlanner(next_lane_at_22),
+        5,
+        edit_scene=stage,
     )
     ego, lane = staged["ego"], staged["lane"]
     _, lateral = lane.local_coordinates(ego.position)
@@ -160,4 +165,7 @@ def test_route_steering_keeps_a_drifting_plan_in_its_lane_and_says_so():
     assert abs(lateral_offset()) < 0.3 < drifted
     assert all(record["route_followed"] for record in steered.steps)
     assert "route_followed" not in plain.steps[0]
-    assert "route_steering" not in settings.to_json() and replace(settings, route_steering=True).to_json()["route_steering"]
+    assert (
+        "route_steering" not in settings.to_json()
+        and replace(settings, route_steering=True).to_json()["route_steering"]
+    )

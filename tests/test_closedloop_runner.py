@@ -68,7 +68,9 @@ def test_a_rerun_with_other_settings_is_refused(tmp_path):
 def test_parallel_workers_give_the_same_episodes(tmp_path):
     serial = run_closed_loop(CV, 2, tmp_path / "serial", show_progress=False)
     parallel = run_closed_loop(CV, 2, tmp_path / "parallel", workers=2, show_progress=False)
-    strip = lambda report: [{**e, "mean_plan_latency_s": None, "p95_plan_latency_s": None} for e in report["per_episode"]]  # noqa: E731
+    strip = lambda report: [
+        {**e, "mean_plan_latency_s": None, "p95_plan_latency_s": None} for e in report["per_episode"]
+    ]  # noqa: E731
     assert strip(serial) == strip(parallel)
 
 
@@ -135,8 +137,14 @@ def test_cli_drives_and_reports(tmp_path, capsys):
         (["--planner", "idm", "--env", "highway", "--episodes", "0"], "--episodes must be positive"),
         (["--planner", "idm", "--env", "highway", "--duration", "-1"], "--duration must be positive"),
         (["--planner", "idm", "--env", "merge", "--density", "2"], "no vehicle density"),
-        (["--planner", "baseline:constant-velocity", "--env", "highway", "--samples", "2"], "applies to language-model planners"),
-        (["--planner", "embedded", "--env", "highway", "--samples", "2", "--temperature", "0"], "temperature must be positive"),
+        (
+            ["--planner", "baseline:constant-velocity", "--env", "highway", "--samples", "2"],
+            "applies to language-model planners",
+        ),
+        (
+            ["--planner", "embedded", "--env", "highway", "--samples", "2", "--temperature", "0"],
+            "temperature must be positive",
+        ),
     ],
 )
 def test_cli_errors_are_one_line(tmp_path, capsys, args, message):

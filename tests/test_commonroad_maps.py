@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_import_commonroad import write_scenario
 
 from gptdriver.frames.lane_graph import current_lane
 from gptdriver.frames.roadmap import adjacent_lane_offsets
 from gptdriver.sources.commonroad import CommonRoadImportConfig, load_commonroad_frames, read_scenario
+from test_import_commonroad import write_scenario
 
 
 def _lanelet(lanelet_id: int, x: float, y0: float, y1: float, successor=(), width: float = 3.5):

@@ -22,7 +22,9 @@ def _frames(scenes: int = 4, per_scene: int = 3):
                 objects[-1]["category"] = "truck"
                 objects[-1]["predicted_mask"] = [True, True, True, False, False, False]
             frames.append(
-                make_frame(token=f"s{s}-t{k}", scene_id=f"scene-{s}", speed=5.0 + s + k, objects=objects, timestamp=0.5 * k)
+                make_frame(
+                    token=f"s{s}-t{k}", scene_id=f"scene-{s}", speed=5.0 + s + k, objects=objects, timestamp=0.5 * k
+                )
             )
     return frames
 

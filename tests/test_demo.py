@@ -9,9 +9,9 @@ import pytest
 from gptdriver import demo as demo_module
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
+from gptdriver.dataset.predictions import read_predictions
 from gptdriver.demo import DemoConfig, preset_named, run_demo
 from gptdriver.errors import GptDriverError
-from gptdriver.dataset.predictions import read_predictions
 
 TINY = DemoConfig(
     name="tiny",
@@ -35,7 +35,14 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert len(list((out / "figures").glob("*.png"))) >= 1
     planners = set(result.metrics)
     assert planners == {
-        "gpt-driver", "constant-velocity", "constant-acceleration", "lane-velocity", "ego-mlp", "object-mlp", "context-mlp", "memory"
+        "gpt-driver",
+        "constant-velocity",
+        "constant-acceleration",
+        "lane-velocity",
+        "ego-mlp",
+        "object-mlp",
+        "context-mlp",
+        "memory",
     }
     frames = {m["frames"] for m in result.metrics.values()}
     assert len(frames) == 1  # every planner is scored on the same frames

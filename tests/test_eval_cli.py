@@ -20,7 +20,9 @@ def dataset(tmp_path_factory):
     """12 frames in 4 scenes (3 in val), a parked car ahead in some of them."""
     frames = []
     for i in range(12):
-        objects = [{"xy": (0.0, 14.0 + i)}] if i % 2 else [{"category": "pedestrian", "xy": (2.0, 9.0), "size": (0.7, 0.7)}]
+        objects = (
+            [{"xy": (0.0, 14.0 + i)}] if i % 2 else [{"category": "pedestrian", "xy": (2.0, 9.0), "size": (0.7, 0.7)}]
+        )
         future = np.column_stack([np.linspace(-0.6, -3.6, 6) * (i % 3 == 0), 4.0 * 0.5 * np.arange(1, 7)])
         frames.append(make_frame(token=f"f{i}", scene_id=f"scene-{i // 3}", speed=4.0, future=future, objects=objects))
     splits = {"train": ["scene-0"], "val": ["scene-1", "scene-2", "scene-3"]}
@@ -47,7 +49,9 @@ def test_evaluate_writes_metrics_json_matching_the_library(tmp_path, capsys, dat
     assert code == 0, stdout
     metrics = json.loads(out.read_text())
     expected = evaluate_plans(val, plans, convention).to_dict()
-    assert metrics["l2"] == pytest.approx(expected["l2"]) and metrics["collision"] == pytest.approx(expected["collision"])
+    assert metrics["l2"] == pytest.approx(expected["l2"]) and metrics["collision"] == pytest.approx(
+        expected["collision"]
+    )
     assert metrics["collision"]["3s"] > 0  # the parked cars are hit
     assert (metrics["convention"], metrics["collision_method"], metrics["split"]) == (convention, "grid", "val")
     assert (metrics["frames"], metrics["invalid"], metrics["fallback"]) == (9, 1, "constant-velocity")
@@ -105,7 +109,9 @@ def test_a_split_without_any_complete_future_is_an_error(tmp_path, capsys):
 
     frame = make_frame(token="end-of-scene")
     truth = dataclasses.replace(frame.truth, future_mask=np.array([True, True, True, False, False, False]))
-    data = write_dataset(tmp_path / "d", [Frame.build(frame.observation, truth)], source="test", splits={"val": ["scene-0"]})
+    data = write_dataset(
+        tmp_path / "d", [Frame.build(frame.observation, truth)], source="test", splits={"val": ["scene-0"]}
+    )
     pred = tmp_path / "p.jsonl"
     write_predictions(pred, [Plan("end-of-scene", None, failure="x")])
     code, _, stderr = run(capsys, "evaluate", "--data", data, "--pred", pred)
@@ -135,8 +141,24 @@ def test_report_sample_scores_every_planner_on_the_same_frames(tmp_path, capsys,
     data, val, plans = dataset
     pred = tmp_path / "plans.jsonl"
     write_predictions(pred, plans.values())
-    code, stdout, _ = run(capsys, "report", "--data", data, "--pred", pred, "--pred", pred, "--name", "a", "--name", "b",
-                          "--sample", 2, "--out", tmp_path / "r")
+    code, stdout, _ = run(
+        capsys,
+        "report",
+        "--data",
+        data,
+        "--pred",
+        pred,
+        "--pred",
+        pred,
+        "--name",
+        "a",
+        "--name",
+        "b",
+        "--sample",
+        2,
+        "--out",
+        tmp_path / "r",
+    )
     assert code == 0, stdout
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert {m["frames"] for m in metrics.values()} == {2}

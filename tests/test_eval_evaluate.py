@@ -33,7 +33,11 @@ def test_invalid_plans_are_counted_filled_with_constant_velocity_and_reported_ap
     }
     result = evaluate_plans(frames, plans, "stp3")
     assert (result.frames, result.invalid, result.invalid_share) == (4, 3, 0.75)
-    assert result.invalid_reasons == {"missing": 1, "parse error": 1, "malformed: trajectory has shape (4, 2), expected (6, 2)": 1}
+    assert result.invalid_reasons == {
+        "missing": 1,
+        "parse error": 1,
+        "malformed: trajectory has shape (4, 2), expected (6, 2)": 1,
+    }
     assert result.valid.tolist() == [True, False, False, False]
     # The fallback is v * t along the ego velocity, which is exactly these straight human futures:
     # the filled frames have zero error, the valid one 0.5 m.

@@ -28,7 +28,9 @@ def parked(category="car", y=24.0, size=(CAR_LENGTH, 1.9), future=SWERVE) -> Fra
 
 
 def evaluate_one(frame: Frame, trajectory, convention, collision="grid"):
-    return evaluate_plans([frame], {frame.token: Plan(frame.token, np.asarray(trajectory, float))}, convention, collision)
+    return evaluate_plans(
+        [frame], {frame.token: Plan(frame.token, np.asarray(trajectory, float))}, convention, collision
+    )
 
 
 @pytest.mark.parametrize("convention", list(Convention))
@@ -114,13 +116,19 @@ def test_object_steps_with_unknown_ground_truth_are_not_occupied():
     frame = Frame.build(frame.observation, dataclasses.replace(frame.truth, object_future_mask=mask))
     objects = object_steps([frame], Convention.STP3.occupancy_classes)
     for method in ("grid", "exact"):
-        assert trajectory_collisions(STOP_AT_20[None], objects, method)[0].tolist() == [False] * 3 + [True, False, False]
+        assert trajectory_collisions(STOP_AT_20[None], objects, method)[0].tolist() == [False] * 3 + [
+            True,
+            False,
+            False,
+        ]
 
 
 def test_future_yaw_turns_the_object_box():
     # A long truck across the lane ahead, rotated by its future heading: at heading 0 it blocks x in
     # [-6, 6] at y = 23; at pi/2 it is 2 m wide and misses an ego at x = 3.
-    frame = make_frame(future=SWERVE, objects=[{"category": "truck", "xy": (0.0, 23.0), "size": (12.0, 2.0), "yaw": 0.0}])
+    frame = make_frame(
+        future=SWERVE, objects=[{"category": "truck", "xy": (0.0, 23.0), "size": (12.0, 2.0), "yaw": 0.0}]
+    )
     plan = np.array([[3.0, 5.0], [3.0, 10.0], [3.0, 15.0], [3.0, 20.0], [3.0, 20.0], [3.0, 20.0]])
     turning = np.zeros((1, 6))
     turning[0, 4:] = np.pi / 2

@@ -49,9 +49,21 @@ def test_jsonl_round_trip_keeps_every_field(tmp_path):
             assert got.trajectory is None
         else:
             np.testing.assert_array_equal(got.trajectory, plan.trajectory)
-        for name in ("failure", "text", "meta_action", "notable_objects", "prompt_tokens", "completion_tokens", "latency_s"):
+        for name in (
+            "failure",
+            "text",
+            "meta_action",
+            "notable_objects",
+            "prompt_tokens",
+            "completion_tokens",
+            "latency_s",
+        ):
             assert getattr(got, name) == getattr(plan, name), name
-    assert json.loads(path.read_text().splitlines()[1]) == {"token": "b", "trajectory": None, "failure": "parse error: no trajectory"}
+    assert json.loads(path.read_text().splitlines()[1]) == {
+        "token": "b",
+        "trajectory": None,
+        "failure": "parse error: no trajectory",
+    }
 
 
 def test_append_adds_records_and_cuts_a_torn_tail_first(tmp_path):
@@ -84,13 +96,31 @@ def test_a_torn_final_line_is_reported_and_ignored(tmp_path):
         ("[1, 2]", "line 2: expected a JSON object"),
         ('{"trajectory": null}', "line 2: 'token' must be a non-empty string"),
         ('{"token": "x"}', r"line 2 \(frame 'x'\): no 'trajectory'"),
-        ('{"token": "x", "trajectory": [[1, 2], [3, 4]]}', r"frame 'x'\): field 'trajectory': List should have at least 6 items"),
-        ('{"token": "x", "trajectory": [[1, "a"], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', r"field 'trajectory\[0\]\[1\]': Input should be a valid number"),
-        ('{"token": "x", "trajectory": [[NaN, 1], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}', "NaN is not a JSON number"),
+        (
+            '{"token": "x", "trajectory": [[1, 2], [3, 4]]}',
+            r"frame 'x'\): field 'trajectory': List should have at least 6 items",
+        ),
+        (
+            '{"token": "x", "trajectory": [[1, "a"], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}',
+            r"field 'trajectory\[0\]\[1\]': Input should be a valid number",
+        ),
+        (
+            '{"token": "x", "trajectory": [[NaN, 1], [1, 2], [1, 2], [1, 2], [1, 2], [1, 2]]}',
+            "NaN is not a JSON number",
+        ),
         ('{"token": "x", "trajectory": null, "failure": 3}', "field 'failure': Input should be a valid string"),
-        ('{"token": "x", "trajectory": null, "prompt_tokens": -1}', "field 'prompt_tokens': Input should be greater than or equal to 0"),
-        ('{"token": "x", "trajectory": null, "latency_s": "slow"}', "field 'latency_s': Input should be a valid number"),
-        ('{"token": "x", "trajectory": null, "notable_objects": "car"}', "field 'notable_objects': Input should be a valid list"),
+        (
+            '{"token": "x", "trajectory": null, "prompt_tokens": -1}',
+            "field 'prompt_tokens': Input should be greater than or equal to 0",
+        ),
+        (
+            '{"token": "x", "trajectory": null, "latency_s": "slow"}',
+            "field 'latency_s': Input should be a valid number",
+        ),
+        (
+            '{"token": "x", "trajectory": null, "notable_objects": "car"}',
+            "field 'notable_objects': Input should be a valid list",
+        ),
         ('{"token": "a", "trajectory": null}', "line 2: frame 'a' already predicted on line 1"),
     ],
 )

@@ -54,7 +54,9 @@ def test_fill_matches_cv2_fillpoly_on_every_cell():
         for polygon, filled in zip(batch, mine):
             image = np.zeros((CELLS, CELLS))
             cv2.fillPoly(image, [polygon.astype(np.int32)], 1.0)
-            np.testing.assert_array_equal(filled.reshape(CELLS, CELLS), image > 0, err_msg=f"polygon {polygon.tolist()}")
+            np.testing.assert_array_equal(
+                filled.reshape(CELLS, CELLS), image > 0, err_msg=f"polygon {polygon.tolist()}"
+            )
             # grid_collisions' pre-filter relies on the fill staying inside the clipped vertex box.
             rows, cols = np.nonzero(image)
             if rows.size:

@@ -55,7 +55,12 @@ def test_cells_are_stored_and_found(tmp_path):
 
 def test_fractions_and_names():
     assert parse_fractions("1, 0.1,0.01,0.1") == (0.01, 0.1, 1.0)
-    for text, message in (("0", r"not in \(0, 1\]"), ("1.5", r"not in \(0, 1\]"), ("ten", "not a number"), ("", "not a number")):
+    for text, message in (
+        ("0", r"not in \(0, 1\]"),
+        ("1.5", r"not in \(0, 1\]"),
+        ("ten", "not a number"),
+        ("", "not a number"),
+    ):
         with pytest.raises(GptDriverError, match=message):
             parse_fractions(text)
     assert [fraction_label(f) for f in (0.01, 0.1, 0.5, 1.0, 0.005)] == ["1%", "10%", "50%", "100%", "0.5%"]

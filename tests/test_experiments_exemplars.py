@@ -59,11 +59,19 @@ def test_nearest_returns_the_truly_nearest_frames_in_order():
 def selection_before_the_index(queries, pool, k):
     """The nearest selection as it was before it used the memory's index: one (queries, pool) block
     of squared distances |q|^2 + |p|^2 - 2 q.p, argpartition, then ordered with ties by pool index."""
-    scene_codes = {scene: code for code, scene in enumerate(sorted({f.scene_id for f in pool} | {q.scene_id for q in queries}))}
+    scene_codes = {
+        scene: code for code, scene in enumerate(sorted({f.scene_id for f in pool} | {q.scene_id for q in queries}))
+    }
     pool_scenes = np.array([scene_codes[f.scene_id] for f in pool])
     query_scenes = np.array([scene_codes[q.scene_id] for q in queries])
-    pool_x, query_x = standardised(ego_features([f.observation for f in pool]).astype(np.float64), ego_features(queries).astype(np.float64))
-    distances = np.einsum("nd,nd->n", query_x, query_x)[:, None] + np.einsum("md,md->m", pool_x, pool_x)[None, :] - 2.0 * query_x @ pool_x.T
+    pool_x, query_x = standardised(
+        ego_features([f.observation for f in pool]).astype(np.float64), ego_features(queries).astype(np.float64)
+    )
+    distances = (
+        np.einsum("nd,nd->n", query_x, query_x)[:, None]
+        + np.einsum("md,md->m", pool_x, pool_x)[None, :]
+        - 2.0 * query_x @ pool_x.T
+    )
     distances = np.maximum(distances, 0.0)
     distances[query_scenes[:, None] == pool_scenes[None, :]] = np.inf
     candidates = np.argpartition(distances, k - 1, axis=1)[:, :k]
@@ -77,13 +85,17 @@ def test_nearest_selects_as_before_it_used_the_memory_index():
     pool, queries = pool_and_queries(n_pool=120, n_queries=20, seed=11)
     for asking in ([q.observation for q in queries], [f.observation for f in pool]):
         for k in (1, 4, 16):
-            np.testing.assert_array_equal(select_exemplars(asking, pool, k), selection_before_the_index(asking, pool, k))
+            np.testing.assert_array_equal(
+                select_exemplars(asking, pool, k), selection_before_the_index(asking, pool, k)
+            )
 
 
 def test_exact_ties_go_to_the_earlier_pool_frame():
     # Stationary frames share one key to the bit. The index breaks their ties by pool order, as
     # documented (the block formula above let BLAS rounding decide between such twins).
-    pool = [make_frame(token=f"still{i}", scene_id=f"s{i}", speed=0.0) for i in range(6)] + [make_frame(token="moving", scene_id="m", speed=9.0)]
+    pool = [make_frame(token=f"still{i}", scene_id=f"s{i}", speed=0.0) for i in range(6)] + [
+        make_frame(token="moving", scene_id="m", speed=9.0)
+    ]
     chosen = select_exemplars([make_frame(token="q", scene_id="s2", speed=0.0).observation], pool, 4)
     assert chosen.tolist() == [[0, 1, 3, 4]]
 
@@ -91,7 +103,9 @@ def test_exact_ties_go_to_the_earlier_pool_frame():
 def test_nearest_normalises_features_so_no_one_feature_dominates():
     # Speeds spread over 0..20 m/s, accelerations over +-0.1 m/s^2: a 0.1 m/s^2 difference is large
     # for this pool, a 0.6 m/s one small. Raw distances would rank them the other way round.
-    fillers = [make_frame(token=f"f{i}", scene_id=f"f{i}", speed=float(i), acceleration=0.1 * (-1) ** i) for i in range(21)]
+    fillers = [
+        make_frame(token=f"f{i}", scene_id=f"f{i}", speed=float(i), acceleration=0.1 * (-1) ** i) for i in range(21)
+    ]
     other_acceleration = make_frame(token="other-acceleration", scene_id="a", speed=10.0, acceleration=0.1)
     other_speed = make_frame(token="other-speed", scene_id="b", speed=10.6, acceleration=0.0)
     pool = [*fillers, other_acceleration, other_speed]
@@ -139,7 +153,8 @@ def test_in_context_prompts_hold_the_k_exemplars_as_earlier_turns():
     pairs = exemplar_pairs(pool, encoder, reasoning=True)
     backend = FixedAnswerBackend()
     planner = InContextPlanner(
-        LanguageModelPlanner(backend, encoder), {q.token: tuple(pairs[i] for i in row) for q, row in zip(queries, chosen)}
+        LanguageModelPlanner(backend, encoder),
+        {q.token: tuple(pairs[i] for i in row) for q, row in zip(queries, chosen)},
     )
     plans = planner.plan([q.observation for q in queries])
     assert [p.token for p in plans] == [q.token for q in queries] and all(p.valid for p in plans)

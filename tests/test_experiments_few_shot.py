@@ -53,7 +53,9 @@ def data(tmp_path):
 
 
 def baselines_only(**changes):
-    settings = dict(fractions=(0.25, 1.0), baselines=("constant-velocity", "ego-mlp"), language_model=None, mlp_epochs=3)
+    settings = dict(
+        fractions=(0.25, 1.0), baselines=("constant-velocity", "ego-mlp"), language_model=None, mlp_epochs=3
+    )
     return FewShotConfig(**{**settings, **changes})
 
 
@@ -127,8 +129,20 @@ def test_rerun_with_other_settings_is_refused(tmp_path, data):
 
 
 def test_few_shot_cli_runs_and_resumes(tmp_path, data, capsys):
-    args = ["experiment", "few-shot", "--data", str(data), "--out", str(tmp_path / "o"), "--model", "none",
-            "--baselines", "constant-velocity,constant-acceleration", "--fractions", "0.5,1"]
+    args = [
+        "experiment",
+        "few-shot",
+        "--data",
+        str(data),
+        "--out",
+        str(tmp_path / "o"),
+        "--model",
+        "none",
+        "--baselines",
+        "constant-velocity,constant-acceleration",
+        "--fractions",
+        "0.5,1",
+    ]
     assert main(args) == 0
     assert "2 cells computed, 0 done before" in capsys.readouterr().out
     assert main(args) == 0
@@ -157,7 +171,9 @@ def test_few_shot_cli_errors_are_one_line(tmp_path, data, capsys, extra, message
 
 
 def test_few_shot_needs_train_and_val_frames(tmp_path):
-    no_train = write_dataset(tmp_path / "d", frames()[:6], source="test", splits={"train": [], "val": ["scene-0", "scene-1"]})
+    no_train = write_dataset(
+        tmp_path / "d", frames()[:6], source="test", splits={"train": [], "val": ["scene-0", "scene-1"]}
+    )
     with pytest.raises(GptDriverError, match="train split has no frames"):
         run_few_shot(no_train, tmp_path / "o", baselines_only())
 
@@ -175,7 +191,9 @@ def tiny_language_model() -> TrainingConfig:
         word_vocab_size=300,
         eval_frames=0,
         evaluations=1,
-        embedded=EmbeddedModelConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_positions=2048),
+        embedded=EmbeddedModelConfig(
+            hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_positions=2048
+        ),
     )
 
 
@@ -192,7 +210,9 @@ def test_fit_to_time_reaches_each_training_and_older_studies_still_compare():
         fractions=(0.5, 1.0), language_model=replace(tiny_language_model(), reasoning=True), max_minutes_per_run=5.0
     )
     assert "number_loss_weight" not in plain.settings()["language_model"]
-    scored = baselines_only(language_model=replace(tiny_language_model(), number_loss_weight=2.0), max_minutes_per_run=5.0)
+    scored = baselines_only(
+        language_model=replace(tiny_language_model(), number_loss_weight=2.0), max_minutes_per_run=5.0
+    )
     assert scored.settings()["language_model"]["number_loss_weight"] == 2.0
     # Planned after weighed meta actions: a study planned before (no key) would refuse to mix.
     assert reasoned.settings()["meta_actions"] == "weighed"
@@ -256,8 +276,24 @@ def test_icl_through_the_real_local_model_warns_that_embedded_has_no_icl(few_sho
     data, out, *_ = few_shot_run
     run = out / "runs" / "language-model" / "fraction-1" / "run"
     icl_out = tmp_path / "icl"
-    args = ["experiment", "icl", "--data", str(data), "--model", str(run), "--finetuned", str(run), "--k", "2",
-            "--limit", "3", "--out", str(icl_out), "--max-new-tokens", "8"]
+    args = [
+        "experiment",
+        "icl",
+        "--data",
+        str(data),
+        "--model",
+        str(run),
+        "--finetuned",
+        str(run),
+        "--k",
+        "2",
+        "--limit",
+        "3",
+        "--out",
+        str(icl_out),
+        "--max-new-tokens",
+        "8",
+    ]
     assert main(args) == 0
     captured = capsys.readouterr()
     assert "no in-context ability" in captured.err
@@ -308,4 +344,7 @@ def test_few_shot_can_plan_with_the_median_of_samples(tmp_path, data, monkeypatc
     assert greedy.decoding().sampling() is None and "samples" not in greedy.settings()  # older studies still resume
     assert (sampled.decoding().samples, sampled.decoding().temperature, sampled.decoding().seed) == (8, 0.5, 4)
     assert (sampled.settings()["samples"], sampled.settings()["temperature"]) == (8, 0.5)
-    assert few_shot.language_model_label(sampled.language_model, sampled.samples) == "GPT-Driver (embedded, median of 8 samples)"
+    assert (
+        few_shot.language_model_label(sampled.language_model, sampled.samples)
+        == "GPT-Driver (embedded, median of 8 samples)"
+    )

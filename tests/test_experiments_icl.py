@@ -56,7 +56,10 @@ def test_icl_prompts_k_exemplars_compares_with_fine_tuning_and_writes_the_table(
     assert all(p.exemplars == () for p in finetuned.prompts) and len(finetuned.prompts) == 6
     exemplars = json.loads((out / "exemplars.json").read_text())
     assert set(exemplars) == {f"s{s}-{i}" for s in (4, 5) for i in range(3)}
-    assert all(len(tokens) == 2 and all(t.split("-")[0] in {"s0", "s1", "s2", "s3"} for t in tokens) for tokens in exemplars.values())
+    assert all(
+        len(tokens) == 2 and all(t.split("-")[0] in {"s0", "s1", "s2", "s3"} for t in tokens)
+        for tokens in exemplars.values()
+    )
     assert result.warnings == []
     names = list(result.results)
     assert names == ["in-context (fake, k=2, random)", "fine-tuned"]
@@ -100,7 +103,9 @@ def test_embedded_model_gets_a_warning_in_console_and_report(tmp_path, data):
     run_dir = tmp_path / "embedded-run"
     runs.write_run_config(run_dir, runs.RunConfig(model="embedded", reasoning=True, prompt={}))
     lines = []
-    result = run_icl(data, tmp_path / "icl", ICLConfig(model=str(run_dir), k=1), planner=planners()[2], echo=lines.append)
+    result = run_icl(
+        data, tmp_path / "icl", ICLConfig(model=str(run_dir), k=1), planner=planners()[2], echo=lines.append
+    )
     assert result.warnings and "no in-context ability" in result.warnings[0]
     assert lines[0].startswith("warning: ") and EMBEDDED_WARNING in lines[0]
     assert "no in-context ability" in (tmp_path / "icl" / "icl.md").read_text()
@@ -144,8 +149,24 @@ def test_icl_over_an_openai_compatible_server_sends_exemplars_as_chat_turns(tmp_
         return JSONResponse({"object": "chat.completion", "choices": [{"index": 0, "message": answer}], "usage": usage})
 
     with ServerThread(mock) as server:
-        args = ["experiment", "icl", "--data", str(data), "--model", "openai:base", "--base-url", server.base_url + "/v1",
-                "--finetuned", "openai:ft:base:tuned", "--k", "2", "--limit", "3", "--out", str(tmp_path / "o")]
+        args = [
+            "experiment",
+            "icl",
+            "--data",
+            str(data),
+            "--model",
+            "openai:base",
+            "--base-url",
+            server.base_url + "/v1",
+            "--finetuned",
+            "openai:ft:base:tuned",
+            "--k",
+            "2",
+            "--limit",
+            "3",
+            "--out",
+            str(tmp_path / "o"),
+        ]
         assert main(args) == 0
     assert "warning" not in capsys.readouterr().err
     by_model = {name: [r for r in requests if r["model"] == name] for name in ("base", "ft:base:tuned")}

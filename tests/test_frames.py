@@ -35,7 +35,9 @@ def test_world_to_ego_known_rotation_and_translation():
     np.testing.assert_allclose(world_to_ego(np.array([[1.0, -2.0]]), np.zeros(2), 0.0), [[2.0, 1.0]], atol=1e-12)
     # 30 degrees: a point 1 m ahead along the heading is (0, 1).
     h = np.radians(30)
-    np.testing.assert_allclose(world_to_ego(np.array([np.cos(h), np.sin(h)]) + 3, np.full(2, 3.0), h), [0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(
+        world_to_ego(np.array([np.cos(h), np.sin(h)]) + 3, np.full(2, 3.0), h), [0.0, 1.0], atol=1e-12
+    )
 
 
 def test_vectors_and_headings_rotate_into_the_ego_frame():

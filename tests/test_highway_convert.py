@@ -36,11 +36,20 @@ def _straight_log(n=14, gone_after=7, crash_at=None):
     """Ego 0 drives north at 10 m/s from (100, 0); car 1 ahead-right at 8 m/s; car 2 behind-left
     leaves the road after ``gone_after``; truck 3 is 80 m ahead, out of range."""
     log = VehicleLog(scene_id="highway-s0-0001", ego_id=0)
-    log.vehicles = {0: VehicleInfo(5.0, 2.0, "car"), 1: VehicleInfo(5.0, 2.0, "car"), 2: VehicleInfo(5.0, 2.0, "car"), 3: VehicleInfo(10.0, 2.5, "truck")}
+    log.vehicles = {
+        0: VehicleInfo(5.0, 2.0, "car"),
+        1: VehicleInfo(5.0, 2.0, "car"),
+        2: VehicleInfo(5.0, 2.0, "car"),
+        3: VehicleInfo(10.0, 2.5, "truck"),
+    }
     north = np.pi / 2
     for k in range(n):
         t = 0.5 * k
-        states = {0: (100.0, 10 * t, north, 10.0), 1: (103.5, 20 + 8 * t, north, 8.0), 3: (100.0, 80 + 10 * t, north, 10.0)}
+        states = {
+            0: (100.0, 10 * t, north, 10.0),
+            1: (103.5, 20 + 8 * t, north, 8.0),
+            3: (100.0, 80 + 10 * t, north, 10.0),
+        }
         if k <= gone_after:
             states[2] = (96.5, -10 + 12 * t, north, 12.0)
         crashed = (0,) if crash_at is not None and k >= crash_at else ()
@@ -122,9 +131,7 @@ def _turning_log(yaw_rate: float, n=12, speed=8.0, steering=0.1):
         centre = np.array([-np.sin(0.3), np.cos(0.3)]) * radius * side
         position = centre + radius * side * np.array([np.sin(heading), -np.cos(heading)])
         sample = _sample(t, {0: (*position, heading, speed)})
-        log.samples.append(
-            VehicleSample(**{**sample.__dict__, "steering": np.array([steering * side])})
-        )
+        log.samples.append(VehicleSample(**{**sample.__dict__, "steering": np.array([steering * side])}))
     return log
 
 
@@ -138,7 +145,9 @@ def test_turns_have_the_right_sign(yaw_rate, command):
     # Centripetal acceleration points into the turn; speed is constant.
     np.testing.assert_allclose(frame.ego.acceleration, [-8.0 * yaw_rate, 0.0], atol=1e-9)
     assert np.sign(frame.ego.steering_curvature) == np.sign(yaw_rate)
-    assert frame.ego.steering_curvature == pytest.approx(2 * np.sin(np.arctan(0.5 * np.tan(0.1))) / 5.0 * np.sign(yaw_rate))
+    assert frame.ego.steering_curvature == pytest.approx(
+        2 * np.sin(np.arctan(0.5 * np.tan(0.1))) / 5.0 * np.sign(yaw_rate)
+    )
 
 
 def test_observation_at_uses_history_only():
@@ -164,7 +173,11 @@ def test_missing_history_or_future_is_a_clear_error():
 def test_live_observation_refuses_a_ground_truth_prediction():
     with pytest.raises(GptDriverError, match="noisy-gt"):
         observation_at(
-            _straight_log(), 5, command=Command.FORWARD, prediction=make_prediction_model("noisy-gt"), rng=np.random.default_rng(0)
+            _straight_log(),
+            5,
+            command=Command.FORWARD,
+            prediction=make_prediction_model("noisy-gt"),
+            rng=np.random.default_rng(0),
         )
 
 

@@ -32,7 +32,9 @@ def test_every_lane_type_is_sampled_into_a_y_up_world():
     assert circle.centreline[-1, 1] < -29
 
 
-@pytest.mark.parametrize("env, duration", [("highway", 6.0), ("merge", 8.0), ("roundabout", 10.0), ("intersection", 10.0)])
+@pytest.mark.parametrize(
+    "env, duration", [("highway", 6.0), ("merge", 8.0), ("roundabout", 10.0), ("intersection", 10.0)]
+)
 def test_every_simulated_frame_has_a_map_with_the_ego_on_its_route(env, duration):
     result = simulate_scene(SimulationConfig(env=env, scenes=1, duration=duration).resolved(), 0)
     assert result.frames
@@ -47,7 +49,9 @@ def test_every_simulated_frame_has_a_map_with_the_ego_on_its_route(env, duration
 
 
 def test_a_left_turn_command_routes_through_the_left_turn():
-    config = SimulationConfig(env="intersection", scenes=1, vehicles_count=2, vehicles_density=0.1, duration=30.0).resolved()
+    config = SimulationConfig(
+        env="intersection", scenes=1, vehicles_count=2, vehicles_density=0.1, duration=30.0
+    ).resolved()
     result = simulate_scene(config, 0, destination="o1")
     turning = [f for f in result.frames if f.command is Command.LEFT and len(f.observation.road_map.route) > 1]
     assert turning

@@ -72,7 +72,11 @@ def test_same_arguments_give_the_same_bytes_whatever_the_workers(tmp_path):
     again = simulate_dataset(config, tmp_path / "again", workers=1, show_progress=False)
     two = simulate_dataset(config, tmp_path / "two", workers=2, show_progress=False)
     frames = (tmp_path / "one" / "frames.parquet").read_bytes()
-    assert frames == (tmp_path / "again" / "frames.parquet").read_bytes() == (tmp_path / "two" / "frames.parquet").read_bytes()
+    assert (
+        frames
+        == (tmp_path / "again" / "frames.parquet").read_bytes()
+        == (tmp_path / "two" / "frames.parquet").read_bytes()
+    )
     assert one == again == two and one["frames"] == 2 * (2 * 6 - 9)
 
     dataset = load_dataset(tmp_path / "one")

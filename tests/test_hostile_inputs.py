@@ -227,7 +227,9 @@ def test_splits_naming_scenes_that_do_not_exist_warn_how_many_frames_are_in_no_s
 def test_a_hostile_cache_split_file_is_one_line_error(cache, tmp_path, capsys, name):
     split = tmp_path / "split.json"
     split.write_bytes(ANY_BAD_DOCUMENT[name])
-    one_line_error(capsys, ["import", "gptdriver-cache", "--pkl", cache, "--split", split, "--out", tmp_path / "o"], str(split))
+    one_line_error(
+        capsys, ["import", "gptdriver-cache", "--pkl", cache, "--split", split, "--out", tmp_path / "o"], str(split)
+    )
 
 
 @pytest.mark.parametrize("name", BAD_CACHE_SPLITS)
@@ -235,7 +237,9 @@ def test_a_cache_split_file_of_the_wrong_types_is_one_line_error(cache, tmp_path
     content, message = BAD_CACHE_SPLITS[name]
     split = tmp_path / "split.json"
     split.write_text(json.dumps(content))
-    one_line_error(capsys, ["import", "gptdriver-cache", "--pkl", cache, "--split", split, "--out", tmp_path / "o"], message)
+    one_line_error(
+        capsys, ["import", "gptdriver-cache", "--pkl", cache, "--split", split, "--out", tmp_path / "o"], message
+    )
 
 
 # --- the reader itself, on generated input --------------------------------------------------------
@@ -254,7 +258,9 @@ def test_the_safe_reader_returns_bounded_json_or_one_line_error(document):
     assert safejson._depth(value) <= safejson.DEFAULT_LIMITS.max_depth
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
 @given(line=hostile_json())
 def test_a_predictions_file_of_hostile_lines_reads_or_fails_in_one_line(tmp_path, line):
     path = tmp_path / "p.jsonl"

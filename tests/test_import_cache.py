@@ -44,7 +44,9 @@ def test_import_keeps_frames_splits_and_occupancy_classes(tmp_path, cache, capsy
     code = main(["import", "gptdriver-cache", "--pkl", str(pkl), "--split", str(split), "--out", str(out)])
     stdout = capsys.readouterr().out
     assert code == 0, stdout
-    assert "wrote 6 frames (train 4, val 2) in 6 scenes" in stdout and "1 tokens of the pickle are in no split" in stdout
+    assert (
+        "wrote 6 frames (train 4, val 2) in 6 scenes" in stdout and "1 tokens of the pickle are in no split" in stdout
+    )
     dataset = load_dataset(out)
     assert dataset.manifest["source"] == "gptdriver-cache"
     assert dataset.manifest["map"] == "none: GPT-Driver's cache holds no map"

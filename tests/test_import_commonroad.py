@@ -18,7 +18,9 @@ from gptdriver.sources.commonroad import CommonRoadImportConfig, load_commonroad
 from gptdriver.sources.commonroad.importer import split_groups
 
 NGSIM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ngsim" / "us101"
-needs_ngsim = pytest.mark.skipif(not NGSIM.is_dir(), reason=f"NGSIM data not found at {NGSIM} (shared/ beside the repo)")
+needs_ngsim = pytest.mark.skipif(
+    not NGSIM.is_dir(), reason=f"NGSIM data not found at {NGSIM} (shared/ beside the repo)"
+)
 
 DT = 0.1
 STEPS = 61  # 6 s: frames at 2 s, 2.5 s and 3 s
@@ -78,8 +80,12 @@ def write_scenario(
     scenario = Scenario(
         dt=DT,
         scenario_id=ScenarioID(
-            country_id="ZAM", map_name="Test", map_id=map_id, configuration_id=configuration,
-            obstacle_behavior="T", prediction_id=1,
+            country_id="ZAM",
+            map_name="Test",
+            map_id=map_id,
+            configuration_id=configuration,
+            obstacle_behavior="T",
+            prediction_id=1,
         ),
     )
     for lanelet in lanelets:
@@ -88,25 +94,39 @@ def write_scenario(
         states = []
         for step in range(steps - drop_steps):
             original = step + drop_steps
-            x, y, heading, speed = (
-                motion(original * DT, original) if motion is _west_wrapped else motion(original * DT)
-            )
+            x, y, heading, speed = motion(original * DT, original) if motion is _west_wrapped else motion(original * DT)
             position = np.array([x + shift[0], y + shift[1]])
             if step == 0:
-                states.append(InitialState(
-                    time_step=0, position=position, orientation=heading, velocity=speed,
-                    acceleration=0.0, yaw_rate=0.0, slip_angle=0.0,
-                ))
+                states.append(
+                    InitialState(
+                        time_step=0,
+                        position=position,
+                        orientation=heading,
+                        velocity=speed,
+                        acceleration=0.0,
+                        yaw_rate=0.0,
+                        slip_angle=0.0,
+                    )
+                )
             else:
-                states.append(ExtendedPMState(
-                    time_step=step, position=position, orientation=heading, velocity=speed, acceleration=0.0
-                ))
+                states.append(
+                    ExtendedPMState(
+                        time_step=step, position=position, orientation=heading, velocity=speed, acceleration=0.0
+                    )
+                )
         shape = RectObstacleShape(width=width, length=length)
         prediction = None if without_trajectory else TrajectoryPrediction(Trajectory(1, states[1:]), shape)
         scenario.add_objects(DynamicObstacle(vehicle_id, ObstacleType.CAR, shape, states[0], prediction))
     writer = CommonRoadFileWriter(
-        scenario, PlanningProblemSet(), author="gptdriver tests", affiliation="", source="hand-made",
-        tags={Tag.HIGHWAY}, location=Location(), decimal_precision=8, file_format=FileFormat.XML,
+        scenario,
+        PlanningProblemSet(),
+        author="gptdriver tests",
+        affiliation="",
+        source="hand-made",
+        tags={Tag.HIGHWAY},
+        location=Location(),
+        decimal_precision=8,
+        file_format=FileFormat.XML,
     )
     writer.write_to_file(str(path), OverwriteExistingFile.ALWAYS)
     return path

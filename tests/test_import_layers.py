@@ -40,11 +40,13 @@ def test_the_package_keeps_its_layers():
 
 def test_a_back_import_and_a_loop_break_the_contracts(tmp_path):
     shutil.copytree(ROOT / "src" / "gptdriver", tmp_path / "gptdriver", ignore=shutil.ignore_patterns("checkpoints"))
-    # The data model reaching up into the planners, and the run loader's planner importing it back.
+    # The data model reaching up into the planners, and the planner and its run directory importing each other.
     with open(tmp_path / "gptdriver" / "frames" / "plan.py", "a") as plan:
         plan.write("\nfrom gptdriver.planners.base import Planner\n")
     with open(tmp_path / "gptdriver" / "planners" / "lm" / "planner.py", "a") as planner:
-        planner.write("\nfrom gptdriver.planners.lm.run import load_language_planner\n")
+        planner.write("\nfrom gptdriver.planners.lm.run import read_run_config\n")
+    with open(tmp_path / "gptdriver" / "planners" / "lm" / "run.py", "a") as run:
+        run.write("\nfrom gptdriver.planners.lm.planner import LanguageModelPlanner\n")
     result = lint_imports(tmp_path)
     assert result.returncode != 0
     assert "gptdriver.frames is not allowed to import gptdriver.planners" in result.stdout

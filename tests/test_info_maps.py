@@ -23,7 +23,9 @@ def test_info_counts_maps_skips_and_dead_ends(capsys, tmp_path):
     info = json.loads(capsys.readouterr().out)
     assert (info["frames_with_map"], info["map_skipped_lanes"], info["map_route_dead_ends"]) == (2, 3, 1)
     assert main(["info", str(path)]) == 0
-    assert "map: 2 of 3 frames have one; 3 lanes skipped for bad geometry, 1 routes end" in " ".join(capsys.readouterr().out.split())
+    assert "map: 2 of 3 frames have one; 3 lanes skipped for bad geometry, 1 routes end" in " ".join(
+        capsys.readouterr().out.split()
+    )
 
 
 def test_info_says_why_a_source_has_no_map(capsys, tmp_path):

@@ -83,7 +83,10 @@ def test_frames_state_the_motion_they_follow():
 
 
 def test_the_seed_decides_the_frames():
-    first, again = kinematics_frames(KinematicsConfig(frames=20, seed=1)), kinematics_frames(KinematicsConfig(frames=20, seed=1))
+    first, again = (
+        kinematics_frames(KinematicsConfig(frames=20, seed=1)),
+        kinematics_frames(KinematicsConfig(frames=20, seed=1)),
+    )
     other = kinematics_frames(KinematicsConfig(frames=20, seed=2))
     for a, b in zip(first, again):
         np.testing.assert_array_equal(a.truth.future, b.truth.future)

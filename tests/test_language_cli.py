@@ -88,9 +88,7 @@ def test_openai_export_validates_against_the_sdk_types(dataset_dir, tmp_path, ca
 
 def test_export_reports_tokens_and_cost(dataset_dir, tmp_path, capsys):
     out = tmp_path / "train.jsonl"
-    code, stdout, _ = _run(
-        capsys, "export", dataset_dir, "--split", "train", "--out", out, "--price-per-million", "10"
-    )
+    code, stdout, _ = _run(capsys, "export", dataset_dir, "--split", "train", "--out", out, "--price-per-million", "10")
     assert code == 0
     tokenizer = load_tokenizer("cl100k")
     rows = _read_jsonl(out)

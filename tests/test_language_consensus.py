@@ -29,7 +29,12 @@ def test_the_median_ignores_an_outlier_the_mean_would_follow():
 
 
 def test_median_answer_keeps_the_first_reasoning_and_skips_broken_samples():
-    texts = [answer(straight(8.0)), "Meta Action: STOP\nTrajectory:\n[(1.00,2.00)]", answer(straight(9.0)), answer(straight(10.0), "other")]
+    texts = [
+        answer(straight(8.0)),
+        "Meta Action: STOP\nTrajectory:\n[(1.00,2.00)]",
+        answer(straight(9.0)),
+        answer(straight(10.0), "other"),
+    ]
     combined = median_answer(texts)
     assert combined.startswith(REASONING + "Trajectory:\n")
     parsed = parse_output(combined, strict=True)

@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
-from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry
-from gptdriver.language.chat import build_chat, chat_prompt
+from gptdriver.language.chat import ChatPrompt, build_chat, chat_prompt
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.reasoning import assistant_message
-from gptdriver.language.chat import ChatPrompt
+from gptdriver.sources.gptdriver_cache.convert import frame_from_cache_entry
 from gptdriver.testing import make_frame
 
 
@@ -220,10 +219,10 @@ def test_motion_hint_adds_the_constant_velocity_rollout_only_when_asked():
     plain = PromptEncoder(PromptConfig()).user_message(observation)
     hinted = PromptEncoder(PromptConfig(motion_hint=True)).user_message(observation)
     assert MOTION_HINT_SECTION not in plain
-    line = next(l for l in hinted.splitlines() if l.startswith(MOTION_HINT_SECTION))
+    line = next(text for text in hinted.splitlines() if text.startswith(MOTION_HINT_SECTION))
     assert line.endswith("[(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]")
     # The hint sits before the mission goal and leaves every other line as it was.
-    assert [l for l in hinted.splitlines() if l != line] == plain.splitlines()
+    assert [text for text in hinted.splitlines() if text != line] == plain.splitlines()
 
 
 def test_every_number_of_prompt_and_answer_has_two_decimals():
@@ -231,7 +230,9 @@ def test_every_number_of_prompt_and_answer_has_two_decimals():
 
     from gptdriver.language.parser import parse_output
 
-    frame = make_frame(speed=8.3, acceleration=-0.7, objects=[{"xy": (0.4, 9.27)}, {"xy": (-3.61, 2.05), "velocity": (0.0, 3.3)}])
+    frame = make_frame(
+        speed=8.3, acceleration=-0.7, objects=[{"xy": (0.4, 9.27)}, {"xy": (-3.61, 2.05), "velocity": (0.0, 3.3)}]
+    )
     example = build_chat(frame, PromptEncoder(PromptConfig(motion_hint=True)))
     numbers = re.compile(r"-?\d+\.(\d+)")
     assert "Notable Objects" in example.assistant and "at (" in example.assistant  # the thoughts name objects too
@@ -262,7 +263,10 @@ def test_map_section_adds_the_route_rollout_and_adjacent_lanes_before_the_goal()
     mapped = PromptEncoder(PromptConfig(map_section=True)).user_message(observation)
     lines = mapped.splitlines()
     start = lines.index(MAP_SECTION)
-    assert lines[start + 1] == ROUTE_LINE + " [(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]"
+    assert (
+        lines[start + 1]
+        == ROUTE_LINE + " [(0.00,4.00), (0.00,8.00), (0.00,12.00), (0.00,16.00), (0.00,20.00), (0.00,24.00)]"
+    )
     assert lines[start + 2] == ADJACENT_LINE + " [-4.00, 4.00]"
     assert lines[start + 3].startswith(MISSION_GOAL_SECTION)
     assert lines[:start] + lines[start + 3 :] == plain.splitlines()
@@ -293,8 +297,10 @@ def test_memory_section_lists_the_past_scenes_before_the_goal_and_numbers_its_in
 
     def experiences(observation, k):
         asked.append((observation.token, k))
-        return [(np.column_stack([np.zeros(6), 4.0 * np.arange(1, 7)]), "MOVE FORWARD WITH A CONSTANT SPEED"),
-                (np.column_stack([np.full(6, -0.5), 3.0 * np.arange(1, 7)]), "CHANGE LANE TO LEFT WITH A DECELERATION")][:k]
+        return [
+            (np.column_stack([np.zeros(6), 4.0 * np.arange(1, 7)]), "MOVE FORWARD WITH A CONSTANT SPEED"),
+            (np.column_stack([np.full(6, -0.5), 3.0 * np.arange(1, 7)]), "CHANGE LANE TO LEFT WITH A DECELERATION"),
+        ][:k]
 
     observation = make_frame(token="now", speed=8.0, road_map=straight_road_map()).observation
     for map_section in (False, True):

@@ -7,14 +7,13 @@ import re
 
 import numpy as np
 import pytest
-from lm_support import write_varied_dataset
 
 from gptdriver.cli import main
 from gptdriver.dataset import load_dataset
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.language.chat import chat_prompt
-
 from gptdriver.planners.spec import load_language_planner
+from lm_support import write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -27,7 +26,23 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_dir(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("cli-run") / "run"
-    code = main(["train", "--data", str(data), "--out", str(out), "--from-scratch", "--size", "tiny", "--epochs", "1", "--no-reasoning", "--batch-size", "8"])
+    code = main(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--from-scratch",
+            "--size",
+            "tiny",
+            "--epochs",
+            "1",
+            "--no-reasoning",
+            "--batch-size",
+            "8",
+        ]
+    )
     assert code == 0
     return out
 
@@ -36,7 +51,24 @@ def test_train_then_plan_writes_one_record_per_frame_and_resumes(run_dir, data, 
     assert (run_dir / "model" / "model.safetensors").exists()
     out = tmp_path / "preds.jsonl"
     val = [f.token for f in load_dataset(data).split("val")]
-    assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--limit", "3", "--batch-size", "2"]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--model",
+                str(run_dir),
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--limit",
+                "3",
+                "--batch-size",
+                "2",
+            ]
+        )
+        == 0
+    )
     assert list(read_predictions(out)) == val[:3]
     capsys.readouterr()
     assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--batch-size", "2"]) == 0
@@ -50,7 +82,22 @@ def test_train_then_plan_writes_one_record_per_frame_and_resumes(run_dir, data, 
 
 def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(run_dir, data, tmp_path):
     out = tmp_path / "free.jsonl"
-    code = main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--no-constrained", "--max-new-tokens", "8", "--limit", "4"])
+    code = main(
+        [
+            "plan",
+            "--model",
+            str(run_dir),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--no-constrained",
+            "--max-new-tokens",
+            "8",
+            "--limit",
+            "4",
+        ]
+    )
     assert code == 0
     plans = read_predictions(out)
     assert len(plans) == 4
@@ -111,7 +158,24 @@ def test_plan_sample_plans_an_even_spread_of_the_split(run_dir, data, tmp_path):
 
     out = tmp_path / "sample.jsonl"
     val = load_dataset(data).split("val")
-    assert main(["plan", "--model", str(run_dir), "--data", str(data), "--out", str(out), "--sample", "3", "--batch-size", "3"]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--model",
+                str(run_dir),
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--sample",
+                "3",
+                "--batch-size",
+                "3",
+            ]
+        )
+        == 0
+    )
     assert list(read_predictions(out)) == [f.token for f in even_spread(val, 3)] != [f.token for f in val[:3]]
 
 

@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-from lm_support import decoding_config
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.chat import chat_prompt
 from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
+from gptdriver.planners.lm import generation
 from gptdriver.planners.lm.constrained import TrajectoryGrammar
 from gptdriver.planners.lm.embedded import build_embedded_model
-from gptdriver.planners.lm import generation
 from gptdriver.planners.lm.generation import PrefixCache, TrajectorySampling, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids, shared_prefix_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -79,7 +77,10 @@ def test_a_tokenizer_that_cannot_spell_the_pieces_is_refused():
     raw = Tokenizer(models.BPE(unk_token="<unk>"))
     raw.pre_tokenizer = pre_tokenizers.Metaspace(prepend_scheme="always")  # a space before every piece
     raw.decoder = decoders.Metaspace(prepend_scheme="always")
-    raw.train_from_iterator(["[(1.00,2.00), (3.00,4.00)] -5.67 89"] * 5, trainers.BpeTrainer(vocab_size=100, special_tokens=["<unk>", "</s>"]))
+    raw.train_from_iterator(
+        ["[(1.00,2.00), (3.00,4.00)] -5.67 89"] * 5,
+        trainers.BpeTrainer(vocab_size=100, special_tokens=["<unk>", "</s>"]),
+    )
     tokenizer = PreTrainedTokenizerFast(tokenizer_object=raw, eos_token="</s>", unk_token="<unk>")
     with pytest.raises(GptDriverError, match="--no-constrained"):
         TrajectoryGrammar(tokenizer)
@@ -104,7 +105,9 @@ def test_untrained_model_always_gives_a_parseable_trajectory(model, tokenizer, f
 
 def test_without_constraints_an_untrained_model_rarely_parses(model, tokenizer, frames):
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames]
-    free = LocalBackend(model, tokenizer, decoding_config(constrained=False, max_new_tokens=40)).complete(prompts, reasoning=False)
+    free = LocalBackend(model, tokenizer, decoding_config(constrained=False, max_new_tokens=40)).complete(
+        prompts, reasoning=False
+    )
     constrained = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=40)).complete(prompts, reasoning=False)
     free_valid = np.mean([parse_output(c.text).ok for c in free])
     constrained_valid = np.mean([parse_output(c.text).ok for c in constrained])
@@ -215,12 +218,16 @@ def test_the_backend_answers_with_the_median_of_its_samples(model, tokenizer, fr
 
     sampling = TrajectorySampling(samples=5, temperature=1.0, seed=0)
     prompts = [chat_prompt(f.observation, ENCODER) for f in frames[:2]]
-    completions = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=10, sampling=sampling)).complete(prompts)
+    completions = LocalBackend(model, tokenizer, decoding_config(max_new_tokens=10, sampling=sampling)).complete(
+        prompts
+    )
     options = dict(grammar=TrajectoryGrammar(tokenizer), reasoning=True, max_new_tokens=10, sampling=sampling)
     for prompt, completion in zip(prompts, completions, strict=True):
         samples = decode(model, tokenizer, [prompt_ids(tokenizer, prompt)], **options)[0]
         trajectories = [parse_output(tokenizer.decode(ids, skip_special_tokens=True)).trajectory for ids in samples]
-        np.testing.assert_allclose(parse_output(completion.text).trajectory, np.round(median_trajectory(trajectories), 2))
+        np.testing.assert_allclose(
+            parse_output(completion.text).trajectory, np.round(median_trajectory(trajectories), 2)
+        )
         # The reasoning was written once: the tokens count it once.
         assert len(samples[0]) < completion.completion_tokens < sum(len(ids) for ids in samples)
     with pytest.raises(GptDriverError, match="constrained"):
@@ -265,7 +272,9 @@ def test_a_split_integer_keeps_the_decimals_near_the_boundary(paper_tokenizer):
     eight = _token(paper_tokenizer, "8")
     low = grammar.split_window(state, allowed, p, eight)
     _, decimals_state = grammar.forced(grammar.advance(state, eight))
-    assert sorted(paper_tokenizer.decode([t]) for t in grammar.allowed(decimals_state, low)) == [f"{d}" for d in range(50, 100)]
+    assert sorted(paper_tokenizer.decode([t]) for t in grammar.allowed(decimals_state, low)) == [
+        f"{d}" for d in range(50, 100)
+    ]
 
 
 def test_a_split_between_plus_and_minus_zero_keeps_the_value_near_zero(paper_tokenizer):
@@ -330,7 +339,11 @@ def test_decoding_with_consistent_numbers_writes_the_boundary_value(paper_tokeni
 
     def trajectories(consistent):
         # Mode numbers: "93" holds 30 % above "9", so a median would look past the 8/9 split.
-        backend = LocalBackend(model, paper_tokenizer, decoding_config(sampling=sampling, consistent_numbers=consistent, median_numbers=False))
+        backend = LocalBackend(
+            model,
+            paper_tokenizer,
+            decoding_config(sampling=sampling, consistent_numbers=consistent, median_numbers=False),
+        )
         return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)], backend.stats
 
     plain, plain_stats = trajectories(False)
@@ -388,7 +401,9 @@ def test_median_numbers_write_the_median_of_a_wide_belief(paper_tokenizer, frame
     prompts = [chat_prompt(f.observation, ENCODER, reasoning=False) for f in frames[:3]]
 
     def trajectories(median, sampling=None):
-        backend = LocalBackend(model, paper_tokenizer, decoding_config(consistent_numbers=False, median_numbers=median, sampling=sampling))
+        backend = LocalBackend(
+            model, paper_tokenizer, decoding_config(consistent_numbers=False, median_numbers=median, sampling=sampling)
+        )
         return [parse_output(c.text).trajectory for c in backend.complete(prompts, reasoning=False)]
 
     assert all(np.allclose(t, 8.03) for t in trajectories(False))

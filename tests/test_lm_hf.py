@@ -7,15 +7,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from lm_support import corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.run import read_run_config
-from gptdriver.planners.spec import load_language_planner
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+from gptdriver.planners.spec import load_language_planner
+from lm_support import corpus, varied_frames, write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -26,9 +26,15 @@ def save_tiny_llama(path, with_chat_template: bool = True):
 
     tokenizer = train_tokenizer(corpus(varied_frames(8)), TokenizerConfig())
     config = LlamaConfig(
-        vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-        num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=4096,
-        pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        max_position_embeddings=4096,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
     )
     LlamaForCausalLM(config).save_pretrained(path)
     tokenizer.save_pretrained(path)

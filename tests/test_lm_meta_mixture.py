@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lm_support import decoding_config
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
@@ -18,12 +16,11 @@ from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, Tr
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
-THOUGHTS = (
-    "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"
-)
+THOUGHTS = "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\n"
 FORWARD, LEFT = "MOVE FORWARD WITH A CONSTANT SPEED", "TURN LEFT WITH A CONSTANT SPEED"
 
 
@@ -42,7 +39,10 @@ def untrained(tokenizer):
     return build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
 
 
-PROMPTS = [ChatPrompt(system="You drive.", user="Plan the next 3 seconds."), ChatPrompt(system="You drive.", user="Plan.")]
+PROMPTS = [
+    ChatPrompt(system="You drive.", user="Plan the next 3 seconds."),
+    ChatPrompt(system="You drive.", user="Plan."),
+]
 
 
 @pytest.fixture(scope="module")
@@ -60,9 +60,16 @@ def two_minded_hf(tokenizer):
     from transformers import LlamaConfig, LlamaForCausalLM
 
     config = LlamaConfig(
-        vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-        num_key_value_heads=1, max_position_embeddings=1024, pad_token_id=tokenizer.pad_token_id,
-        eos_token_id=tokenizer.eos_token_id, tie_word_embeddings=False,
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        max_position_embeddings=1024,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        tie_word_embeddings=False,
     )
     torch.manual_seed(2)
     return _fit_two_minded(LlamaForCausalLM(config), tokenizer)
@@ -176,8 +183,16 @@ def test_the_action_tree_spells_every_continuation_once(tokenizer):
 def _weighed(model, tokenizer, prompts, prefix=None, **options):
     backend = LocalBackend(model, tokenizer)
     answers, _ = decode(
-        model, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=200, prefix=prefix,
-        prefix_cache=PrefixCache() if prefix else None, weighing=MetaActionWeighing(), **options,
+        model,
+        tokenizer,
+        prompts,
+        grammar=backend.grammar,
+        reasoning=True,
+        max_new_tokens=200,
+        prefix=prefix,
+        prefix_cache=PrefixCache() if prefix else None,
+        weighing=MetaActionWeighing(),
+        **options,
     )
     return answers
 
@@ -185,7 +200,9 @@ def _weighed(model, tokenizer, prompts, prefix=None, **options):
 @pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 @pytest.mark.parametrize("scored_logits", [None, 1])
 @pytest.mark.parametrize("with_prefix", [False, True])
-def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, tokenizer, monkeypatch, scored_logits, with_prefix):
+def test_the_belief_matches_scoring_each_meta_action_on_its_own(
+    two_minded, tokenizer, monkeypatch, scored_logits, with_prefix
+):
     """Prompts of different lengths, batched and padded, from the shared prefix's cache or not, all
     trees in one call or one per call: the belief read off the trie over each answer's own cache is
     the one of full passes, one whole sequence at a time."""
@@ -200,7 +217,9 @@ def test_the_belief_matches_scoring_each_meta_action_on_its_own(two_minded, toke
         assert head == THOUGHTS
         assert answer.belief.actions == tuple(a.text for a in every_meta_action())
         assert answer.belief.probabilities.sum() == pytest.approx(1.0)
-        assert answer.belief.probabilities == pytest.approx(_brute_force_belief(two_minded, tokenizer, prompt, head), abs=1e-5)
+        assert answer.belief.probabilities == pytest.approx(
+            _brute_force_belief(two_minded, tokenizer, prompt, head), abs=1e-5
+        )
         assert [(a, pytest.approx(w)) for a, w, _ in answer.branches] == answer.belief.likely()
 
 
@@ -220,18 +239,26 @@ def _reference_weighed_answers(model, tokenizer, prompts, sampling=None):
     the thoughts decoded up to "Meta Action:", every meta action scored by full passes, and one
     trajectory decoded from scratch after each likely one, from the whole re-tokenized text."""
     backend = LocalBackend(model, tokenizer, decoding_config(sampling=sampling))
-    thoughts, _ = decode(model, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
+    thoughts, _ = decode(
+        model, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",)
+    )
     texts = []
     for prompt, ids in zip(prompts, thoughts):
         head = meta_mixture.answer_head(tokenizer.decode(ids, skip_special_tokens=True))
         actions = [a.text for a in every_meta_action()]
         belief = meta_mixture.MetaActionBelief(tuple(actions), _brute_force_belief(model, tokenizer, prompt, head))
         likely = belief.likely()
-        continued = [prompt + text_ids(tokenizer, meta_mixture.continued_answer(head, a)) + backend.grammar.newline_ids for a, _ in likely]
-        decoded, _ = decode(model, tokenizer, continued, grammar=backend.grammar, reasoning=False, max_new_tokens=200, sampling=sampling)
+        continued = [
+            prompt + text_ids(tokenizer, meta_mixture.continued_answer(head, a)) + backend.grammar.newline_ids
+            for a, _ in likely
+        ]
+        decoded, _ = decode(
+            model, tokenizer, continued, grammar=backend.grammar, reasoning=False, max_new_tokens=200, sampling=sampling
+        )
         per_action = len(decoded) // len(likely)
         trajectories = [
-            parse_output(backend._joined(decoded[i : i + per_action])[0]).trajectory for i in range(0, len(decoded), per_action)
+            parse_output(backend._joined(decoded[i : i + per_action])[0]).trajectory
+            for i in range(0, len(decoded), per_action)
         ]
         mixed = meta_mixture.mixed_trajectory(trajectories, [w for _, w in likely])
         texts.append(meta_mixture.continued_answer(head, likely[0][0]) + "\n" + formatting.point_list(mixed))
@@ -257,12 +284,16 @@ def test_weighed_answers_are_the_ones_decoded_from_scratch(two_minded, two_minde
 @pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
 def test_free_text_stops_at_a_stop_text(two_minded, tokenizer):
     prompts = [prompt_ids(tokenizer, p) for p in PROMPTS]
-    answers, _ = decode(two_minded, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",))
+    answers, _ = decode(
+        two_minded, tokenizer, prompts, grammar=None, reasoning=True, max_new_tokens=200, stop_texts=("Meta Action:",)
+    )
     for ids in answers:
         assert tokenizer.decode(ids, skip_special_tokens=True).rstrip() == THOUGHTS + "Meta Action:"
     with pytest.raises(GptDriverError, match="stop texts"):
         backend = LocalBackend(two_minded, tokenizer)
-        decode(two_minded, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=9, stop_texts=("x",))
+        decode(
+            two_minded, tokenizer, prompts, grammar=backend.grammar, reasoning=True, max_new_tokens=9, stop_texts=("x",)
+        )
 
 
 @pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)
@@ -279,7 +310,8 @@ def test_weighed_answers_write_the_belief_weighted_mean_trajectory(two_minded, t
         parsed = parse_output(weighed_answer.text)
         assert parsed.ok and parsed.meta_action == FORWARD
         belief = meta_mixture.MetaActionBelief(
-            tuple(a.text for a in every_meta_action()), _brute_force_belief(two_minded, tokenizer, prompt_ids(tokenizer, prompt), THOUGHTS)
+            tuple(a.text for a in every_meta_action()),
+            _brute_force_belief(two_minded, tokenizer, prompt_ids(tokenizer, prompt), THOUGHTS),
         )
         expected = sum(w * (1.0 if action == FORWARD else 3.0) for action, w in belief.likely())
         assert 1.4 < expected < 2.2
@@ -291,7 +323,9 @@ def test_answers_without_a_meta_action_are_decoded_as_before(untrained, tokenize
     """An untrained model never writes "Meta Action:": weighing changes nothing for it."""
     weighed_backend = LocalBackend(untrained, tokenizer, decoding_config(max_new_tokens=24))
     weighed = weighed_backend.complete(PROMPTS)
-    plain = LocalBackend(untrained, tokenizer, decoding_config(max_new_tokens=24, weigh_meta_actions=False)).complete(PROMPTS)
+    plain = LocalBackend(untrained, tokenizer, decoding_config(max_new_tokens=24, weigh_meta_actions=False)).complete(
+        PROMPTS
+    )
     assert [c.text for c in weighed] == [c.text for c in plain]
     assert weighed_backend.stats.weighed_answers == 0
     assert all(parse_output(c.text).ok for c in weighed)
@@ -300,7 +334,9 @@ def test_answers_without_a_meta_action_are_decoded_as_before(untrained, tokenize
 def test_weighing_and_sampled_reasoning_are_alternatives(untrained, tokenizer):
     with pytest.raises(GptDriverError, match="choose one"):
         decoding_config(sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=True)
-    LocalBackend(untrained, tokenizer, decoding_config(sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False))
+    LocalBackend(
+        untrained, tokenizer, decoding_config(sampling=TrajectorySampling(4, reasoning=True), weigh_meta_actions=False)
+    )
 
 
 @pytest.mark.slow  # fits a two-minded model (a module fixture of tens of seconds)

@@ -7,7 +7,6 @@ import re
 
 import numpy as np
 import pytest
-from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.chat import build_chat
@@ -16,12 +15,15 @@ from gptdriver.language.reasoning import TRAJECTORY_HEADER
 from gptdriver.planners.lm.number_loss import WHOLE_INTEGER, NumberVocabulary, number_targets, number_token_loss
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import IGNORE_INDEX, collate, tokenize_example
+from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 
 @pytest.fixture(scope="module", params=["paper", "digits"])
 def setup(request):
     frames = varied_frames(3)
-    tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(number_split=request.param, word_vocab_size=TINY_WORD_VOCAB))
+    tokenizer = train_tokenizer(
+        corpus(frames), TokenizerConfig(number_split=request.param, word_vocab_size=TINY_WORD_VOCAB)
+    )
     answer = build_chat(frames[0], PromptEncoder(PromptConfig(system_variant="short"))).assistant
     return request.param, tokenizer, answer
 
@@ -46,7 +48,7 @@ def test_the_scored_tokens_spell_the_trajectory_numbers_at_their_place(setup):
     ids = tokenizer(answer, add_special_tokens=False)["input_ids"]
     assert len(classes) == len(scales) == len(ids)
 
-    trajectory = answer[answer.index(TRAJECTORY_HEADER):]
+    trajectory = answer[answer.index(TRAJECTORY_HEADER) :]
     truth = [abs(float(n)) for n in re.findall(r"-?\d+\.\d+", trajectory)]
     assert len(truth) == 12  # six waypoints, x and y
     assert _numbers_read_back(tokenizer, answer, classes, scales, vocabulary) == pytest.approx(truth)
@@ -97,15 +99,17 @@ def test_the_loss_grades_a_wrong_number_by_its_distance():
     frames = varied_frames(3)
     tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
     vocabulary = NumberVocabulary.of(tokenizer)
-    loss = lambda belief, truth="9", c=WHOLE_INTEGER, s=1.0: _one_position_loss(tokenizer, vocabulary, belief, truth, c, s)  # noqa: E731
+    loss = lambda belief, truth="9", c=WHOLE_INTEGER, s=1.0: _one_position_loss(
+        tokenizer, vocabulary, belief, truth, c, s
+    )  # noqa: E731
     assert loss({"9": 1.0}) == pytest.approx(0.0, abs=1e-6)
     # Cross entropy would score these alike (no mass on the truth); by distance, 8 is better than 3.
     assert loss({"8": 1.0}) == pytest.approx(0.5)  # Huber, quadratic below a metre: 1 ** 2 / 2
     assert loss({"3": 1.0}) == pytest.approx(6 - 0.5)  # linear above: |6| - 1/2
-    assert loss({"8": 0.5, "9": 0.5}) == pytest.approx(0.5 ** 2 / 2)  # the expectation, 8.5
+    assert loss({"8": 0.5, "9": 0.5}) == pytest.approx(0.5**2 / 2)  # the expectation, 8.5
     # Tokens outside the class do not count: a decimal position reads two-digit groups alone.
     assert loss({"50": 0.5, "5": 0.5}, truth="50", c=2, s=0.01) == pytest.approx(0.0, abs=1e-6)
-    assert loss({"90": 1.0}, truth="50", c=2, s=0.01) == pytest.approx(0.4 ** 2 / 2)
+    assert loss({"90": 1.0}, truth="50", c=2, s=0.01) == pytest.approx(0.4**2 / 2)
 
 
 def test_a_tokenizer_without_digit_tokens_is_a_user_error():

@@ -56,10 +56,19 @@ def test_parsed_answers_become_plans_and_failures_stay_invalid(frames):
     assert [p.token for p in plans] == [f.token for f in frames]
     good = plans[0]
     np.testing.assert_allclose(good.trajectory, np.round(frames[0].truth.future, 2))
-    assert good.failure is None and good.meta_action == "MOVE FORWARD" and good.notable_objects == ["car at (1.00,5.00)"]
-    assert good.prompt_tokens == 10 and good.completion_tokens == 40 and good.latency_s == 0.1 and "Trajectory" in good.text
+    assert (
+        good.failure is None and good.meta_action == "MOVE FORWARD" and good.notable_objects == ["car at (1.00,5.00)"]
+    )
+    assert (
+        good.prompt_tokens == 10
+        and good.completion_tokens == 40
+        and good.latency_s == 0.1
+        and "Trajectory" in good.text
+    )
     assert plans[1].trajectory is None and plans[1].failure == "wrong_count" and plans[1].text.startswith("Meta Action")
-    assert plans[2].trajectory is None and plans[2].failure.startswith("backend_error") and "timeout" in plans[2].failure
+    assert (
+        plans[2].trajectory is None and plans[2].failure.startswith("backend_error") and "timeout" in plans[2].failure
+    )
 
 
 def test_fallback_is_constant_velocity_from_the_velocity_vector():
@@ -84,7 +93,9 @@ def test_plan_to_file_resumes_after_a_kill_and_matches_an_uninterrupted_run(fram
     assert (outcome.planned, outcome.skipped) == (4, 3) and backend.calls == [3, 1]  # the same batches as the full run
 
     def records(path):
-        return [{k: v for k, v in json.loads(line).items() if k != "latency_s"} for line in path.read_text().splitlines()]
+        return [
+            {k: v for k, v in json.loads(line).items() if k != "latency_s"} for line in path.read_text().splitlines()
+        ]
 
     assert records(resumed) == records(uninterrupted)
     plans = read_predictions(resumed)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.chat import ChatPrompt
@@ -15,6 +14,7 @@ from gptdriver.planners.lm.templates import (
     shared_prefix_ids,
 )
 from gptdriver.planners.lm.tokenizer import END_TOKEN, TokenizerConfig, train_tokenizer
+from lm_support import TINY_WORD_VOCAB, corpus, varied_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -55,7 +55,27 @@ def test_format_pieces_tokenize_the_same_in_any_context(paper):
     alone = pieces(paper, "), (")
     assert len(alone) == 1  # the point separator is one token
     in_list = pieces(paper, "[(1.00,2.00), (3.00,4.00)]")
-    assert in_list == ["[", "(", "1", ".", "00", ",", "2", ".", "00", *alone, "3", ".", "00", ",", "4", ".", "00", ")", "]"]
+    assert in_list == [
+        "[",
+        "(",
+        "1",
+        ".",
+        "00",
+        ",",
+        "2",
+        ".",
+        "00",
+        *alone,
+        "3",
+        ".",
+        "00",
+        ",",
+        "4",
+        ".",
+        "00",
+        ")",
+        "]",
+    ]
 
 
 def test_words_merge_and_text_round_trips(texts):

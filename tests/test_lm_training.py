@@ -12,27 +12,36 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
 
 from gptdriver.dataset import load_dataset, sample_scenes
 from gptdriver.errors import GptDriverError
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
-from gptdriver.planners.lm.embedded import build_embedded_model
 from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.embedded import build_embedded_model
 from gptdriver.planners.lm.run import read_run_config
-from gptdriver.planners.spec import load_language_planner
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import (
-    IGNORE_INDEX, TrainingConfig, collate, tokenize_example, train_language_model,
+    IGNORE_INDEX,
+    TrainingConfig,
+    collate,
+    tokenize_example,
+    train_language_model,
 )
+from gptdriver.planners.spec import load_language_planner
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 TINY = TrainingConfig(
-    max_steps=4, batch_size=4, evaluations=2, eval_frames=2, reasoning=False,
-    embedded=TINY_MODEL, word_vocab_size=TINY_WORD_VOCAB,
+    max_steps=4,
+    batch_size=4,
+    evaluations=2,
+    eval_frames=2,
+    reasoning=False,
+    embedded=TINY_MODEL,
+    word_vocab_size=TINY_WORD_VOCAB,
 )
 
 
@@ -81,7 +90,9 @@ def test_the_number_loss_trains_other_weights_is_recorded_and_leaves_the_validat
     from transformers import AutoModelForCausalLM
 
     def trained_weights(name: str, value: float, **changes):
-        config = replace(TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, number_loss_weight=value, **changes)
+        config = replace(
+            TINY, reasoning=True, max_steps=3, evaluations=1, eval_frames=1, number_loss_weight=value, **changes
+        )
         result = train_language_model(data, tmp_path / name, config)
         return result, AutoModelForCausalLM.from_pretrained(tmp_path / name / "model").state_dict()
 
@@ -279,7 +290,8 @@ def test_a_run_recording_retired_settings_at_their_fixed_values_plans_and_resume
 
 @pytest.mark.slow  # trains
 @pytest.mark.parametrize(
-    "setting, value", [("answer_offsets", True), ("acceleration_hint", True), ("decimals", 1), ("meta_action_weight", 5.0)]
+    "setting, value",
+    [("answer_offsets", True), ("acceleration_hint", True), ("decimals", 1), ("meta_action_weight", 5.0)],
 )
 def test_a_run_trained_with_a_retired_setting_is_a_one_line_error(trained, tmp_path, setting, value):
     import shutil
@@ -287,7 +299,9 @@ def test_a_run_trained_with_a_retired_setting_is_a_one_line_error(trained, tmp_p
     out = tmp_path / "run"
     shutil.copytree(trained.run_dir, out)
     _record_settings(out, **{setting: value})
-    with pytest.raises(GptDriverError, match=rf"config.json: {setting} is {value!r}, a setting gptdriver retired") as error:
+    with pytest.raises(
+        GptDriverError, match=rf"config.json: {setting} is {value!r}, a setting gptdriver retired"
+    ) as error:
         load_language_planner(out)
     assert "\n" not in str(error.value) and "docs/results.md" in str(error.value)
 
@@ -306,14 +320,18 @@ def test_init_from_starts_from_a_finished_run(trained, data, tmp_path):
     import torch
     from transformers import AutoModelForCausalLM
 
-    config = replace(TINY, init_from=str(trained.run_dir), number_split="digits", max_steps=1, evaluations=1, learning_rate=1e-12)
+    config = replace(
+        TINY, init_from=str(trained.run_dir), number_split="digits", max_steps=1, evaluations=1, learning_rate=1e-12
+    )
     train_language_model(data, tmp_path / "run", config)
     before = AutoModelForCausalLM.from_pretrained(trained.run_dir / "model")
     after = AutoModelForCausalLM.from_pretrained(tmp_path / "run" / "model")
     # A negligible learning rate: the weights are the starting run's, and so is the tokenizer.
     for (name, a), b in zip(before.state_dict().items(), after.state_dict().values()):
         assert torch.allclose(a, b, atol=1e-6), name
-    assert (tmp_path / "run" / "model" / "tokenizer.json").read_text() == (trained.run_dir / "model" / "tokenizer.json").read_text()
+    assert (tmp_path / "run" / "model" / "tokenizer.json").read_text() == (
+        trained.run_dir / "model" / "tokenizer.json"
+    ).read_text()
     assert read_run_config(tmp_path / "run").tokenizer["number_split"] == "paper"  # the starting run's
     with pytest.raises(GptDriverError, match="init_from"):
         TrainingConfig(model="hf:somewhere", init_from=str(trained.run_dir))

@@ -15,10 +15,17 @@ from gptdriver.testing.factory import straight_road_map
 def mapped(tmp_path_factory):
     """8 frames in 4 scenes, the first 6 on a three-lane road, the last 2 without a map."""
     frames = [
-        make_frame(token=f"f{i}", scene_id=f"scene-{i // 2}", speed=4.0 + i, road_map=straight_road_map() if i < 6 else None)
+        make_frame(
+            token=f"f{i}", scene_id=f"scene-{i // 2}", speed=4.0 + i, road_map=straight_road_map() if i < 6 else None
+        )
         for i in range(8)
     ]
-    return write_dataset(tmp_path_factory.mktemp("data") / "mapped", frames, source="test", splits={"train": [], "val": [f"scene-{s}" for s in range(4)]})
+    return write_dataset(
+        tmp_path_factory.mktemp("data") / "mapped",
+        frames,
+        source="test",
+        splits={"train": [], "val": [f"scene-{s}" for s in range(4)]},
+    )
 
 
 def test_prompt_with_and_without_map(capsys, mapped):

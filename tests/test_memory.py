@@ -90,7 +90,9 @@ def test_a_frame_never_retrieves_from_its_own_scene():
     for frame, row in zip(pool, recall.indices):
         assert all(memory.scene_ids[j] != frame.scene_id for j in row)
     np.testing.assert_array_equal(recall.indices, reference_nearest(pool, pool, 3))
-    np.testing.assert_array_equal(memory.allowed([pool[0].observation, make_frame(scene_id="new").observation]), [35, 40])
+    np.testing.assert_array_equal(
+        memory.allowed([pool[0].observation, make_frame(scene_id="new").observation]), [35, 40]
+    )
 
 
 def test_frames_without_a_complete_future_are_not_remembered():
@@ -152,7 +154,9 @@ def test_memory_baseline_plans_the_nearest_future_or_the_mean_of_k():
 
 
 def test_memory_baseline_fails_frames_that_lack_k_experiences_outside_their_scene():
-    pool = [make_frame(token=f"a{i}", scene_id="big", speed=5.0 + i) for i in range(4)] + [make_frame(token="b", scene_id="small")]
+    pool = [make_frame(token=f"a{i}", scene_id="big", speed=5.0 + i) for i in range(4)] + [
+        make_frame(token="b", scene_id="small")
+    ]
     planner = MemoryPlanner(k=2).fit(pool)
     inside, outside = planner.plan([pool[0].observation, make_frame(token="val", scene_id="val").observation])
     assert inside.trajectory is None and inside.failure == "only 1 experiences outside scene 'big', fewer than k=2"
@@ -180,7 +184,11 @@ def test_saved_memory_loads_and_plans_the_same(tmp_path):
     observations = [q.observation for q in queries]
     planner = MemoryPlanner(k=2, weights={"command": 2.0}).fit(pool)
     planner.save_pretrained(tmp_path / "memory")
-    assert sorted(p.name for p in (tmp_path / "memory").iterdir()) == ["config.json", "memory.json", "memory.safetensors"]
+    assert sorted(p.name for p in (tmp_path / "memory").iterdir()) == [
+        "config.json",
+        "memory.json",
+        "memory.safetensors",
+    ]
     loaded = load_planner(tmp_path / "memory")
     assert isinstance(loaded, MemoryPlanner) and loaded.config == planner.config
     assert loaded.memory.tokens == planner.memory.tokens and loaded.memory.scene_ids == planner.memory.scene_ids
@@ -201,11 +209,20 @@ def _edit_json(path, **changes):
         (lambda d: (d / "memory.json").unlink(), "no memory.json; no experience memory was saved here"),
         (lambda d: (d / "memory.json").write_text("{oops"), "memory.json: unreadable memory index: not valid JSON"),
         (lambda d: _edit_json(d / "memory.json", format_version=7), "format version 7"),
-        (lambda d: _edit_json(d / "memory.json", tokens=["a", "b"]), f"array 'keys' is \\(30, {EGO_FEATURES}\\), expected \\(2, {EGO_FEATURES}\\)"),
+        (
+            lambda d: _edit_json(d / "memory.json", tokens=["a", "b"]),
+            f"array 'keys' is \\(30, {EGO_FEATURES}\\), expected \\(2, {EGO_FEATURES}\\)",
+        ),
         (lambda d: _edit_json(d / "memory.json", scenes=["only-one"]), "array 'scene' points past the 1 names"),
         (lambda d: _edit_json(d / "memory.json", weights={"command": -1}), "key weights: bad settings"),
-        (lambda d: _edit_json(d / "memory.json", weights={"command": 3.0}), "key weights of config.json and memory.json differ"),
-        (lambda d: (d / "memory.safetensors").write_bytes(b"junk"), "memory.safetensors: unreadable or corrupt safetensors"),
+        (
+            lambda d: _edit_json(d / "memory.json", weights={"command": 3.0}),
+            "key weights of config.json and memory.json differ",
+        ),
+        (
+            lambda d: (d / "memory.safetensors").write_bytes(b"junk"),
+            "memory.safetensors: unreadable or corrupt safetensors",
+        ),
         (lambda d: (d / "memory.safetensors").unlink(), "no memory.safetensors"),
         (lambda d: _edit_json(d / "config.json", config={"k": "many"}), "config.json: memory: bad settings \\(k:"),
     ],

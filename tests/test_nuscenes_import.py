@@ -40,10 +40,24 @@ class _Tables:
     """nuScenes tables as lists of records, written as the JSON files the devkit loads."""
 
     def __init__(self):
-        self.tables = {name: [] for name in (
-            "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
-            "log", "scene", "sample", "sample_data", "sample_annotation", "map",
-        )}
+        self.tables = {
+            name: []
+            for name in (
+                "category",
+                "attribute",
+                "visibility",
+                "instance",
+                "sensor",
+                "calibrated_sensor",
+                "ego_pose",
+                "log",
+                "scene",
+                "sample",
+                "sample_data",
+                "sample_annotation",
+                "map",
+            )
+        }
 
     def add(self, table: str, **record) -> str:
         self.tables[table].append(record)
@@ -72,25 +86,65 @@ def _scene(db: _Tables, name: str, log: str, sensor: str, ego_states, objects) -
     for k, (x, y, yaw) in enumerate(ego_states):
         stamp = T0 + 500_000 * k
         sample = db.add("sample", token=f"{name}-s{k}", timestamp=stamp, scene_token=scene_token, prev="", next="")
-        pose = db.add("ego_pose", token=f"{name}-ep{k}", timestamp=stamp, rotation=_yaw_quaternion(yaw),
-                      translation=[x, y, 0.0])
-        db.add("sample_data", token=f"{name}-sd{k}", sample_token=sample, ego_pose_token=pose,
-               calibrated_sensor_token=sensor, timestamp=stamp, fileformat="pcd", is_key_frame=True, height=0,
-               width=0, filename=f"samples/LIDAR_TOP/{name}-{k}.pcd.bin", prev="", next="")
+        pose = db.add(
+            "ego_pose", token=f"{name}-ep{k}", timestamp=stamp, rotation=_yaw_quaternion(yaw), translation=[x, y, 0.0]
+        )
+        db.add(
+            "sample_data",
+            token=f"{name}-sd{k}",
+            sample_token=sample,
+            ego_pose_token=pose,
+            calibrated_sensor_token=sensor,
+            timestamp=stamp,
+            fileformat="pcd",
+            is_key_frame=True,
+            height=0,
+            width=0,
+            filename=f"samples/LIDAR_TOP/{name}-{k}.pcd.bin",
+            prev="",
+            next="",
+        )
         samples.append(sample)
     db.chain("sample", samples)
     for instance, category, size, states in objects:
         tokens = []
         for k, (x, y, z, yaw) in sorted(states.items()):
-            tokens.append(db.add("sample_annotation", token=f"{instance}-a{k}", sample_token=samples[k],
-                                 instance_token=instance, visibility_token="4", attribute_tokens=[],
-                                 translation=[x, y, z], size=list(size), rotation=_yaw_quaternion(yaw),
-                                 prev="", next="", num_lidar_pts=5, num_radar_pts=0))
+            tokens.append(
+                db.add(
+                    "sample_annotation",
+                    token=f"{instance}-a{k}",
+                    sample_token=samples[k],
+                    instance_token=instance,
+                    visibility_token="4",
+                    attribute_tokens=[],
+                    translation=[x, y, z],
+                    size=list(size),
+                    rotation=_yaw_quaternion(yaw),
+                    prev="",
+                    next="",
+                    num_lidar_pts=5,
+                    num_radar_pts=0,
+                )
+            )
         db.chain("sample_annotation", tokens)
-        db.add("instance", token=instance, category_token=category, nbr_annotations=len(tokens),
-               first_annotation_token=tokens[0], last_annotation_token=tokens[-1])
-    db.add("scene", token=scene_token, log_token=log, nbr_samples=len(samples), first_sample_token=samples[0],
-           last_sample_token=samples[-1], name=name, description="")
+        db.add(
+            "instance",
+            token=instance,
+            category_token=category,
+            nbr_annotations=len(tokens),
+            first_annotation_token=tokens[0],
+            last_annotation_token=tokens[-1],
+        )
+    db.add(
+        "scene",
+        token=scene_token,
+        log_token=log,
+        nbr_samples=len(samples),
+        first_sample_token=samples[0],
+        last_sample_token=samples[-1],
+        name=name,
+        description="",
+    )
     return samples
 
 
@@ -104,8 +158,17 @@ def _can_messages(root: Path, scene: str) -> None:
     can = root / "can_bus"
     can.mkdir(exist_ok=True)
     times = [T0 + 100_000 * i - 20_000 for i in range(60)]
-    pose = [{"utime": u, "pos": [0, 0, 0], "orientation": [1, 0, 0, 0], "accel": [0.5, 0.1, 9.8],
-             "rotation_rate": [0, 0, 0], "vel": [10.0 + 0.01 * i, 0, 0]} for i, u in enumerate(times)]
+    pose = [
+        {
+            "utime": u,
+            "pos": [0, 0, 0],
+            "orientation": [1, 0, 0, 0],
+            "accel": [0.5, 0.1, 9.8],
+            "rotation_rate": [0, 0, 0],
+            "vel": [10.0 + 0.01 * i, 0, 0],
+        }
+        for i, u in enumerate(times)
+    ]
     steer = [{"utime": u, "value": 0.1} for u in times]
     (can / f"{scene}_pose.json").write_text(json.dumps(pose))
     (can / f"{scene}_steeranglefeedback.json").write_text(json.dumps(steer))
@@ -116,15 +179,30 @@ def write_database(root: Path, with_can: bool = True) -> Path:
     for 8 samples and a pedestrian stands 3 m right of the road. Scene B (scene-0103, mini_val):
     the ego turns left on a 50 m circle; a traffic cone is annotated once."""
     db = _Tables()
-    for token, name in (("cat-car", "vehicle.car"), ("cat-ped", "human.pedestrian.adult"),
-                        ("cat-cone", "movable_object.trafficcone")):
+    for token, name in (
+        ("cat-car", "vehicle.car"),
+        ("cat-ped", "human.pedestrian.adult"),
+        ("cat-cone", "movable_object.trafficcone"),
+    ):
         db.add("category", token=token, name=name, description="")
     db.add("visibility", token="4", level="v80-100", description="")
     db.add("sensor", token="sensor-lidar", channel="LIDAR_TOP", modality="lidar")
-    db.add("calibrated_sensor", token="cs-a", sensor_token="sensor-lidar", translation=[LIDAR_OFFSET, 0.0, 1.84],
-           rotation=LIDAR_ROTATION, camera_intrinsic=[])
-    db.add("calibrated_sensor", token="cs-b", sensor_token="sensor-lidar", translation=[0.0, 0.0, 1.84],
-           rotation=LIDAR_ROTATION, camera_intrinsic=[])
+    db.add(
+        "calibrated_sensor",
+        token="cs-a",
+        sensor_token="sensor-lidar",
+        translation=[LIDAR_OFFSET, 0.0, 1.84],
+        rotation=LIDAR_ROTATION,
+        camera_intrinsic=[],
+    )
+    db.add(
+        "calibrated_sensor",
+        token="cs-b",
+        sensor_token="sensor-lidar",
+        translation=[0.0, 0.0, 1.84],
+        rotation=LIDAR_ROTATION,
+        camera_intrinsic=[],
+    )
     for log in ("log-a", "log-b"):
         db.add("log", token=log, logfile="", vehicle="n008", date_captured="2018-08-01", location="boston-seaport")
     db.add("map", token="map-1", log_tokens=["log-a", "log-b"], category="semantic_prior", filename="maps/tiny.png")
@@ -132,10 +210,23 @@ def write_database(root: Path, with_can: bool = True) -> Path:
     north = [(100.0, 200.0 + 5.0 * k, math.pi / 2) for k in range(10)]
     car = {k: (100.0, 210.0 + 5.0 * k, 0.9, math.pi / 2) for k in range(8)}
     pedestrian = {k: (103.0, 220.0, 1.0, 0.0) for k in range(10)}
-    _scene(db, "scene-0061", "log-a", "cs-a", north,
-           [("inst-car", "cat-car", (1.9, 4.5, 1.6), car), ("inst-ped", "cat-ped", (0.6, 0.7, 1.8), pedestrian)])
+    _scene(
+        db,
+        "scene-0061",
+        "log-a",
+        "cs-a",
+        north,
+        [("inst-car", "cat-car", (1.9, 4.5, 1.6), car), ("inst-ped", "cat-ped", (0.6, 0.7, 1.8), pedestrian)],
+    )
     turn = [_circle_pose(0.5 * k) for k in range(8)]
-    _scene(db, "scene-0103", "log-b", "cs-b", turn, [("inst-cone", "cat-cone", (0.4, 0.4, 0.8), {0: (20.0, -45.0, 0.4, 0.0)})])
+    _scene(
+        db,
+        "scene-0103",
+        "log-b",
+        "cs-b",
+        turn,
+        [("inst-cone", "cat-cone", (0.4, 0.4, 0.8), {0: (20.0, -45.0, 0.4, 0.0)})],
+    )
     db.write(root)
     (root / "maps").mkdir()
     (root / "maps" / "tiny.png").write_bytes(b"")  # the devkit checks it exists and reads it only for map masks
@@ -181,7 +272,9 @@ def test_straight_driving_in_the_lidar_frame(frames):
     np.testing.assert_allclose(boxes[car], [0, 10 - LIDAR_OFFSET, 0.9 - 1.84, 4.5, 1.9, 1.6, math.pi / 2], atol=1e-9)
     np.testing.assert_allclose(frame.objects.velocities[car], [0, 10], atol=1e-9)
     # The car is annotated up to sample 7: 4 of its 6 future steps are known.
-    np.testing.assert_allclose(frame.truth.object_future[car, :4], [[0, 10 - LIDAR_OFFSET + 5 * j] for j in range(1, 5)], atol=1e-9)
+    np.testing.assert_allclose(
+        frame.truth.object_future[car, :4], [[0, 10 - LIDAR_OFFSET + 5 * j] for j in range(1, 5)], atol=1e-9
+    )
     assert frame.truth.object_future_mask[car].tolist() == [True] * 4 + [False] * 2
     # The pedestrian stands 3 m to the right, facing east (the LiDAR frame's +x): yaw 0.
     np.testing.assert_allclose(boxes[ped, [0, 1, 6]], [3, 220 - 215 - LIDAR_OFFSET, 0], atol=1e-9)
@@ -221,7 +314,9 @@ def test_left_turn(frames):
     assert start.ego.yaw_rate == pytest.approx(OMEGA)
     later = frames[0]["scene-0103-s1"]
     step = OMEGA * 0.5  # heading turned since the previous sample: the chord points right of it
-    np.testing.assert_allclose(later.ego.velocity, [RADIUS * (1 - math.cos(step)) / 0.5, RADIUS * math.sin(step) / 0.5], atol=1e-9)
+    np.testing.assert_allclose(
+        later.ego.velocity, [RADIUS * (1 - math.cos(step)) / 0.5, RADIUS * math.sin(step) / 0.5], atol=1e-9
+    )
     # The cone: annotated once, so no velocity and no future; seen from (0, -50) heading east.
     cone = start.objects
     assert cone.categories == ("movable_object.trafficcone",)
@@ -253,8 +348,11 @@ def test_cli_writes_dataset_and_gptdriver_cache(tmp_path, dataroot, capsys):
     back = frame_from_cache_entry("scene-0061-s3", entry)
     original = dataset.frames[[f.token for f in dataset.frames].index("scene-0061-s3")]
     np.testing.assert_allclose(back.objects.boxes, original.objects.boxes, atol=1e-4)
-    np.testing.assert_allclose(back.truth.object_future[original.truth.object_future_mask],
-                               original.truth.object_future[original.truth.object_future_mask], atol=1e-4)
+    np.testing.assert_allclose(
+        back.truth.object_future[original.truth.object_future_mask],
+        original.truth.object_future[original.truth.object_future_mask],
+        atol=1e-4,
+    )
 
     assert main([*args]) == 1
     assert "already exists" in capsys.readouterr().err
@@ -277,7 +375,9 @@ def _cli_error(args, capsys) -> str:
 def test_bad_inputs_are_clear_errors(tmp_path, dataroot, capsys):
     out = ["--out", tmp_path / "ds"]
     assert "no such nuScenes directory" in _cli_error(["--dataroot", tmp_path / "nope", *out], capsys)
-    assert "holds versions ['v1.0-mini']" in _cli_error(["--dataroot", dataroot, "--version", "v1.0-trainval", *out], capsys)
+    assert "holds versions ['v1.0-mini']" in _cli_error(
+        ["--dataroot", dataroot, "--version", "v1.0-trainval", *out], capsys
+    )
     assert "unknown nuScenes version" in _cli_error(["--dataroot", dataroot, "--version", "v2", *out], capsys)
     broken = write_database(tmp_path / "broken")
     (broken / VERSION / "sample.json").write_text("[{")

@@ -88,10 +88,17 @@ def test_a_slow_server_times_out_and_the_retry_succeeds(served):
 
 @pytest.mark.parametrize(
     "body, reason",
-    [({"object": "chat.completion"}, "no choices"),
-     ({"choices": [{"index": 0, "message": {"role": "assistant"}}]}, "choice without message content"),
-     ({"choices": [{"index": 0, "message": {"role": "assistant", "content": "x"}}], "usage": {"prompt_tokens": "many"}},
-      "usage without integer token counts")],
+    [
+        ({"object": "chat.completion"}, "no choices"),
+        ({"choices": [{"index": 0, "message": {"role": "assistant"}}]}, "choice without message content"),
+        (
+            {
+                "choices": [{"index": 0, "message": {"role": "assistant", "content": "x"}}],
+                "usage": {"prompt_tokens": "many"},
+            },
+            "usage without integer token counts",
+        ),
+    ],
 )
 def test_well_formed_json_of_the_wrong_shape_is_a_malformed_body(body, reason):
     odd = FastAPI()
@@ -259,7 +266,10 @@ def test_the_api_key_is_never_logged_or_recorded(monkeypatch, tmp_path, caplog):
     path = tmp_path / "ledger.jsonl"
     with caplog.at_level(logging.DEBUG), ServerThread(leaky) as server:
         client = OpenAIBackend(
-            "m", base_url=server.base_url + "/v1", ledger=path, retry_policy=RetryPolicy(max_retries=1, base_delay_s=0.01)
+            "m",
+            base_url=server.base_url + "/v1",
+            ledger=path,
+            retry_policy=RetryPolicy(max_retries=1, base_delay_s=0.01),
         )
         (completion,) = client.complete(prompts(1))
     assert seen == [f"Bearer {SECRET}"] * 2  # the key was sent, and quoted back
@@ -288,8 +298,12 @@ def test_backend_from_spec(monkeypatch):
 
 @pytest.mark.parametrize(
     "options, problem",
-    [({"max_concurrency": 0}, "max_concurrency"), ({"max_retries": -1}, "max_retries"), ({"timeout": 0}, "timeout"),
-     ({"price_in": -1.0}, "prices")],
+    [
+        ({"max_concurrency": 0}, "max_concurrency"),
+        ({"max_retries": -1}, "max_retries"),
+        ({"timeout": 0}, "timeout"),
+        ({"price_in": -1.0}, "prices"),
+    ],
 )
 def test_bad_options_are_refused(options, problem):
     with pytest.raises(GptDriverError, match=problem):
@@ -310,7 +324,12 @@ def test_backoff_grows_is_jittered_and_honours_retry_after():
 def test_prompt_keys_tell_requests_apart():
     one, two = prompts(2)
     assert prompt_key("m", one, True) == prompt_key("m", ChatPrompt(one.system, one.user), True)
-    keys = {prompt_key("m", one, True), prompt_key("m", two, True), prompt_key("m", one, False), prompt_key("n", one, True)}
+    keys = {
+        prompt_key("m", one, True),
+        prompt_key("m", two, True),
+        prompt_key("m", one, False),
+        prompt_key("n", one, True),
+    }
     assert len(keys) == 4
 
 
@@ -327,4 +346,7 @@ def test_a_short_key_is_redacted_only_where_it_stands_alone():
     from gptdriver.planners.lm.openai_backend import redact
 
     assert redact("maximum context; Bearer x", "x") == "maximum context; Bearer [redacted]"
-    assert redact("Bearer%20sk-abcdefgh1234 and sk-abcdefgh1234", "sk-abcdefgh1234") == "Bearer%20[redacted] and [redacted]"
+    assert (
+        redact("Bearer%20sk-abcdefgh1234 and sk-abcdefgh1234", "sk-abcdefgh1234")
+        == "Bearer%20[redacted] and [redacted]"
+    )

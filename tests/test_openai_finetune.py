@@ -46,8 +46,15 @@ class MockFineTuningAPI:
                 raise HTTPException(400, f"purpose {purpose!r}")
             file_id = f"file-{len(self.uploads) + 1}"
             self.uploads[file_id] = await file.read()
-            return {"id": file_id, "object": "file", "bytes": len(self.uploads[file_id]), "created_at": 0,
-                    "filename": file.filename, "purpose": purpose, "status": "processed"}
+            return {
+                "id": file_id,
+                "object": "file",
+                "bytes": len(self.uploads[file_id]),
+                "created_at": 0,
+                "filename": file.filename,
+                "purpose": purpose,
+                "status": "processed",
+            }
 
         @app.post("/v1/fine_tuning/jobs")
         async def create(request: Request) -> dict:
@@ -57,10 +64,20 @@ class MockFineTuningAPI:
             self.created.append(body)
             job_id = f"ftjob-{len(self.jobs) + 1}"
             self.jobs[job_id] = {
-                "id": job_id, "object": "fine_tuning.job", "created_at": 0, "error": None, "fine_tuned_model": None,
-                "finished_at": None, "hyperparameters": {"n_epochs": "auto"}, "model": body["model"],
-                "organization_id": "org-test", "result_files": [], "seed": body.get("seed", 0),
-                "status": "validating_files", "trained_tokens": None, "training_file": body["training_file"],
+                "id": job_id,
+                "object": "fine_tuning.job",
+                "created_at": 0,
+                "error": None,
+                "fine_tuned_model": None,
+                "finished_at": None,
+                "hyperparameters": {"n_epochs": "auto"},
+                "model": body["model"],
+                "organization_id": "org-test",
+                "result_files": [],
+                "seed": body.get("seed", 0),
+                "status": "validating_files",
+                "trained_tokens": None,
+                "training_file": body["training_file"],
                 "validation_file": None,
             }
             self.polls[job_id] = 0
@@ -89,8 +106,16 @@ class MockFineTuningAPI:
         async def events(job_id: str) -> dict:
             job = self._job(job_id)
             messages = [f"poll {n}" for n in range(self.polls[job_id], 0, -1)]  # newest first, as OpenAI lists
-            data = [{"id": f"{job_id}-ev{n}", "object": "fine_tuning.job.event", "created_at": 0, "level": "info",
-                     "message": m} for n, m in zip(range(len(messages), 0, -1), messages)]
+            data = [
+                {
+                    "id": f"{job_id}-ev{n}",
+                    "object": "fine_tuning.job.event",
+                    "created_at": 0,
+                    "level": "info",
+                    "message": m,
+                }
+                for n, m in zip(range(len(messages), 0, -1), messages)
+            ]
             return {"object": "list", "data": data, "has_more": False, "status": job["status"]}
 
     def _job(self, job_id: str) -> dict:
@@ -134,7 +159,9 @@ def test_export_upload_create_poll_and_record(api, dataset, tmp_path):
     uploaded = api.uploads["file-1"]
     assert uploaded == (out / TRAINING_FILE).read_bytes()
     rows = [json.loads(line) for line in uploaded.decode().splitlines()]
-    assert len(rows) == 8 and all([m["role"] for m in row["messages"]] == ["system", "user", "assistant"] for row in rows)
+    assert len(rows) == 8 and all(
+        [m["role"] for m in row["messages"]] == ["system", "user", "assistant"] for row in rows
+    )
     (body,) = api.created
     assert body["suffix"] == "gd" and body["seed"] == 3
     assert body["method"]["supervised"]["hyperparameters"] == {"n_epochs": 2}
@@ -143,8 +170,9 @@ def test_export_upload_create_poll_and_record(api, dataset, tmp_path):
 
 
 def test_a_fraction_tunes_on_fewer_scenes(api, dataset, tmp_path):
-    record = finetune_openai(settings(dataset, fraction=0.5), tmp_path / "run", base_url=api.base_url, poll_seconds=0,
-                             echo=lambda _: None)
+    record = finetune_openai(
+        settings(dataset, fraction=0.5), tmp_path / "run", base_url=api.base_url, poll_seconds=0, echo=lambda _: None
+    )
     assert record.examples == 4  # 2 of the 4 training scenes, 2 frames each
 
 
@@ -186,8 +214,14 @@ def test_a_failed_job_is_an_error_with_openais_reason(api, dataset, tmp_path):
 def test_polling_stops_at_the_deadline(api, dataset, tmp_path):
     api.polls_to_finish = 10_000
     with pytest.raises(GptDriverError, match="still running; rerun"):
-        finetune_openai(settings(dataset), tmp_path / "run", base_url=api.base_url, poll_seconds=0.05, max_wait_s=0.2,
-                        echo=lambda _: None)
+        finetune_openai(
+            settings(dataset),
+            tmp_path / "run",
+            base_url=api.base_url,
+            poll_seconds=0.05,
+            max_wait_s=0.2,
+            echo=lambda _: None,
+        )
 
 
 def test_a_run_directory_with_other_settings_is_refused(api, dataset, tmp_path):
@@ -199,8 +233,21 @@ def test_a_run_directory_with_other_settings_is_refused(api, dataset, tmp_path):
 
 def test_the_key_reaches_the_api_and_nothing_else(api, dataset, tmp_path, capsys):
     out = tmp_path / "run"
-    code = main(["finetune-openai", "--data", str(dataset), "--out", str(out), "--base-url", api.base_url,
-                 "--poll-seconds", "0", "--seed", "3"])
+    code = main(
+        [
+            "finetune-openai",
+            "--data",
+            str(dataset),
+            "--out",
+            str(out),
+            "--base-url",
+            api.base_url,
+            "--poll-seconds",
+            "0",
+            "--seed",
+            "3",
+        ]
+    )
     printed = capsys.readouterr()
     assert code == 0 and "fine-tuned model: ft:" in printed.out
     assert api.authorizations == {f"Bearer {SECRET}"}
@@ -210,28 +257,55 @@ def test_the_key_reaches_the_api_and_nothing_else(api, dataset, tmp_path, capsys
 
 
 def test_api_errors_are_one_line_errors(api, dataset, tmp_path, capsys):
-    code = main(["finetune-openai", "--data", str(dataset), "--out", str(tmp_path / "run"), "--model", "no-such",
-                 "--base-url", api.base_url + "/nowhere", "--poll-seconds", "0"])
+    code = main(
+        [
+            "finetune-openai",
+            "--data",
+            str(dataset),
+            "--out",
+            str(tmp_path / "run"),
+            "--model",
+            "no-such",
+            "--base-url",
+            api.base_url + "/nowhere",
+            "--poll-seconds",
+            "0",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 1 and "OpenAI API" in err and "404" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize(
     "args, message",
-    [(["--fraction", "0"], "--fraction must be in (0, 1]"), (["--n-epochs", "0"], "--n-epochs must be at least 1"),
-     (["--suffix", "x" * 65], "--suffix must have 1 to 64"), (["--split", "nope"], "no split 'nope'")],
+    [
+        (["--fraction", "0"], "--fraction must be in (0, 1]"),
+        (["--n-epochs", "0"], "--n-epochs must be at least 1"),
+        (["--suffix", "x" * 65], "--suffix must have 1 to 64"),
+        (["--split", "nope"], "no split 'nope'"),
+    ],
 )
 def test_bad_arguments_are_one_line_errors(api, dataset, tmp_path, capsys, args, message):
-    code = main(["finetune-openai", "--data", str(dataset), "--out", str(tmp_path / "run"), "--base-url", api.base_url,
-                 *args])
+    code = main(
+        ["finetune-openai", "--data", str(dataset), "--out", str(tmp_path / "run"), "--base-url", api.base_url, *args]
+    )
     err = capsys.readouterr().err
     assert code == 1 and message in err and "Traceback" not in err
     assert not api.uploads
 
 
 def test_a_missing_dataset_is_a_one_line_error(api, tmp_path, capsys):
-    code = main(["finetune-openai", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run"),
-                 "--base-url", api.base_url])
+    code = main(
+        [
+            "finetune-openai",
+            "--data",
+            str(tmp_path / "missing"),
+            "--out",
+            str(tmp_path / "run"),
+            "--base-url",
+            api.base_url,
+        ]
+    )
     assert code == 1 and "no such dataset directory" in capsys.readouterr().err
 
 
@@ -239,4 +313,3 @@ def test_without_a_key_openai_is_refused(monkeypatch, dataset, tmp_path, capsys)
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     code = main(["finetune-openai", "--data", str(dataset), "--out", str(tmp_path / "run")])
     assert code == 1 and "OPENAI_API_KEY" in capsys.readouterr().err
-

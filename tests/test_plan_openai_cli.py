@@ -16,12 +16,25 @@ from gptdriver.testing.fake_backend import FixedAnswerBackend
 def test_plan_through_an_openai_compatible_server_resumes_from_its_ledger(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("OPENAI_API_KEY", "sk-test-not-a-real-key")
     frames = [make_frame(f"f{i}", f"s{i}", speed=5.0 + i) for i in range(6)]
-    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(6)]})
+    data = write_dataset(
+        tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(6)]}
+    )
     out = tmp_path / "preds.jsonl"
     fake = FixedAnswerBackend()
     with ServerThread(create_app(fake, model_name="gptdriver")) as server:
-        argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data),
-                "--out", str(out), "--batch-size", "4"]
+        argv = [
+            "plan",
+            "--model",
+            "openai:gptdriver",
+            "--base-url",
+            server.base_url + "/v1",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--batch-size",
+            "4",
+        ]
         assert main(argv) == 0
         records = [json.loads(line) for line in out.read_text().splitlines()]
         assert [r["token"] for r in records] == [f"f{i}" for i in range(6)]
@@ -65,10 +78,14 @@ def _records(out):
     return [json.loads(line) for line in out.read_text().splitlines()]
 
 
-def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp_path, monkeypatch, capsys, quick_retries):
+def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(
+    tmp_path, monkeypatch, capsys, quick_retries
+):
     monkeypatch.setenv("OPENAI_API_KEY", "sk-test-key-1234")
     frames = [make_frame(f"f{i}", f"s{i}", speed=5.0 + i) for i in range(5)]
-    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(5)]})
+    data = write_dataset(
+        tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(5)]}
+    )
     out = tmp_path / "preds.jsonl"
     common = ["plan", "--model", "openai:gptdriver", "--data", str(data), "--out", str(out), "--batch-size", "2"]
 
@@ -76,7 +93,9 @@ def test_frames_failed_in_transit_exit_non_zero_and_are_retried_by_the_rerun(tmp
     err = capsys.readouterr().err
     assert "5 of 5 frames" in err and "transport" in err and "rerunning" in err and "Traceback" not in err
     records = _records(out)
-    assert len(records) == 5 and all(r["trajectory"] is None and r["failure"].startswith("backend_error:") for r in records)
+    assert len(records) == 5 and all(
+        r["trajectory"] is None and r["failure"].startswith("backend_error:") for r in records
+    )
 
     # --keep-failed leaves them final: nothing is asked.
     fake = FixedAnswerBackend()
@@ -104,11 +123,23 @@ class _UnparseableBackend(FixedAnswerBackend):
 def test_failures_of_the_models_answer_stay_final(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("OPENAI_API_KEY", "sk-test-key-1234")
     frames = [make_frame(f"f{i}", f"s{i}") for i in range(3)]
-    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(3)]})
+    data = write_dataset(
+        tmp_path / "data", frames, source="test", splits={"train": [], "val": [f"s{i}" for i in range(3)]}
+    )
     out = tmp_path / "preds.jsonl"
     fake = _UnparseableBackend()
     with ServerThread(create_app(fake, model_name="gptdriver")) as server:
-        argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data), "--out", str(out)]
+        argv = [
+            "plan",
+            "--model",
+            "openai:gptdriver",
+            "--base-url",
+            server.base_url + "/v1",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+        ]
         assert main(argv) == 0  # answered: not a transport failure
         assert all(r["trajectory"] is None and not r["failure"].startswith("backend_error") for r in _records(out))
         asked = len(fake.prompts)
@@ -126,8 +157,20 @@ def test_a_prompt_too_long_for_the_served_model_is_final_not_a_transport_failure
     fake = FixedAnswerBackend()
     tiny = PromptBudget(max_prompt_tokens=3, count_tokens=lambda prompt: len(prompt.user.split()))
     with ServerThread(create_app(fake, model_name="gptdriver", prompt_budget=tiny)) as server:
-        argv = ["plan", "--model", "openai:gptdriver", "--base-url", server.base_url + "/v1", "--data", str(data), "--out", str(out)]
+        argv = [
+            "plan",
+            "--model",
+            "openai:gptdriver",
+            "--base-url",
+            server.base_url + "/v1",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+        ]
         assert main(argv) == 0
         records = _records(out)
-        assert all(r["failure"].startswith("prompt_too_long:") and "maximum context length" in r["failure"] for r in records)
+        assert all(
+            r["failure"].startswith("prompt_too_long:") and "maximum context length" in r["failure"] for r in records
+        )
         assert main(argv) == 0 and fake.prompts == []  # final: never asked again, never reached the model

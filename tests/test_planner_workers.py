@@ -12,14 +12,13 @@ from functools import partial
 
 import numpy as np
 import pytest
-from lm_support import decoding_config
 
 from gptdriver.cli import main
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.registry import make_planner
 from gptdriver.planners.workers import PlannerPool, default_workers
-from lm_support import TINY_MODEL, corpus, varied_frames, write_varied_dataset
+from lm_support import TINY_MODEL, corpus, decoding_config, varied_frames, write_varied_dataset
 
 
 @pytest.mark.slow  # starts planning processes
@@ -47,7 +46,10 @@ def _no_such_planner():
 
 @pytest.mark.slow  # starts planning processes
 def test_a_worker_that_cannot_load_its_planner_is_a_one_line_error():
-    with PlannerPool(_no_such_planner, workers=1) as pool, pytest.raises(GptDriverError, match="rerun with --workers 1"):
+    with (
+        PlannerPool(_no_such_planner, workers=1) as pool,
+        pytest.raises(GptDriverError, match="rerun with --workers 1"),
+    ):
         pool.plan([varied_frames(1)[0].observation])
 
 
@@ -108,7 +110,25 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_dir(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("workers-run") / "run"
-    assert main(["train", "--data", str(data), "--out", str(out), "--from-scratch", "--size", "tiny", "--epochs", "1", "--batch-size", "8"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--from-scratch",
+                "--size",
+                "tiny",
+                "--epochs",
+                "1",
+                "--batch-size",
+                "8",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -126,7 +146,17 @@ def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_di
 
 
 def test_workers_are_for_local_models(data, tmp_path, capsys):
-    arguments = ["plan", "--model", "openai:gpt-4o-mini", "--data", str(data), "--out", str(tmp_path / "p.jsonl"), "--workers", "2"]
+    arguments = [
+        "plan",
+        "--model",
+        "openai:gpt-4o-mini",
+        "--data",
+        str(data),
+        "--out",
+        str(tmp_path / "p.jsonl"),
+        "--workers",
+        "2",
+    ]
     assert main(arguments) == 1
     err = capsys.readouterr().err
     assert "--workers is for local models" in err and "Traceback" not in err
@@ -152,7 +182,9 @@ def test_small_models_decode_on_one_thread_and_leave_torch_as_it_was():
         assert seen and set(seen) == {1}
         assert torch.get_num_threads() == 2
         seen.clear()
-        LocalBackend(model, tokenizer, decoding_config(max_new_tokens=4, threads=2)).complete([ChatPrompt(system="s", user="u")])
+        LocalBackend(model, tokenizer, decoding_config(max_new_tokens=4, threads=2)).complete(
+            [ChatPrompt(system="s", user="u")]
+        )
         assert set(seen) == {2}
         with pytest.raises(GptDriverError, match="threads must be at least 1"):
             LocalBackend(model, tokenizer, decoding_config(threads=0))

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.types import FUTURE_STEPS
 from gptdriver.frames.plan import Plan
+from gptdriver.frames.types import FUTURE_STEPS
 from gptdriver.planners.base import Planner
 from gptdriver.planners.proposal import ProposalTool, out_of_fold_trajectories, scene_folds
 from gptdriver.testing import make_frame

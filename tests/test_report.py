@@ -19,7 +19,9 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def frames():
-    return [make_frame(token=f"f{i}", scene_id=f"s{i}", speed=2.0 + i, objects=[{"xy": (0.0, 9.0 + i)}]) for i in range(6)]
+    return [
+        make_frame(token=f"f{i}", scene_id=f"s{i}", speed=2.0 + i, objects=[{"xy": (0.0, 9.0 + i)}]) for i in range(6)
+    ]
 
 
 def plans(offset, skip=()):
@@ -65,8 +67,25 @@ def test_report_cli_names_planners_by_file_or_name(tmp_path, capsys, data):
     assert main(["report", "--data", str(data), "--pred", str(a), "--pred", str(b), "--out", str(out)]) == 0
     assert set(json.loads((out / "metrics.json").read_text())) == {"cv", "gpt"}
     assert "cv: L2 avg 0.50 m" in capsys.readouterr().out
-    code = main(["report", "--data", str(data), "--pred", str(a), "--pred", str(b), "--name", "A", "--name", "B",
-                 "--convention", "any", "--out", str(out)])
+    code = main(
+        [
+            "report",
+            "--data",
+            str(data),
+            "--pred",
+            str(a),
+            "--pred",
+            str(b),
+            "--name",
+            "A",
+            "--name",
+            "B",
+            "--convention",
+            "any",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == {"A", "B"} and metrics["B"]["convention"] == "any"

@@ -44,7 +44,9 @@ def test_successors_are_found_by_geometry():
     assert graph.lanes["straight"].successors == () and graph.skipped == 0
 
 
-@pytest.mark.parametrize("command, turn", [(Command.LEFT, "left"), (Command.RIGHT, "right"), (Command.FORWARD, "straight")])
+@pytest.mark.parametrize(
+    "command, turn", [(Command.LEFT, "left"), (Command.RIGHT, "right"), (Command.FORWARD, "straight")]
+)
 def test_the_route_follows_the_command_at_a_junction(command, turn):
     road_map = road_map_at(_junction(), np.array([0.0, 10.0]), np.pi / 2, "approach", command)
     assert road_map.route == ("approach", turn)
@@ -84,7 +86,9 @@ def test_bad_geometry_is_skipped_and_counted_never_raised():
 
 def test_rollout_on_a_straight_lane_is_constant_velocity():
     road_map = straight_road_map()
-    np.testing.assert_allclose(route_rollout(road_map, 8.0, FUTURE_TIMES), np.column_stack([np.zeros(6), 8.0 * FUTURE_TIMES]))
+    np.testing.assert_allclose(
+        route_rollout(road_map, 8.0, FUTURE_TIMES), np.column_stack([np.zeros(6), 8.0 * FUTURE_TIMES])
+    )
     # Past the route's end the rollout goes straight on.
     short = RoadMap(lanes=(Lane("a", np.array([[0.0, 0.0], [0.0, 5.0]]), 3.5),), route=("a",))
     np.testing.assert_allclose(route_rollout(short, 10.0, FUTURE_TIMES)[-1], [0.0, 30.0])
@@ -133,7 +137,10 @@ def test_a_bad_map_in_a_frame_names_the_field(road_map, field):
 
 def _mapped_frames():
     curve = RoadMap(
-        lanes=(Lane("c", _arc((-30.0, 0.0), 30.0, 0.0, 1.0, 9), 3.2, ("d", "e")), Lane("d", np.array([[0.0, 0.0], [1.0, 2.0]]), 3.0)),
+        lanes=(
+            Lane("c", _arc((-30.0, 0.0), 30.0, 0.0, 1.0, 9), 3.2, ("d", "e")),
+            Lane("d", np.array([[0.0, 0.0], [1.0, 2.0]]), 3.0),
+        ),
         route=("c", "d"),
         skipped_lanes=2,
         route_dead_end=True,
@@ -155,7 +162,9 @@ def test_maps_round_trip_through_the_store(tmp_path):
         if a is None:
             continue
         assert (a.route, a.skipped_lanes, a.route_dead_end) == (b.route, b.skipped_lanes, b.route_dead_end)
-        assert [(l.lane_id, l.width, l.successors) for l in a.lanes] == [(l.lane_id, l.width, l.successors) for l in b.lanes]
+        assert [(lane.lane_id, lane.width, lane.successors) for lane in a.lanes] == [
+            (lane.lane_id, lane.width, lane.successors) for lane in b.lanes
+        ]
         for x, y in zip(a.lanes, b.lanes):
             np.testing.assert_array_equal(x.centreline, y.centreline)
     counts = dataset.manifest["counts"]

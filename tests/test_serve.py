@@ -38,12 +38,20 @@ def sdk(server: ServerThread) -> openai.OpenAI:
 
 def test_health_and_models(server):
     health = httpx.get(server.base_url + "/health").json()
-    assert health == {"status": "ok", "model": "gptdriver-test", "backend": "fixed-answer", "planner": False, "samples": 1}
+    assert health == {
+        "status": "ok",
+        "model": "gptdriver-test",
+        "backend": "fixed-answer",
+        "planner": False,
+        "samples": 1,
+    }
     assert [m.id for m in sdk(server).models.list().data] == ["gptdriver-test"]
 
 
 def test_the_openai_sdk_gets_a_chat_completion(server):
-    response = sdk(server).chat.completions.create(model="gptdriver-test", messages=MESSAGES, max_tokens=300, temperature=0)
+    response = sdk(server).chat.completions.create(
+        model="gptdriver-test", messages=MESSAGES, max_tokens=300, temperature=0
+    )
     assert response.object == "chat.completion" and response.id.startswith("chatcmpl-") and response.created > 0
     assert response.model == "gptdriver-test"
     (choice,) = response.choices
@@ -55,7 +63,9 @@ def test_the_openai_sdk_gets_a_chat_completion(server):
 
 
 def test_reasoning_false_asks_for_the_trajectory_only(server):
-    response = sdk(server).chat.completions.create(model="gptdriver-test", messages=MESSAGES, extra_body={"reasoning": False})
+    response = sdk(server).chat.completions.create(
+        model="gptdriver-test", messages=MESSAGES, extra_body={"reasoning": False}
+    )
     assert response.choices[0].message.content == FixedAnswerBackend.answer(reasoning=False)
 
 
@@ -83,9 +93,18 @@ def test_earlier_turns_become_in_context_exemplars(server):
 @pytest.mark.parametrize(
     "body, message",
     [
-        ({"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]}, "last conversation message"),
-        ({"model": "gptdriver-test", "messages": [MESSAGES[0], {"role": "assistant", "content": "x"}, MESSAGES[1]]}, "messages[1]: an assistant"),
-        ({"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "tool", "content": "x"}]}, "messages[2]: role 'tool'"),
+        (
+            {"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "assistant", "content": "x"}]},
+            "last conversation message",
+        ),
+        (
+            {"model": "gptdriver-test", "messages": [MESSAGES[0], {"role": "assistant", "content": "x"}, MESSAGES[1]]},
+            "messages[1]: an assistant",
+        ),
+        (
+            {"model": "gptdriver-test", "messages": [*MESSAGES, {"role": "tool", "content": "x"}]},
+            "messages[2]: role 'tool'",
+        ),
         ({"model": "gptdriver-test", "messages": [MESSAGES[0]]}, "last conversation message"),
         ({"model": "gptdriver-test", "messages": []}, "messages"),
         ({"model": "gptdriver-test"}, "messages: Field required"),

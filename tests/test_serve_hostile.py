@@ -25,13 +25,20 @@ MODEL = "gptdriver-test"
 MESSAGES = [{"role": "system", "content": "You plan."}, {"role": "user", "content": "Mission Goal: FORWARD"}]
 KEY = "sk-serve-test-key"
 # Words stand for tokens here: the prompt above is 5.
-WORD_BUDGET = PromptBudget(max_prompt_tokens=50, count_tokens=lambda p: sum(len(m["content"].split()) for m in p.messages()), max_token_bytes=16)
+WORD_BUDGET = PromptBudget(
+    max_prompt_tokens=50,
+    count_tokens=lambda p: sum(len(m["content"].split()) for m in p.messages()),
+    max_token_bytes=16,
+)
 
 
 def _server(**options):
     fake = FixedAnswerBackend()
     app = create_app(
-        fake, model_name=MODEL, planner_factory=lambda backend: LanguageModelPlanner(backend), prompt_budget=WORD_BUDGET,
+        fake,
+        model_name=MODEL,
+        planner_factory=lambda backend: LanguageModelPlanner(backend),
+        prompt_budget=WORD_BUDGET,
         **options,
     )
     running = ServerThread(app).__enter__()
@@ -54,7 +61,9 @@ def keyed():
 
 
 def _observation(**changes) -> dict:
-    body = ObservationModel.from_observation(make_frame(objects=[{"xy": (2.0, 10.0)}]).observation).model_dump(mode="json")
+    body = ObservationModel.from_observation(make_frame(objects=[{"xy": (2.0, 10.0)}]).observation).model_dump(
+        mode="json"
+    )
     for path, value in changes.items():
         target = body
         *parents, last = path.split(".")
@@ -100,7 +109,9 @@ def test_a_too_long_prompt_is_400_context_length_exceeded_before_any_decoding(se
 
 
 def test_a_body_over_the_limit_is_413_before_it_is_read(server):
-    huge = b'{"model": "' + MODEL.encode() + b'", "messages": [{"role": "user", "content": "' + b"x" * (9 << 20) + b'"}]}'
+    huge = (
+        b'{"model": "' + MODEL.encode() + b'", "messages": [{"role": "user", "content": "' + b"x" * (9 << 20) + b'"}]}'
+    )
     started = time.perf_counter()
     assert_error(post(server, "/v1/chat/completions", huge), 413, "request_too_large")
     assert time.perf_counter() - started < 10
@@ -111,12 +122,17 @@ def test_a_body_over_the_limit_is_413_before_it_is_read(server):
 def test_hostile_json_bodies_are_client_errors_never_500(server, path, name):
     document = {**MALFORMED_DOCUMENTS, **WRONG_TOP_LEVEL}[name]
     response = post(server, path, document)
-    assert 400 <= response.status_code < 500 and response.status_code != 404, (response.status_code, response.text[:200])
+    assert 400 <= response.status_code < 500 and response.status_code != 404, (
+        response.status_code,
+        response.text[:200],
+    )
     assert "error" in response.json()
 
 
 @pytest.mark.slow  # hundreds of generated requests
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
 @given(document=hostile_json())
 def test_generated_hostile_bodies_never_get_a_5xx(server, document):
     for path in ("/v1/chat/completions", "/v1/plan"):

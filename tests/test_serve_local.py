@@ -12,7 +12,6 @@ import time
 import httpx
 import numpy as np
 import pytest
-from lm_support import decoding_config
 
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
@@ -21,7 +20,7 @@ from gptdriver.serving.app import create_app
 from gptdriver.serving.runs import app_for_run
 from gptdriver.serving.schemas import ObservationModel
 from gptdriver.serving.server import ServerThread
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
 
 pytestmark = pytest.mark.slow  # builds a model and decodes with it on the CPU
 
@@ -183,7 +182,9 @@ def test_a_prompt_too_long_for_the_model_is_400_before_decoding(local_planner):
     budget = local_prompt_budget(backend)
     assert budget is not None and budget.max_prompt_tokens == backend.max_positions() - 128 - 1
     fitting = ChatPrompt(system="You plan.", user="car " * 5)
-    assert budget.problem(fitting) is None and budget.count_tokens(fitting) == len(prompt_ids(backend.tokenizer, fitting))
+    assert budget.problem(fitting) is None and budget.count_tokens(fitting) == len(
+        prompt_ids(backend.tokenizer, fitting)
+    )
     app = create_app(backend, model_name="tiny", prompt_budget=budget)
     with ServerThread(app) as running:
         for words in (budget.max_prompt_tokens, 1_000_000):  # just over, by count; far over, by size alone

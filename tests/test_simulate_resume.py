@@ -36,22 +36,36 @@ class ScriptedScenes:
             raise KeyboardInterrupt
         self.simulated.append(scene)
         frames = [
-            make_frame(token=f"{config.env}-{config.seed}-{scene}-{i}", scene_id=f"scene-{scene}", speed=3.0 + scene + i)
+            make_frame(
+                token=f"{config.env}-{config.seed}-{scene}-{i}", scene_id=f"scene-{scene}", speed=3.0 + scene + i
+            )
             for i in range(scene + 1)
         ]
-        return SceneResult(scene, frames, samples=10, ended="duration", route=None, ego_crashed=scene == 1,
-                           ego_lane_changes=scene, ego_hard_brakes=0)
+        return SceneResult(
+            scene,
+            frames,
+            samples=10,
+            ended="duration",
+            route=None,
+            ego_crashed=scene == 1,
+            ego_lane_changes=scene,
+            ego_hard_brakes=0,
+        )
 
 
 def _simulate(monkeypatch, out, scenes, seed=0, kill_at=None):
     scripted = ScriptedScenes(kill_at)
     monkeypatch.setattr(simulate_module, "simulate_scene", scripted)
-    summary = simulate_dataset(SimulationConfig(env="highway", scenes=scenes, seed=seed), out, workers=1, show_progress=False)
+    summary = simulate_dataset(
+        SimulationConfig(env="highway", scenes=scenes, seed=seed), out, workers=1, show_progress=False
+    )
     return scripted, summary
 
 
 @pytest.mark.parametrize("kill_at", range(5))
-def test_a_killed_simulate_resumes_scene_by_scene_and_writes_what_an_uninterrupted_run_writes(tmp_path, monkeypatch, kill_at):
+def test_a_killed_simulate_resumes_scene_by_scene_and_writes_what_an_uninterrupted_run_writes(
+    tmp_path, monkeypatch, kill_at
+):
     _, full_summary = _simulate(monkeypatch, tmp_path / "full", scenes=5)
 
     out = tmp_path / "resumed"
@@ -118,10 +132,15 @@ def test_simulate_killed_with_sigkill_resumes_to_the_uninterrupted_dataset(tmp_p
     gptdriver = [sys.executable, "-c", "from gptdriver.cli import entry_point; entry_point()"]
     args = ["simulate", "--scenes", "3", "--duration", "8", "--vehicles", "10", "--workers", "1"]
     env = {**os.environ, "PYTHONPATH": SRC}
-    assert subprocess.run([*gptdriver, *args, "--out", str(tmp_path / "full")], env=env, capture_output=True).returncode == 0
+    assert (
+        subprocess.run([*gptdriver, *args, "--out", str(tmp_path / "full")], env=env, capture_output=True).returncode
+        == 0
+    )
 
     out = tmp_path / "killed"
-    process = subprocess.Popen([*gptdriver, *args, "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [*gptdriver, *args, "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     store = tmp_path / ".killed.scenes"
     deadline = time.monotonic() + 300
     while not list(store.glob("scene-*.json")) and time.monotonic() < deadline and process.poll() is None:
@@ -136,7 +155,8 @@ def test_simulate_killed_with_sigkill_resumes_to_the_uninterrupted_dataset(tmp_p
     tokens = [frame.token for frame in load_dataset(out).frames]
     assert len(tokens) == len(set(tokens)) and not store.exists()
     assert np.array_equal(
-        [f.truth.future for f in load_dataset(out).frames], [f.truth.future for f in load_dataset(tmp_path / "full").frames]
+        [f.truth.future for f in load_dataset(out).frames],
+        [f.truth.future for f in load_dataset(tmp_path / "full").frames],
     )
 
 
@@ -155,9 +175,16 @@ def test_stale_partials_inside_a_run_folder_are_swept(tmp_path):
         tmp_path / f".episode-0001.json.partial-{dead.pid}-k2j3",
         nested / f".metrics.json.partial-{dead.pid}",
     ]
-    kept = [tmp_path / f".metrics.json.partial-{os.getpid()}", tmp_path / "config.json", tmp_path / ".model.partial", nested / "config.json"]
+    kept = [
+        tmp_path / f".metrics.json.partial-{os.getpid()}",
+        tmp_path / "config.json",
+        tmp_path / ".model.partial",
+        nested / "config.json",
+    ]
     for path in stale + kept:
         path.write_text("{}")
-    assert sorted(sweep_stale_partials_in(tmp_path)) == sorted(stale + [stale_folder])  # nothing inside a removed folder
+    assert sorted(sweep_stale_partials_in(tmp_path)) == sorted(
+        stale + [stale_folder]
+    )  # nothing inside a removed folder
     assert all(path.exists() for path in kept) and not any(path.exists() for path in stale + [stale_folder])
     assert sweep_stale_partials_in(tmp_path / "missing") == []

@@ -59,7 +59,9 @@ def test_figure_is_a_png_and_highlights_only_named_objects(tmp_path):
     for path in (with_notable, without):
         assert path.read_bytes().startswith(PNG_SIGNATURE) and path.stat().st_size > 20_000
     assert red_pixels(with_notable) > 200 and red_pixels(without) == 0
-    invalid = draw_reasoning_figure(frame, Plan(frame.token, None, failure="no_list", text="gibberish"), tmp_path / "bad.png")
+    invalid = draw_reasoning_figure(
+        frame, Plan(frame.token, None, failure="no_list", text="gibberish"), tmp_path / "bad.png"
+    )
     assert invalid.read_bytes().startswith(PNG_SIGNATURE)
 
 
@@ -103,7 +105,9 @@ def test_interesting_frames_take_each_kind_in_turn():
 @pytest.fixture
 def files(tmp_path):
     frames = scene_frames()
-    data = write_dataset(tmp_path / "data", frames, source="test", splits={"train": ["s4"], "val": ["s0", "s1", "s2", "s3"]})
+    data = write_dataset(
+        tmp_path / "data", frames, source="test", splits={"train": ["s4"], "val": ["s0", "s1", "s2", "s3"]}
+    )
     pred = tmp_path / "pred.jsonl"
     write_predictions(pred, [plan for token, plan in scene_plans(frames).items() if token != "boring"])
     return data, pred
@@ -114,7 +118,24 @@ def test_viz_cli_draws_a_frame_by_token_or_index(tmp_path, files, capsys):
     out = tmp_path / "fig.png"
     assert main(["viz", "--data", str(data), "--pred", str(pred), "--token", "crowded", "--out", str(out)]) == 0
     assert out.read_bytes().startswith(PNG_SIGNATURE) and red_pixels(out) > 200
-    assert main(["viz", "--data", str(data), "--pred", str(pred), "--index", "1", "--split", "val", "--out", str(tmp_path / "d")]) == 0
+    assert (
+        main(
+            [
+                "viz",
+                "--data",
+                str(data),
+                "--pred",
+                str(pred),
+                "--index",
+                "1",
+                "--split",
+                "val",
+                "--out",
+                str(tmp_path / "d"),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "d" / "turning.png").exists()
     assert "wrote" in capsys.readouterr().out
 
@@ -132,7 +153,10 @@ def test_viz_cli_auto_writes_the_telling_frames_into_a_directory(tmp_path, files
     ("extra", "message"),
     [
         (["--token", "nope", "--out", "x.png"], "no frame with token 'nope'"),
-        (["--token", "boring", "--out", "x.png"], "hold no plan for frame 'boring' (4 plans, e.g. crash, crowded, failed)"),
+        (
+            ["--token", "boring", "--out", "x.png"],
+            "hold no plan for frame 'boring' (4 plans, e.g. crash, crowded, failed)",
+        ),
         (["--index", "9", "--out", "x.png"], "index 9 out of range"),
         (["--out", "x.png"], "exactly one of --token, --index or --auto"),
         (["--token", "crowded", "--auto", "2", "--out", "x"], "exactly one of --token, --index or --auto"),
@@ -143,14 +167,41 @@ def test_viz_cli_auto_writes_the_telling_frames_into_a_directory(tmp_path, files
 )
 def test_viz_cli_errors_are_one_line(tmp_path, files, capsys, extra, message):
     data, pred = files
-    assert main(["viz", "--data", str(data), "--pred", str(pred), *[str(tmp_path / a) if a.startswith("x") else a for a in extra]]) == 1
+    assert (
+        main(
+            [
+                "viz",
+                "--data",
+                str(data),
+                "--pred",
+                str(pred),
+                *[str(tmp_path / a) if a.startswith("x") else a for a in extra],
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
 
 
 def test_viz_cli_missing_predictions_file(tmp_path, files, capsys):
     data, _ = files
-    assert main(["viz", "--data", str(data), "--pred", str(tmp_path / "none.jsonl"), "--index", "0", "--out", str(tmp_path / "f.png")]) == 1
+    assert (
+        main(
+            [
+                "viz",
+                "--data",
+                str(data),
+                "--pred",
+                str(tmp_path / "none.jsonl"),
+                "--index",
+                "0",
+                "--out",
+                str(tmp_path / "f.png"),
+            ]
+        )
+        == 1
+    )
     assert "none.jsonl" in capsys.readouterr().err
     assert load_dataset(data).frames  # the dataset itself is fine
 

@@ -61,7 +61,12 @@ def kill_and_check(process: subprocess.Popen, signum: int, expected_children: in
     with ``signum``, and assert that none of its descendants outlives it by more than a few seconds."""
     children: set[int] = set()
     try:
-        children = wait_for(lambda: descendants(process.pid) if len(descendants(process.pid)) >= expected_children else None, 120) or set()
+        children = (
+            wait_for(
+                lambda: descendants(process.pid) if len(descendants(process.pid)) >= expected_children else None, 120
+            )
+            or set()
+        )
         assert children and len(children) >= expected_children, f"the workers never started: {children}"
         time.sleep(settle_s)
         children = descendants(process.pid)

@@ -118,7 +118,9 @@ def _simulate(out: Path, preset: DemoConfig, console: Console) -> Path:
     for index, env in enumerate(ENVIRONMENTS):
         path = out / "data" / env
         if not complete(path):
-            config = SimulationConfig(env=env, scenes=preset.scenes[env], seed=preset.seed + index, duration=preset.duration)
+            config = SimulationConfig(
+                env=env, scenes=preset.scenes[env], seed=preset.seed + index, duration=preset.duration
+            )
             console.print(f"simulating {preset.scenes[env]} {env} scenes")
             simulate_dataset(config, path, overwrite=path.exists())
         parts.append(path)
@@ -141,8 +143,16 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
     lines = []
     for frame in picks:
         example = build_chat(frame, encoder, reasoning=True)
-        lines += [f"=== {frame.token} ===", "--- system ---", example.system, "--- user ---", example.user,
-                  "--- assistant ---", example.assistant, ""]
+        lines += [
+            f"=== {frame.token} ===",
+            "--- system ---",
+            example.system,
+            "--- user ---",
+            example.user,
+            "--- assistant ---",
+            example.assistant,
+            "",
+        ]
     write_text_atomically(target, "\n".join(lines))
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
@@ -150,7 +160,9 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
 PLAN_BATCH = 32  # frames the language model decodes together
 
 
-def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int = PLAN_BATCH) -> None:
+def _plan_with_progress(
+    planner, frames, path: Path, console: Console, label: str, batch_size: int = PLAN_BATCH
+) -> None:
     """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
     from gptdriver.planners.planning import plan_to_file
 
@@ -189,10 +201,10 @@ def run_demo(
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.decoding import DecodingConfig
     from gptdriver.planners.lm.run import default_device, embedded_start
-    from gptdriver.planners.spec import language_planner_loader, load_language_planner
-    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
     from gptdriver.planners.registry import baseline_names, fit_baseline
+    from gptdriver.planners.spec import language_planner_loader, load_language_planner
+    from gptdriver.planners.workers import PlannerPool, default_workers
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()
@@ -233,7 +245,9 @@ def run_demo(
         console.print("no shipped embedded checkpoint is installed: training from scratch")
     run_dir = out / "model"
     result = train_language_model(data, run_dir, config, resume=True, console=console)
-    console.print(f"trained: {json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}")
+    console.print(
+        f"trained: {json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}"
+    )
     lap("train")
 
     _stage(console, 4, "plan the val split with the language model")
@@ -243,7 +257,9 @@ def run_demo(
     workers = default_workers(default_device(), len(frames), PLAN_BATCH)
     if workers > 1:  # one planning process per core (see gptdriver.planners.workers)
         with PlannerPool(language_planner_loader(run_dir, decoding), workers) as pool:
-            _plan_with_progress(pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH * workers)
+            _plan_with_progress(
+                pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH * workers
+            )
     else:
         planner = load_language_planner(run_dir, decoding)
         _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH)
@@ -260,7 +276,9 @@ def run_demo(
     _stage(console, 6, "evaluate and report")
     plans = {LM_NAME: read_predictions(predictions / f"{LM_NAME}.jsonl")}
     plans.update({name: read_predictions(predictions / f"{name}.jsonl") for name in baseline_names()})
-    results = {name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()}
+    results = {
+        name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()
+    }
     write_report(out, results, title=f"gptdriver demo ({preset.name}){_decoding_note(preset)}")
     figures = draw_auto(dataset, plans[LM_NAME], out / "figures", preset.figures, split="val")
     lap("report")
@@ -269,7 +287,9 @@ def run_demo(
     summary = {"preset": asdict(preset), "seconds": seconds, "training": result.metrics, "planners": metrics}
     write_json(out / "demo.json", summary)
     _summary_table(results, console)
-    console.print(f"wrote {out / 'report.md'}, {out / 'metrics.json'}, charts, and {len(figures)} figures in {out / 'figures'}")
+    console.print(
+        f"wrote {out / 'report.md'}, {out / 'metrics.json'}, charts, and {len(figures)} figures in {out / 'figures'}"
+    )
     return DemoResult(out=out, metrics=metrics, seconds=seconds)
 
 
@@ -280,8 +300,15 @@ def _summary_table(results, console: Console) -> None:
     for name, result in results.items():
         l2, collision = result.l2, result.collision
         fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-        table.add_row(name, fmt(l2["1s"]), fmt(l2["2s"]), fmt(l2["3s"]), fmt(l2["avg"]), fmt(collision["avg"]),
-                      f"{100 * result.invalid_share:.1f}")
+        table.add_row(
+            name,
+            fmt(l2["1s"]),
+            fmt(l2["2s"]),
+            fmt(l2["3s"]),
+            fmt(l2["avg"]),
+            fmt(collision["avg"]),
+            f"{100 * result.invalid_share:.1f}",
+        )
     console.print(table)
 
 

@@ -151,7 +151,14 @@ def field_path(location: tuple) -> str:
     return text or "value"
 
 
-_JSON_TYPES = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", int: "a number", float: "a number"}
+_JSON_TYPES = {
+    dict: "an object",
+    list: "an array",
+    str: "a string",
+    bool: "a boolean",
+    int: "a number",
+    float: "a number",
+}
 
 
 def _json_type(value: Any) -> str:
@@ -169,9 +176,7 @@ def validation_problem(exc: ValidationError) -> str:
     return f"field {field_path(first['loc'])!r}: {message}{got}{more}"
 
 
-def validated(
-    model: type[Model], value: Any, where: str, *, error: type[GptDriverError] = GptDriverError
-) -> Model:
+def validated(model: type[Model], value: Any, where: str, *, error: type[GptDriverError] = GptDriverError) -> Model:
     """``value`` checked against ``model``; a mismatch is one line naming ``where`` and the field."""
     try:
         return model.model_validate(value)

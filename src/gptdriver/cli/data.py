@@ -139,8 +139,8 @@ def merge(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
 ) -> None:
     """Merge datasets (e.g. four simulated environments, or simulation + NGSIM); scenes keep their splits."""
-    from gptdriver.reports.dataset_info import dataset_info
     from gptdriver.dataset.merge import merge_datasets
+    from gptdriver.reports.dataset_info import dataset_info
 
     merge_datasets(datasets, out, overwrite=overwrite)
     summary = dataset_info(out)

@@ -153,7 +153,9 @@ class PlanTracker:
         low_a, high_a = self.acceleration_range
         low_s, high_s = self.steering_range
         return np.clip(
-            np.array([2 * (acceleration - low_a) / (high_a - low_a) - 1, 2 * (steering - low_s) / (high_s - low_s) - 1]),
+            np.array(
+                [2 * (acceleration - low_a) / (high_a - low_a) - 1, 2 * (steering - low_s) / (high_s - low_s) - 1]
+            ),
             -1.0,
             1.0,
         )

@@ -392,4 +392,6 @@ def run_episode(
         planner_failures=planning.failures if planning else 0,
         plan_latencies=planning.latencies if planning else (),
     )
-    return EpisodeResult(metrics=metrics, ended=ended, steps=planning.records if planning else expert_records, film=film)
+    return EpisodeResult(
+        metrics=metrics, ended=ended, steps=planning.records if planning else expert_records, film=film
+    )

@@ -16,7 +16,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-
 NEAR_MISS_TTC_S = 2.0
 
 
@@ -181,5 +180,7 @@ def aggregate_metrics(episodes: Sequence[EpisodeMetrics]) -> dict:
         "planner_failure_rate": failures / plans if plans else 0.0,
         "mean_plan_latency_s": _mean_of([e.mean_plan_latency_s for e in episodes]),
         # Real time needs every episode within the replanning period: the worst episode's p95.
-        "p95_plan_latency_s": max((e.p95_plan_latency_s for e in episodes if e.p95_plan_latency_s is not None), default=None),
+        "p95_plan_latency_s": max(
+            (e.p95_plan_latency_s for e in episodes if e.p95_plan_latency_s is not None), default=None
+        ),
     }

@@ -341,7 +341,9 @@ def comparison_table(reports: dict[str, dict]) -> str:
 def summary_markdown(report: dict) -> str:
     """The run's Markdown summary: settings, totals, how to compare, and each episode."""
     settings = report["settings"]
-    traffic = ", ".join(f"{key} {settings[key]}" for key in ("lanes", "density", "vehicles") if settings[key] is not None)
+    traffic = ", ".join(
+        f"{key} {settings[key]}" for key in ("lanes", "density", "vehicles") if settings[key] is not None
+    )
     lines = [
         f"# Closed loop: {settings['planner']} on {settings['env']}",
         "",
@@ -356,7 +358,12 @@ def summary_markdown(report: dict) -> str:
         f"worst |lateral acceleration| {_fmt(report['max_abs_lateral_acceleration'])} m/s².",
         "",
     ]
-    if settings["env"] == "highway" and settings["lanes"] == 4 and settings["density"] == 2.0 and settings["vehicles"] == 15:
+    if (
+        settings["env"] == "highway"
+        and settings["lanes"] == 4
+        and settings["density"] == 2.0
+        and settings["vehicles"] == 15
+    ):
         lines += [
             "DiLu setting (highway-v0, 4 lanes, density 2.0, 15 vehicles). Published success rates: "
             + ", ".join(f"{name} {rate:.0%}" for name, rate in DILU_REFERENCE.items())

@@ -29,7 +29,9 @@ def merge_datasets(paths: Sequence[str | Path], out: str | Path, *, overwrite: b
         for name, scenes in dataset.splits.items():
             splits.setdefault(name, []).extend(scenes)
         frames.extend(dataset.frames)
-        sources.append({"path": str(path), "source": dataset.manifest.get("source"), "seed": dataset.manifest.get("seed")})
+        sources.append(
+            {"path": str(path), "source": dataset.manifest.get("source"), "seed": dataset.manifest.get("seed")}
+        )
     return write_dataset(
         out,
         frames,

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from gptdriver.errors import DatasetError, GptDriverError
+from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -27,7 +28,6 @@ from gptdriver.frames.types import (
     Observation,
     PerceivedObjects,
 )
-from gptdriver.frames.roadmap import Lane, RoadMap
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMA_VERSIONS = (1, 2)  # a schema 1 dataset has no map columns
@@ -200,7 +200,9 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
         if values.size != n * int(np.prod(shape)):
             raise DatasetError(f"{where}: column {name!r} has the wrong number of values")
         fixed_arrays[name] = values.reshape((n, *shape))
-    object_arrays = {name: _flat(table, name, bool if name in _BOOL_OBJECT_COLUMNS else np.float64) for name in _OBJECT_COLUMNS}
+    object_arrays = {
+        name: _flat(table, name, bool if name in _BOOL_OBJECT_COLUMNS else np.float64) for name in _OBJECT_COLUMNS
+    }
     road_maps = _road_maps(table, where, scalars["token"])
 
     frames = []
@@ -218,7 +220,9 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
         try:
             command = Command(scalars["command"][i])
         except ValueError:
-            raise DatasetError(f"{where}: frame {token!r}, field 'command': unknown {scalars['command'][i]!r}") from None
+            raise DatasetError(
+                f"{where}: frame {token!r}, field 'command': unknown {scalars['command'][i]!r}"
+            ) from None
         observation = Observation(
             token=token,
             scene_id=scalars["scene_id"][i],
@@ -271,7 +275,9 @@ def _road_maps(table: pa.Table, where: str, tokens: list[str]) -> list[RoadMap |
         if ids is None:
             maps.append(None)
             continue
-        widths, sizes, successors = (columns[name][i] or [] for name in ("map_lane_widths", "map_lane_sizes", "map_lane_successors"))
+        widths, sizes, successors = (
+            columns[name][i] or [] for name in ("map_lane_widths", "map_lane_sizes", "map_lane_successors")
+        )
         flat = values[offsets[i] : offsets[i + 1]]
         if not len(ids) == len(widths) == len(sizes) == len(successors) or flat.size != 2 * sum(sizes):
             raise DatasetError(f"{where}: frame {token!r}, map columns disagree on the number of lanes or points")

@@ -99,7 +99,9 @@ def describe(frames: Sequence[Frame], splits: dict[str, list[str]]) -> dict:
         "ego_crashes": sum(1 for f in frames if f.truth.ego_crashed),
         "frames_with_map": sum(1 for f in frames if f.observation.road_map is not None),
         "map_skipped_lanes": sum(f.observation.road_map.skipped_lanes for f in frames if f.observation.road_map),
-        "map_route_dead_ends": sum(1 for f in frames if f.observation.road_map and f.observation.road_map.route_dead_end),
+        "map_route_dead_ends": sum(
+            1 for f in frames if f.observation.road_map and f.observation.road_map.route_dead_end
+        ),
     }
 
 

@@ -52,7 +52,10 @@ def box_vertices_px(centre: np.ndarray, yaw: np.ndarray, length: np.ndarray, wid
     """
     centre = np.asarray(centre, dtype=np.float64)
     cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    half_l, half_w = (np.asarray(length, dtype=np.float64) / 2)[:, None], (np.asarray(width, dtype=np.float64) / 2)[:, None]
+    half_l, half_w = (
+        (np.asarray(length, dtype=np.float64) / 2)[:, None],
+        (np.asarray(width, dtype=np.float64) / 2)[:, None],
+    )
     # Box-frame corners: (+l, +w), (-l, +w), (-l, -w), (+l, -w) halves.
     along = np.concatenate([half_l, -half_l, -half_l, half_l], axis=1)
     across = np.concatenate([half_w, half_w, -half_w, -half_w], axis=1)
@@ -143,7 +146,9 @@ def _on_line(x1, y1, x2, y2, inside, qx, qy):
     return inside & np.where(steep, steep_hit, shallow_hit)
 
 
-def polygon_fill_contains(vertices: np.ndarray, rows: np.ndarray, cols: np.ndarray, size: int = GRID_CELLS) -> np.ndarray:
+def polygon_fill_contains(
+    vertices: np.ndarray, rows: np.ndarray, cols: np.ndarray, size: int = GRID_CELLS
+) -> np.ndarray:
     """Would ``cv2.fillPoly(image, [vertices], 1)`` on a size x size image set these cells?
 
     vertices: (P, V, 2) int (col, row) polygons; rows, cols: (P, K) cells to test, each inside the
@@ -251,7 +256,9 @@ def grid_collisions(
     # centre: a circle test first, exact vertices only for what is left.
     ego_low = np.stack([cols.min(axis=1), rows.min(axis=1)], axis=-1)[object_index]
     ego_high = np.stack([cols.max(axis=1), rows.max(axis=1)], axis=-1)[object_index]
-    centre_px = np.column_stack([centre[:, 0] + GRID_HALF_EXTENT_M, GRID_HALF_EXTENT_M - centre[:, 1]]) / GRID_RESOLUTION_M
+    centre_px = (
+        np.column_stack([centre[:, 0] + GRID_HALF_EXTENT_M, GRID_HALF_EXTENT_M - centre[:, 1]]) / GRID_RESOLUTION_M
+    )
     reach = (np.hypot(length, width) / 2 / GRID_RESOLUTION_M + 1.0)[:, None]
     low = np.clip(np.floor(centre_px - reach), 0, GRID_CELLS - 1)
     high = np.clip(np.ceil(centre_px + reach), 0, GRID_CELLS - 1)

@@ -41,7 +41,9 @@ def select_exemplars(
         raise GptDriverError(f"k must be at least 1 exemplar, got {k}")
     if not queries:
         return np.zeros((0, k), dtype=np.int64)
-    scene_codes = {scene: code for code, scene in enumerate(sorted({f.scene_id for f in pool} | {q.scene_id for q in queries}))}
+    scene_codes = {
+        scene: code for code, scene in enumerate(sorted({f.scene_id for f in pool} | {q.scene_id for q in queries}))
+    }
     pool_scenes = np.array([scene_codes[f.scene_id] for f in pool], dtype=np.int64)
     query_scenes = np.array([scene_codes[q.scene_id] for q in queries], dtype=np.int64)
     allowed_counts = len(pool) - np.bincount(pool_scenes, minlength=len(scene_codes))[query_scenes]
@@ -52,7 +54,9 @@ def select_exemplars(
             f"fewer than k={k}; lower --k or use a dataset with more train scenes"
         )
     if selection == "random":
-        return np.stack([_random_choice(q.token, np.flatnonzero(pool_scenes != s), k, seed) for q, s in zip(queries, query_scenes)])
+        return np.stack(
+            [_random_choice(q.token, np.flatnonzero(pool_scenes != s), k, seed) for q, s in zip(queries, query_scenes)]
+        )
 
     pool_features = ego_features([f.observation for f in pool]).astype(np.float64)
     mean, spread = key_scale(pool_features)
@@ -68,7 +72,9 @@ def _random_choice(token: str, allowed: np.ndarray, k: int, seed: int) -> np.nda
 
 def exemplar_pairs(pool: Sequence[Frame], encoder: PromptEncoder, reasoning: bool) -> list[tuple[str, str]]:
     """The solved (user, assistant) pair of each pool frame, as the fine-tuning data has them."""
-    return [(example.user, example.assistant) for example in (build_chat(f, encoder, reasoning=reasoning) for f in pool)]
+    return [
+        (example.user, example.assistant) for example in (build_chat(f, encoder, reasoning=reasoning) for f in pool)
+    ]
 
 
 class _ExemplarBackend:
@@ -107,7 +113,9 @@ class InContextPlanner(Planner):
             # Two frames with the same prompt text may have different exemplars: plan them apart.
             return [plan for o in observations for plan in self.plan([o])]
         inner = self.planner.backend
-        self.planner.backend = _ExemplarBackend(inner, {u: self.exemplars[o.token] for u, o in zip(users, observations)})
+        self.planner.backend = _ExemplarBackend(
+            inner, {u: self.exemplars[o.token] for u, o in zip(users, observations)}
+        )
         try:
             return self.planner.plan(observations)
         finally:

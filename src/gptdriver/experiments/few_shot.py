@@ -123,7 +123,10 @@ class FewShotConfig:
         if self.language_model is None:
             return None
         return replace(
-            self.language_model, fraction=1.0, seed=self.seed, max_minutes=self.max_minutes_per_run,
+            self.language_model,
+            fraction=1.0,
+            seed=self.seed,
+            max_minutes=self.max_minutes_per_run,
             fit_to_time=self.fit_to_time,
         )
 
@@ -132,7 +135,8 @@ class FewShotConfig:
         training = None
         if self.language_model is not None:
             training = {
-                k: v for k, v in self.training_config().to_dict().items()
+                k: v
+                for k, v in self.training_config().to_dict().items()
                 if k != "max_minutes" and not (k in _LATER_TRAINING_OPTIONS and v == _LATER_TRAINING_OPTIONS[k])
             }
         return {
@@ -239,9 +243,16 @@ def run_few_shot(
         computed += 1
         say(f"{where}: {_summary(record)}" + ("" if record["complete"] else f" ({record['note']})"))
 
-    files = write_few_shot_report(out, cells, config, train_scenes=len(train_scenes), subsets=subsets, val_frames=len(complete_future(val)))
+    files = write_few_shot_report(
+        out, cells, config, train_scenes=len(train_scenes), subsets=subsets, val_frames=len(complete_future(val))
+    )
     return FewShotResult(
-        cells=cells, computed=computed, reused=len(cells) - computed, markdown=files[0], metrics=files[1], chart=files[2]
+        cells=cells,
+        computed=computed,
+        reused=len(cells) - computed,
+        markdown=files[0],
+        metrics=files[1],
+        chart=files[2],
     )
 
 
@@ -282,7 +293,9 @@ def _baseline_cell(name: str, frames, val, cell_dir: Path, config: FewShotConfig
 
 
 @contextlib.contextmanager
-def subset_dataset(dataset: Dataset, data: str | Path, train_frames: Sequence[Frame], fraction: float, out: Path) -> Iterator[Path]:
+def subset_dataset(
+    dataset: Dataset, data: str | Path, train_frames: Sequence[Frame], fraction: float, out: Path
+) -> Iterator[Path]:
     """A dataset whose train split is ``train_frames`` (its val split unchanged), for trainers that
     read a dataset directory: the original for the whole train split, else a temporary copy."""
     if fraction == 1.0:
@@ -301,11 +314,13 @@ def subset_dataset(dataset: Dataset, data: str | Path, train_frames: Sequence[Fr
         )
 
 
-def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: TrainingConfig, config, fraction, console) -> dict:
+def _language_model_cell(
+    dataset, data, frames, val, cell_dir: Path, training: TrainingConfig, config, fraction, console
+) -> dict:
     """Train (or resume) the language model on ``frames``, plan val resumably, evaluate."""
     from gptdriver.planners.lm import run as runs
-    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.lm.training import train_language_model
+    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.spec import load_language_planner
 
     run_dir = cell_dir / "run"
@@ -322,7 +337,9 @@ def _language_model_cell(dataset, data, frames, val, cell_dir: Path, training: T
     planner = load_language_planner(run_dir, config.decoding())
     to_plan = complete_future(val)  # evaluation scores only these; planning the rest would be wasted
     with progress_counter(console, f"planning val ({fraction_label(fraction)})", len(to_plan)) as advance:
-        plan_to_file(planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans)))
+        plan_to_file(
+            planner, to_plan, predictions, batch_size=config.plan_batch_size, on_batch=lambda plans: advance(len(plans))
+        )
     metrics = _evaluated(val, read_predictions(predictions), config)
     training_metrics = safejson.read(run_dir / runs.METRICS_FILE, "training metrics file")
     complete = status == "done"

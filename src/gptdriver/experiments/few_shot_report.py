@@ -106,7 +106,9 @@ def write_few_shot_report(
         f"request); the L2 and collision columns fill them with the {FALLBACK} fallback.",
     ]
     if any(not c.get("complete", True) for c in cells):
-        notes.append("- \\* training stopped at the time limit (--max-minutes-per-run); rerun the command to continue it.")
+        notes.append(
+            "- \\* training stopped at the time limit (--max-minutes-per-run); rerun the command to continue it."
+        )
     missing = [f"{labels[m]} at {fraction_label(f)}" for m, row in table.items() for f, c in row.items() if c is None]
     if missing:
         notes.append(f"- Not run yet: {', '.join(missing)}.")
@@ -174,7 +176,9 @@ def fraction_chart(
                 continue
             xs, ys = zip(*points)
             if kinds[method] == "analytic":
-                axes.plot([min(fractions), max(fractions)], [ys[0], ys[0]], ls="--", lw=1, color=color, label=labels[method])
+                axes.plot(
+                    [min(fractions), max(fractions)], [ys[0], ys[0]], ls="--", lw=1, color=color, label=labels[method]
+                )
             else:
                 axes.plot(xs, ys, marker="o", lw=2, color=color, label=labels[method])
         if len(fractions) > 1 and min(fractions) > 0:

@@ -80,7 +80,9 @@ def figure_note(frame: Frame, plan: Plan, reason: str | None = None) -> str:
     return ", ".join(parts)
 
 
-def draw_one(dataset: Dataset, plans: Mapping[str, Plan], out: Path, *, token=None, index=None, split=None, source="") -> Path:
+def draw_one(
+    dataset: Dataset, plans: Mapping[str, Plan], out: Path, *, token=None, index=None, split=None, source=""
+) -> Path:
     """The figure of one frame (by token, or index in ``split``) into ``out`` (a .png, or a directory)."""
     frame = pick_frame(dataset, index=index, token=token, split=split)
     plan = plans.get(frame.token)
@@ -94,7 +96,9 @@ def draw_one(dataset: Dataset, plans: Mapping[str, Plan], out: Path, *, token=No
     return draw_reasoning_figure(frame, plan, path, note=figure_note(frame, plan))
 
 
-def draw_auto(dataset: Dataset, plans: Mapping[str, Plan], out: Path, count: int, *, split=None, source="") -> list[tuple[Path, FigurePick]]:
+def draw_auto(
+    dataset: Dataset, plans: Mapping[str, Plan], out: Path, count: int, *, split=None, source=""
+) -> list[tuple[Path, FigurePick]]:
     """The figures of the ``count`` most telling frames, into the directory ``out``."""
     if count < 1:
         raise GptDriverError(f"--auto needs at least 1 figure, got {count}")
@@ -109,6 +113,8 @@ def draw_auto(dataset: Dataset, plans: Mapping[str, Plan], out: Path, count: int
     written = []
     for rank, pick in enumerate(picks, 1):
         name = f"{rank:02d}-{file_name(pick.reason)}-{file_name(pick.frame.token)}.png"
-        path = draw_reasoning_figure(pick.frame, pick.plan, out / name, note=figure_note(pick.frame, pick.plan, pick.reason))
+        path = draw_reasoning_figure(
+            pick.frame, pick.plan, out / name, note=figure_note(pick.frame, pick.plan, pick.reason)
+        )
         written.append((path, pick))
     return written

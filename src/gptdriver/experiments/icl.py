@@ -33,9 +33,16 @@ from gptdriver.experiments.exemplars import SELECTIONS, InContextPlanner, exempl
 from gptdriver.experiments.few_shot import complete_future
 from gptdriver.io import write_text_atomically
 from gptdriver.partials import sweep_stale_partials_in
-from gptdriver.planners.lm.decoding import DEFAULT_MAX_NEW_TOKENS, DecodingConfig
 from gptdriver.planners.lm import run as run_dirs
-from gptdriver.planners.spec import EMBEDDED, HF_PREFIX, LANGUAGE_MODELS, OPENAI_PREFIX, load_spec_planner, parse_model_spec
+from gptdriver.planners.lm.decoding import DEFAULT_MAX_NEW_TOKENS, DecodingConfig
+from gptdriver.planners.spec import (
+    EMBEDDED,
+    HF_PREFIX,
+    LANGUAGE_MODELS,
+    OPENAI_PREFIX,
+    load_spec_planner,
+    parse_model_spec,
+)
 from gptdriver.reports.report import write_json, write_report
 from gptdriver.reports.tables import markdown_table
 
@@ -120,14 +127,24 @@ def is_embedded_spec(spec: str) -> bool:
     if spec == EMBEDDED:
         return True
     path = Path(spec)
-    return not spec.startswith((OPENAI_PREFIX, HF_PREFIX)) and run_dirs.is_run_dir(path) and run_dirs.read_run_config(path).model == EMBEDDED
+    return (
+        not spec.startswith((OPENAI_PREFIX, HF_PREFIX))
+        and run_dirs.is_run_dir(path)
+        and run_dirs.read_run_config(path).model == EMBEDDED
+    )
 
 
 def language_planner(spec: str, config: ICLConfig, ledger: Path | None = None):
     """A LanguageModelPlanner for any model spec this experiment takes."""
-    decoding = DecodingConfig(batch_size=config.batch_size, max_new_tokens=config.max_new_tokens or DEFAULT_MAX_NEW_TOKENS)
+    decoding = DecodingConfig(
+        batch_size=config.batch_size, max_new_tokens=config.max_new_tokens or DEFAULT_MAX_NEW_TOKENS
+    )
     return load_spec_planner(
-        parse_model_spec(spec, MODEL_KINDS), decoding, reasoning=config.reasoning, base_url=config.base_url, ledger=ledger
+        parse_model_spec(spec, MODEL_KINDS),
+        decoding,
+        reasoning=config.reasoning,
+        base_url=config.base_url,
+        ledger=ledger,
     )
 
 
@@ -180,21 +197,28 @@ def run_icl(
     if config.finetuned is not None or finetuned_planner is not None:
         suffix = "" if config.finetuned is None else f"-{file_name(config.finetuned)}"
         if finetuned_planner is None:
-            finetuned_planner = language_planner(config.finetuned, config, ledger=out / f"ledger-finetuned{suffix}.jsonl")
+            finetuned_planner = language_planner(
+                config.finetuned, config, ledger=out / f"ledger-finetuned{suffix}.jsonl"
+            )
         name = "fine-tuned" if config.finetuned is None else f"fine-tuned ({config.finetuned})"
         runs.append((name, finetuned_planner, out / f"finetuned{suffix}.jsonl"))
 
     results = {}
     for name, method, path in runs:
         with progress_counter(console, f"planning: {name}", len(frames)) as advance:
-            outcome = plan_to_file(method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p)))
-        results[name] = evaluate_plans(frames, read_predictions(path), convention=config.convention, collision=config.collision)
+            outcome = plan_to_file(
+                method, frames, path, batch_size=config.batch_size, on_batch=lambda p: advance(len(p))
+            )
+        results[name] = evaluate_plans(
+            frames, read_predictions(path), convention=config.convention, collision=config.collision
+        )
         say(
             f"{name}: planned {outcome.planned} frames, {outcome.skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
             f"collision avg {results[name].collision['avg']:.2f} %, invalid {100 * results[name].invalid_share:.1f} %"
             + (
                 f"; {len(outcome.transport_failures)} requests failed in transit (counted invalid; rerun to retry them)"
-                if outcome.transport_failures else ""
+                if outcome.transport_failures
+                else ""
             )
         )
 
@@ -209,11 +233,15 @@ def _has_plans(path: Path) -> bool:
 
 
 def _mean_prompt_tokens(plans, frames: Sequence) -> float | None:
-    counts = [plans[f.token].prompt_tokens for f in frames if f.token in plans and plans[f.token].prompt_tokens is not None]
+    counts = [
+        plans[f.token].prompt_tokens for f in frames if f.token in plans and plans[f.token].prompt_tokens is not None
+    ]
     return float(np.mean(counts)) if counts else None
 
 
-def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames: int, warnings: list[str]) -> tuple[Path, Path]:
+def _write_table(
+    out: Path, results, prompt_tokens, config: ICLConfig, n_frames: int, warnings: list[str]
+) -> tuple[Path, Path]:
     def number(value: float | None) -> str:
         return "-" if value is None else f"{value:.2f}"
 
@@ -257,7 +285,8 @@ def _write_table(out: Path, results, prompt_tokens, config: ICLConfig, n_frames:
             "frames": n_frames,
             "warnings": warnings,
             "rows": {
-                name: {**result.to_dict(), "mean_prompt_tokens": prompt_tokens[name]} for name, result in results.items()
+                name: {**result.to_dict(), "mean_prompt_tokens": prompt_tokens[name]}
+                for name, result in results.items()
             },
         },
     )

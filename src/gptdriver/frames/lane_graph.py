@@ -20,7 +20,7 @@ from functools import cached_property
 import numpy as np
 import shapely
 
-from gptdriver.frames.geometry import wrap_angle, world_to_ego
+from gptdriver.frames.geometry import world_to_ego, wrap_angle
 from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.frames.types import Command
 
@@ -67,7 +67,7 @@ class LaneGraph:
         return np.array([shapely.LineString(lane.centreline) for lane in self.lanes.values()], dtype=object)
 
     @staticmethod
-    def build(lanes: Iterable[tuple[str, np.ndarray, float, Iterable[str] | None]]) -> "LaneGraph":
+    def build(lanes: Iterable[tuple[str, np.ndarray, float, Iterable[str] | None]]) -> LaneGraph:
         """A graph from ``(lane_id, centreline (P, 2) y-up world, width, successors)``; where
         successors is None they are found by geometry (lanes starting within 1 m of the end)."""
         kept: dict[str, tuple[np.ndarray, float, tuple[str, ...] | None]] = {}

@@ -39,7 +39,9 @@ class ConstantVelocityPrediction:
 
     def predict(self, positions, velocities, gt_future, gt_mask, rng):
         positions = np.asarray(positions, dtype=np.float64)
-        future = positions[:, None, :] + np.asarray(velocities, dtype=np.float64)[:, None, :] * _STEP_TIMES[None, :, None]
+        future = (
+            positions[:, None, :] + np.asarray(velocities, dtype=np.float64)[:, None, :] * _STEP_TIMES[None, :, None]
+        )
         return future, np.ones(future.shape[:2], dtype=bool)
 
 
@@ -67,9 +69,7 @@ class NoisyGroundTruthPrediction:
 PredictionName = Literal["constant-velocity", "noisy-gt"]
 
 
-def make_prediction_model(
-    name: str, noise_std_per_second: float = 0.3, miss_rate: float = 0.05
-) -> PredictionModel:
+def make_prediction_model(name: str, noise_std_per_second: float = 0.3, miss_rate: float = 0.05) -> PredictionModel:
     """The prediction model of that name (``constant-velocity`` or ``noisy-gt``)."""
     if name == "constant-velocity":
         return ConstantVelocityPrediction()

@@ -58,7 +58,7 @@ class Lane:
         half = 0.5 * self.width * left_normal
         return self.centreline + half, self.centreline - half
 
-    def validated(self, token: str, index: int) -> "Lane":
+    def validated(self, token: str, index: int) -> Lane:
         name = f"map.lanes[{index}]"
         if not isinstance(self.lane_id, str) or not self.lane_id:
             raise FrameError(token, f"{name}.lane_id", "must be a non-empty string")
@@ -118,7 +118,7 @@ class RoadMap:
         ]
         return np.concatenate(joined)
 
-    def validated(self, token: str) -> "RoadMap":
+    def validated(self, token: str) -> RoadMap:
         lanes = tuple(lane.validated(token, i) for i, lane in enumerate(self.lanes))
         ids = [lane.lane_id for lane in lanes]
         if len(set(ids)) != len(ids):

@@ -95,7 +95,7 @@ class EgoState:
     can_speed: float | None = None
     steering_curvature: float | None = None
 
-    def validated(self, token: str) -> "EgoState":
+    def validated(self, token: str) -> EgoState:
         return EgoState(
             history=_array(token, "ego.history", self.history, (HISTORY_STEPS + 1, 2)),
             velocity=_array(token, "ego.velocity", self.velocity, (2,)),
@@ -136,7 +136,7 @@ class PerceivedObjects:
         return len(self.categories)
 
     @staticmethod
-    def empty() -> "PerceivedObjects":
+    def empty() -> PerceivedObjects:
         return PerceivedObjects(
             categories=(),
             boxes=np.zeros((0, 7)),
@@ -145,7 +145,7 @@ class PerceivedObjects:
             predicted_mask=np.zeros((0, FUTURE_STEPS), dtype=bool),
         )
 
-    def validated(self, token: str) -> "PerceivedObjects":
+    def validated(self, token: str) -> PerceivedObjects:
         categories = tuple(str(c) for c in self.categories)
         for index, category in enumerate(categories):
             if not is_known(category):
@@ -179,7 +179,7 @@ class Observation:
     command: Command
     road_map: RoadMap | None = None
 
-    def validated(self) -> "Observation":
+    def validated(self) -> Observation:
         token = self.token
         if not isinstance(token, str) or not token:
             raise FrameError(str(token), "token", "must be a non-empty string")
@@ -221,7 +221,7 @@ class GroundTruth:
     object_future_yaw: np.ndarray
     ego_crashed: bool = False
 
-    def validated(self, token: str, n_objects: int) -> "GroundTruth":
+    def validated(self, token: str, n_objects: int) -> GroundTruth:
         return GroundTruth(
             future=_array(token, "truth.future", self.future, (FUTURE_STEPS, 2)),
             future_mask=_array(token, "truth.future_mask", self.future_mask, (FUTURE_STEPS,), dtype=bool),
@@ -229,7 +229,9 @@ class GroundTruth:
             object_future_mask=_array(
                 token, "truth.object_future_mask", self.object_future_mask, (n_objects, FUTURE_STEPS), dtype=bool
             ),
-            object_future_yaw=_array(token, "truth.object_future_yaw", self.object_future_yaw, (n_objects, FUTURE_STEPS)),
+            object_future_yaw=_array(
+                token, "truth.object_future_yaw", self.object_future_yaw, (n_objects, FUTURE_STEPS)
+            ),
             ego_crashed=bool(self.ego_crashed),
         )
 
@@ -246,7 +248,7 @@ class Frame:
     truth: GroundTruth
 
     @staticmethod
-    def build(observation: Observation, truth: GroundTruth) -> "Frame":
+    def build(observation: Observation, truth: GroundTruth) -> Frame:
         observation = observation.validated()
         truth = truth.validated(observation.token, len(observation.objects))
         return Frame(observation=observation, truth=truth)

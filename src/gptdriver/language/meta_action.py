@@ -80,7 +80,7 @@ class MetaAction:
         return self.text
 
     @staticmethod
-    def from_text(text: str) -> "MetaAction | None":
+    def from_text(text: str) -> MetaAction | None:
         """Read a meta action back from its text (any case; GPT-Driver's "chane" accepted); None when
         it is not one of the known actions."""
         words = " ".join(str(text).lower().replace("chane lane", "change lane").split())
@@ -103,9 +103,7 @@ def every_meta_action() -> tuple[MetaAction, ...]:
     )
 
 
-def classify_meta_action(
-    history: np.ndarray, future: np.ndarray, config: MetaActionConfig | None = None
-) -> MetaAction:
+def classify_meta_action(history: np.ndarray, future: np.ndarray, config: MetaActionConfig | None = None) -> MetaAction:
     """The meta action of a human future.
 
     history: (5, 2) ego positions t-2 s .. t (last row the origin); future: (6, 2) positions at

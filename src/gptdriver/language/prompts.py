@@ -124,10 +124,7 @@ _TASK_REASONING = (
     "- Trajectory: plan 6 new waypoints for a safe and feasible 3-second route.\n"
 )
 
-_TASK_TRAJECTORY = (
-    "\nTask\n"
-    "- Trajectory: plan 6 new waypoints for a safe and feasible 3-second route.\n"
-)
+_TASK_TRAJECTORY = "\nTask\n- Trajectory: plan 6 new waypoints for a safe and feasible 3-second route.\n"
 
 _OUTPUT_REASONING_FULL = (
     "\nOutput\n"
@@ -148,9 +145,7 @@ _OUTPUT_REASONING_SHORT = (
 )
 
 _OUTPUT_TRAJECTORY = (
-    "\nOutput\n"
-    "- Trajectory only: 6 waypoints, one every 0.5 seconds\n"
-    "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
+    "\nOutput\n- Trajectory only: 6 waypoints, one every 0.5 seconds\n  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
 )
 
 _UNKNOWN_NOTE = " (UN,UN) marks a predicted position that is unknown."
@@ -215,7 +210,9 @@ class PromptEncoder:
         unknown_note = _UNKNOWN_NOTE if self.config.full_prediction else ""
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
-        extra_inputs = [text for text, on in ((_MAP_INPUT, self.config.map_section), (_MEMORY_INPUT, self.config.memory_k)) if on]
+        extra_inputs = [
+            text for text, on in ((_MAP_INPUT, self.config.map_section), (_MEMORY_INPUT, self.config.memory_k)) if on
+        ]
         inputs = _INPUTS.format(unknown_note=unknown_note) + "".join(
             text.format(number=number) for number, text in enumerate(extra_inputs, start=5)
         )

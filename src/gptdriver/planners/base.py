@@ -27,7 +27,7 @@ class Planner(ABC):
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         """One Plan per observation, in order."""
 
-    def fit(self, frames: Sequence[Frame]) -> "Planner":
+    def fit(self, frames: Sequence[Frame]) -> Planner:
         """Train on frames; planners with nothing to learn return themselves."""
         return self
 

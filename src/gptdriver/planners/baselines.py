@@ -69,7 +69,12 @@ class LaneVelocityPlanner(Planner):
         return [
             Plan(token=o.token, trajectory=r, latency_s=latency)
             if r is not None
-            else Plan(token=o.token, trajectory=None, failure="no map" if o.road_map is None else "no route in the map", latency_s=latency)
+            else Plan(
+                token=o.token,
+                trajectory=None,
+                failure="no map" if o.road_map is None else "no route in the map",
+                latency_s=latency,
+            )
             for o, r in zip(observations, rollouts)
         ]
 

@@ -102,7 +102,9 @@ class NearestKeys:
         self.keys = np.ascontiguousarray(keys, dtype=np.float64)
         self.scenes = np.asarray(scenes, dtype=np.int64)
         if self.keys.ndim != 2 or len(self.scenes) != len(self.keys):
-            raise ValueError(f"keys must be (N, D) with one scene per row; got {self.keys.shape} and {self.scenes.shape}")
+            raise ValueError(
+                f"keys must be (N, D) with one scene per row; got {self.keys.shape} and {self.scenes.shape}"
+            )
         self.scene_sizes = np.bincount(self.scenes, minlength=1) if len(self.scenes) else np.zeros(1, dtype=np.int64)
         self.max_norm = float(np.einsum("nd,nd->n", self.keys, self.keys).max(initial=0.0))
         self.index = faiss.IndexFlatL2(self.keys.shape[1])
@@ -127,7 +129,9 @@ class NearestKeys:
             raise GptDriverError(f"k must be at least 1 experience, got {k}")
         own = self._own_sizes(query_scenes)
         if len(queries) and (len(self.keys) - own).min() < k:
-            raise GptDriverError(f"only {(len(self.keys) - own).min()} memory entries lie outside a query's scene, fewer than k={k}")
+            raise GptDriverError(
+                f"only {(len(self.keys) - own).min()} memory entries lie outside a query's scene, fewer than k={k}"
+            )
         indices = np.empty((len(queries), k), dtype=np.int64)
         squared = np.empty((len(queries), k), dtype=np.float64)
         # Each query asks for k + its scene's rows + a margin, rounded up to a power of two so a
@@ -145,7 +149,9 @@ class NearestKeys:
         known = (query_scenes >= 0) & (query_scenes < len(self.scene_sizes))
         return np.where(known, self.scene_sizes[np.where(known, query_scenes, 0)], 0)
 
-    def _search_rows(self, queries: np.ndarray, scenes: np.ndarray, k: int, fetch: int) -> tuple[np.ndarray, np.ndarray]:
+    def _search_rows(
+        self, queries: np.ndarray, scenes: np.ndarray, k: int, fetch: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         with _faiss_threads(1 if len(queries) < _ONE_THREAD_QUERIES else None):
             index_squared, candidates = self.index.search(queries.astype(np.float32), fetch)  # (m, fetch), ascending
         exact = np.einsum("mfd,mfd->mf", *(2 * [self.keys[candidates] - queries[:, None, :]]))
@@ -231,7 +237,7 @@ class ExperienceMemory:
         self.index = NearestKeys(self.scaled(self.keys), np.array([self.scene_codes[s] for s in self.scene_ids]))
 
     @classmethod
-    def build(cls, frames: Sequence[Frame], weights: KeyWeights | None = None) -> "ExperienceMemory":
+    def build(cls, frames: Sequence[Frame], weights: KeyWeights | None = None) -> ExperienceMemory:
         """A memory of every frame with a complete human future (the others have no meta action)."""
         complete = [f for f in frames if f.truth.future_mask.all()]
         if not complete:
@@ -264,7 +270,9 @@ class ExperienceMemory:
         """The k experiences nearest each observation, outside its scene, nearest first."""
         if not observations:
             return Recall(np.zeros((0, k), dtype=np.int64), np.zeros((0, k)))
-        indices, distances = self.index.search(self.scaled(ego_features(observations)), self.query_scenes(observations), k)
+        indices, distances = self.index.search(
+            self.scaled(ego_features(observations)), self.query_scenes(observations), k
+        )
         return Recall(indices, distances)
 
     def experiences(self, observation: Observation, k: int) -> list[tuple[np.ndarray, str]]:
@@ -303,7 +311,7 @@ class ExperienceMemory:
             raise GptDriverError(f"cannot save the experience memory to {directory}: {exc.strerror or exc}") from None
 
     @classmethod
-    def load(cls, directory: str | Path) -> "ExperienceMemory":
+    def load(cls, directory: str | Path) -> ExperienceMemory:
         """A memory saved with :meth:`save`; a missing or corrupt file is a one-line GptDriverError."""
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
@@ -315,7 +323,9 @@ class ExperienceMemory:
         index = safejson.read(index_path, "memory index")
         if not isinstance(index, dict) or index.get("format_version") != MEMORY_FORMAT_VERSION:
             version = index.get("format_version") if isinstance(index, dict) else None
-            raise GptDriverError(f"{index_path}: format version {version!r}, this gptdriver reads {MEMORY_FORMAT_VERSION}")
+            raise GptDriverError(
+                f"{index_path}: format version {version!r}, this gptdriver reads {MEMORY_FORMAT_VERSION}"
+            )
         try:
             arrays = load_file(arrays_path)
         except FileNotFoundError:
@@ -344,7 +354,9 @@ class ExperienceMemory:
         for name, vocabulary in (("scene", scenes), ("meta_action", actions)):
             codes = arrays[name]
             if n and (codes.min() < 0 or codes.max() >= len(vocabulary)):
-                raise GptDriverError(f"{arrays_path}: array {name!r} points past the {len(vocabulary)} names in {index_path}")
+                raise GptDriverError(
+                    f"{arrays_path}: array {name!r} points past the {len(vocabulary)} names in {index_path}"
+                )
         if not (np.isfinite(arrays["keys"]).all() and np.isfinite(arrays["futures"]).all()):
             raise GptDriverError(f"{arrays_path}: keys or futures hold NaN or infinity")
         return cls(
@@ -365,7 +377,9 @@ def remembering_encoder(config, dataset):
     ``memory_k`` it remembers ``dataset``'s train split (the prompt's past scenes, never the frame's own)."""
     from gptdriver.language.prompts import PromptEncoder
 
-    return PromptEncoder(config, ExperienceMemory.build(dataset.split("train")).experiences if config.memory_k else None)
+    return PromptEncoder(
+        config, ExperienceMemory.build(dataset.split("train")).experiences if config.memory_k else None
+    )
 
 
 class MemoryConfig(BaseModel):
@@ -394,7 +408,7 @@ class MemoryPlanner(Planner):
             raise invalid_settings(self.name, exc) from None
         self.memory: ExperienceMemory | None = None
 
-    def fit(self, frames: Sequence[Frame], progress: bool = False) -> "MemoryPlanner":
+    def fit(self, frames: Sequence[Frame], progress: bool = False) -> MemoryPlanner:
         """Remember the frames (those with a complete human future). ``progress`` is there for the
         baselines' common interface: building is a single pass with nothing to report."""
         self.memory = ExperienceMemory.build(frames, self.config.weights)
@@ -420,12 +434,16 @@ class MemoryPlanner(Planner):
             for o, count in zip(observations, allowed)
         ]
         for position, future, action in zip(answerable, futures, actions):
-            plans[position] = Plan(token=observations[position].token, trajectory=future, meta_action=action, latency_s=latency)
+            plans[position] = Plan(
+                token=observations[position].token, trajectory=future, meta_action=action, latency_s=latency
+            )
         return plans
 
     def _memory(self) -> ExperienceMemory:
         if self.memory is None:
-            raise GptDriverError(f"{self.name} has no experiences: call fit(frames) or load it with from_pretrained(dir)")
+            raise GptDriverError(
+                f"{self.name} has no experiences: call fit(frames) or load it with from_pretrained(dir)"
+            )
         return self.memory
 
     def save_pretrained(self, directory: str | Path) -> Path:
@@ -448,7 +466,7 @@ class MemoryPlanner(Planner):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> "MemoryPlanner":
+    def from_pretrained(cls, directory: str | Path) -> MemoryPlanner:
         """Load a planner saved with :meth:`save_pretrained`; a bad directory is a GptDriverError."""
         directory = Path(directory)
         saved, settings = saved_settings(directory, cls.name)

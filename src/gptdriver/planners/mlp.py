@@ -123,14 +123,18 @@ class WaypointMLP(nn.Module):
     ):
         super().__init__()
         if input_dim != context_dim + num_objects * OBJECT_FEATURES:
-            raise ValueError(f"input_dim {input_dim} does not hold {context_dim} context features and {num_objects} objects")
+            raise ValueError(
+                f"input_dim {input_dim} does not hold {context_dim} context features and {num_objects} objects"
+            )
         if residual and context_dim < EGO_FEATURES + ROUTE_FEATURES:
             raise ValueError("a residual network needs the route features")
         self.num_objects = num_objects
         self.context_dim = context_dim
         self.residual = residual
         self.objects = (
-            nn.Sequential(nn.Linear(OBJECT_FEATURES, object_width), nn.ReLU(), nn.Linear(object_width, object_width), nn.ReLU())
+            nn.Sequential(
+                nn.Linear(OBJECT_FEATURES, object_width), nn.ReLU(), nn.Linear(object_width, object_width), nn.ReLU()
+            )
             if num_objects
             else None
         )
@@ -220,13 +224,15 @@ class MLPPlanner(Planner):
 
     # -- training ----------------------------------------------------------------------------
 
-    def fit(self, frames: Sequence[Frame], progress: bool = False) -> "MLPPlanner":
+    def fit(self, frames: Sequence[Frame], progress: bool = False) -> MLPPlanner:
         """Train on frames with a logged future; ``progress`` shows a rich progress bar."""
         started = time.perf_counter()
         config = self.config
         frames = [f for f in frames if f.truth.future_mask.any()]
         if len(frames) < 2:
-            raise GptDriverError(f"{self.name}: need at least 2 training frames with a logged future, got {len(frames)}")
+            raise GptDriverError(
+                f"{self.name}: need at least 2 training frames with a logged future, got {len(frames)}"
+            )
         held_out = held_out_mask(frames, config.held_out_fraction, config.seed)
         features = torch.from_numpy(self.features(self.observations(frames)))
         targets = torch.from_numpy(np.array([f.truth.future for f in frames], dtype=np.float32))  # (N, 6, 2)
@@ -236,7 +242,9 @@ class MLPPlanner(Planner):
         with seeded_torch(config.seed):
             network = self._new_network()
             fit_normalisation(network, features[train], targets[train], masks[train])
-            optimizer = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+            optimizer = torch.optim.AdamW(
+                network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+            )
             order = torch.Generator().manual_seed(config.seed)
             train_idx = torch.nonzero(train).squeeze(1)
             best_l2, best_epoch, best_state, best_losses = float("inf"), 0, None, (0.0, 0.0)
@@ -304,7 +312,7 @@ class MLPPlanner(Planner):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> "MLPPlanner":
+    def from_pretrained(cls, directory: str | Path) -> MLPPlanner:
         """Load a planner saved with :meth:`save_pretrained`; a bad directory is a GptDriverError."""
         from safetensors import SafetensorError
         from safetensors.torch import load_file

@@ -74,7 +74,9 @@ def register_planner(
     if name in _REGISTRY and _REGISTRY[name].entry_point != entry_point:
         raise ValueError(f"planner {name!r} is already registered as {_REGISTRY[name].entry_point}")
     epochs = trainable if epochs is None else epochs
-    _REGISTRY[name] = PlannerSpec(name, entry_point, trainable=trainable, baseline=baseline, epochs=epochs, loader=loader)
+    _REGISTRY[name] = PlannerSpec(
+        name, entry_point, trainable=trainable, baseline=baseline, epochs=epochs, loader=loader
+    )
 
 
 def planner_spec(name: str) -> PlannerSpec:
@@ -129,7 +131,9 @@ def fit_baseline(
     return make_planner(name, **settings).fit(frames, progress=progress)
 
 
-def read_saved_config(directory: str | Path, *, what: str = "model directory", made_by: str = "a saved planner") -> dict:
+def read_saved_config(
+    directory: str | Path, *, what: str = "model directory", made_by: str = "a saved planner"
+) -> dict:
     """The ``config.json`` of a saved planner directory, checked to name a planner: the one reader
     of that format (a language-model run is read here too). ``what`` and ``made_by`` word the errors."""
     directory = Path(directory)

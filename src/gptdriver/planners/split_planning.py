@@ -49,7 +49,9 @@ def ready_baseline(
     trainable = planner_spec(name).trainable
     train_frames = dataset.split(train_split) if trainable else []
     if trainable and not train_frames:
-        raise GptDriverError(f"{dataset.path}: training split {train_split!r} is empty; {name} has nothing to learn from")
+        raise GptDriverError(
+            f"{dataset.path}: training split {train_split!r} is empty; {name} has nothing to learn from"
+        )
     settings = {} if k is None else {"k": k}
     return fit_baseline(name, train_frames, seed=seed, max_epochs=max_epochs, progress=True, settings=settings)
 

@@ -108,7 +108,7 @@ class PlannerPool(Planner):
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
-    def __enter__(self) -> "PlannerPool":
+    def __enter__(self) -> PlannerPool:
         return self
 
     def __exit__(self, *exc) -> None:

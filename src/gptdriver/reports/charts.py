@@ -19,7 +19,9 @@ from gptdriver.evaluation.metrics import HORIZON_KEYS
 _LABELS = {"l2": "L2 error (m)", "collision": "collision rate (%)"}
 
 
-def horizon_chart(results: Mapping[str, EvaluationResult], metric: str, path: str | Path, title: str | None = None) -> Path:
+def horizon_chart(
+    results: Mapping[str, EvaluationResult], metric: str, path: str | Path, title: str | None = None
+) -> Path:
     """Bar chart of ``metric`` (``l2`` or ``collision``) at 1 s, 2 s, 3 s and avg for each planner."""
     if metric not in _LABELS:
         raise ValueError(f"metric must be one of {sorted(_LABELS)}, got {metric!r}")

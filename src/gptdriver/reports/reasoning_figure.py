@@ -67,8 +67,16 @@ def draw_lanes(axes, road_map: RoadMap | None) -> None:
         axes.plot(lane.centreline[:, 0], lane.centreline[:, 1], color="lightgray", lw=0.6, ls="--", zorder=0.6)
     route = road_map.route_centreline()
     if len(route):
-        axes.plot(route[:, 0], route[:, 1], color=ROUTE_COLOUR, lw=6, alpha=0.35, solid_capstyle="round",
-                  label="route", zorder=0.7)
+        axes.plot(
+            route[:, 0],
+            route[:, 1],
+            color=ROUTE_COLOUR,
+            lw=6,
+            alpha=0.35,
+            solid_capstyle="round",
+            label="route",
+            zorder=0.7,
+        )
 
 
 def draw_reasoning_figure(
@@ -91,8 +99,14 @@ def draw_reasoning_figure(
         highlighted = index in notable
         # Notable objects drawn over the others, so an overlapping box never hides one.
         bev.add_patch(
-            Polygon(corners, closed=True, facecolor="tab:red" if highlighted else "lightgray",
-                    edgecolor="darkred" if highlighted else "dimgray", alpha=0.8, zorder=2.5 if highlighted else 2)
+            Polygon(
+                corners,
+                closed=True,
+                facecolor="tab:red" if highlighted else "lightgray",
+                edgecolor="darkred" if highlighted else "dimgray",
+                alpha=0.8,
+                zorder=2.5 if highlighted else 2,
+            )
         )
         mask = objects.predicted_mask[index]
         if mask.any():

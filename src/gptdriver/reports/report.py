@@ -50,7 +50,9 @@ def write_report(
     first = next(iter(results.values()))
     notes = [
         f"- Convention: **{first.convention.value}**; collision method: **{first.collision_method.value}**."
-        if all(r.convention is first.convention and r.collision_method is first.collision_method for r in results.values())
+        if all(
+            r.convention is first.convention and r.collision_method is first.collision_method for r in results.values()
+        )
         else "- Planners were evaluated in different conventions or collision methods; see the table.",
         "- L2 in metres, collision in percent of frames; avg is the mean of 1 s, 2 s and 3 s.",
         f"- Frames without a plan, with a failed plan or a malformed trajectory are invalid; the first table "
@@ -60,7 +62,9 @@ def write_report(
     ]
     snaps = {r.snap_below_m for r in results.values()}
     if snaps != {0.0}:
-        notes.append(f"- Planned coordinates below {', '.join(f'{s:g}' for s in sorted(snaps))} m were zeroed (AD-MLP's snap).")
+        notes.append(
+            f"- Planned coordinates below {', '.join(f'{s:g}' for s in sorted(snaps))} m were zeroed (AD-MLP's snap)."
+        )
     markdown = "\n\n".join(
         [
             f"# {title}",

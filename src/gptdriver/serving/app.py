@@ -60,7 +60,11 @@ class _OpenAIError(Exception):
 
 
 def _error(
-    status_code: int, message: str, error_type: str, headers: dict[str, str] | None = None, code: str | int | None = None
+    status_code: int,
+    message: str,
+    error_type: str,
+    headers: dict[str, str] | None = None,
+    code: str | int | None = None,
 ) -> JSONResponse:
     body = error_body(message, error_type, status_code if code is None else code)
     return JSONResponse(body, status_code=status_code, headers=headers)
@@ -133,7 +137,8 @@ def create_app(
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         problems = "; ".join(
-            f"{'.'.join(str(part) for part in error['loc'] if part != 'body')}: {error['msg']}" for error in exc.errors()
+            f"{'.'.join(str(part) for part in error['loc'] if part != 'body')}: {error['msg']}"
+            for error in exc.errors()
         )
         # Chat requests answer as OpenAI does (400); an observation that is not one is unprocessable.
         status = 422 if request.url.path == "/v1/plan" else 400
@@ -167,7 +172,11 @@ def create_app(
     @app.post("/v1/chat/completions")
     def chat_completions(request: ChatCompletionRequest) -> ChatCompletionResponse:
         if request.model != served_name:
-            raise _OpenAIError(404, f"The model '{request.model}' does not exist; this server serves '{served_name}'", "model_not_found")
+            raise _OpenAIError(
+                404,
+                f"The model '{request.model}' does not exist; this server serves '{served_name}'",
+                "model_not_found",
+            )
         if request.stream:
             raise HTTPException(400, "stream: streaming is not supported by this server")
         if request.n != 1:

@@ -47,7 +47,7 @@ class BatchingBackend:
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
 
-    def start(self) -> "BatchingBackend":
+    def start(self) -> BatchingBackend:
         if self._worker is None:
             self._worker = threading.Thread(target=self._work, name="batching-backend", daemon=True)
             self._worker.start()
@@ -59,7 +59,7 @@ class BatchingBackend:
             self._worker.join(timeout=30)
             self._worker = None
 
-    def __enter__(self) -> "BatchingBackend":
+    def __enter__(self) -> BatchingBackend:
         return self.start()
 
     def __exit__(self, *exc_info) -> None:

@@ -73,7 +73,7 @@ class FaultInjector:
             return len(self._queue)
 
     @staticmethod
-    def parse(spec: str) -> "FaultInjector":
+    def parse(spec: str) -> FaultInjector:
         """A fault plan from its text form (see the module docstring)."""
         faults = []
         for item in (part.strip() for part in spec.split(",")):

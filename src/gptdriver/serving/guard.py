@@ -42,7 +42,15 @@ class RequestGuard:
             return await self.app(scope, receive, send)
         headers = {name.decode("latin-1").lower(): value.decode("latin-1") for name, value in scope["headers"]}
         if self.api_key is not None and scope["path"].startswith("/v1/") and not self._authorised(headers):
-            return await _answer(send, 401, error_body("Incorrect or missing API key; send 'Authorization: Bearer KEY'", "invalid_request_error", "invalid_api_key"))
+            return await _answer(
+                send,
+                401,
+                error_body(
+                    "Incorrect or missing API key; send 'Authorization: Bearer KEY'",
+                    "invalid_request_error",
+                    "invalid_api_key",
+                ),
+            )
         if scope["method"] not in ("POST", "PUT", "PATCH"):
             return await self.app(scope, receive, send)
         declared = headers.get("content-length", "")
@@ -79,7 +87,9 @@ class RequestGuard:
 
     def _too_large(self) -> dict:
         return error_body(
-            f"request body larger than the {self.max_body_bytes} bytes this server takes", "invalid_request_error", "request_too_large"
+            f"request body larger than the {self.max_body_bytes} bytes this server takes",
+            "invalid_request_error",
+            "request_too_large",
         )
 
 

@@ -69,7 +69,9 @@ class ChatCompletionRequest(BaseModel):
             elif message.role in ("user", "assistant"):
                 turns.append((index, message.role, message.text()))
             else:
-                raise ValueError(f"messages[{index}]: role {message.role!r}; this server takes system, user and assistant messages")
+                raise ValueError(
+                    f"messages[{index}]: role {message.role!r}; this server takes system, user and assistant messages"
+                )
         if not turns or turns[-1][1] != "user":
             raise ValueError("messages: the last conversation message must be a user message")
         exemplars, question = [], []
@@ -208,7 +210,7 @@ class ObservationModel(BaseModel):
         ).validated()
 
     @staticmethod
-    def from_observation(observation: Observation) -> "ObservationModel":
+    def from_observation(observation: Observation) -> ObservationModel:
         ego, objects = observation.ego, observation.objects
         return ObservationModel(
             token=observation.token,
@@ -256,7 +258,7 @@ class PlanResponse(BaseModel):
     latency_s: float | None = None
 
     @staticmethod
-    def from_plan(plan: Plan) -> "PlanResponse":
+    def from_plan(plan: Plan) -> PlanResponse:
         return PlanResponse(
             token=plan.token,
             valid=plan.valid,

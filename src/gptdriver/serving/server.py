@@ -71,7 +71,7 @@ class ServerThread:
             raise RuntimeError("the server is not running")
         return f"http://{self.host}:{self.port}"
 
-    def __enter__(self) -> "ServerThread":
+    def __enter__(self) -> ServerThread:
         import uvicorn
 
         bound_heap_growth()

@@ -48,18 +48,20 @@ class KinematicsConfig(BaseModel):
     max_speed: float = Field(35.0, gt=0, description="Speeds at the frame are drawn uniformly in [0, max_speed].")
     min_acceleration: float = Field(-5.0, le=0, description="Hardest braking drawn.")
     max_acceleration: float = Field(3.0, ge=0, description="Hardest acceleration drawn.")
-    max_yaw_rate: float = Field(0.5, ge=0, description="Largest |yaw rate| drawn, capped by 4 m/s^2 of lateral acceleration.")
+    max_yaw_rate: float = Field(
+        0.5, ge=0, description="Largest |yaw rate| drawn, capped by 4 m/s^2 of lateral acceleration."
+    )
     straight_fraction: float = Field(0.5, ge=0, le=1, description="Share of frames driving straight (yaw rate 0).")
     val_fraction: float = Field(0.05, ge=0, lt=1, description="Share of frames in the val split.")
 
     @model_validator(mode="after")
-    def _ordered(self) -> "KinematicsConfig":
+    def _ordered(self) -> KinematicsConfig:
         if self.min_acceleration > self.max_acceleration:
             raise ValueError("min_acceleration must not exceed max_acceleration")
         return self
 
     @classmethod
-    def from_options(cls, **options) -> "KinematicsConfig":
+    def from_options(cls, **options) -> KinematicsConfig:
         """Build from user options; a bad one is a one-line GptDriverError naming the field."""
         try:
             return cls(**options)
@@ -199,4 +201,11 @@ def write_kinematics_dataset(config: KinematicsConfig, out: str | Path, *, overw
     )
 
 
-__all__ = ["KinematicsConfig", "KinematicsDraw", "ctra_samples", "draw_states", "kinematics_frames", "write_kinematics_dataset"]
+__all__ = [
+    "KinematicsConfig",
+    "KinematicsDraw",
+    "ctra_samples",
+    "draw_states",
+    "kinematics_frames",
+    "write_kinematics_dataset",
+]

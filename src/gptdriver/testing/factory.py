@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     FUTURE_TIMES,
@@ -18,7 +19,6 @@ from gptdriver.frames.types import (
     Observation,
     PerceivedObjects,
 )
-from gptdriver.frames.roadmap import Lane, RoadMap
 
 
 def straight_history(speed: float, acceleration: float = 0.0) -> np.ndarray:
@@ -111,4 +111,3 @@ def make_frame(
         object_future_yaw=np.array(yaws).reshape(n, FUTURE_STEPS),
     )
     return Frame.build(observation, truth)
-

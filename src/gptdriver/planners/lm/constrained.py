@@ -152,7 +152,7 @@ class TrajectoryGrammar:
             elif self._leaf[node]:
                 slot, node = slot + 1, 0
             elif len(self._children[node]) == 1:
-                (token, node), = self._children[node].items()
+                ((token, node),) = self._children[node].items()
                 tokens.append(token)
             else:
                 break

@@ -69,8 +69,16 @@ class DecodeStats:
     weighed_answers: int = 0
     accepted_tokens: int = 0
 
-    def add(self, other: "DecodeStats") -> None:
-        for name in ("model_calls", "fed_tokens", "chosen_tokens", "forced_tokens", "windowed_numbers", "weighed_answers", "accepted_tokens"):
+    def add(self, other: DecodeStats) -> None:
+        for name in (
+            "model_calls",
+            "fed_tokens",
+            "chosen_tokens",
+            "forced_tokens",
+            "windowed_numbers",
+            "weighed_answers",
+            "accepted_tokens",
+        ):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -103,7 +111,9 @@ class TrajectorySampling:
         return torch.Generator().manual_seed(seed)
 
 
-def sampling_for(samples: int, temperature: float = TrajectorySampling.temperature, seed: int = 0, reasoning: bool = False):
+def sampling_for(
+    samples: int, temperature: float = TrajectorySampling.temperature, seed: int = 0, reasoning: bool = False
+):
     """What ``--samples K`` means: None (greedy decoding) for K = 1, else a
     :class:`TrajectorySampling`. The settings are checked either way."""
     sampling = TrajectorySampling(samples, temperature, seed, reasoning)
@@ -305,21 +315,47 @@ def decode(
         raise GptDriverError("weighed meta actions need constrained decoding with greedy reasoning")
     with torch.inference_mode():
         return _decode(
-            model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling,
-            consistent_numbers, median_numbers, stop_texts, weighing, _ngram_index(proposals),
+            model,
+            tokenizer,
+            prompts,
+            grammar,
+            reasoning,
+            max_new_tokens,
+            prefix,
+            prefix_cache,
+            sampling,
+            consistent_numbers,
+            median_numbers,
+            stop_texts,
+            weighing,
+            _ngram_index(proposals),
         )
 
 
 def _decode(
-    model, tokenizer, prompts, grammar, reasoning, max_new_tokens, prefix, prefix_cache, sampling, consistent_numbers, median_numbers,
-    stop_texts, weighing, typical,
+    model,
+    tokenizer,
+    prompts,
+    grammar,
+    reasoning,
+    max_new_tokens,
+    prefix,
+    prefix_cache,
+    sampling,
+    consistent_numbers,
+    median_numbers,
+    stop_texts,
+    weighing,
+    typical,
 ):
     import torch
 
     if sampling is not None and grammar is None:
         raise GptDriverError("sampled trajectories need constrained decoding")
     if stop_texts and grammar is not None:
-        raise GptDriverError("stop texts end free-text decoding; with a grammar the trajectory header ends the free text")
+        raise GptDriverError(
+            "stop texts end free-text decoding; with a grammar the trajectory header ends the free text"
+        )
     stats = DecodeStats()
     stop_ids = _stop_ids(model, tokenizer)
     # Role and padding tokens never belong inside an answer.
@@ -350,36 +386,62 @@ def _decode(
         # A call that scores trees keeps the logits of every tree node; its mask says which
         # earlier tokens each node sees (its own branch), the others' are causal as usual.
         keep_logits = max(
-            [len(row.pending) for row in batch_rows if row.tree is not None] + [1 + len(row.draft) for row in batch_rows], default=1
+            [len(row.pending) for row in batch_rows if row.tree is not None]
+            + [1 + len(row.draft) for row in batch_rows],
+            default=1,
         )
         attention = _tree_mask(batch_rows, mask, chunk_mask) if trees else None
         mask = torch.cat([mask, chunk_mask], dim=1)
-        logits = model(
-            input_ids=chunk_ids,
-            attention_mask=mask if attention is None else attention,
-            position_ids=positions,
-            cache=cache,
-            use_cache=True,
-            logits_to_keep=keep_logits,
-        ).logits.float().cpu()
+        logits = (
+            model(
+                input_ids=chunk_ids,
+                attention_mask=mask if attention is None else attention,
+                position_ids=positions,
+                cache=cache,
+                use_cache=True,
+                logits_to_keep=keep_logits,
+            )
+            .logits.float()
+            .cpu()
+        )
         width = chunk_ids.shape[1]
         all_logits, logits = logits, logits[:, -1, :]
         logits[:, banned] = -float("inf")
         stats.model_calls += 1
         stats.fed_tokens += int(chunk_mask.sum())
-        keep, still_active, hidden = [], [], []  # per surviving row: its batch position, its index, cache columns it must not see
+        keep, still_active, hidden = (
+            [],
+            [],
+            [],
+        )  # per surviving row: its batch position, its index, cache columns it must not see
         draft_tokens = min(_DRAFT_TOKENS, _DRAFT_POSITIONS // len(active))
         for j, r in enumerate(active):
             row = rows[r]
             row.length += len(row.pending)
             if row.tree is not None:
-                group, hide = _weigh(rows, r, all_logits[j], width, mask.shape[1] - width, weighing, grammar, weighed, stats)
+                group, hide = _weigh(
+                    rows, r, all_logits[j], width, mask.shape[1] - width, weighing, grammar, weighed, stats
+                )
             elif row.mode in (_WAITING, _DONE):  # riding along: fed nothing
                 group, hide = [r], [[]]
             elif row.mode == _FREE and row.generator is None and not (sampling is not None and sampling.reasoning):
                 group = [r]
                 checked = all_logits[j, all_logits.shape[1] - 1 - len(row.draft) :]
-                hide = [_greedy_free_steps(row, checked, banned, mask.shape[1], grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)]
+                hide = [
+                    _greedy_free_steps(
+                        row,
+                        checked,
+                        banned,
+                        mask.shape[1],
+                        grammar,
+                        tokenizer,
+                        stop_ids,
+                        max_new_tokens,
+                        stats,
+                        stop_texts,
+                        weighing,
+                    )
+                ]
                 if row.mode == _FREE:
                     row.draft = _proposal(row, draft_tokens, typical)
                     row.pending = row.pending + row.draft
@@ -389,12 +451,16 @@ def _decode(
                 hide = [[]] * len(group)
                 for member in group:
                     token = _sample(logits[j], rows[member], sampling)
-                    _free_step(rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing)
+                    _free_step(
+                        rows[member], token, grammar, tokenizer, stop_ids, max_new_tokens, stats, stop_texts, weighing
+                    )
             else:
                 group = _fork(rows, r, sampling) if sampling and not row.forked else [r]
                 hide = [[]] * len(group)
                 for member in group:
-                    _constrained_step(rows[member], logits[j], grammar, stats, sampling, consistent_numbers, median_numbers)
+                    _constrained_step(
+                        rows[member], logits[j], grammar, stats, sampling, consistent_numbers, median_numbers
+                    )
             for member, columns in zip(group, hide):
                 keep.append(j)
                 still_active.append(member)
@@ -450,7 +516,9 @@ def _plant_trees(rows: list[_Row], active: list[int], prompts, mask, tokenizer, 
         head = meta_mixture.answer_head(tokenizer.decode(row.generated, skip_special_tokens=True))
         tree = meta_mixture.action_tree(tokenizer, prompts[row.prompt], head)
         cached = list(prompts[row.prompt]) + row.generated[:-1]  # the last token written was never fed
-        reused = min(tree.start - 1, next((i for i, (a, b) in enumerate(zip(cached, tree.sequences[0])) if a != b), len(cached)))
+        reused = min(
+            tree.start - 1, next((i for i, (a, b) in enumerate(zip(cached, tree.sequences[0])) if a != b), len(cached))
+        )
         width = tree.start - reused + len(tree.tokens)
         if trees and (len(trees) + 1) * width * vocabulary > _SCORED_LOGITS:
             break  # the rest are scored in the next call
@@ -578,7 +646,15 @@ def _chunk(rows: list[_Row], pad_id: int, device):
 
 
 def _free_step(
-    row: _Row, token: int, grammar, tokenizer, stop_ids, max_new_tokens: int, stats: DecodeStats, stop_texts: tuple[str, ...], weighing
+    row: _Row,
+    token: int,
+    grammar,
+    tokenizer,
+    stop_ids,
+    max_new_tokens: int,
+    stats: DecodeStats,
+    stop_texts: tuple[str, ...],
+    weighing,
 ) -> None:
     stats.chosen_tokens += 1
     if token in stop_ids or row.free_tokens >= max_new_tokens:

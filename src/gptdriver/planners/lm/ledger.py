@@ -32,7 +32,9 @@ class Prices:
 
     def __post_init__(self) -> None:
         if self.input_per_million < 0 or self.output_per_million < 0:
-            raise GptDriverError(f"prices must be non-negative, got {self.input_per_million} / {self.output_per_million}")
+            raise GptDriverError(
+                f"prices must be non-negative, got {self.input_per_million} / {self.output_per_million}"
+            )
 
     def cost(self, prompt_tokens: int, completion_tokens: int) -> float:
         return (prompt_tokens * self.input_per_million + completion_tokens * self.output_per_million) / 1e6
@@ -71,7 +73,7 @@ class LedgerSummary:
     models: tuple[str, ...] = ()
 
     @staticmethod
-    def of(entries: Iterable[LedgerEntry]) -> "LedgerSummary":
+    def of(entries: Iterable[LedgerEntry]) -> LedgerSummary:
         entries = list(entries)
         return LedgerSummary(
             requests=len(entries),

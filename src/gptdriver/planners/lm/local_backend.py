@@ -65,7 +65,11 @@ class LocalBackend:
         self.decoding = decoding = decoding or DecodingConfig()
         self.sampling = decoding.sampling()
         self.threads = decoding.threads
-        if self.threads is None and model.device.type == "cpu" and sum(p.numel() for p in model.parameters()) < SMALL_MODEL_PARAMETERS:
+        if (
+            self.threads is None
+            and model.device.type == "cpu"
+            and sum(p.numel() for p in model.parameters()) < SMALL_MODEL_PARAMETERS
+        ):
             self.threads = 1
         self.stats = DecodeStats()  # accumulated over every call, for benchmarks
         self._grammar = None
@@ -133,7 +137,9 @@ class LocalBackend:
                     batch = runnable[start : start + self.decoding.batch_size]
                     started = time.perf_counter()
                     budget = min(budgets[i] for i in batch)
-                    answers = self._answers([encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget)
+                    answers = self._answers(
+                        [encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget
+                    )
                     latency = (time.perf_counter() - started) / len(batch)
                     for index, (text, generated) in zip(batch, answers):
                         completions[index] = Completion(
@@ -152,9 +158,13 @@ class LocalBackend:
         room = limit - prompt_tokens - (TRAJECTORY_ROOM if self.constrained else 0)
         return min(self.decoding.max_new_tokens, room)
 
-    def _answers(self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int) -> list[tuple[str, int]]:
+    def _answers(
+        self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int
+    ) -> list[tuple[str, int]]:
         """Per prompt of the batch, its answer's text and the tokens the decoder wrote for it."""
-        weighing = MetaActionWeighing() if self.decoding.weighs_meta_actions and reasoning and self.constrained else None
+        weighing = (
+            MetaActionWeighing() if self.decoding.weighs_meta_actions and reasoning and self.constrained else None
+        )
         answers, stats = decode(
             self.model,
             self.tokenizer,
@@ -174,7 +184,9 @@ class LocalBackend:
         if weighing is None:
             per_prompt = self.sampling.samples if self.sampling else 1
             answers = [answers[i : i + per_prompt] for i in range(0, len(answers), per_prompt)]
-        return [self._weighed(answer) if isinstance(answer, WeighedAnswer) else self._joined(answer) for answer in answers]
+        return [
+            self._weighed(answer) if isinstance(answer, WeighedAnswer) else self._joined(answer) for answer in answers
+        ]
 
     def _shared_prefix(self, batch: list[list[int]], systems: list[str]) -> list[int] | None:
         """The prompt prefix the whole batch shares (its system turn), if any: its KV cache is reused."""

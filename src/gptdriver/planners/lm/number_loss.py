@@ -50,7 +50,7 @@ class NumberVocabulary:
     _on_device: dict = field(default_factory=dict, compare=False, repr=False)  # device -> (values, candidates)
 
     @classmethod
-    def of(cls, tokenizer) -> "NumberVocabulary":
+    def of(cls, tokenizer) -> NumberVocabulary:
         size = len(tokenizer)
         values = np.zeros(size, dtype=np.float64)
         candidates = np.zeros((MAX_GROUP_DIGITS + 1, size), dtype=bool)

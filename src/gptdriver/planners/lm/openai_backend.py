@@ -207,7 +207,9 @@ class OpenAIBackend:
         self.reused = 0  # prompts answered from the ledger instead of the API, this process
 
     def __repr__(self) -> str:  # never shows the key
-        return f"OpenAIBackend(model={self.model!r}, base_url={self.base_url!r}, max_concurrency={self.max_concurrency})"
+        return (
+            f"OpenAIBackend(model={self.model!r}, base_url={self.base_url!r}, max_concurrency={self.max_concurrency})"
+        )
 
     def _redact(self, text: str) -> str:
         return redact(text, self._key)
@@ -273,9 +275,7 @@ class OpenAIBackend:
                 latency = time.perf_counter() - started
                 error = f"{reason} (gave up after {attempts} attempt{'s' if attempts > 1 else ''})"
                 log.warning("%s: %s", self.name, error)
-                self.ledger.record(
-                    LedgerEntry(self.model, 0, 0, 0.0, latency, attempts, error=error, prompt_key=key)
-                )
+                self.ledger.record(LedgerEntry(self.model, 0, 0, 0.0, latency, attempts, error=error, prompt_key=key))
                 return Completion("", 0, 0, latency, error=error)
             wait = self.retry_policy.delay(attempts, outcome.retry_after_s, self._rng)
             log.info("%s: attempt %d failed (%s); retrying in %.2f s", self.name, attempts, reason, wait)

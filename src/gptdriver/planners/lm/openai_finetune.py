@@ -72,7 +72,7 @@ class JobRecord:
         return json.dumps(asdict(self), indent=2)
 
     @staticmethod
-    def load(path: Path) -> "JobRecord":
+    def load(path: Path) -> JobRecord:
         record = safejson.read(path, "fine-tuning record (move it away to start afresh)")
         try:
             return JobRecord(**{**record, "settings": OpenAIFinetuneConfig(**record["settings"])})
@@ -231,8 +231,12 @@ def _poll(client: Any, run: _Run, poll_seconds: float, max_wait_s: float, echo) 
                 echo(f"  {event.message}")
         error = getattr(job.error, "message", None) if job.error else None
         if job.status != record.status or job.trained_tokens != record.trained_tokens:
-            echo(f"job {job.id}: {job.status}" + (f", {job.trained_tokens} tokens trained" if job.trained_tokens else ""))
-        run.save(status=job.status, trained_tokens=job.trained_tokens, fine_tuned_model=job.fine_tuned_model, error=error)
+            echo(
+                f"job {job.id}: {job.status}" + (f", {job.trained_tokens} tokens trained" if job.trained_tokens else "")
+            )
+        run.save(
+            status=job.status, trained_tokens=job.trained_tokens, fine_tuned_model=job.fine_tuned_model, error=error
+        )
         if job.status in TERMINAL_STATUSES:
             return
         if time.monotonic() + poll_seconds > deadline:
@@ -245,4 +249,6 @@ def _finish(run: _Run, echo) -> JobRecord:
     if record.status == "succeeded":
         echo(f"fine-tuned model: {record.fine_tuned_model}  (plan with --model openai:{record.fine_tuned_model})")
         return record
-    raise GptDriverError(f"fine-tuning job {record.job_id} {record.status}" + (f": {record.error}" if record.error else ""))
+    raise GptDriverError(
+        f"fine-tuning job {record.job_id} {record.status}" + (f": {record.error}" if record.error else "")
+    )

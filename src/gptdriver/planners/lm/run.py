@@ -42,7 +42,10 @@ HF_PREFIX = "hf:"
 # Settings that configs of earlier gptdrivers record, retired once they measured no gain
 # (docs/results.md), with the value every run now trains and plans with.
 RETIRED_SETTINGS = {
-    "answer_offsets": False, "acceleration_hint": False, "decimals": DECIMALS, "meta_action_weight": 1.0,
+    "answer_offsets": False,
+    "acceleration_hint": False,
+    "decimals": DECIMALS,
+    "meta_action_weight": 1.0,
 }
 
 # Run statuses: training (in progress, or killed: resumable), stopped (the time limit: a usable

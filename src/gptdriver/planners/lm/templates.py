@@ -42,7 +42,9 @@ def ensure_chat_template(tokenizer, source: str) -> bool:
 
 def prompt_ids(tokenizer, prompt: ChatPrompt) -> list[int]:
     """The prompt's tokens, ending where the assistant's answer begins."""
-    encoded = tokenizer.apply_chat_template(prompt.messages(), add_generation_prompt=True, tokenize=True, return_dict=True)
+    encoded = tokenizer.apply_chat_template(
+        prompt.messages(), add_generation_prompt=True, tokenize=True, return_dict=True
+    )
     return list(encoded["input_ids"])
 
 

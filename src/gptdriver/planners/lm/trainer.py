@@ -118,8 +118,13 @@ class SFTTrainer(Trainer):
     """
 
     def __init__(
-        self, *args, schedule: CosineSchedule, numbers: NumberVocabulary | None = None, number_loss_weight: float = 0.0,
-        validation_l2: ValidationL2 | None = None, **kwargs,
+        self,
+        *args,
+        schedule: CosineSchedule,
+        numbers: NumberVocabulary | None = None,
+        number_loss_weight: float = 0.0,
+        validation_l2: ValidationL2 | None = None,
+        **kwargs,
     ):
         super().__init__(*args, **kwargs)
         self.schedule = schedule
@@ -207,7 +212,10 @@ class TimeLimit(TrainerCallback):
     a val loss from long before its last weights."""
 
     def __init__(
-        self, seconds: float, schedule: CosineSchedule | None = None, schedule_file: Path | None = None,
+        self,
+        seconds: float,
+        schedule: CosineSchedule | None = None,
+        schedule_file: Path | None = None,
         evaluate: bool = False,
     ):
         self.seconds = seconds
@@ -313,8 +321,19 @@ class RichProgress(TrainerCallback):
 
 
 def build_trainer(
-    model, tokenizer, config, run_dir: Path, train_dataset, val_dataset, collator, *, schedule: CosineSchedule,
-    fitted: dict | None, schedule_file: Path, validation_l2: ValidationL2 | None, console,
+    model,
+    tokenizer,
+    config,
+    run_dir: Path,
+    train_dataset,
+    val_dataset,
+    collator,
+    *,
+    schedule: CosineSchedule,
+    fitted: dict | None,
+    schedule_file: Path,
+    validation_l2: ValidationL2 | None,
+    console,
     numbers: NumberVocabulary | None = None,
 ) -> tuple[SFTTrainer, TimeLimit | None]:
     """The Trainer of a run of ``config`` (a resolved :class:`~gptdriver.planners.lm.training.TrainingConfig`)

@@ -25,8 +25,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from gptdriver.dataset import even_spread, load_dataset, sample_scenes
 from gptdriver import safejson
+from gptdriver.dataset import even_spread, load_dataset, sample_scenes
 from gptdriver.errors import FrameError, GptDriverError
 from gptdriver.frames.types import Frame
 from gptdriver.language.chat import ChatExample, build_chat
@@ -41,8 +41,17 @@ from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
 _RESUME_KEYS = (
-    "model", "reasoning", "lora", "number_split", "system_variant", "fraction", "seed", "init_from", "motion_hint",
-    "number_loss_weight", "map_section",
+    "model",
+    "reasoning",
+    "lora",
+    "number_split",
+    "system_variant",
+    "fraction",
+    "seed",
+    "init_from",
+    "motion_hint",
+    "number_loss_weight",
+    "map_section",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
@@ -155,7 +164,7 @@ class TrainingConfig:
             return FINE_TUNE_LEARNING_RATE if self.init_from is not None else 1e-3
         return 2e-4 if self.lora else 5e-5
 
-    def resolved(self) -> "TrainingConfig":
+    def resolved(self) -> TrainingConfig:
         """The config with its automatic choices filled in."""
         rate = self.learning_rate or self._default_learning_rate()
         variant = self.system_variant or ("short" if self.is_embedded else "full")
@@ -170,7 +179,11 @@ class TrainingConfig:
             for key, default in _PROMPT_DEFAULTS.items()
         }
         return replace(
-            self, learning_rate=rate, system_variant=variant, lora=self.lora and not self.is_embedded, bf16=bf16,
+            self,
+            learning_rate=rate,
+            system_variant=variant,
+            lora=self.lora and not self.is_embedded,
+            bf16=bf16,
             **inherited,
         )
 
@@ -191,7 +204,9 @@ class TrainingConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def chat_examples(frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bool) -> tuple[list, list[ChatExample], int]:
+def chat_examples(
+    frames: Sequence[Frame], encoder: PromptEncoder, reasoning: bool
+) -> tuple[list, list[ChatExample], int]:
     """The frames that have a training target, their examples, and how many were skipped."""
     kept, examples, skipped = [], [], 0
     for frame in frames:
@@ -355,7 +370,9 @@ def _init_model_dir(init_from: str) -> Path:
     run_dir = Path(init_from)
     previous = runs.read_run_config(run_dir)
     if previous.model != runs.EMBEDDED or previous.adapter or previous.status not in runs.USABLE_STATUSES:
-        raise GptDriverError(f"{run_dir}: init_from needs a finished embedded run (it is {previous.model!r}, {previous.status})")
+        raise GptDriverError(
+            f"{run_dir}: init_from needs a finished embedded run (it is {previous.model!r}, {previous.status})"
+        )
     return run_dir / runs.MODEL_DIR
 
 
@@ -371,7 +388,9 @@ class TrainingResult:
     resumed_from: str | None
 
 
-def train_language_model(data: str | Path, out: str | Path, config: TrainingConfig, *, resume: bool = True, console=None) -> TrainingResult:
+def train_language_model(
+    data: str | Path, out: str | Path, config: TrainingConfig, *, resume: bool = True, console=None
+) -> TrainingResult:
     """Fine-tune ``config.model`` on the train split of ``data`` into the run directory ``out``.
 
     With ``resume`` an existing run continues from its last checkpoint (its settings must match);
@@ -426,10 +445,19 @@ def train_language_model(data: str | Path, out: str | Path, config: TrainingConf
     fitted = _fitted_schedule(run_dir) if checkpoint else None
     schedule = CosineSchedule(fitted)
     trainer, time_limit = build_trainer(
-        model, tokenizer, config, run_dir, ExampleDataset(train_features),
-        ExampleDataset(val_loss_features) if val_loss_features else None, collate(tokenizer.pad_token_id),
-        schedule=schedule, fitted=fitted, schedule_file=run_dir / _FITTED_SCHEDULE_FILE, validation_l2=validation_l2,
-        console=console, numbers=numbers,
+        model,
+        tokenizer,
+        config,
+        run_dir,
+        ExampleDataset(train_features),
+        ExampleDataset(val_loss_features) if val_loss_features else None,
+        collate(tokenizer.pad_token_id),
+        schedule=schedule,
+        fitted=fitted,
+        schedule_file=run_dir / _FITTED_SCHEDULE_FILE,
+        validation_l2=validation_l2,
+        console=console,
+        numbers=numbers,
     )
     # A finished run has nothing left to train (the Trainer would take one step more).
     finished = checkpoint is not None and _step(checkpoint) >= trainer.planned_steps()
@@ -497,7 +525,9 @@ def _prepare_run_dir(run_dir: Path, config: TrainingConfig, resume: bool) -> Non
 
 def _run_config(config: TrainingConfig, data, n_frames: int, skipped: int) -> runs.RunConfig:
     prompt = config.prompt_config()
-    tokenizer_config = TokenizerConfig(number_split=config.number_split, word_vocab_size=config.word_vocab_size).to_dict()
+    tokenizer_config = TokenizerConfig(
+        number_split=config.number_split, word_vocab_size=config.word_vocab_size
+    ).to_dict()
     embedded = config.embedded.to_dict()
     if config.init_from is not None:  # the starting run's tokenizer and size carry over
         previous = runs.read_run_config(config.init_from)
@@ -509,7 +539,12 @@ def _run_config(config: TrainingConfig, data, n_frames: int, skipped: int) -> ru
         adapter=config.lora,
         tokenizer=tokenizer_config if config.is_embedded else None,
         embedded=embedded if config.is_embedded else None,
-        training={**config.to_dict(), "data": str(Path(data).resolve()), "train_frames": n_frames, "skipped_frames": skipped},
+        training={
+            **config.to_dict(),
+            "data": str(Path(data).resolve()),
+            "train_frames": n_frames,
+            "skipped_frames": skipped,
+        },
     )
 
 

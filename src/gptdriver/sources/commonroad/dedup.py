@@ -59,7 +59,11 @@ def _extent(present: np.ndarray) -> tuple[int, int]:
 
 
 def _size_key(scenario: RecordedScenario, row: int) -> tuple:
-    return (round(scenario.dt * 1000), round(scenario.lengths[row] * _PER_METRE), round(scenario.widths[row] * _PER_METRE))
+    return (
+        round(scenario.dt * 1000),
+        round(scenario.lengths[row] * _PER_METRE),
+        round(scenario.widths[row] * _PER_METRE),
+    )
 
 
 def _moving_windows(scenario: RecordedScenario, row: int, width: int) -> tuple[np.ndarray, np.ndarray]:

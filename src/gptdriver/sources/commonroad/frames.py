@@ -45,7 +45,9 @@ def steps_per_sample(scenario: RecordedScenario) -> int:
     """Time steps per 0.5 s sample; the scenario's step must divide 0.5 s."""
     steps = round(STEP_SECONDS / scenario.dt)
     if steps < 1 or abs(steps * scenario.dt - STEP_SECONDS) > 1e-6:
-        raise GptDriverError(f"{scenario.path}: time step {scenario.dt} s does not divide the {STEP_SECONDS} s frame step")
+        raise GptDriverError(
+            f"{scenario.path}: time step {scenario.dt} s does not divide the {STEP_SECONDS} s frame step"
+        )
     return steps
 
 

@@ -52,7 +52,7 @@ class CommonRoadImportConfig:
     val_fraction: float = 0.2
     workers: int = 2
 
-    def validated(self) -> "CommonRoadImportConfig":
+    def validated(self) -> CommonRoadImportConfig:
         if not self.radius_m > 0:
             raise GptDriverError(f"--radius must be positive, got {self.radius_m}")
         if self.min_speed < 0:
@@ -168,7 +168,9 @@ def load_commonroad_frames(
         )
 
     matches = match_vehicles(scenarios)
-    candidates = {(s, r): frame_columns(scenario, r) for s, scenario in enumerate(scenarios) for r in range(len(scenario))}
+    candidates = {
+        (s, r): frame_columns(scenario, r) for s, scenario in enumerate(scenarios) for r in range(len(scenario))
+    }
     gaps = {s: steps_per_sample(scenario) for s, scenario in enumerate(scenarios)}
     n_candidates = sum(len(c) for c in candidates.values())
     kept = select_frames(candidates, matches, gaps)

@@ -20,7 +20,9 @@ def _lanelet_entry(lanelet) -> tuple[str, np.ndarray, float, list[str]]:
         centre = np.asarray(lanelet.center_vertices, dtype=np.float64)
         left = np.asarray(lanelet.left_vertices, dtype=np.float64)
         right = np.asarray(lanelet.right_vertices, dtype=np.float64)
-        width = float(np.mean(np.linalg.norm(left - right, axis=-1))) if left.shape == right.shape and left.size else 0.0
+        width = (
+            float(np.mean(np.linalg.norm(left - right, axis=-1))) if left.shape == right.shape and left.size else 0.0
+        )
     except (TypeError, ValueError, AttributeError):
         return lane_id, np.zeros((0, 2)), 0.0, successors  # counted as skipped by LaneGraph.build
     return lane_id, centre, width, successors

@@ -35,7 +35,7 @@ def read_split_file(path: str | Path) -> dict[str, list[str]]:
     path = Path(path)
     splits = read_json(path, "split file")
     if not isinstance(splits, dict) or not splits:
-        raise GptDriverError(f"{path}: expected an object of split name -> list of tokens, like {{\"val\": [...]}}")
+        raise GptDriverError(f'{path}: expected an object of split name -> list of tokens, like {{"val": [...]}}')
     seen: dict[str, str] = {}
     for name, tokens in splits.items():
         if not isinstance(tokens, list) or not all(isinstance(t, str) and t for t in tokens):
@@ -98,7 +98,9 @@ def import_gptdriver_cache(
     for token in iterator:
         entry = cache[token]
         if not isinstance(entry, Mapping):
-            raise GptDriverError(f"{pkl}: frame {token!r}: entry is a {type(entry).__name__}, expected a dict of arrays")
+            raise GptDriverError(
+                f"{pkl}: frame {token!r}: entry is a {type(entry).__name__}, expected a dict of arrays"
+            )
         frames.append(frame_from_cache_entry(token, entry, scene_id=scenes[token], source=SOURCE_NAME))
 
     scene_splits: dict[str, list[str]] = {name: [] for name in splits}

@@ -69,7 +69,7 @@ class SimulationConfig:
     prediction_miss_rate: float = 0.05
     object_range_m: float = 50.0
 
-    def resolved(self) -> "SimulationConfig":
+    def resolved(self) -> SimulationConfig:
         """A copy with the environment defaults filled in, after checking every field."""
         if self.env not in ENV_DEFAULTS:
             raise GptDriverError(f"unknown environment {self.env!r}; choose one of {', '.join(ENVIRONMENTS)}")
@@ -82,7 +82,9 @@ class SimulationConfig:
             if defaults.lanes is None:
                 raise GptDriverError(f"{self.env} has a fixed road layout; --lanes does not apply")
             if not 1 <= self.lanes <= defaults.max_lanes:
-                raise GptDriverError(f"--lanes must be between 1 and {defaults.max_lanes} for {self.env}, got {self.lanes}")
+                raise GptDriverError(
+                    f"--lanes must be between 1 and {defaults.max_lanes} for {self.env}, got {self.lanes}"
+                )
         if self.vehicles_count is not None and self.vehicles_count <= 0:
             raise GptDriverError(f"--vehicles must be positive, got {self.vehicles_count}")
         if self.vehicles_density is not None:

@@ -142,7 +142,9 @@ def _road_map(log: VehicleLog, step: int, command: Command):
     return road_map_at(log.lane_graph, now.positions[ego], float(now.headings[ego]), now.lanes[ego], command)
 
 
-def _observation(log, step, ego, categories, boxes, velocities, predicted, predicted_mask, command, source) -> Observation:
+def _observation(
+    log, step, ego, categories, boxes, velocities, predicted, predicted_mask, command, source
+) -> Observation:
     return Observation(
         token=frame_token(log.scene_id, step),
         scene_id=log.scene_id,
@@ -177,7 +179,9 @@ def observation_at(
     of the live ego). ``prediction`` must not need ground truth: ``noisy-gt`` is refused.
     """
     if isinstance(prediction, NoisyGroundTruthPrediction):
-        raise GptDriverError("the noisy-gt prediction needs the logged future; use constant-velocity for live observations")
+        raise GptDriverError(
+            "the noisy-gt prediction needs the logged future; use constant-velocity for live observations"
+        )
     _check_history(log, step)
     _, ids, categories, boxes, velocities = _perceived(log, step, object_range_m)
     unknown = np.zeros((len(ids), FUTURE_STEPS, 2))
@@ -199,7 +203,9 @@ def frame_at(
     """The Frame at ``step``: the observation plus the logged 3 s future (which must exist)."""
     _check_history(log, step)
     if step + FUTURE_STEPS >= len(log):
-        raise GptDriverError(f"scene {log.scene_id}: step {step} needs {FUTURE_STEPS} later samples (3 s) in a log of {len(log)}")
+        raise GptDriverError(
+            f"scene {log.scene_id}: step {step} needs {FUTURE_STEPS} later samples (3 s) in a log of {len(log)}"
+        )
     now = log.samples[step]
     i_ego = now.index_of(log.ego_id)
     origin, heading = now.positions[i_ego], float(now.headings[i_ego])

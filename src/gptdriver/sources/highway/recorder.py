@@ -123,7 +123,9 @@ class VehicleRecorder:
         ids = np.array([self._id_of(v) for v in vehicles], dtype=np.int64)
         for vehicle, vehicle_id in zip(vehicles, ids):
             if int(vehicle_id) not in self.log.vehicles:
-                self.log.vehicles[int(vehicle_id)] = VehicleInfo(float(vehicle.LENGTH), float(vehicle.WIDTH), category_of(vehicle))
+                self.log.vehicles[int(vehicle_id)] = VehicleInfo(
+                    float(vehicle.LENGTH), float(vehicle.WIDTH), category_of(vehicle)
+                )
         positions, headings = y_down_to_y_up(
             np.array([v.position for v in vehicles], dtype=np.float64), np.array([v.heading for v in vehicles])
         )

@@ -22,8 +22,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from gptdriver.dataset.scenes import SceneStore
 from gptdriver.errors import DatasetError, GptDriverError
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Frame
-from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 from gptdriver.partials import sweep_stale_partials
+from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 from gptdriver.workers import process_pool
 
 HARD_BRAKE_MPS2 = -2.0

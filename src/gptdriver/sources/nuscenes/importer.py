@@ -54,7 +54,7 @@ class NuScenesImportConfig:
     prediction_miss_rate: float = 0.05
     seed: int = 0
 
-    def validated(self) -> "NuScenesImportConfig":
+    def validated(self) -> NuScenesImportConfig:
         if self.version not in VERSION_SPLITS:
             raise GptDriverError(f"unknown nuScenes version {self.version!r}; choose {', '.join(VERSION_SPLITS)}")
         if self.seed < 0:
@@ -111,9 +111,7 @@ def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -
     started = time.perf_counter()
     nusc = open_nuscenes(config.dataroot, config.version)
     official = create_splits_scenes()
-    split_of_scene = {
-        scene: ours for ours, theirs in VERSION_SPLITS[config.version] for scene in official[theirs]
-    }
+    split_of_scene = {scene: ours for ours, theirs in VERSION_SPLITS[config.version] for scene in official[theirs]}
     scenes = sorted((s for s in nusc.scene if s["name"] in split_of_scene), key=lambda s: s["name"])
     outside = sorted(s["name"] for s in nusc.scene if s["name"] not in split_of_scene)
     if not scenes:

@@ -77,7 +77,8 @@ def main() -> None:
         seconds[name] = time.perf_counter() - started
 
     print(
-        f"\n{args.episodes} episodes, DiLu preset ({settings.duration_s:g} s, highway, 4 lanes, density 2.0, 15 vehicles)\n"
+        f"\n{args.episodes} episodes, DiLu preset ({settings.duration_s:g} s, highway, 4 lanes, "
+        "density 2.0, 15 vehicles)\n"
     )
     print(comparison_table(reports))
     print("Published (DiLu paper): " + ", ".join(f"{k} {v:.0%}" for k, v in DILU_REFERENCE.items()))

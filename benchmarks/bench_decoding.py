@@ -188,7 +188,8 @@ def measure(args) -> dict:
 
 def report(figures: dict, against: dict | None) -> None:
     print(
-        f"{figures['frames']} val frames; load average {figures['load_before']:.2f} before, {figures['load_after']:.2f} after"
+        f"{figures['frames']} val frames; load average {figures['load_before']:.2f} before, "
+        f"{figures['load_after']:.2f} after"
     )
     print(f"{'figure':40s} {'value':>10s} {'target':>10s}" + ("   against   ratio" if against else ""))
     for key, value in figures.items():

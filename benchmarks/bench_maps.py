@@ -88,7 +88,8 @@ def compare(frames, planners: dict[str, Planner], reference: str, resamples: int
         difference = per_frame_l2[name] - per_frame_l2[reference]
         low, high = scene_bootstrap(difference, scenes, resamples, seed)
         print(
-            f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m (95 % scene bootstrap {low:+.3f} .. {high:+.3f})"
+            f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m "
+            f"(95 % scene bootstrap {low:+.3f} .. {high:+.3f})"
         )
 
 
@@ -100,7 +101,8 @@ def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizer
     compare(frames, {name: make_planner(name) for name in PLANNERS}, "constant-velocity", resamples, seed)
     for name, (without, added, system) in token_cost(frames, tokenizers).items():
         print(
-            f"  --map adds {added:.1f} user tokens per frame to {without:.1f} ({name}), {system} to the full system message"
+            f"  --map adds {added:.1f} user tokens per frame to {without:.1f} ({name}), "
+            f"{system} to the full system message"
         )
 
 

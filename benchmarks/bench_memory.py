@@ -226,7 +226,8 @@ def main() -> None:
         KDTree = None
 
     print(
-        f"{'entries':>8} {'method':<14}{'build s':>9}{'val k=1 ms/q':>14}{'val k=16 ms/q':>15}{'train k=16 ms/q':>17}{'one query ms':>14}"
+        f"{'entries':>8} {'method':<14}{'build s':>9}{'val k=1 ms/q':>14}{'val k=16 ms/q':>15}"
+        f"{'train k=16 ms/q':>17}{'one query ms':>14}"
     )
     for size in args.sizes:
         rng = np.random.default_rng(args.seed)
@@ -255,7 +256,8 @@ def main() -> None:
         print_row(size, "numpy scan", 0.0, (scan_1, scan_16, scan_train), scan_one, args.queries)
         agree = (found_16 == scanned_16).all(axis=1).mean(), (found_train == scanned_train).all(axis=1).mean()
         print(
-            f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and {100 * agree[1]:.1f} % of train queries"
+            f"{'':>8} the index and the scan agree on {100 * agree[0]:.1f} % of val and "
+            f"{100 * agree[1]:.1f} % of train queries"
         )
 
         if KDTree is not None:

@@ -64,7 +64,8 @@ def main() -> None:
         ("weighed meta actions", weighed, weighed_s, weighed_stats),
     ):
         print(
-            f"{name:20s}  {n / seconds:7.2f}   {errors(trajectories).mean():10.3f}   {stats.model_calls:11d}   {stats.fed_tokens:10,d}"
+            f"{name:20s}  {n / seconds:7.2f}   {errors(trajectories).mean():10.3f}   "
+            f"{stats.model_calls:11d}   {stats.fed_tokens:10,d}"
         )
     print(
         f"weighed costs {weighed_s / greedy_s:.1f}x greedy's time; "

@@ -50,7 +50,8 @@ def main() -> None:
             seconds = time.perf_counter() - started
             timings[(convention.value, method)] = seconds
             print(
-                f"evaluate_plans {convention.value:5s} {method:5s}: {seconds:6.2f} s, {len(frames) / seconds:8.0f} frames/s "
+                f"evaluate_plans {convention.value:5s} {method:5s}: {seconds:6.2f} s, "
+                f"{len(frames) / seconds:8.0f} frames/s "
                 f"(collision avg {result.collision['avg']:.2f} %)"
             )
 

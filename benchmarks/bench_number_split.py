@@ -110,12 +110,14 @@ def main() -> None:
     print(f"{len(val)} val frames of {args.data}; {args.epochs} epochs (at most {args.minutes} min) per split")
     print("L2: m, ST-P3 average; frames without a valid answer count with the constant-velocity fallback")
     print(
-        "split    traj tokens (chosen+forced)  epochs  minutes  L2 constrained  L2 free  valid constrained/free  untrained valid c/f  plans/s"
+        "split    traj tokens (chosen+forced)  epochs  minutes  L2 constrained  L2 free  "
+        "valid constrained/free  untrained valid c/f  plans/s"
     )
     for name in ("paper", "digits"):
         r = rows[name]
         print(
-            f"{name:8s} {r['trajectory_tokens']:11d} ({r['chosen_per_plan']:.0f}+{r['forced_per_plan']:.0f})  {r['epochs']:6.2f}  {r['train_minutes']:7.1f}  {r['l2_constrained']:14.3f}  {r['l2_free']:7.3f}"
+            f"{name:8s} {r['trajectory_tokens']:11d} ({r['chosen_per_plan']:.0f}+{r['forced_per_plan']:.0f})  "
+            f"{r['epochs']:6.2f}  {r['train_minutes']:7.1f}  {r['l2_constrained']:14.3f}  {r['l2_free']:7.3f}"
             f"  {r['valid_constrained']:10.0%} / {r['valid_free']:4.0%}  {r['untrained_valid_constrained']:12.0%} / "
             f"{r['untrained_valid_free']:4.0%}  {r['plans_per_s_constrained']:7.1f}"
         )

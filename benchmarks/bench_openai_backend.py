@@ -55,7 +55,10 @@ def main() -> None:
             model_name="bench",
             max_batch=args.max_batch,
         )
-        served = f"test double ({args.seconds_per_call * 1e3:g} ms per call + {args.seconds_per_prompt * 1e3:g} ms per prompt)"
+        served = (
+            f"test double ({args.seconds_per_call * 1e3:g} ms per call + "
+            f"{args.seconds_per_prompt * 1e3:g} ms per prompt)"
+        )
     else:
         from gptdriver.serving.runs import app_for_run
 

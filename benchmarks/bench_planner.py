@@ -100,7 +100,8 @@ def main() -> None:
         )
         baseline = generate_baseline(model, tokenizer, encoder, frames)
         print(
-            f"baseline: HF generate, greedy, batch 32, {baseline['tokens']} new tokens: {baseline['plans_per_s']:.1f} plans/s"
+            f"baseline: HF generate, greedy, batch 32, {baseline['tokens']} new tokens: "
+            f"{baseline['plans_per_s']:.1f} plans/s"
         )
         print("reasoning  batch  plans/s  p50 ms  p95 ms  valid  tokens/plan  efficiency  vs generate")
         for reasoning in (False, True):
@@ -137,7 +138,8 @@ def main() -> None:
     previous = PREVIOUS.get(split)
     if previous:
         print(
-            f"previously measured ({split} tokens, float32): {previous[0]:.0f} plans/s at batch 32, {previous[1]:.0f} ms at batch 1"
+            f"previously measured ({split} tokens, float32): {previous[0]:.0f} plans/s at batch 32, "
+            f"{previous[1]:.0f} ms at batch 1"
         )
 
 

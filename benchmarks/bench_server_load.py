@@ -219,7 +219,8 @@ def main() -> None:
     )
     growth = 100 * (memory["end"] - memory["start"]) / memory["start"]
     print(
-        f"RSS MB: before {memory['before']:.0f}, start {memory['start']:.0f}, middle {memory.get('middle', float('nan')):.0f}, "
+        f"RSS MB: before {memory['before']:.0f}, start {memory['start']:.0f}, "
+        f"middle {memory.get('middle', float('nan')):.0f}, "
         f"end {memory['end']:.0f} (growth start -> end {growth:+.1f} %)"
     )
 

@@ -75,7 +75,8 @@ def main() -> None:
     print(f"greedy                      {n / greedy_s:7.2f}   {l2(greedy):.3f}")
     print(f"forked median of {args.samples:<3d}        {n / forked_s:7.2f}   {l2(forked):.3f}")
     print(
-        f"naive: {args.samples} separate decodes    {n / naive_s:7.2f}   {l2(median_trajectory(singles)):.3f} (median), "
+        f"naive: {args.samples} separate decodes    {n / naive_s:7.2f}   "
+        f"{l2(median_trajectory(singles)):.3f} (median), "
         f"{np.mean([l2(s) for s in singles]):.3f} (one sample)"
     )
     print(f"forked / naive speed: {naive_s / forked_s:.2f}x; forked costs {forked_s / greedy_s:.1f}x greedy's time")

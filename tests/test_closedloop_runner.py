@@ -68,9 +68,10 @@ def test_a_rerun_with_other_settings_is_refused(tmp_path):
 def test_parallel_workers_give_the_same_episodes(tmp_path):
     serial = run_closed_loop(CV, 2, tmp_path / "serial", show_progress=False)
     parallel = run_closed_loop(CV, 2, tmp_path / "parallel", workers=2, show_progress=False)
-    strip = lambda report: [
-        {**e, "mean_plan_latency_s": None, "p95_plan_latency_s": None} for e in report["per_episode"]
-    ]  # noqa: E731
+
+    def strip(report):
+        return [{**e, "mean_plan_latency_s": None, "p95_plan_latency_s": None} for e in report["per_episode"]]
+
     assert strip(serial) == strip(parallel)
 
 
@@ -184,3 +185,17 @@ def test_the_embedded_model_drives_with_sampled_trajectories_and_the_run_records
     assert "samples" not in json.loads((greedy / "run.json").read_text())
     code, _, stderr = run_cli(capsys, *common, "--out", str(sampled))
     assert code == 1 and "samples, temperature differ" in stderr
+
+
+def test_cli_route_steering_is_recorded_and_a_rerun_without_it_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--planner", "baseline:constant-velocity", "--env", "highway", "--vehicles", "3", "--lanes", "2"]
+    code, _, _ = run_cli(capsys, *args, "--duration", "2", "--episodes", "1", "--route-steering", "--out", str(out))
+    assert code == 0
+    assert json.loads((out / "run.json").read_text())["route_steering"] is True
+    records = [
+        json.loads(line) for path in (out / "episodes").glob("*.jsonl") for line in path.read_text().splitlines()
+    ]
+    assert records and all("route_followed" in record for record in records)
+    code, _, stderr = run_cli(capsys, *args, "--duration", "2", "--episodes", "1", "--out", str(out))
+    assert code != 0 and "route_steering" in stderr and len(stderr.strip().splitlines()) == 1

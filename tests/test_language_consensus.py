@@ -8,7 +8,10 @@ from gptdriver.language import formatting
 from gptdriver.language.consensus import median_answer, median_trajectory
 from gptdriver.language.parser import parse_output
 
-REASONING = "Thoughts:\n - Notable Objects from Perception: None\n   Potential Effects from Prediction: None\nMeta Action: STOP\n"
+REASONING = (
+    "Thoughts:\n - Notable Objects from Perception: None\n"
+    "   Potential Effects from Prediction: None\nMeta Action: STOP\n"
+)
 
 
 def answer(trajectory, reasoning=REASONING):

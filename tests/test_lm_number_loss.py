@@ -99,9 +99,10 @@ def test_the_loss_grades_a_wrong_number_by_its_distance():
     frames = varied_frames(3)
     tokenizer = train_tokenizer(corpus(frames), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
     vocabulary = NumberVocabulary.of(tokenizer)
-    loss = lambda belief, truth="9", c=WHOLE_INTEGER, s=1.0: _one_position_loss(
-        tokenizer, vocabulary, belief, truth, c, s
-    )  # noqa: E731
+
+    def loss(belief, truth="9", c=WHOLE_INTEGER, s=1.0):
+        return _one_position_loss(tokenizer, vocabulary, belief, truth, c, s)
+
     assert loss({"9": 1.0}) == pytest.approx(0.0, abs=1e-6)
     # Cross entropy would score these alike (no mass on the truth); by distance, 8 is better than 3.
     assert loss({"8": 1.0}) == pytest.approx(0.5)  # Huber, quadratic below a metre: 1 ** 2 / 2

@@ -39,7 +39,10 @@ class ScriptedBackend:
             elif frame.token in self.broken:
                 out.append(Completion("Meta Action: STOP\nTrajectory:\n[(1.00,2.00)]", 10, 5, 0.1))
             else:
-                text = "Thoughts:\n - Notable Objects from Perception: car at (1.00,5.00)\n   Potential Effects from Prediction: x\n"
+                text = (
+                    "Thoughts:\n - Notable Objects from Perception: car at (1.00,5.00)\n"
+                    "   Potential Effects from Prediction: x\n"
+                )
                 text += "Meta Action: MOVE FORWARD\nTrajectory:\n" + formatting.point_list(frame.truth.future)
                 out.append(Completion(text, 10, 40, 0.1))
         return out

@@ -246,7 +246,8 @@ def run_demo(
     run_dir = out / "model"
     result = train_language_model(data, run_dir, config, resume=True, console=console)
     console.print(
-        f"trained: {json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}"
+        "trained: "
+        f"{json.dumps({k: result.metrics.get(k) for k in ('parameters', 'steps', 'epochs', 'eval_loss', 'eval_l2')})}"
     )
     lap("train")
 

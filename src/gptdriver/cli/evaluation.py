@@ -26,7 +26,8 @@ def _scored_frames(data: Path, split: str, sample: int | None) -> ScoredFrames:
     scored = split_frames(data, split, sample)
     if scored.left_out:
         say(
-            f"scoring an even spread of {len(scored.frames)} of the {scored.split_size} frames of split {split!r} (--sample)"
+            f"scoring an even spread of {len(scored.frames)} of the {scored.split_size} frames "
+            f"of split {split!r} (--sample)"
         )
     return scored
 
@@ -48,7 +49,8 @@ def evaluate(
     Every frame of the split counts: a frame without a plan, or with a failed one, is invalid and is
     filled with the constant-velocity plan (v * t); numbers on valid frames only are shown beside.
 
-    Example: gptdriver evaluate --data runs/nuscenes --pred runs/gpt-driver.jsonl --convention stp3 --out runs/metrics.json
+    Example: gptdriver evaluate --data runs/nuscenes --pred runs/gpt-driver.jsonl --convention stp3
+    --out runs/metrics.json
     """
     from gptdriver.reports.report import write_json
     from gptdriver.reports.tables import result_tables
@@ -86,7 +88,8 @@ def report(
 ) -> None:
     """Compare planners: a Markdown table, PNG charts per horizon and every number as JSON.
 
-    Example: gptdriver report --data runs/nuscenes --pred runs/cv.jsonl --pred runs/gpt.jsonl --name CV --name GPT --out runs/report
+    Example: gptdriver report --data runs/nuscenes --pred runs/cv.jsonl --pred runs/gpt.jsonl
+    --name CV --name GPT --out runs/report
     """
     from gptdriver.reports.report import write_report
 

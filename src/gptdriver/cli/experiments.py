@@ -64,7 +64,8 @@ def few_shot(
         None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."
     ),
 ) -> None:
-    """The paper's few-shot study (Table 2): the language model and the baselines trained on the same shares of the data.
+    """The paper's few-shot study (Table 2): the language model and the baselines trained on the same
+    shares of the data.
 
     Every method plans and is scored on the whole val split. Each fraction's train scenes are sampled
     once (by scene, seeded) and every method trains on exactly those frames; the analytic baselines
@@ -74,7 +75,8 @@ def few_shot(
     Every cell is stored in OUT/runs/ when done: a rerun skips finished cells and resumes the
     language-model training from its last checkpoint.
 
-    Example: gptdriver experiment few-shot --data runs/highway --fractions 0.1,0.5,1.0 --max-minutes-per-run 20 --out runs/few-shot
+    Example: gptdriver experiment few-shot --data runs/highway --fractions 0.1,0.5,1.0
+    --max-minutes-per-run 20 --out runs/few-shot
     """
     from gptdriver.experiments.common import parse_fractions
     from gptdriver.experiments.few_shot import FewShotConfig, run_few_shot
@@ -115,7 +117,8 @@ def few_shot(
     )
     result = run_few_shot(data, out, config, console=err_console, echo=say)
     say(
-        f"{result.computed} cells computed, {result.reused} done before; wrote {result.markdown}, {result.metrics} and {result.chart}"
+        f"{result.computed} cells computed, {result.reused} done before; "
+        f"wrote {result.markdown}, {result.metrics} and {result.chart}"
     )
 
 
@@ -164,7 +167,8 @@ def icl(
         None, "--threads", min=1, help="CPU threads for torch (default: torch's choice)."
     ),
 ) -> None:
-    """The paper's in-context learning study (Table 3): a model prompted with k solved train frames, against fine-tuning.
+    """The paper's in-context learning study (Table 3): a model prompted with k solved train frames,
+    against fine-tuning.
 
     Each frame's prompt holds its k exemplars (prompt and target answer) as earlier chat turns; the
     fine-tuned model (--finetuned) is prompted plainly, on the same frames.
@@ -174,7 +178,8 @@ def icl(
     batch is answered: a rerun skips frames already planned (and OpenAI answers are kept in a ledger,
     so none is paid for twice). The small embedded model has no in-context ability; the output says so.
 
-    Example: gptdriver experiment icl --data runs/highway --model openai:gpt-4o-mini --k 3 --finetuned runs/lm --limit 200 --out runs/icl
+    Example: gptdriver experiment icl --data runs/highway --model openai:gpt-4o-mini --k 3
+    --finetuned runs/lm --limit 200 --out runs/icl
     """
     from gptdriver.experiments.icl import ICLConfig, run_icl
     from gptdriver.planners.lm.run import configure_torch

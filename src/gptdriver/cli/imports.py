@@ -140,7 +140,8 @@ def import_nuscenes(
         )
     console.print(
         f"wrote {stats['frames']} frames of {stats['scenes']} scenes to {out} "
-        f"({stats['frames_with_full_future']} with all 6 future steps, {stats['frames_with_can_bus']} with CAN bus data); "
+        f"({stats['frames_with_full_future']} with all 6 future steps, "
+        f"{stats['frames_with_can_bus']} with CAN bus data); "
         f"objects per frame: mean {stats['objects_per_frame']['mean']}; {stats['seconds']} s",
         highlight=False,
         markup=False,
@@ -168,7 +169,8 @@ def import_gptdriver_cache(
     future boxes keep their heading. Category names (vehicle.car, human.pedestrian.adult, ...) decide
     which objects the collision metrics count.
 
-    Example: gptdriver import gptdriver-cache --pkl data/cached_nuscenes_info.pkl --split data/split.json --out runs/nuscenes
+    Example: gptdriver import gptdriver-cache --pkl data/cached_nuscenes_info.pkl --split data/split.json
+    --out runs/nuscenes
     """
     from gptdriver.sources.gptdriver_cache.importer import import_gptdriver_cache
 

@@ -117,7 +117,8 @@ def plan(
     weigh_meta_actions: bool | None = typer.Option(
         DecodingConfig.weigh_meta_actions,
         "--weigh-meta-actions/--greedy-meta-action",
-        help="Constrained decoding with reasoning: after the thoughts, score every meta action, write a trajectory after "
+        help="Constrained decoding with reasoning: after the thoughts, score every meta action, "
+        "write a trajectory after "
         "each likely one and answer their mean weighted by the model's belief (the text names the most likely); "
         "--greedy-meta-action follows the greedy one alone. Default: weigh, unless --sample-reasoning.",
     ),
@@ -154,7 +155,8 @@ def plan(
         "--threads",
         min=1,
         help="CPU threads for torch while decoding, per worker (default: one for "
-        "small models such as the embedded one, whose operations are too small to split; torch's choice for larger ones).",
+        "small models such as the embedded one, whose operations are too small to split; "
+        "torch's choice for larger ones).",
     ),
     workers: int | None = typer.Option(
         None,
@@ -172,7 +174,8 @@ def plan(
     retry_failed: bool = typer.Option(
         True,
         "--retry-failed/--keep-failed",
-        help="A rerun plans again the frames whose request failed in transit (network, HTTP 5xx, timeout, refused key); "
+        help="A rerun plans again the frames whose request failed in transit "
+        "(network, HTTP 5xx, timeout, refused key); "
         "--keep-failed leaves them as failures. Failures of the model's answer are always final.",
     ),
 ) -> None:

@@ -100,7 +100,8 @@ def closed_loop(
         "--planner",
         help="embedded (the packaged checkpoint), a language-model run (gptdriver train), hf:PATH, a saved "
         "planner directory (e.g. an ego-mlp from 'gptdriver baseline ego-mlp --save'), baseline:NAME "
-        "(baseline:constant-velocity, baseline:constant-acceleration, baseline:lane-velocity) or idm (the IDM/MOBIL driver the data "
+        "(baseline:constant-velocity, baseline:constant-acceleration, "
+        "baseline:lane-velocity) or idm (the IDM/MOBIL driver the data "
         "was made of, driving itself: the reference).",
     ),
     out: Path = typer.Option(..., "--out", help="Output directory; rerunning into it resumes the run."),
@@ -123,6 +124,12 @@ def closed_loop(
     workers: int = typer.Option(1, "--workers", help="Episodes in parallel processes."),
     simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Hz the controller runs at (even)."),
     render_gif: bool = typer.Option(False, "--render-gif", help="Write a GIF per episode, with the plan drawn in."),
+    route_steering: bool = typer.Option(
+        False,
+        "--route-steering",
+        help="Where a plan stays in the route's lane, track the lane's centreline at the plan's progress "
+        "instead of the plan's own path (docs/closed-loop.md). Off: the plan as it is.",
+    ),
     samples: int = SAMPLES,
     temperature: float = TEMPERATURE,
 ) -> None:
@@ -151,6 +158,7 @@ def closed_loop(
             density=density,
             vehicles=vehicles,
             simulation_frequency=simulation_frequency,
+            route_steering=route_steering,
         ),
     )
     report = run_closed_loop(settings, episodes, out, workers=workers, render_gif=render_gif)

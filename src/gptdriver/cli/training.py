@@ -56,7 +56,8 @@ def train(
     learning_rate: float | None = typer.Option(
         None,
         "--lr",
-        help="Learning rate (default 1e-3 a new embedded model, 3e-4 the embedded model fine-tuned from a checkpoint, 2e-4 LoRA, 5e-5 full).",
+        help="Learning rate (default 1e-3 a new embedded model, 3e-4 the embedded model fine-tuned "
+        "from a checkpoint, 2e-4 LoRA, 5e-5 full).",
     ),
     resume: bool = typer.Option(
         True, "--resume/--no-resume", help="Continue an existing run from its last checkpoint, or start it over."
@@ -113,7 +114,8 @@ def train(
     """Fine-tune a local language model to plan (LM loss on the answers, prompt tokens masked).
 
     The targets are GPT-Driver's answers: reasoning and the human trajectory (or the trajectory
-    alone with --no-reasoning). Checkpoints go to RUN/checkpoints and TensorBoard logs to RUN/logs; rerunning the same command
+    alone with --no-reasoning). Checkpoints go to RUN/checkpoints and TensorBoard logs to RUN/logs;
+    rerunning the same command
     resumes a killed or time-limited run. Runs under 'accelerate launch' for several GPUs.
     The embedded model starts from the shipped checkpoint (its tokenizer and size), as the paper
     fine-tunes a pretrained GPT; --from-scratch trains a new one (--size, --number-split).
@@ -154,7 +156,8 @@ def train(
         f", {label} {m[key]:.3f}" for key, label in (("eval_loss", "val loss"), ("eval_l2", "val L2 m")) if key in m
     )
     console.print(
-        f"trained {m['parameters']:,} parameters ({m['trainable_parameters']:,} trainable) on {m['train_frames']} frames: "
+        f"trained {m['parameters']:,} parameters ({m['trainable_parameters']:,} trainable) "
+        f"on {m['train_frames']} frames: "
         f"step {m['steps']}/{m['max_steps']}, train loss {m['train_loss']:.3f}{evaluation}, "
         f"{m['train_tokens_per_second']:.0f} tokens/s"
         + ("; stopped at the time limit (rerun to continue)" if m["stopped_by_time_limit"] else "")

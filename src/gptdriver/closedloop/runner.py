@@ -185,7 +185,8 @@ def _check_run_file(out: Path, settings: ClosedLoopConfig) -> None:
         if stored != wanted:
             changed = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
             raise GptDriverError(
-                f"{out} holds a run with other settings ({', '.join(changed)} differ); use another --out to start a new run"
+                f"{out} holds a run with other settings ({', '.join(changed)} differ); "
+                "use another --out to start a new run"
             )
     elif out.exists() and not out.is_dir():
         raise GptDriverError(f"{out} exists and is not a directory")
@@ -376,13 +377,15 @@ def summary_markdown(report: dict) -> str:
         "`--planner idm`, `--planner baseline:constant-velocity`, `--planner DIR` (a trained ego-mlp); "
         "`benchmarks/bench_closedloop.py` does this and prints one table.",
         "",
-        "| episode | scene seed | ended | success | duration (s) | progress (m) | speed (m/s) | min TTC (s) | max |jerk| | "
+        "| episode | scene seed | ended | success | duration (s) | progress (m) | speed (m/s) | "
+        "min TTC (s) | max |jerk| | "
         "max |lat. acc.| | off-road (s) | plans | failures |",
         "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for episode in report["per_episode"]:
         lines.append(
-            f"| {episode['episode']} | {episode['seed']} | {episode['ended']} | {'yes' if episode['success'] else 'no'} | "
+            f"| {episode['episode']} | {episode['seed']} | {episode['ended']} | "
+            f"{'yes' if episode['success'] else 'no'} | "
             f"{_fmt(episode['duration_s'], 1)} | {_fmt(episode['progress_m'], 1)} | {_fmt(episode['mean_speed'])} | "
             f"{_fmt(episode['min_ttc_s'])} | {_fmt(episode['max_abs_jerk'])} | "
             f"{_fmt(episode['max_abs_lateral_acceleration'])} | {_fmt(episode['off_road_s'], 1)} | "

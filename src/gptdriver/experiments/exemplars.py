@@ -4,7 +4,8 @@
 acceleration, yaw rate, CAN data, mission command: :func:`gptdriver.planners.features.ego_features`)
 is standardised by the pool's mean and spread, and the k pool frames nearest in Euclidean distance
 are the exemplars, nearest first (ties by pool order). They are found through the experience
-memory's exact index (:class:`gptdriver.planners.memory.NearestKeys`) with unit weights. ``random`` draws k distinct pool frames with
+memory's exact index (:class:`gptdriver.planners.memory.NearestKeys`) with unit weights.
+``random`` draws k distinct pool frames with
 a generator seeded by the run seed and the frame's token, so a frame gets the same exemplars
 however the run is batched or resumed.
 

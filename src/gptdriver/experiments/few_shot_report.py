@@ -99,7 +99,8 @@ def write_few_shot_report(
     notes = [
         f"- Trained on shares of the {train_scenes} train scenes, sampled by scene with seed {config.seed}; "
         f"every method at a fraction trains on the same scenes ({sizes} scenes).",
-        f"- Scored on the {val_frames} val frames with a complete human future: convention **{config.convention}**, collision "
+        f"- Scored on the {val_frames} val frames with a complete human future: "
+        f"convention **{config.convention}**, collision "
         f"**{config.collision}**; L2 in metres, collision in percent; avg is the mean of 1 s, 2 s and 3 s.",
         "- Analytic baselines learn nothing: one evaluation, repeated in every column, as a reference.",
         f"- invalid: share of val frames without a usable plan (an answer that did not parse, a failed "

@@ -213,7 +213,8 @@ def run_icl(
             frames, read_predictions(path), convention=config.convention, collision=config.collision
         )
         say(
-            f"{name}: planned {outcome.planned} frames, {outcome.skipped} done before; L2 avg {results[name].l2['avg']:.2f} m, "
+            f"{name}: planned {outcome.planned} frames, {outcome.skipped} done before; "
+            f"L2 avg {results[name].l2['avg']:.2f} m, "
             f"collision avg {results[name].collision['avg']:.2f} %, invalid {100 * results[name].invalid_share:.1f} %"
             + (
                 f"; {len(outcome.transport_failures)} requests failed in transit (counted invalid; rerun to retry them)"

@@ -6,7 +6,8 @@
 * ``context-mlp``: the object MLP plus the map's route (:func:`~.features.route_features`: the
   lane-following rollout and the nearest lanes' offsets), joined to the ego features. It plans a
   correction to the lane-following rollout (the constant-velocity one where a frame has no route),
-  so what it learns starts from PDM's prior rather than from nothing. One small encoder, shared by all K objects, reads each
+  so what it learns starts from PDM's prior rather than from nothing. One small encoder, shared by
+  all K objects, reads each
   present object; their max-pool joins the ego features (a Deep Sets / PointNet-style set input).
   Sharing the weights is what lets it learn from little data: the flat concatenation of K object
   slots it replaced had K times the input weights, and on the few frames of ``demo --quick`` its
@@ -321,7 +322,8 @@ class MLPPlanner(Planner):
         saved, settings = saved_settings(directory, cls.name)
         if saved.get("format_version") != FORMAT_VERSION:
             raise GptDriverError(
-                f"{directory / CONFIG_FILE}: format version {saved.get('format_version')!r}, this gptdriver reads {FORMAT_VERSION}"
+                f"{directory / CONFIG_FILE}: format version {saved.get('format_version')!r}, "
+                f"this gptdriver reads {FORMAT_VERSION}"
             )
         try:
             planner = cls(**settings)
@@ -378,7 +380,8 @@ class ObjectMLPPlanner(MLPPlanner):
             raise GptDriverError(f"{self.name} needs num_objects >= 1 (for none, use ego-mlp)")
         if self.config.route != self.default_route:
             raise GptDriverError(
-                f"{self.name} {'reads' if self.default_route else 'reads no'} map: route must be {str(self.default_route).lower()}"
+                f"{self.name} {'reads' if self.default_route else 'reads no'} map: "
+                f"route must be {str(self.default_route).lower()}"
             )
 
 

@@ -101,7 +101,8 @@ class PlannerPool(Planner):
                     self.stats.add(stats)
         except BrokenProcessPool:
             raise GptDriverError(
-                "a planning worker died (out of memory, killed, or its planner failed to load); rerun with --workers 1 to see why"
+                "a planning worker died (out of memory, killed, or its planner failed to load); "
+                "rerun with --workers 1 to see why"
             ) from None
         return plans
 

@@ -143,7 +143,10 @@ def draw_reasoning_figure(
     elif plan.text:
         body = plan.text
     else:
-        body = f"Meta Action: {plan.meta_action or '-'}\nTrajectory: {np.round(plan.trajectory, 2).tolist() if plan.valid else plan.failure}"
+        body = (
+            f"Meta Action: {plan.meta_action or '-'}\n"
+            f"Trajectory: {np.round(plan.trajectory, 2).tolist() if plan.valid else plan.failure}"
+        )
     wrapped = "\n".join(textwrap.fill(line, 70) if line.strip() else "" for line in body.splitlines())
     if plan is not None and not plan.valid:
         wrapped += f"\n\n[invalid output: {plan.failure}]"

@@ -111,7 +111,8 @@ def create_app(
         title="gptdriver planner",
         description=(
             "GPT-Driver planning as a service: OpenAI-compatible chat completions and /v1/plan. "
-            f"Limits: request bodies up to {max_body_bytes} bytes (413 beyond), JSON nested at most {BODY_LIMITS.max_depth} deep; "
+            f"Limits: request bodies up to {max_body_bytes} bytes (413 beyond), "
+            f"JSON nested at most {BODY_LIMITS.max_depth} deep; "
             f"/v1/plan takes at most {MAX_OBJECTS} objects per observation and coordinates, speeds and sizes within "
             f"{COORDINATE_BOUND_M:g} (metres, m/s) of the ego (422 beyond). An unknown model is 404 model_not_found, "
             "a prompt too long for the model 400 context_length_exceeded"

@@ -28,6 +28,7 @@ PLAN_OWN = {
     "base_url",
     "concurrency",
     "retry_failed",
+    "memory_data",
 }
 TRAIN_OWN = {"data", "out", "resume", "from_scratch", "size", "threads"}
 TRAIN_NOT_EXPOSED = {"lora_rank", "word_vocab_size", "eval_frames", "evaluations"}  # library knobs, tests only
@@ -54,7 +55,9 @@ PROMPT_COMMANDS = {
         "no_reasoning",
     },
 }
-PROMPT_WITHOUT_MEMORY = {"export", "finetune-openai"}  # the memory needs the frame's dataset at planning time
+# The memory and the proposal need the frame's dataset at planning time: an exported chat cannot carry them.
+PROMPT_WITHOUT_TOOLS = {"export", "finetune-openai"}
+TOOL_FIELDS = {"memory_k", "proposal"}
 
 
 def names_of(config_class) -> set[str]:
@@ -83,7 +86,7 @@ def test_train_takes_every_training_field_but_the_listed_ones():
 
 @pytest.mark.parametrize("command", sorted(PROMPT_COMMANDS))
 def test_prompt_commands_take_the_prompt_fields(command):
-    wanted = names_of(PromptConfig) - ({"memory_k"} if command in PROMPT_WITHOUT_MEMORY else set())
+    wanted = names_of(PromptConfig) - (TOOL_FIELDS if command in PROMPT_WITHOUT_TOOLS else set())
     assert options_of(command) - PROMPT_COMMANDS[command] == wanted
 
 
@@ -159,7 +162,7 @@ def test_every_train_option_reaches_its_training_field(data, tmp_path, monkeypat
     new_model = ["--from-scratch", "--size", "tiny", "--number-split", "digits", "--fraction", "0.5", "--epochs", "2"]
     new_model += ["--max-steps", "3", "--max-minutes", "1", "--fit-to-time", "--seed", "4", "--no-reasoning", "--full"]
     new_model += ["--batch-size", "2", "--lr", "0.01", "--motion-hint", "--map", "--number-loss", "0.5", "--bf16"]
-    new_model += ["--system", "full", "--threads", "1"]
+    new_model += ["--system", "full", "--threads", "1", "--memory", "3", "--proposal", "ego-mlp"]
     assert main(common + new_model) == 0
     assert main(common + ["--model", "hf:some/model"]) == 0
     assert main(common + ["--init-from", "embedded"]) == 0
@@ -175,6 +178,7 @@ def test_every_train_option_reaches_its_training_field(data, tmp_path, monkeypat
     )
     assert (scratch.learning_rate, scratch.motion_hint, scratch.map_section) == (0.01, True, True)
     assert (scratch.number_loss_weight, scratch.bf16, scratch.system_variant) == (0.5, True, "full")
+    assert (scratch.memory_k, scratch.proposal) == (3, "ego-mlp")
     assert hf.model == "hf:some/model" and hf.init_from is None
     assert continued.init_from == str(runs.packaged_embedded_dir())
     default = TrainingConfig()

@@ -77,11 +77,11 @@ def test_out_of_fold_trajectories_never_come_from_a_planner_that_saw_the_scene()
     frames = frames_of(10)
     fitted: list[MemorisingPlanner] = []
 
-    def new_planner():
-        fitted.append(MemorisingPlanner())
+    def fit_planner(train):
+        fitted.append(MemorisingPlanner().fit(train))
         return fitted[-1]
 
-    trajectories = out_of_fold_trajectories(frames, new_planner, folds=5)
+    trajectories = out_of_fold_trajectories(frames, fit_planner, folds=5)
     assert len(fitted) == 5
     # a memorising planner answers its own training frames exactly: out of fold, none is answered so
     np.testing.assert_array_equal(trajectories, np.zeros((len(frames), 6, 2)))
@@ -92,7 +92,7 @@ def test_out_of_fold_trajectories_never_come_from_a_planner_that_saw_the_scene()
 def test_a_failed_fold_plan_is_nan_and_the_tool_falls_back_to_the_full_planner():
     frames = frames_of(5)
     failing = frozenset({frames[0].token})
-    tool = ProposalTool.fit(frames, lambda: MemorisingPlanner(fail=failing), folds=5)
+    tool = ProposalTool.fit(frames, lambda train: MemorisingPlanner(fail=failing).fit(train), folds=5)
     assert frames[0].token not in tool.known
     assert all(np.array_equal(tool.known[f.token], np.zeros((6, 2))) for f in frames[1:])
     proposals = tool([f.observation for f in frames[:3]])
@@ -102,7 +102,7 @@ def test_a_failed_fold_plan_is_nan_and_the_tool_falls_back_to_the_full_planner()
 
 def test_frames_the_tool_never_trained_with_get_the_full_planners_answer():
     frames = frames_of(5)
-    tool = ProposalTool.fit(frames, MemorisingPlanner, folds=5)
+    tool = ProposalTool.fit(frames, lambda train: MemorisingPlanner().fit(train), folds=5)
     # the full planner memorised every train frame; the tool still hands out the out-of-fold answer
     assert tool.planner.seen.keys() == {f.token for f in frames}
     new = frames_of(2, prefix="new")

@@ -95,6 +95,12 @@ MEMORY = typer.Option(
     help="Add the K past scenes of the dataset's train split most similar by ego status (never the frame's own "
     "scene) and what the human drove in each (Agent-Driver's memory; not in the paper).",
 )
+PROPOSAL = typer.Option(
+    PromptConfig.proposal,
+    "--proposal",
+    help="Add the trajectory this learned baseline (ego-mlp, context-mlp...) proposes, fitted on the dataset's "
+    "train split; train frames get it out of fold, from 5 folds by scene (Agent-Driver's tools; not in the paper).",
+)
 NO_REASONING = typer.Option(
     False, "--no-reasoning", help="Targets hold the trajectory only, without thoughts and meta action."
 )

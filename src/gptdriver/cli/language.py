@@ -16,6 +16,7 @@ from gptdriver.cli.common import (
     MOTION_HINT,
     NO_REASONING,
     PERCEPTION_RANGE,
+    PROPOSAL,
     SPLIT_ALL,
     SYSTEM_PROMPT,
     SYSTEM_VARIANT,
@@ -107,6 +108,7 @@ def prompt(
     motion_hint: bool = MOTION_HINT,
     map_section: bool = MAP,
     memory_k: int = MEMORY,
+    proposal: str | None = PROPOSAL,
 ) -> None:
     """Print the system, user and assistant (target) messages of one frame, exactly as exported."""
     options = locals()  # the prompt options, by PromptConfig field
@@ -114,11 +116,12 @@ def prompt(
     from gptdriver.errors import FrameError
     from gptdriver.language.chat import build_chat, chat_prompt
     from gptdriver.language.lookup import pick_frame
-    from gptdriver.planners.memory import remembering_encoder
+    from gptdriver.planners.prompt_tools import PromptTools
 
     dataset = load_dataset(data)
     frame = pick_frame(dataset, index=index, token=token, split=split)
-    encoder = remembering_encoder(config_from(PromptConfig, options), dataset)
+    config = config_from(PromptConfig, options)
+    encoder = PromptTools.of_dataset(config, dataset).encoder(config)
     request = chat_prompt(frame.observation, encoder, reasoning=not no_reasoning)
     try:
         assistant = build_chat(frame, encoder, reasoning=not no_reasoning).assistant
@@ -148,6 +151,7 @@ def tokens(
     motion_hint: bool = MOTION_HINT,
     map_section: bool = MAP,
     memory_k: int = MEMORY,
+    proposal: str | None = PROPOSAL,
 ) -> None:
     """How a tokenizer cuts one frame's prompt: tokens per section, and the split of each coordinate.
 
@@ -160,12 +164,13 @@ def tokens(
     from gptdriver.language.chat import build_chat
     from gptdriver.language.lookup import pick_frame
     from gptdriver.language.tokens import coordinate_pieces, load_tokenizer, section_token_counts
-    from gptdriver.planners.memory import remembering_encoder
+    from gptdriver.planners.prompt_tools import PromptTools
 
     text_tokenizer = load_tokenizer(tokenizer)
     dataset = load_dataset(data)
     frame = pick_frame(dataset, index=index, token=token, split=split)
-    encoder = remembering_encoder(config_from(PromptConfig, options), dataset)
+    config = config_from(PromptConfig, options)
+    encoder = PromptTools.of_dataset(config, dataset).encoder(config)
     example = build_chat(frame, encoder, reasoning=not no_reasoning)
     table = Table(title=f"{frame.token}: tokens per section ({text_tokenizer.name})", title_justify="left")
     for column in ("role", "section", "tokens", "characters"):

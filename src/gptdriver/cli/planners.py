@@ -178,6 +178,12 @@ def plan(
         "(network, HTTP 5xx, timeout, refused key); "
         "--keep-failed leaves them as failures. Failures of the model's answer are always final.",
     ),
+    memory_data: Path | None = typer.Option(
+        None,
+        "--memory",
+        help="A dataset whose train split the experience memory is rebuilt from, for a run trained with "
+        "--memory K (default: the memory saved in the run, of the frames it was trained on).",
+    ),
 ) -> None:
     """Plan a split with a language model, resumably (a rerun skips frames already done).
 
@@ -210,6 +216,8 @@ def plan(
     spec = parse_model_spec(model, LANGUAGE_MODELS)
     if spec.is_openai and samples > 1:
         raise GptDriverError("--samples works with local models; openai: models decode on their server")
+    if spec.is_openai and memory_data is not None:
+        raise GptDriverError("--memory rebuilds a local run's experience memory; openai: models have none")
     if spec.is_openai and workers is not None and workers > 1:
         raise GptDriverError("--workers is for local models; openai: models take --concurrency")
     configure_torch(threads)
@@ -227,6 +235,7 @@ def plan(
             base_url=base_url,
             concurrency=concurrency,
             retry_failed=retry_failed,
+            memory_data=memory_data,
             on_batch=lambda plans: progress.advance(task, len(plans)),
         )
     console.print(run.summary(), highlight=False, soft_wrap=True)

@@ -42,6 +42,15 @@ adds the K most similar past scenes, nearest first, and what the human drove the
 The encoder then needs ``experiences``: a function of (observation, K) giving K (future, meta
 action) pairs, the future (6, 2) in the ego frame, metres (an
 :class:`~gptdriver.planners.memory.ExperienceMemory`'s ``experiences``).
+
+``PromptConfig(proposal=NAME)`` (``--proposal NAME``, not in the paper; Agent-Driver's neural tools)
+adds the trajectory a learned planner proposes for the frame, for the model to copy or correct::
+
+    Learned Proposal (next 3 seconds): [(0.00,4.15), ..., (0.20,25.00)]
+
+The encoder then needs ``proposals``: a function of the observation giving that (6, 2) trajectory
+in the ego frame, metres, or None where the planner failed (written ``unknown``); a
+:class:`~gptdriver.planners.proposal.ProposalTool` is one.
 """
 
 from __future__ import annotations
@@ -70,19 +79,23 @@ SYSTEM_VARIANTS: tuple[str, ...] = ("full", "short")
 
 MAP_SECTION = "Map:"
 MEMORY_SECTION = "Experience Memory:"
+PROPOSAL_SECTION = "Learned Proposal (next 3 seconds):"
 MISSION_GOAL_SECTION = "Mission Goal:"
 # Section headers of the user message, in order (the token inspector splits on them; the map
-# section is there only with --map, the memory only with --memory).
+# section is there only with --map, the memory only with --memory, the proposal with --proposal).
 USER_SECTIONS: tuple[str, ...] = (
     "Perception and Prediction:",
     "Ego-States:",
     "Historical Trajectory (last 2 seconds):",
     MAP_SECTION,
     MEMORY_SECTION,
+    PROPOSAL_SECTION,
     MISSION_GOAL_SECTION,
 )
 # (observation, k) -> k (future (6, 2) ego frame metres, meta-action text) pairs, nearest first.
 Experiences = Callable[[Observation, int], Sequence[tuple[np.ndarray, str]]]
+# observation -> the (6, 2) trajectory a learned planner proposes (ego frame, metres), None if it failed.
+Proposals = Callable[[Observation], "np.ndarray | None"]
 
 _ROLE = (
     "**Autonomous Driving Planner**\n"
@@ -115,6 +128,11 @@ _MAP_INPUT = (
 _MEMORY_INPUT = (
     "{number}. Experience Memory: the past scenes most similar to yours and the trajectory the human drove "
     "in each, for reference.\n"
+)
+
+_PROPOSAL_INPUT = (
+    "{number}. Learned Proposal: the trajectory a learned planner proposes for this scene; often close, "
+    "for you to keep or correct.\n"
 )
 
 _TASK_REASONING = (
@@ -166,6 +184,8 @@ class PromptConfig:
         offsets; see the module docstring). Not in the paper; off by default.
     memory_k: add this many past scenes from an experience memory (see the module docstring); 0,
         the default, adds none.
+    proposal: add the trajectory this learned planner proposes (a baseline's name, e.g. ``ego-mlp``;
+        see the module docstring); None, the default, adds none.
     """
 
     perception_range_m: float = 20.0
@@ -175,6 +195,7 @@ class PromptConfig:
     motion_hint: bool = False
     map_section: bool = False
     memory_k: int = 0
+    proposal: str | None = None
 
     def __post_init__(self):
         if not np.isfinite(self.perception_range_m) or self.perception_range_m <= 0:
@@ -185,20 +206,31 @@ class PromptConfig:
             object.__setattr__(self, "system_prompt_path", Path(self.system_prompt_path))
         if not isinstance(self.memory_k, int) or self.memory_k < 0:
             raise GptDriverError(f"the memory section holds 0 or more past scenes, got {self.memory_k!r}")
+        if self.proposal is not None and (not isinstance(self.proposal, str) or not self.proposal):
+            raise GptDriverError(f"the proposal section names a learned planner, got {self.proposal!r}")
 
 
 class PromptEncoder:
     """Writes the system message and per-frame user messages for one :class:`PromptConfig`.
 
     experiences: where the memory section's past scenes come from; required when ``memory_k`` > 0.
+    proposals: where the proposal section's trajectory comes from; required with ``proposal``.
     """
 
-    def __init__(self, config: PromptConfig | None = None, experiences: Experiences | None = None):
+    def __init__(
+        self,
+        config: PromptConfig | None = None,
+        experiences: Experiences | None = None,
+        proposals: Proposals | None = None,
+    ):
         self.config = config or PromptConfig()
         self._custom_system = _read_system_prompt(self.config.system_prompt_path)
         if self.config.memory_k and experiences is None:
             raise GptDriverError("the memory section needs an experience memory to read past scenes from")
+        if self.config.proposal and proposals is None:
+            raise GptDriverError(f"the proposal section needs a fitted {self.config.proposal} to propose trajectories")
         self.experiences = experiences
+        self.proposals = proposals
 
     def system_message(self, reasoning: bool = True) -> str:
         """The fixed context. ``reasoning`` False describes the trajectory-only output."""
@@ -211,7 +243,13 @@ class PromptEncoder:
         task = _TASK_REASONING if reasoning else _TASK_TRAJECTORY
         output = _OUTPUT_REASONING_FULL if reasoning else _OUTPUT_TRAJECTORY
         extra_inputs = [
-            text for text, on in ((_MAP_INPUT, self.config.map_section), (_MEMORY_INPUT, self.config.memory_k)) if on
+            text
+            for text, on in (
+                (_MAP_INPUT, self.config.map_section),
+                (_MEMORY_INPUT, self.config.memory_k),
+                (_PROPOSAL_INPUT, self.config.proposal),
+            )
+            if on
         ]
         inputs = _INPUTS.format(unknown_note=unknown_note) + "".join(
             text.format(number=number) for number, text in enumerate(extra_inputs, start=5)
@@ -228,6 +266,7 @@ class PromptEncoder:
                 _motion_hint_section(observation) if self.config.motion_hint else "",
                 map_section(observation) if self.config.map_section else "",
                 self._memory_section(observation) if self.config.memory_k else "",
+                self._proposal_section(observation) if self.config.proposal else "",
                 f"{MISSION_GOAL_SECTION} {observation.command.value}\n",
             ]
         )
@@ -239,6 +278,11 @@ class PromptEncoder:
             for future, action in self.experiences(observation, self.config.memory_k)
         ]
         return f"{MEMORY_SECTION}\n" + "".join(lines)
+
+    def _proposal_section(self, observation: Observation) -> str:
+        assert self.proposals is not None  # the constructor demands them with a proposal
+        proposal = self.proposals(observation)
+        return f"{PROPOSAL_SECTION} {'unknown' if proposal is None else formatting.point_list(proposal)}\n"
 
     def _perception_section(self, observation: Observation) -> str:
         objects = observation.objects

@@ -372,16 +372,6 @@ class ExperienceMemory:
 # -- the memory as a planner ---------------------------------------------------------------------
 
 
-def remembering_encoder(config, dataset):
-    """The :class:`~gptdriver.language.prompts.PromptEncoder` of a ``PromptConfig``; with
-    ``memory_k`` it remembers ``dataset``'s train split (the prompt's past scenes, never the frame's own)."""
-    from gptdriver.language.prompts import PromptEncoder
-
-    return PromptEncoder(
-        config, ExperienceMemory.build(dataset.split("train")).experiences if config.memory_k else None
-    )
-
-
 class MemoryConfig(BaseModel):
     """Settings of the memory baseline (saved in ``config.json``)."""
 

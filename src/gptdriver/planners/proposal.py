@@ -40,8 +40,11 @@ def scene_folds(scene_ids: Sequence[str], folds: int = PROPOSAL_FOLDS, seed: int
     return np.array([fold_of_scene[scene] for scene in scene_ids], dtype=np.int64)
 
 
+PlannerFit = Callable[[Sequence[Frame]], Planner]  # frames -> a planner trained on them
+
+
 def out_of_fold_trajectories(
-    frames: Sequence[Frame], new_planner: Callable[[], Planner], folds: int = PROPOSAL_FOLDS, seed: int = 0
+    frames: Sequence[Frame], fit_planner: PlannerFit, folds: int = PROPOSAL_FOLDS, seed: int = 0
 ) -> np.ndarray:
     """(N, 6, 2) ego frame, x right, y forward, metres: each frame planned by a planner fitted on
     the other folds' frames. NaN where that planner failed on the frame."""
@@ -49,7 +52,7 @@ def out_of_fold_trajectories(
     trajectories = np.full((len(frames), 6, 2), np.nan)
     for k in range(folds):
         inside = np.flatnonzero(fold == k)
-        planner = new_planner().fit([f for f, held in zip(frames, fold == k) if not held])
+        planner = fit_planner([f for f, held in zip(frames, fold == k) if not held])
         plans = planner.plan([frames[i].observation for i in inside])
         for i, plan in zip(inside, plans):
             if plan.trajectory is not None:
@@ -71,12 +74,16 @@ class ProposalTool:
 
     @classmethod
     def fit(
-        cls, frames: Sequence[Frame], new_planner: Callable[[], Planner], folds: int = PROPOSAL_FOLDS, seed: int = 0
+        cls, frames: Sequence[Frame], fit_planner: PlannerFit, folds: int = PROPOSAL_FOLDS, seed: int = 0
     ) -> ProposalTool:
         """Fit the full planner and the train frames' out-of-fold proposals."""
-        trajectories = out_of_fold_trajectories(frames, new_planner, folds, seed)
+        trajectories = out_of_fold_trajectories(frames, fit_planner, folds, seed)
         known = {f.token: t for f, t in zip(frames, trajectories) if np.isfinite(t).all()}
-        return cls(new_planner().fit(frames), known)
+        return cls(fit_planner(frames), known)
+
+    def proposal(self, observation: Observation) -> np.ndarray | None:
+        """The (6, 2) proposal for one observation (what the prompt's proposal section reads)."""
+        return self([observation])[0]
 
     def __call__(self, observations: Sequence[Observation]) -> list[np.ndarray | None]:
         """One (6, 2) proposal per observation, in order; None where the planner failed."""

@@ -144,12 +144,13 @@ def load_spec_planner(
     base_url: str | None = None,
     concurrency: int | None = None,
     ledger: Path | None = None,
+    memory_data: str | Path | None = None,
     accepted: Collection[str] = KINDS,
 ) -> Planner:
     """The planner a spec names. Local language models decode with ``decoding``; ``openai:``
     models talk to ``base_url`` (None: OpenAI's), ``concurrency`` requests at once, and keep their
     answers in ``ledger``. reasoning: None plans as a run was trained (with reasoning for ``hf:``
-    and ``openai:`` models). decoding None: the defaults."""
+    and ``openai:`` models). decoding None: the defaults. memory_data: see :func:`load_language_planner`."""
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, accepted)
     if spec.kind == "openai":
@@ -161,7 +162,9 @@ def load_spec_planner(
         )
         return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
     if spec.kind in LOCAL_LANGUAGE_MODELS:
-        return load_language_planner(spec, decoding, reasoning=reasoning)
+        return load_language_planner(spec, decoding, reasoning=reasoning, memory_data=memory_data)
+    if memory_data is not None:
+        raise GptDriverError(f"--memory rebuilds a language-model run's experience memory; {spec.text} has none")
     from gptdriver.planners.registry import load_planner, make_planner
 
     if spec.kind == "baseline":
@@ -175,34 +178,58 @@ def load_language_planner(
     *,
     reasoning: bool | None = None,
     device: str | None = None,
+    memory_data: str | Path | None = None,
 ):
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a local model: a run
     directory, ``hf:PATH`` or ``embedded`` (the packaged checkpoint), decoding with ``decoding``
-    (None: the defaults).
+    (None: the defaults). A run's prompt reads the tools it was trained with (its experience
+    memory, its proposal's planner: :mod:`~gptdriver.planners.prompt_tools`).
 
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
     device: ``cuda`` when available, else ``cpu``.
+    memory_data: a dataset whose train split the run's experience memory is rebuilt from (a run
+        trained with ``--memory K``), instead of the memory saved in the run.
     """
     from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
+    from gptdriver.planners.prompt_tools import PromptTools
 
     decoding = decoding or DecodingConfig()
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, LOCAL_LANGUAGE_MODELS)
     if spec.kind == "hf":
+        if memory_data is not None:
+            raise GptDriverError(f"--memory rebuilds a run's experience memory; {spec.text} was not trained with one")
         model, tokenizer = runs.load_hf_model(spec.target, device, decoding.dtype)
         encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, spec.text, None
     else:
         run_dir = _embedded_run_dir() if spec.kind == "embedded" else Path(spec.target)
         config = runs.read_run_config(run_dir)
+        prompt_config = config.prompt_config(run_dir)
+        encoder = PromptTools.load(run_dir, prompt_config, _memory_frames(memory_data, prompt_config, run_dir)).encoder(
+            prompt_config
+        )
         model, tokenizer = runs.load_run_model(run_dir, config, device, decoding.dtype)
-        encoder = PromptEncoder(config.prompt_config(run_dir))
         trained_reasoning, name = config.reasoning, f"local:{run_dir.name}"
     backend = LocalBackend(model, tokenizer, decoding, name=name)
     return LanguageModelPlanner(
         backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir
     )
+
+
+def _memory_frames(memory_data: str | Path | None, prompt_config, run_dir: Path):
+    """The train frames of ``memory_data`` to rebuild a run's memory from; None: the saved memory."""
+    if memory_data is None:
+        return None
+    if not prompt_config.memory_k:
+        raise GptDriverError(f"{run_dir} was trained without --memory; --memory {memory_data} has no memory to rebuild")
+    from gptdriver.dataset import load_dataset
+
+    frames = load_dataset(memory_data).split("train")
+    if not frames:
+        raise GptDriverError(f"{memory_data}: the train split is empty; the memory has nothing to remember")
+    return frames
 
 
 def _embedded_run_dir() -> Path:

@@ -123,13 +123,15 @@ def plan_split(
     base_url: str | None = None,
     concurrency: int | None = None,
     retry_failed: bool = True,
+    memory_data: str | Path | None = None,
     on_batch: Callable[[list], None] | None = None,
 ) -> SplitPlanning:
     """Plan ``frames`` with the model ``spec`` names into ``out`` (resumably).
 
     workers: planning processes for a local model (None: one per CPU core when there are enough
     batches; see :func:`~gptdriver.planners.workers.default_workers`). base_url, concurrency: an
-    ``openai:`` model's server and requests in flight. on_batch: called with each batch of new plans.
+    ``openai:`` model's server and requests in flight. memory_data: a dataset whose train split a
+    run's experience memory is rebuilt from. on_batch: called with each batch of new plans.
     """
     from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.workers import PlannerPool, default_workers
@@ -138,13 +140,19 @@ def plan_split(
     ledger = out.with_suffix(".ledger.jsonl") if spec.is_openai else None
     # Loaded here even when workers plan: it checks the model and names its settings before they start.
     planner = load_spec_planner(
-        spec, decoding, reasoning=reasoning, base_url=base_url, concurrency=concurrency, ledger=ledger
+        spec,
+        decoding,
+        reasoning=reasoning,
+        base_url=base_url,
+        concurrency=concurrency,
+        ledger=ledger,
+        memory_data=memory_data,
     )
     pool = None
     if not spec.is_openai:
         workers = workers or default_workers(planner.backend.model.device.type, len(frames), decoding.batch_size)
         if workers > 1:
-            loader = language_planner_loader(spec, decoding, reasoning=reasoning)
+            loader = language_planner_loader(spec, decoding, reasoning=reasoning, memory_data=memory_data)
             pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
     valid = 0
 

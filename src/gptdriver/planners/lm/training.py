@@ -37,6 +37,7 @@ from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_m
 from gptdriver.planners.lm.number_loss import NumberVocabulary, number_targets
 from gptdriver.planners.lm.templates import answer_ids, ensure_chat_template, prompt_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from gptdriver.planners.prompt_tools import PromptTools
 
 IGNORE_INDEX = -100  # labels the loss skips: the prompt's tokens and padding
 # Settings a resumed run must share with the run it continues.
@@ -52,12 +53,14 @@ _RESUME_KEYS = (
     "motion_hint",
     "number_loss_weight",
     "map_section",
+    "memory_k",
+    "proposal",
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
 _PROMPT_DEFAULTS = {"motion_hint": False, "map_section": False}
 # Training settings that runs written before they existed trained with.
-_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0}
+_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0, "memory_k": 0, "proposal": None}
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -94,6 +97,11 @@ class TrainingConfig:
         trained, else off (GPT-Driver's prompt).
     map_section: put the map section (route lane-following rollout, adjacent lanes) in the prompt;
         None: as the ``init_from`` run was trained, else off.
+    memory_k: put this many past scenes of an experience memory of the train frames in the prompt
+        (never the frame's own scene); 0: none. The memory is saved in the run.
+    proposal: put this learned baseline's trajectory in the prompt (e.g. ``ego-mlp``): out of fold
+        on the train frames (5 folds by scene), from the baseline fitted on them all elsewhere; the
+        fitted baseline is saved in the run. None: none.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
     number_loss_weight: the weight of the trajectory numbers' regression loss
@@ -125,6 +133,8 @@ class TrainingConfig:
     bf16: bool | None = None
     motion_hint: bool | None = None
     map_section: bool | None = None
+    memory_k: int = 0
+    proposal: str | None = None
     number_loss_weight: float = 0.0
 
     def __post_init__(self):
@@ -147,6 +157,8 @@ class TrainingConfig:
         if self.eval_frames < 0 or self.evaluations < 1:
             raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
+        if not isinstance(self.memory_k, int) or self.memory_k < 0:
+            raise GptDriverError(f"--memory must be 0 or more past scenes, got {self.memory_k!r}")
         if not self.number_loss_weight >= 0:
             raise GptDriverError(f"--number-loss must be 0 or more, got {self.number_loss_weight}")
         if self.init_from is not None and not self.is_embedded:
@@ -193,6 +205,8 @@ class TrainingConfig:
             system_variant=self.system_variant,
             motion_hint=bool(self.motion_hint),
             map_section=bool(self.map_section),
+            memory_k=self.memory_k,
+            proposal=self.proposal,
         )
 
     def to_dict(self) -> dict:
@@ -411,7 +425,10 @@ def train_language_model(
     if config.fraction < 1:
         scenes = set(sample_scenes([f.scene_id for f in train_frames], config.fraction, seed=config.seed))
         train_frames = [f for f in train_frames if f.scene_id in scenes]
-    encoder = PromptEncoder(config.prompt_config())
+    # The prompt's tools (memory, proposal) learn from the train frames alone, and are saved in the run.
+    prompt_config = config.prompt_config()
+    tools = PromptTools.build(prompt_config, train_frames, seed=config.seed)
+    encoder = tools.encoder(prompt_config)
     train_frames, train_examples, skipped = chat_examples(train_frames, encoder, config.reasoning)
     if not train_examples:
         raise GptDriverError(f"{data}: no train frame has a complete human future to learn from")
@@ -426,6 +443,7 @@ def train_language_model(
         tokenizer = _tokenizer(run_dir, config, train_examples, state.is_main_process)
     if state.is_main_process:
         runs.write_run_config(run_dir, _run_config(config, data, len(train_frames), skipped))
+        tools.save(run_dir)
 
     # The model and the tokenized examples: the loss uses 4x as many val frames as the planned L2.
     model = _model(config, tokenizer)

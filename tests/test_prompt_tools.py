@@ -36,7 +36,8 @@ def test_the_proposal_section_writes_the_tools_trajectory_before_the_mission_goa
     assert line == f"{PROPOSAL_SECTION} {formatting.point_list(PROPOSED)}"
     assert lines.index(line) == next(i for i, text in enumerate(lines) if text.startswith(MISSION_GOAL_SECTION)) - 1
     assert [text for text in lines if text != line] == plain.splitlines()  # nothing else moves
-    assert "Learned Proposal:" in encoder.system_message() and "Learned Proposal" not in PromptEncoder().system_message()
+    assert "Learned Proposal:" in encoder.system_message()
+    assert "Learned Proposal" not in PromptEncoder().system_message()
     failed = PromptEncoder(PromptConfig(proposal="ego-mlp"), proposals=lambda observation: None)
     assert f"{PROPOSAL_SECTION} unknown" in failed.user_message(frame.observation)
 

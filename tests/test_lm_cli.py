@@ -127,7 +127,7 @@ def test_unconstrained_answers_that_do_not_parse_are_recorded_with_their_reason(
         (["train", "--init-from", "{tmp}/nowhere", "--out", "{tmp}/r"], "no such run directory"),
         (["train", "--fraction", "2", "--out", "{tmp}/r"], "--fraction"),
         (["train", "--fit-to-time", "--out", "{tmp}/r"], "give --max-minutes too"),
-        (["train", "--number-loss", "-1", "--out", "{tmp}/r"], "--number-loss must be 0 or more"),
+        (["train", "--number-loss", "-1", "--out", "{tmp}/r"], "number_loss_weight (--number-loss) must be 0 or more"),
     ],
 )
 def test_user_mistakes_exit_1_with_one_line(arguments, message, run_dir, data, tmp_path, capsys):

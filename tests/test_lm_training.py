@@ -348,9 +348,11 @@ def test_fine_tuning_a_trained_embedded_model_defaults_to_a_lower_learning_rate(
 def test_bad_training_inputs_are_user_errors(data, tmp_path):
     with pytest.raises(GptDriverError, match="embedded' or 'hf:PATH"):
         TrainingConfig(model="gpt2")
-    with pytest.raises(GptDriverError, match="fraction"):
+    with pytest.raises(GptDriverError, match=r"^training fraction \(--fraction\) must be in \(0, 1\], got 0$"):
         TrainingConfig(fraction=0)
-    with pytest.raises(GptDriverError, match="--number-loss must be 0 or more"):
+    with pytest.raises(GptDriverError, match=r"^training memory_k \(--memory\) must be 0 or more"):
+        TrainingConfig(memory_k=-1)
+    with pytest.raises(GptDriverError, match=r"number_loss_weight \(--number-loss\) must be 0 or more"):
         TrainingConfig(number_loss_weight=-0.5)
     not_a_run = tmp_path / "taken"
     not_a_run.mkdir()

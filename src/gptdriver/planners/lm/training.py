@@ -139,30 +139,34 @@ class TrainingConfig:
 
     def __post_init__(self):
         if self.model != runs.EMBEDDED and not self.model.startswith(runs.HF_PREFIX):
-            raise GptDriverError(f"--model must be 'embedded' or 'hf:PATH' to train, got {self.model!r}")
+            raise _invalid("model", "--model", f"must be 'embedded' or 'hf:PATH' to train, got {self.model!r}")
         if not 0 < self.fraction <= 1:
-            raise GptDriverError(f"--fraction must be in (0, 1], got {self.fraction}")
+            raise _invalid("fraction", "--fraction", f"must be in (0, 1], got {self.fraction}")
         if not self.epochs > 0:
-            raise GptDriverError(f"--epochs must be positive, got {self.epochs}")
+            raise _invalid("epochs", "--epochs", f"must be positive, got {self.epochs}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise GptDriverError(f"max steps must be at least 1, got {self.max_steps}")
+            raise _invalid("max_steps", "--max-steps", f"must be at least 1, got {self.max_steps}")
         if self.max_minutes is not None and not self.max_minutes > 0:
-            raise GptDriverError(f"--max-minutes must be positive, got {self.max_minutes}")
+            raise _invalid("max_minutes", "--max-minutes", f"must be positive, got {self.max_minutes}")
         if self.fit_to_time and self.max_minutes is None:
-            raise GptDriverError("--fit-to-time fits the schedule to --max-minutes; give --max-minutes too")
+            raise _invalid("fit_to_time", "--fit-to-time", "fits the schedule to --max-minutes; give --max-minutes too")
         if self.batch_size < 1:
-            raise GptDriverError(f"--batch-size must be at least 1, got {self.batch_size}")
+            raise _invalid("batch_size", "--batch-size", f"must be at least 1, got {self.batch_size}")
         if self.learning_rate is not None and not self.learning_rate > 0:
-            raise GptDriverError(f"--lr must be positive, got {self.learning_rate}")
+            raise _invalid("learning_rate", "--lr", f"must be positive, got {self.learning_rate}")
         if self.eval_frames < 0 or self.evaluations < 1:
-            raise GptDriverError("eval frames must be >= 0 and evaluations >= 1")
+            raise _invalid(
+                "eval_frames", "", f"must be >= 0 and evaluations >= 1, got {self.eval_frames}, {self.evaluations}"
+            )
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
         if not isinstance(self.memory_k, int) or self.memory_k < 0:
-            raise GptDriverError(f"--memory must be 0 or more past scenes, got {self.memory_k!r}")
+            raise _invalid("memory_k", "--memory", f"must be 0 or more past scenes, got {self.memory_k!r}")
         if not self.number_loss_weight >= 0:
-            raise GptDriverError(f"--number-loss must be 0 or more, got {self.number_loss_weight}")
+            raise _invalid("number_loss_weight", "--number-loss", f"must be 0 or more, got {self.number_loss_weight}")
         if self.init_from is not None and not self.is_embedded:
-            raise GptDriverError("init_from continues an embedded run; an hf: model starts from its own weights")
+            raise _invalid(
+                "init_from", "--init-from", "continues an embedded run; an hf: model starts from its own weights"
+            )
 
     @property
     def is_embedded(self) -> bool:
@@ -400,6 +404,11 @@ class TrainingResult:
     run_dir: Path
     metrics: dict
     resumed_from: str | None
+
+
+def _invalid(name: str, option: str, problem: str) -> GptDriverError:
+    """A one-line error naming the TrainingConfig field and the train option that sets it."""
+    return GptDriverError(f"training {name}{f' ({option})' if option else ''} {problem}")
 
 
 def train_language_model(

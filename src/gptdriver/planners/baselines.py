@@ -84,8 +84,8 @@ class ConstantAccelerationPlanner(Planner):
 
     Both come from a least-squares quadratic through the five history positions (t-2 s .. t), a
     Savitzky-Golay finite-difference stencil: exact for a constant acceleration, and on recorded
-    NGSIM driving 20 % closer to the human future than the 3-point backward difference, whose
-    second difference amplifies position noise. Reading the history rather than ``ego.velocity`` /
+    NGSIM driving closer to the human future than the 3-point backward difference, whose second
+    difference amplifies position noise. Reading the history rather than ``ego.velocity`` /
     ``ego.acceleration`` keeps the planner independent of how a source fills those. Once the
     velocity would turn against the current direction of travel the ego holds its position instead
     of driving backwards.

@@ -16,9 +16,9 @@ takes the best of them, so whatever the model's weights, the text parses.
 
 **Consistent numbers.** The model chooses a number's integer part before its decimals, and the
 embedded model's decimals barely depend on the integer it chose: they are a mixture over the
-integers it considered. Near an integer boundary this writes numbers the model never meant. With
-the true 8.98 it put 72 % on "9" and 26 % on "8", then wrote "97" after the "9": 9.97, a metre off,
-and the rest of the trajectory followed that first step. :meth:`TrajectoryGrammar.split_window`
+integers it considered. Near an integer boundary this writes numbers the model never meant: torn
+between "8" and "9" for a true 8.98, it may choose "9" and then write "97", 9.97, a metre off, and
+the rest of the trajectory follows that first step (a measured case: docs/models.md). :meth:`TrajectoryGrammar.split_window`
 reads such a split: when an adjacent alternative keeps real probability, the value the model
 believes in lies near the boundary between the two, so the rest of the number is kept to the half
 of the chosen bucket that touches it (9.00 to 9.49 here).

@@ -103,7 +103,7 @@ class TrainingConfig:
         on the train frames (5 folds by scene), from the baseline fitted on them all elsewhere; the
         fitted baseline is saved in the run. None: none.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
-        fast (CUDA with bf16, CPUs with AMX/AVX512-BF16: 1.7x the float32 tokens/s here).
+        fast (CUDA with bf16, CPUs with AMX or AVX512-BF16).
     number_loss_weight: the weight of the trajectory numbers' regression loss
         (:mod:`~gptdriver.planners.lm.number_loss`) added to the train loss; 0: cross entropy alone.
         The validation loss stays the cross entropy alone. Kept for runs at a larger scale (a GPU
@@ -174,9 +174,8 @@ class TrainingConfig:
 
     def _default_learning_rate(self) -> float:
         if self.is_embedded:
-            # Fine-tuning the shipped checkpoint on the default demo's data (700 steps, schedule run
-            # out): 1e-3 left it worse than it started (1.35 m avg L2 against 1.31), 3e-4 and 1e-4
-            # improved it (1.29 m both; 3e-4 collided less).
+            # Fine-tuning the shipped checkpoint, 1e-3 left it worse than it started and 3e-4
+            # improved it (docs/models.md, "Training").
             return FINE_TUNE_LEARNING_RATE if self.init_from is not None else 1e-3
         return 2e-4 if self.lora else 5e-5
 

@@ -19,7 +19,8 @@ embedded model's decimals barely depend on the integer it chose: they are a mixt
 integers it considered. Near an integer boundary this writes numbers the model never meant: torn
 between "8" and "9" for a true 8.98, it may choose "9" and then write "97", 9.97, a metre off, and
 the rest of the trajectory follows that first step (a measured case: docs/models.md).
-:meth:`TrajectoryGrammar.split_window` reads such a split: when an adjacent alternative keeps real probability, the value the model
+:meth:`TrajectoryGrammar.split_window` reads such a split: when an adjacent alternative keeps real
+probability, the value the model
 believes in lies near the boundary between the two, so the rest of the number is kept to the half
 of the chosen bucket that touches it (9.00 to 9.49 here).
 

@@ -20,9 +20,8 @@ integers it considered. Near an integer boundary this writes numbers the model n
 between "8" and "9" for a true 8.98, it may choose "9" and then write "97", 9.97, a metre off, and
 the rest of the trajectory follows that first step (a measured case: docs/models.md).
 :meth:`TrajectoryGrammar.split_window` reads such a split: when an adjacent alternative keeps real
-probability, the value the model
-believes in lies near the boundary between the two, so the rest of the number is kept to the half
-of the chosen bucket that touches it (9.00 to 9.49 here).
+probability, the value the model believes in lies near the boundary between the two, so the rest
+of the number is kept to the half of the chosen bucket that touches it (9.00 to 9.49 here).
 
 **Median numbers.** Greedy decoding takes the most likely token at each choice, the mode of the
 model's belief. The planner is scored on distance, and what minimises the expected distance to a

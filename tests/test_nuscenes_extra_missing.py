@@ -22,4 +22,5 @@ def test_missing_devkit_is_a_clear_error(tmp_path, capsys):
 
 def test_the_cli_loads_without_the_devkit(capsys):
     assert main(["import", "nuscenes", "--help"]) == 0
-    assert "--cache-out" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "--cache-out" in out and "--maps" in out

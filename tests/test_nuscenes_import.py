@@ -76,7 +76,7 @@ class _Tables:
             (root / VERSION / f"{name}.json").write_text(json.dumps(records))
 
 
-def _scene(db: _Tables, name: str, log: str, sensor: str, ego_states, objects) -> list[str]:
+def add_scene(db: _Tables, name: str, log: str, sensor: str, ego_states, objects) -> list[str]:
     """A scene of len(ego_states) samples 0.5 s apart. ego_states: (x, y, yaw) of the ego pose.
 
     objects: (instance token, category token, size wlh, {sample index: (x, y, z, yaw)}).
@@ -174,10 +174,11 @@ def _can_messages(root: Path, scene: str) -> None:
     (can / f"{scene}_steeranglefeedback.json").write_text(json.dumps(steer))
 
 
-def write_database(root: Path, with_can: bool = True) -> Path:
+def write_database(root: Path, with_can: bool = True, more_scenes=None) -> Path:
     """Scene A (scene-0061, mini_train): the ego drives north at 10 m/s, a car 10 m ahead keeps pace
     for 8 samples and a pedestrian stands 3 m right of the road. Scene B (scene-0103, mini_val):
-    the ego turns left on a 50 m circle; a traffic cone is annotated once."""
+    the ego turns left on a 50 m circle; a traffic cone is annotated once. ``more_scenes(db)`` may
+    add scenes (logs log-a and log-b, LiDAR calibrations cs-a and cs-b are there to use)."""
     db = _Tables()
     for token, name in (
         ("cat-car", "vehicle.car"),
@@ -210,7 +211,7 @@ def write_database(root: Path, with_can: bool = True) -> Path:
     north = [(100.0, 200.0 + 5.0 * k, math.pi / 2) for k in range(10)]
     car = {k: (100.0, 210.0 + 5.0 * k, 0.9, math.pi / 2) for k in range(8)}
     pedestrian = {k: (103.0, 220.0, 1.0, 0.0) for k in range(10)}
-    _scene(
+    add_scene(
         db,
         "scene-0061",
         "log-a",
@@ -219,7 +220,7 @@ def write_database(root: Path, with_can: bool = True) -> Path:
         [("inst-car", "cat-car", (1.9, 4.5, 1.6), car), ("inst-ped", "cat-ped", (0.6, 0.7, 1.8), pedestrian)],
     )
     turn = [_circle_pose(0.5 * k) for k in range(8)]
-    _scene(
+    add_scene(
         db,
         "scene-0103",
         "log-b",
@@ -227,6 +228,8 @@ def write_database(root: Path, with_can: bool = True) -> Path:
         turn,
         [("inst-cone", "cat-cone", (0.4, 0.4, 0.8), {0: (20.0, -45.0, 0.4, 0.0)})],
     )
+    if more_scenes is not None:
+        more_scenes(db)
     db.write(root)
     (root / "maps").mkdir()
     (root / "maps" / "tiny.png").write_bytes(b"")  # the devkit checks it exists and reads it only for map masks

@@ -98,6 +98,12 @@ def import_nuscenes(
     can_bus: Path | None = typer.Option(
         None, "--can-bus", help="Folder holding the CAN bus expansion's can_bus/ (default: --dataroot); optional."
     ),
+    maps: bool = typer.Option(
+        False,
+        "--maps",
+        help="Give every frame its road map (lanes within 100 m and the route) from the map expansion, "
+        "--dataroot/maps/expansion/LOCATION.json; required there when set.",
+    ),
     prediction: str = typer.Option(
         "noisy-gt",
         "--prediction",
@@ -115,10 +121,11 @@ def import_nuscenes(
     """nuScenes key frames as frames, in the current LIDAR_TOP frame (x right, y forward), as VAD converts them.
 
     Every sample of the official split scenes becomes a frame (train/val; mini_train/mini_val for
-    v1.0-mini); frames near a scene's end have a partly masked future. Needs the [nuscenes] extra:
-    pip install 'gptdriver[nuscenes]' (nuscenes-devkit pins numpy<2).
+    v1.0-mini); frames near a scene's end have a partly masked future. With --maps each frame also
+    gets the lanes near the ego and the route its command takes (docs/maps.md). Needs the [nuscenes]
+    extra: pip install 'gptdriver[nuscenes]' (nuscenes-devkit pins numpy<2).
 
-    Example: gptdriver import nuscenes --dataroot data/nuscenes --version v1.0-mini --out runs/nuscenes-mini
+    Example: gptdriver import nuscenes --dataroot data/nuscenes --version v1.0-mini --maps --out runs/nuscenes-mini
     """
     from gptdriver.sources.nuscenes import NuScenesImportConfig, import_nuscenes
 
@@ -126,6 +133,7 @@ def import_nuscenes(
         dataroot=dataroot,
         version=version,
         can_bus_root=can_bus,
+        maps=maps,
         prediction=prediction,
         prediction_noise=prediction_noise,
         prediction_miss_rate=prediction_miss_rate,
@@ -141,7 +149,9 @@ def import_nuscenes(
     console.print(
         f"wrote {stats['frames']} frames of {stats['scenes']} scenes to {out} "
         f"({stats['frames_with_full_future']} with all 6 future steps, "
-        f"{stats['frames_with_can_bus']} with CAN bus data); "
+        f"{stats['frames_with_can_bus']} with CAN bus data"
+        + (f", {stats['frames_with_map']} with a map" if maps else "")
+        + "); "
         f"objects per frame: mean {stats['objects_per_frame']['mean']}; {stats['seconds']} s",
         highlight=False,
         markup=False,

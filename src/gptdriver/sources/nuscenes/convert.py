@@ -14,6 +14,10 @@ ego frame, and the ego's reference point is the LiDAR itself (VAD tracks the LiD
 * Ego state: velocity from the LiDAR displacement over the last sample interval, yaw rate from
   the ego pose's yaw; acceleration, CAN speed and curvature from the CAN bus where it is present
   (acceleration (0, 0) and None otherwise); size 4.084 x 1.85 m.
+* Map (with ``import nuscenes --maps``): cut from the scene's lane graph (:mod:`.lanes`) at the
+  LiDAR's global position and forward heading; the current lane found by geometry
+  (:func:`~gptdriver.frames.lane_graph.current_lane`) and the route continued through the outgoing
+  lanes that agree with the command. None without ``--maps``.
 
 The devkit is passed in (a ``nuscenes.nuscenes.NuScenes``); this module imports no devkit code.
 """
@@ -26,6 +30,7 @@ import numpy as np
 
 from gptdriver.frames.categories import is_known
 from gptdriver.frames.geometry import command_from_future, wrap_angle
+from gptdriver.frames.lane_graph import LaneGraph, current_lane, road_map_at
 from gptdriver.frames.object_prediction import PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
@@ -73,6 +78,11 @@ class SensorPose:
     rotation: np.ndarray
     ego_yaw: float
     time: float
+
+    @property
+    def heading(self) -> float:
+        """Global heading (CCW from +x) of the LiDAR's y axis: the ego frame's forward."""
+        return float(np.arctan2(self.rotation[1, 1], self.rotation[0, 1]))
 
     def to_local(self, points) -> np.ndarray:
         """Global points (..., 3) in this LiDAR frame."""
@@ -168,8 +178,10 @@ def sample_to_frame(
     can: CanState | None,
     prediction: PredictionModel,
     rng: np.random.Generator,
+    lane_graph: LaneGraph | None = None,
 ) -> Frame:
-    """The Frame of one sample (see the module docstring); ``can`` is the CAN bus state at the sample."""
+    """The Frame of one sample (see the module docstring); ``can`` is the CAN bus state at the sample,
+    ``lane_graph`` the scene's lanes (no map without it)."""
     sample = nusc.get("sample", sample_token)
     pose = sensor_pose(nusc, sample)
     past_poses = [sensor_pose(nusc, s) for s in _walk(nusc, sample, "prev", HISTORY_STEPS)]
@@ -198,6 +210,12 @@ def sample_to_frame(
     predicted, predicted_mask = prediction.predict(
         tracks["boxes"][:, :2], tracks["velocities"], tracks["future"], tracks["future_mask"], rng
     )
+    command = command_from_future(future, future_mask)
+    road_map = None
+    if lane_graph is not None:
+        position, heading = pose.origin[:2], pose.heading
+        lane = current_lane(lane_graph, position, heading)
+        road_map = road_map_at(lane_graph, position, heading, lane, command)
     observation = Observation(
         token=sample_token,
         scene_id=scene_name,
@@ -221,7 +239,8 @@ def sample_to_frame(
             predicted_future=predicted,
             predicted_mask=predicted_mask,
         ),
-        command=command_from_future(future, future_mask),
+        command=command,
+        road_map=road_map,
     )
     truth = GroundTruth(
         future=future,

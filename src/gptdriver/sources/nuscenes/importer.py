@@ -3,7 +3,8 @@
 Needs the ``[nuscenes]`` extra (nuscenes-devkit, which pins numpy<2), imported only when used.
 Scenes keep the official split (``create_splits_scenes``): train/val for v1.0-trainval,
 mini_train/mini_val for v1.0-mini (named train and val here). ``--cache-out`` also writes
-GPT-Driver's ``cached_nuscenes_info.pkl`` and ``split.json`` for the same frames.
+GPT-Driver's ``cached_nuscenes_info.pkl`` and ``split.json`` for the same frames. ``--maps`` gives
+every frame its road map from the map expansion (``maps/expansion/<location>.json``, :mod:`.lanes`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from gptdriver.frames.types import Frame
 from gptdriver.io import write_bytes_atomically, write_json_atomically
 from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
 from gptdriver.sources.nuscenes.can_bus import CanBus
-from gptdriver.sources.nuscenes.convert import LIDAR, SOURCE, sample_to_frame
+from gptdriver.sources.nuscenes.convert import LIDAR, SOURCE, sample_to_frame, sensor_pose
+from gptdriver.sources.nuscenes.lanes import expansion_path, open_map, scene_lane_graph
 from gptdriver.sources.seeding import frame_rng
 
 # Version -> (our split name, the devkit's split name) pairs.
@@ -36,6 +38,7 @@ VERSION_SPLITS = {
 CACHE_FILE = "cached_nuscenes_info.pkl"
 CACHE_SPLIT_FILE = "split.json"
 INSTALL_HINT = "pip install 'gptdriver[nuscenes]' (it pins numpy<2: best in its own virtual environment)"
+NO_MAP = "none: imported without --maps (the nuScenes map expansion)"
 
 
 @dataclass(frozen=True)
@@ -43,12 +46,14 @@ class NuScenesImportConfig:
     """dataroot: the nuScenes folder (holding ``VERSION/`` and ``maps/``); version: e.g. v1.0-mini.
 
     can_bus_root: the folder holding the CAN bus expansion's ``can_bus/`` (default: dataroot);
-    without it, frames have no CAN fields.
+    without it, frames have no CAN fields. maps: give every frame its road map from the map
+    expansion in ``dataroot/maps/expansion/`` (required there when set).
     """
 
     dataroot: Path
     version: str = "v1.0-mini"
     can_bus_root: Path | None = None
+    maps: bool = False
     prediction: str = "noisy-gt"
     prediction_noise: float = 0.3
     prediction_miss_rate: float = 0.05
@@ -104,6 +109,16 @@ def _scene_samples(nusc, scene: dict) -> list[str]:
     return tokens
 
 
+def _scene_location(nusc, scene: dict) -> str:
+    return nusc.get("log", scene["log_token"])["location"]
+
+
+def open_maps(nusc, dataroot: Path, scenes: list[dict]) -> dict:
+    """The devkit's NuScenesMap of every location the scenes were driven in; any missing is a GptDriverError."""
+    locations = sorted({_scene_location(nusc, scene) for scene in scenes})
+    return {location: open_map(dataroot, location) for location in locations}
+
+
 def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -> NuScenesImport:
     """Frames of every sample in the version's official splits."""
     _, create_splits_scenes = _devkit()  # first: without the devkit nothing else matters
@@ -122,6 +137,7 @@ def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -
 
     can_root = Path(config.can_bus_root or config.dataroot)
     can = CanBus(can_root) if CanBus.available(can_root) else None
+    maps = open_maps(nusc, Path(config.dataroot), scenes) if config.maps else {}
     model = make_prediction_model(config.prediction, config.prediction_noise, config.prediction_miss_rate)
     frames: list[Frame] = []
     with Progress(
@@ -134,12 +150,21 @@ def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -
     ) as bar:
         task = bar.add_task("samples", total=sum(s["nbr_samples"] for s in scenes))
         for scene in scenes:
-            for token in _scene_samples(nusc, scene):
-                sample = nusc.get("sample", token)
+            samples = [nusc.get("sample", token) for token in _scene_samples(nusc, scene)]
+            for sample in samples:
                 if LIDAR not in sample["data"]:
-                    raise GptDriverError(f"{config.dataroot}/{config.version}: sample {token} has no {LIDAR} data")
+                    raise GptDriverError(
+                        f"{config.dataroot}/{config.version}: sample {sample['token']} has no {LIDAR} data"
+                    )
+            graph = None
+            if maps:
+                # The static map round all of the scene's poses, queried once; each frame sees its own 100 m.
+                positions = np.array([sensor_pose(nusc, sample).origin[:2] for sample in samples])
+                graph = scene_lane_graph(maps[_scene_location(nusc, scene)], positions)
+            for sample in samples:
                 state = can.state(scene["name"], sample["timestamp"]) if can else None
-                frames.append(sample_to_frame(nusc, token, scene["name"], state, model, frame_rng(config.seed, token)))
+                rng = frame_rng(config.seed, sample["token"])
+                frames.append(sample_to_frame(nusc, sample["token"], scene["name"], state, model, rng, graph))
                 bar.update(task, advance=1)
 
     splits = {
@@ -155,6 +180,8 @@ def load_nuscenes_frames(config: NuScenesImportConfig, progress: bool = False) -
         "frames_with_full_future": int(sum(f.truth.future_mask.all() for f in frames)),
         "frames_with_can_bus": int(sum(f.ego.can_speed is not None for f in frames)),
         "can_bus": str(can_root / "can_bus") if can else None,
+        "maps": {location: str(expansion_path(config.dataroot, location)) for location in maps} or None,
+        "frames_with_map": int(sum(f.observation.road_map is not None for f in frames)),
         "objects_per_frame": {"mean": round(float(objects.mean()), 2), "max": int(objects.max())},
         "seconds": round(time.perf_counter() - started, 1),
     }
@@ -197,7 +224,7 @@ def import_nuscenes(
         seed=config.seed,
         splits=result.splits,
         overwrite=overwrite,
-        extra={"import": result.stats},
+        extra={"import": result.stats, **({} if config.maps else {"map": NO_MAP})},
     )
     if cache_out is not None:
         write_gptdriver_cache(cache_out, result.frames, result.splits)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 
 pytestmark = pytest.mark.nuscenes
 pytest.importorskip("nuscenes", reason="needs the [nuscenes] extra: run bash .ci/nuscenes-tests")
@@ -218,6 +219,12 @@ def test_the_route_follows_the_command(frames):
     # 3 m into the junction the ego is on the left connector, not on the straight one 0.45 m away.
     inside = by_token["scene-0553-s4"]
     assert inside.observation.road_map.route[:2] == ("conn-left", "lane-west")
+    # Turned 0.3 rad left, the ego sits on the connector's centreline, which runs straight ahead (+y).
+    arc = shapely.LineString(inside.observation.road_map.lane("conn-left").centreline)
+    assert arc.distance(shapely.Point(0, 0)) < 0.06
+    along = arc.project(shapely.Point(0, 0))
+    dx, dy = np.subtract(arc.interpolate(along + 0.5).coords[0], arc.interpolate(along - 0.5).coords[0])
+    assert abs(math.atan2(dx, dy)) < math.radians(3)
     # The map holds only the static road and the command: the two scenes start at the same pose and
     # differ in their futures (the command), and their lanes are the same; only the route differs.
     for one, other in zip(left.observation.road_map.lanes, right.observation.road_map.lanes, strict=True):

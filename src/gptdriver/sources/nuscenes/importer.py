@@ -26,7 +26,7 @@ from gptdriver.io import write_bytes_atomically, write_json_atomically
 from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
 from gptdriver.sources.nuscenes.can_bus import CanBus
 from gptdriver.sources.nuscenes.convert import LIDAR, SOURCE, sample_to_frame, sensor_pose
-from gptdriver.sources.nuscenes.lanes import expansion_path, open_map, scene_lane_graph
+from gptdriver.sources.nuscenes.lanes import expansion_path, open_map, require_expansion, scene_lane_graph
 from gptdriver.sources.seeding import frame_rng
 
 # Version -> (our split name, the devkit's split name) pairs.
@@ -116,6 +116,8 @@ def _scene_location(nusc, scene: dict) -> str:
 def open_maps(nusc, dataroot: Path, scenes: list[dict]) -> dict:
     """The devkit's NuScenesMap of every location the scenes were driven in; any missing is a GptDriverError."""
     locations = sorted({_scene_location(nusc, scene) for scene in scenes})
+    for location in locations:  # every file checked before the first (large) one is read
+        require_expansion(dataroot, location)
     return {location: open_map(dataroot, location) for location in locations}
 
 

@@ -47,6 +47,16 @@ def expansion_path(dataroot: str | Path, location: str) -> Path:
     return Path(dataroot) / "maps" / "expansion" / f"{location}.json"
 
 
+def require_expansion(dataroot: str | Path, location: str) -> Path:
+    """The map expansion file of ``location``; a GptDriverError naming the path where it is missing."""
+    path = expansion_path(dataroot, location)
+    if not path.is_file():
+        raise GptDriverError(
+            f"{path}: no such file; --maps needs the map expansion of {location}: {MAP_EXPANSION_HINT}"
+        )
+    return path
+
+
 def _map_class():
     """The devkit's ``NuScenesMap``.
 
@@ -68,11 +78,7 @@ def _map_class():
 def open_map(dataroot: str | Path, location: str):
     """The devkit's ``NuScenesMap`` of ``location``; a missing or unreadable file is a GptDriverError."""
     map_class = _map_class()
-    path = expansion_path(dataroot, location)
-    if not path.is_file():
-        raise GptDriverError(
-            f"{path}: no such file; --maps needs the map expansion of {location}: {MAP_EXPANSION_HINT}"
-        )
+    path = require_expansion(dataroot, location)
     try:
         return map_class(dataroot=str(dataroot), map_name=location)
     # The devkit raises a bare Exception for an outdated map version and KeyError for a missing table.

@@ -123,7 +123,7 @@ def import_nuscenes(
     Every sample of the official split scenes becomes a frame (train/val; mini_train/mini_val for
     v1.0-mini); frames near a scene's end have a partly masked future. With --maps each frame also
     gets the lanes near the ego and the route its command takes (docs/maps.md). Needs the [nuscenes]
-    extra: pip install 'gptdriver[nuscenes]' (nuscenes-devkit pins numpy<2).
+    extra: pip install 'gptdriver[nuscenes]' (nuscenes-devkit pins old dependencies: best in its own environment).
 
     Example: gptdriver import nuscenes --dataroot data/nuscenes --version v1.0-mini --maps --out runs/nuscenes-mini
     """

@@ -1,6 +1,7 @@
 """``gptdriver import nuscenes``: every key frame of the official nuScenes splits as a Frame.
 
-Needs the ``[nuscenes]`` extra (nuscenes-devkit, which pins old versions of numpy or shapely by release), imported only when used.
+Needs the ``[nuscenes]`` extra (nuscenes-devkit, which pins old versions of numpy or shapely by
+release), imported only when used.
 Scenes keep the official split (``create_splits_scenes``): train/val for v1.0-trainval,
 mini_train/mini_val for v1.0-mini (named train and val here). ``--cache-out`` also writes
 GPT-Driver's ``cached_nuscenes_info.pkl`` and ``split.json`` for the same frames. ``--maps`` gives

@@ -12,10 +12,21 @@ from gptdriver.language.chat import build_chat
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.embedded import EmbeddedModelConfig
+from gptdriver.planners.lm.training import TrainingConfig
 from gptdriver.testing import make_frame
 
 TINY_MODEL = EmbeddedModelConfig(hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64, max_positions=1024)
 TINY_WORD_VOCAB = 320
+# A training run of the tiny model that takes seconds: 4 steps, trajectory only, 2 frames planned per evaluation.
+TINY_TRAINING = TrainingConfig(
+    max_steps=4,
+    batch_size=4,
+    evaluations=2,
+    eval_frames=2,
+    reasoning=False,
+    embedded=TINY_MODEL,
+    word_vocab_size=TINY_WORD_VOCAB,
+)
 TIMES = 0.5 * np.arange(1, 7)
 
 

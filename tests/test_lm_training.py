@@ -30,19 +30,11 @@ from gptdriver.planners.lm.training import (
     train_language_model,
 )
 from gptdriver.planners.spec import load_language_planner
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
+from lm_support import TINY_MODEL, TINY_TRAINING, TINY_WORD_VOCAB, corpus, varied_frames, write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
-TINY = TrainingConfig(
-    max_steps=4,
-    batch_size=4,
-    evaluations=2,
-    eval_frames=2,
-    reasoning=False,
-    embedded=TINY_MODEL,
-    word_vocab_size=TINY_WORD_VOCAB,
-)
+TINY = TINY_TRAINING
 
 
 @pytest.fixture(scope="module")

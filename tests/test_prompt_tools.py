@@ -14,13 +14,13 @@ from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.chat import chat_prompt
 from gptdriver.language.prompts import MISSION_GOAL_SECTION, PROPOSAL_SECTION, PromptConfig, PromptEncoder
-from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+from gptdriver.planners.lm.training import train_language_model
 from gptdriver.planners.memory import MEMORY_INDEX_FILE
 from gptdriver.planners.prompt_tools import PROPOSAL_DIR, PromptTools
 from gptdriver.planners.registry import load_planner
 from gptdriver.planners.spec import load_language_planner
 from gptdriver.testing import make_frame
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, write_varied_dataset
+from lm_support import TINY_TRAINING, write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -79,17 +79,7 @@ def test_a_proposal_that_learns_nothing_or_does_not_exist_is_refused(data, name,
 
 @pytest.mark.slow  # trains
 def test_a_run_trained_with_its_tools_plans_with_them_and_memory_data_rebuilds_the_memory(data, tmp_path):
-    config = TrainingConfig(
-        max_steps=2,
-        batch_size=4,
-        evaluations=1,
-        eval_frames=2,
-        reasoning=False,
-        embedded=TINY_MODEL,
-        word_vocab_size=TINY_WORD_VOCAB,
-        memory_k=1,
-        proposal="ego-mlp",
-    )
+    config = replace(TINY_TRAINING, max_steps=2, evaluations=1, memory_k=1, proposal="ego-mlp")
     run = train_language_model(data, tmp_path / "run", config).run_dir
     assert (run / MEMORY_INDEX_FILE).exists() and (run / PROPOSAL_DIR / "config.json").exists()
     planner = load_language_planner(run)

@@ -33,8 +33,8 @@ TRAIN_OWN = {"data", "out", "resume", "from_scratch", "size", "threads"}
 TRAIN_NOT_EXPOSED = {"lora_rank", "word_vocab_size", "eval_frames", "evaluations"}  # library knobs, tests only
 TRAIN_CONVERTED = {"embedded": "size"}  # the field holds the size's EmbeddedModelConfig, --size names it
 SERVE_OWN = {"model", "port", "host", "max_batch", "batch_wait_ms", "faults", "api_key"}
-# What the server decodes with beyond sampling is the library's default: serving answers as plan does.
-SERVE_DECODING = {"samples", "temperature", "seed"}
+# What the server decodes with beyond sampling and reflection is the library's default: serving answers as plan does.
+SERVE_DECODING = {"samples", "temperature", "seed", "reflection"}
 PROMPT_COMMANDS = {
     "export": {"data", "fmt", "out", "split", "fraction", "seed", "no_reasoning", "price_per_million", "overwrite"},
     "prompt": {"data", "index", "token", "split", "no_reasoning"},
@@ -113,6 +113,7 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
         "--mode-numbers",
     ]
     greedy += ["--greedy-meta-action", "--seed", "5", "--dtype", "float32", "--threads", "1", "--temperature", "0.9"]
+    greedy += ["--no-reflection"]
     assert main(common + greedy) == 0
     assert main(common + ["--samples", "2", "--sample-reasoning"]) == 0
     expected = [
@@ -127,8 +128,9 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
             dtype="float32",
             threads=1,
             temperature=0.9,
+            reflection=False,
         ),
-        dict(samples=2, sample_reasoning=True),
+        dict(samples=2, sample_reasoning=True, reflection=True),
     ]
     for decoding, values in zip(seen, expected, strict=True):
         assert {name: getattr(decoding, name) for name in values} == values
@@ -182,3 +184,26 @@ def test_every_train_option_reaches_its_training_field(data, tmp_path, monkeypat
         name for config in seen for name in names_of(TrainingConfig) if getattr(config, name) != getattr(default, name)
     }
     assert changed == names_of(TrainingConfig) - TRAIN_NOT_EXPOSED
+
+
+def test_reflection_reaches_the_closed_loop_and_the_server(tmp_path, monkeypatch):
+    from gptdriver.closedloop import runner
+    from gptdriver.serving import runs
+
+    seen = []
+
+    def capture_run(settings, episodes, out, **options):
+        seen.append(settings.decoding().reflection)
+        raise typer.Exit(0)
+
+    def capture_app(spec, **options):
+        seen.append(options["decoding"].reflection)
+        raise typer.Exit(0)
+
+    monkeypatch.setattr(runner, "run_closed_loop", capture_run)
+    monkeypatch.setattr(runs, "app_for_run", capture_app)
+    loop = ["closed-loop", "--planner", "embedded", "--env", "highway", "--out", str(tmp_path / "cl")]
+    assert main(loop) == 0 and main([*loop, "--no-reflection"]) == 0
+    serve = ["serve", "--model", "embedded", "--port", "0"]
+    assert main(serve) == 0 and main([*serve, "--no-reflection"]) == 0
+    assert seen == [True, False, True, False]

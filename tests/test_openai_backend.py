@@ -350,3 +350,50 @@ def test_a_short_key_is_redacted_only_where_it_stands_alone():
         redact("Bearer%20sk-abcdefgh1234 and sk-abcdefgh1234", "sk-abcdefgh1234")
         == "Bearer%20[redacted] and [redacted]"
     )
+
+
+def test_a_colliding_answer_gets_a_second_turn_naming_the_object_and_the_time():
+    """Self-reflection over the API: the first answer drives through a car parked 15 m ahead; the
+    follow-up request carries the conversation and names the car and the time, and its answer is used."""
+    import numpy as np
+
+    from gptdriver.language import formatting
+
+    straight = np.column_stack([np.zeros(6), 5.0 * np.arange(1, 7)])
+    left = np.column_stack([[-0.5, -1.5, -3.0, -3.5, -3.5, -3.5], 5.0 * np.arange(1, 7)])
+    requests = []
+    chat = FastAPI()
+
+    @chat.post("/v1/chat/completions")
+    async def complete(request: Request) -> JSONResponse:
+        body = await request.json()
+        requests.append(body["messages"])
+        trajectory = left if len(body["messages"]) > 2 else straight
+        text = "Meta Action: MOVE FORWARD\nTrajectory:\n" + formatting.point_list(trajectory)
+        return JSONResponse(
+            {
+                "id": "x",
+                "object": "chat.completion",
+                "created": 0,
+                "model": "fake-model",
+                "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+                "usage": {"prompt_tokens": 50 * len(body["messages"]), "completion_tokens": 30, "total_tokens": 0},
+            }
+        )
+
+    parked = {"xy": (0.0, 15.0), "predicted": np.tile([0.0, 15.0], (6, 1))}
+    frames = [make_frame(token="hit", speed=10.0, objects=[parked]), make_frame(token="clear", speed=10.0)]
+    with ServerThread(chat) as server:
+        planner = LanguageModelPlanner(backend(server))
+        plans = planner.plan([frame.observation for frame in frames])
+    assert planner.second_turn and len(requests) == 3  # two first turns, one second
+    (second,) = [messages for messages in requests if len(messages) > 2]
+    assert [m["role"] for m in second] == ["system", "user", "assistant", "user"]
+    assert second[2]["content"].endswith(formatting.point_list(straight))
+    question = second[3]["content"]
+    assert "car now at (0.00,15.00)" in question and "at 1.5 s" in question
+    hit, clear = plans
+    np.testing.assert_allclose(hit.trajectory, left)
+    assert hit.reflection.replaced_by == "second turn" and hit.reflection.time_s == 1.5
+    assert (hit.prompt_tokens, hit.completion_tokens) == (100 + 200, 60)  # both turns are paid for
+    assert clear.reflection is None and np.allclose(clear.trajectory, straight)

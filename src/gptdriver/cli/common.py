@@ -114,3 +114,11 @@ TEMPERATURE = typer.Option(
     "--temperature",
     help="Sampling temperature for --samples (0.6 scored best of those measured).",
 )
+REFLECTION = typer.Option(
+    DecodingConfig.reflection,
+    "--reflection/--no-reflection",
+    help="Language models: check each answer against the objects' predicted futures (the evaluation's box "
+    "geometry); where it collides, chat models (openai:, hf:) are asked again naming the object and the time, and "
+    "the plan takes the collision-free candidate nearest the answer (other meta actions, samples, constant "
+    "velocity, the path braked). Each such frame's record says what happened.",
+)

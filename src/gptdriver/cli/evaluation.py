@@ -66,6 +66,12 @@ def evaluate(
         say(f"note: {result.excluded_incomplete_future} frames without a complete human future were excluded")
     if result.meta_action_note:
         say(f"note: {result.meta_action_note}")
+    if result.reflection_fired:
+        say(
+            f"self-reflection fired on {result.reflection_fired} of {result.frames} frames "
+            f"({result.reflection_fired / result.frames:.1%}) and changed the plan on {result.reflection_changed} "
+            f"({result.reflection_changed / result.frames:.1%})"
+        )
     if out is not None:
         write_json(out, {"split": split, "sample": sample, "predictions": str(pred), **result.to_dict()})
         say(f"wrote {out}")

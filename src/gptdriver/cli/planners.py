@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from gptdriver.cli.common import SAMPLES, TEMPERATURE, config_from, console, err_console
+from gptdriver.cli.common import REFLECTION, SAMPLES, TEMPERATURE, config_from, console, err_console
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.decoding import DecodingConfig
 
@@ -158,6 +158,7 @@ def plan(
         "small models such as the embedded one, whose operations are too small to split; "
         "torch's choice for larger ones).",
     ),
+    reflection: bool = REFLECTION,
     workers: int | None = typer.Option(
         None,
         "--workers",
@@ -195,7 +196,8 @@ def plan(
     sampled K times from the same cache; the answer keeps their median (K times the trajectory's
     decoding cost; on the shipped checkpoint it scores as greedy does). Each frame's record holds
     the trajectory (null and the reason when the answer did not parse), the text, token counts and
-    latency.
+    latency. Self-reflection (on; --no-reflection) re-plans answers that collide with an object's
+    predicted future; the summary counts how often it fired and changed the plan.
 
     Example: gptdriver plan --model runs/lm --data runs/highway --split val --out runs/lm-val.jsonl
     """

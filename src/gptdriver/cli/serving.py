@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from gptdriver.cli.common import SAMPLES, TEMPERATURE, config_from, console, err_console, warn
+from gptdriver.cli.common import REFLECTION, SAMPLES, TEMPERATURE, config_from, console, err_console, warn
 from gptdriver.planners.lm.decoding import DecodingConfig
 
 
@@ -33,6 +33,7 @@ def serve(
     seed: int = typer.Option(
         DecodingConfig.seed, "--seed", help="Seed of the sampled trajectories (with each prompt, so answers repeat)."
     ),
+    reflection: bool = REFLECTION,
     api_key: str | None = typer.Option(
         None,
         "--api-key",
@@ -130,6 +131,7 @@ def closed_loop(
         help="Where a plan stays in the route's lane, track the lane's centreline at the plan's progress "
         "instead of the plan's own path (docs/closed-loop.md). Off: the plan as it is.",
     ),
+    reflection: bool = REFLECTION,
     samples: int = SAMPLES,
     temperature: float = TEMPERATURE,
 ) -> None:
@@ -150,6 +152,7 @@ def closed_loop(
         seed=seed,
         samples=samples,
         temperature=temperature,
+        reflection=reflection,
         episode=episode_config(
             env,
             preset=preset,

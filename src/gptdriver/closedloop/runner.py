@@ -131,14 +131,22 @@ class ClosedLoopConfig:
     seed: int = 0
     samples: int = 1  # a language model plans with the median of this many sampled trajectories
     temperature: float = DecodingConfig.temperature
+    reflection: bool = DecodingConfig.reflection  # a language model re-plans answers through predicted objects
 
     def decoding(self) -> DecodingConfig:
         """How a language model decodes here: one frame at a time, its samples seeded with the run's seed."""
-        return DecodingConfig(batch_size=1, samples=self.samples, temperature=self.temperature, seed=self.seed)
+        return DecodingConfig(
+            batch_size=1, samples=self.samples, temperature=self.temperature, seed=self.seed, reflection=self.reflection
+        )
 
     def to_json(self) -> dict:
         # Greedy decoding records nothing, so a run made before sampling existed still resumes.
         decoding = {"samples": self.samples, "temperature": self.temperature} if self.samples > 1 else {}
+        # Reflection is recorded where it is on and the planner is a language model (it changes nothing
+        # else): a run made before it existed planned without it, and resumes with --no-reflection.
+        if self.reflection and self.planner != IDM_PLANNER:
+            if parse_model_spec(self.planner, PLANNER_KINDS).is_language_model:
+                decoding["reflection"] = True
         return {"planner": self.planner, "seed": self.seed, **decoding, **self.episode.to_json()}
 
 

@@ -4,11 +4,14 @@ JSON lines (``.jsonl``), one record per frame token::
 
     {"token": "...", "trajectory": [[x, y], ... 6 rows] | null, "failure": "why" | null,
      "text": ..., "meta_action": ..., "notable_objects": [...],
-     "prompt_tokens": ..., "completion_tokens": ..., "latency_s": ...}
+     "prompt_tokens": ..., "completion_tokens": ..., "latency_s": ...,
+     "reflection": {"object_index": i, "category": "car", "position": [x, y], "time_s": 1.5,
+                    "replaced_by": "braking 4 m/s^2" | null, "first_answer": ...}}
 
 Trajectories are in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. The fields after
-``failure`` are optional. A failed frame keeps its record with ``"trajectory": null`` and the reason,
-so evaluation counts it instead of losing it.
+``failure`` are optional (``reflection`` only where self-reflection found the answer colliding with a
+predicted object; see :class:`~gptdriver.frames.plan.Reflection`). A failed frame keeps its record
+with ``"trajectory": null`` and the reason, so evaluation counts it instead of losing it.
 
 Writers append one line at a time and flush, so a killed writer leaves at most one torn final line.
 Reading reports such a line (a :class:`TornLineWarning`) and ignores it; appending first cuts it off,
@@ -32,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from gptdriver.errors import GptDriverError, GptDriverWarning
-from gptdriver.frames.plan import Plan
+from gptdriver.frames.plan import Plan, Reflection
 from gptdriver.frames.types import FUTURE_STEPS
 from gptdriver.io import load_pickle, write_bytes_atomically
 from gptdriver.safejson import COORDINATE_BOUND_M, Coordinate, FiniteNumber, JsonLimits, parse, read_bytes, validated
@@ -86,8 +89,22 @@ def plan_to_record(plan: Plan) -> dict:
         "prompt_tokens": plan.prompt_tokens,
         "completion_tokens": plan.completion_tokens,
         "latency_s": plan.latency_s,
+        "reflection": None if plan.reflection is None else _reflection_record(plan.reflection),
     }
     record.update({key: value for key, value in optional.items() if value is not None})
+    return record
+
+
+def _reflection_record(reflection: Reflection) -> dict:
+    record = {
+        "object_index": reflection.object_index,
+        "category": reflection.category,
+        "position": [float(reflection.position[0]), float(reflection.position[1])],
+        "time_s": float(reflection.time_s),
+        "replaced_by": reflection.replaced_by,
+    }
+    if reflection.first_answer is not None:
+        record["first_answer"] = reflection.first_answer
     return record
 
 
@@ -181,6 +198,19 @@ _Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 _Count = Annotated[int, Field(ge=0)]
 
 
+class ReflectionRecord(BaseModel):
+    """A plan's self-reflection, as read (see :class:`~gptdriver.frames.plan.Reflection`)."""
+
+    model_config = ConfigDict(strict=True, extra="ignore")
+
+    object_index: _Count
+    category: str
+    position: _Point
+    time_s: Annotated[FiniteNumber, Field(gt=0)]
+    replaced_by: str | None = None
+    first_answer: str | None = None
+
+
 class PredictionRecord(BaseModel):
     """One line of a predictions file, as read (fields gptdriver does not know are ignored)."""
 
@@ -195,6 +225,7 @@ class PredictionRecord(BaseModel):
     prompt_tokens: _Count | None = None
     completion_tokens: _Count | None = None
     latency_s: Annotated[FiniteNumber, Field(ge=0)] | None = None
+    reflection: ReflectionRecord | None = None  # files written before self-reflection have none
 
 
 def _record_to_plan(record, where: str) -> Plan:
@@ -220,6 +251,18 @@ def _record_to_plan(record, where: str) -> Plan:
         prompt_tokens=parsed.prompt_tokens,
         completion_tokens=parsed.completion_tokens,
         latency_s=parsed.latency_s,
+        reflection=None if parsed.reflection is None else _reflection(parsed.reflection),
+    )
+
+
+def _reflection(record: ReflectionRecord) -> Reflection:
+    return Reflection(
+        object_index=record.object_index,
+        category=record.category,
+        position=(float(record.position[0]), float(record.position[1])),
+        time_s=float(record.time_s),
+        replaced_by=record.replaced_by,
+        first_answer=record.first_answer,
     )
 
 

@@ -10,6 +10,9 @@
   frames only are reported beside them, with the invalid share and the reasons.
 * Collisions use the convention's object classes, the grid (cell-exact to VAD) or exact boxes, and
   exclude steps where the human trajectory itself collides (:mod:`.metrics`).
+* Self-reflection: the share of frames whose plan records that reflection fired (the answer
+  collided with a predicted object) and that it changed the plan (``reflection``); plans made
+  without reflection record nothing, so both are 0 for them.
 * ``snap_below_m``: the near-stop pitfall. A nearly stopped ego whose waypoints lie millimetres from
   the origin sits on a cell boundary, and 1 mm decides which cells its box covers, so it flickers in
   and out of collision. AD-MLP zeroes every coordinate below ~1e-2 m before scoring; pass
@@ -59,7 +62,8 @@ class EvaluationResult:
     evaluated frame with invalid ones filled by the fallback; ``valid_only`` covers valid frames.
     Per-frame arrays, in the order of ``tokens``: ``valid`` (F,), ``l2_steps`` (F, 6) metres,
     ``collision_steps`` (F, 6) plan collisions after the human-collision exclusion,
-    ``human_collision_steps`` (F, 6).
+    ``human_collision_steps`` (F, 6). reflection_fired, reflection_changed: evaluated frames whose
+    plan records that self-reflection fired, and that it changed the plan.
     """
 
     convention: Convention
@@ -78,6 +82,8 @@ class EvaluationResult:
     l2_steps: np.ndarray = field(repr=False)
     collision_steps: np.ndarray = field(repr=False)
     human_collision_steps: np.ndarray = field(repr=False)
+    reflection_fired: int = 0
+    reflection_changed: int = 0
 
     @property
     def frames(self) -> int:
@@ -125,6 +131,12 @@ class EvaluationResult:
             "unmatched_predictions": self.unmatched_predictions,
             "snap_below_m": self.snap_below_m,
             "human_collision_frames": int(self.human_collision_steps.any(axis=1).sum()),
+            "reflection": {
+                "fired": self.reflection_fired,
+                "changed": self.reflection_changed,
+                "fired_share": self.reflection_fired / self.frames if self.frames else 0.0,
+                "changed_share": self.reflection_changed / self.frames if self.frames else 0.0,
+            },
         }
 
 
@@ -160,6 +172,7 @@ def evaluate_plans(
     ).reshape(n, FUTURE_STEPS, 2)
     valid = np.zeros(n, dtype=bool)
     reasons: Counter[str] = Counter()
+    reflections = [plan.reflection for frame in evaluated if (plan := plans.get(frame.token)) is not None]
     for index, frame in enumerate(evaluated):
         plan = plans.get(frame.token)
         if plan is None:
@@ -217,4 +230,6 @@ def evaluate_plans(
         l2_steps=l2_steps,
         collision_steps=plan_hits,
         human_collision_steps=human_hits,
+        reflection_fired=sum(reflection is not None for reflection in reflections),
+        reflection_changed=sum(reflection is not None and reflection.changed for reflection in reflections),
     )

@@ -28,7 +28,7 @@ from enum import Enum
 
 import numpy as np
 
-from gptdriver.frames.categories import OccupancyClass
+from gptdriver.frames.categories import ROAD_USERS, VEHICLES, OccupancyClass
 from gptdriver.frames.types import FUTURE_STEPS
 
 HORIZONS_S = (1, 2, 3)
@@ -43,9 +43,7 @@ class Convention(str, Enum):
     @property
     def occupancy_classes(self) -> frozenset[OccupancyClass]:
         """The object classes this convention puts on the occupancy grid."""
-        if self is Convention.UNIAD:
-            return frozenset({OccupancyClass.VEHICLE})
-        return frozenset({OccupancyClass.VEHICLE, OccupancyClass.PEDESTRIAN})
+        return VEHICLES if self is Convention.UNIAD else ROAD_USERS
 
 
 def _per_frame_by_horizon(values: np.ndarray, convention: Convention, reduce_any: bool) -> np.ndarray:

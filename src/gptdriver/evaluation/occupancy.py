@@ -27,12 +27,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from gptdriver.frames.collision import EGO_FORWARD_OFFSET_M, EGO_LENGTH_M, EGO_WIDTH_M
+
 GRID_CELLS = 200
 GRID_RESOLUTION_M = 0.5
 GRID_HALF_EXTENT_M = 50.0
-EGO_LENGTH_M = 4.084
-EGO_WIDTH_M = 1.85
-EGO_FORWARD_OFFSET_M = 0.5  # the ego box centre lies ahead of the LiDAR origin
 
 _XY_SHIFT = 16  # OpenCV's fixed-point fraction bits in polygon filling
 _FRACTION = (1 << _XY_SHIFT) - 1

@@ -16,6 +16,12 @@ class OccupancyClass(str, Enum):
     STATIC = "static"
 
 
+# What collision checks count: UniAD's metric counts vehicles, ST-P3/VAD's vehicles and pedestrians
+# (road users); static objects never. The planner's self-reflection avoids road users.
+VEHICLES = frozenset({OccupancyClass.VEHICLE})
+ROAD_USERS = frozenset({OccupancyClass.VEHICLE, OccupancyClass.PEDESTRIAN})
+
+
 # Short names (the part after the last dot) -> occupancy class. The vehicle set follows UniAD's
 # planning metric: car, truck, construction vehicle, bus, trailer, motorcycle, bicycle.
 _SHORT_NAME_CLASS: dict[str, OccupancyClass] = {

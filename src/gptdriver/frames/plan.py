@@ -16,6 +16,31 @@ import numpy as np
 TRANSPORT_FAILURE = "backend_error"
 
 
+@dataclass(frozen=True)
+class Reflection:
+    """What the planner's self-reflection did to an answer that collided with a predicted object.
+
+    object_index: the object among the Observation's objects; category: its category.
+    position: (x, y) its predicted centre at the collision, ego frame metres.
+    time_s: the first colliding waypoint's time (0.5 .. 3 s).
+    replaced_by: what the plan follows instead (``second turn``, ``meta action ...``, ``sample K``,
+        ``braking 2 m/s^2``, ``constant velocity``, a candidate source's name); None when nothing
+        checked was collision-free and the answer was kept.
+    first_answer: the colliding answer's text, where a second turn replaced it.
+    """
+
+    object_index: int
+    category: str
+    position: tuple[float, float]
+    time_s: float
+    replaced_by: str | None = None
+    first_answer: str | None = None
+
+    @property
+    def changed(self) -> bool:
+        return self.replaced_by is not None
+
+
 @dataclass
 class Plan:
     """A planner's answer for one observation.
@@ -27,6 +52,8 @@ class Plan:
     meta_action, notable_objects: parsed reasoning, where the planner gives it.
     prompt_tokens, completion_tokens: token counts, where a model was called.
     latency_s: wall time spent on this frame (a batch's time shared equally by its frames).
+    reflection: what self-reflection did where the answer collided with a predicted object; None
+        where it was off, the answer failed, or the answer was collision-free.
     """
 
     token: str
@@ -38,6 +65,7 @@ class Plan:
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
     latency_s: float | None = None
+    reflection: Reflection | None = None
 
     @property
     def valid(self) -> bool:

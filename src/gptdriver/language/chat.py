@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from gptdriver.frames.types import Frame, Observation
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.language.reasoning import ReasoningConfig, assistant_message
@@ -32,6 +34,12 @@ class ChatPrompt:
             messages += [{"role": "user", "content": user}, {"role": "assistant", "content": assistant}]
         return messages + [{"role": "user", "content": self.user}]
 
+    def followed_up(self, answer: str, question: str) -> ChatPrompt:
+        """The conversation continued: this prompt, the model's ``answer`` and a new user ``question``
+        (a second turn, as self-reflection asks). Its :meth:`messages` are system, exemplars, this
+        user message, the answer and the question."""
+        return ChatPrompt(system=self.system, user=question, exemplars=(*self.exemplars, (self.user, answer)))
+
 
 # A Completion error starting with this is final: the prompt does not fit the model, and asking
 # again cannot help. Any other error is a request that failed on its way (see Plan.transport_failed).
@@ -47,6 +55,9 @@ class Completion:
     completion_tokens: int
     latency_s: float
     error: str | None = None  # set when the backend gave up on this prompt (after its retries)
+    # Other trajectories the decoder wrote on the way to this answer, labelled (the other likely
+    # meta actions' when weighing, each sample's when sampling): (label, (6, 2) ego frame metres).
+    alternatives: tuple[tuple[str, np.ndarray], ...] = ()
 
 
 @dataclass(frozen=True)

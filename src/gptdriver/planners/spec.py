@@ -159,7 +159,8 @@ def load_spec_planner(
         backend = backend_from_spec(
             spec.text, base_url=base_url, max_concurrency=concurrency, ledger=ledger, progress=False
         )
-        return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning)
+        reflection = (decoding or DecodingConfig()).reflection
+        return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning, reflection=reflection)
     if spec.kind in LOCAL_LANGUAGE_MODELS:
         return load_language_planner(spec, decoding, reasoning=reasoning)
     from gptdriver.planners.registry import load_planner, make_planner
@@ -199,9 +200,13 @@ def load_language_planner(
         model, tokenizer = runs.load_run_model(run_dir, config, device, decoding.dtype)
         encoder = PromptEncoder(config.prompt_config(run_dir))
         trained_reasoning, name = config.reasoning, f"local:{run_dir.name}"
-    backend = LocalBackend(model, tokenizer, decoding, name=name)
+    backend = LocalBackend(model, tokenizer, decoding, name=name, converses=spec.kind == "hf")
     return LanguageModelPlanner(
-        backend, encoder, reasoning=trained_reasoning if reasoning is None else reasoning, run_dir=run_dir
+        backend,
+        encoder,
+        reasoning=trained_reasoning if reasoning is None else reasoning,
+        run_dir=run_dir,
+        reflection=decoding.reflection,
     )
 
 

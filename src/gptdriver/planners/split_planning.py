@@ -74,7 +74,9 @@ def planned_frames(data: str | Path, split: str, *, limit: int | None = None, sa
 @dataclass
 class SplitPlanning:
     """What a planning run did. outcome: the :class:`~gptdriver.planners.planning.PlanningOutcome`;
-    out: the predictions file; valid: plans of this run that parsed; decoding: None for an ``openai:`` model."""
+    out: the predictions file; valid: plans of this run that parsed; decoding: None for an ``openai:`` model;
+    reflected: plans of this run whose answer collided with a predicted object (self-reflection fired);
+    replaced: of those, the plans that follow another trajectory than the answer's."""
 
     planner: object
     outcome: object
@@ -82,6 +84,8 @@ class SplitPlanning:
     valid: int
     seconds: float
     decoding: DecodingConfig | None
+    reflected: int = 0
+    replaced: int = 0
 
     def summary(self) -> str:
         """One line: what was planned, how fast, and how the model decoded."""
@@ -105,6 +109,14 @@ class SplitPlanning:
             parts.append(f", median of {decoding.samples} sampled trajectories at temperature {decoding.temperature}")
             if decoding.sample_reasoning:
                 parts.append(" (reasoning sampled too)")
+        if getattr(self.planner, "reflection", False):
+            kept = self.reflected - self.replaced
+            parts.append(
+                f"; reflection fired on {self.reflected} of {planned} frames ({self.replaced} re-planned, "
+                f"{kept} kept: nothing collision-free)"
+            )
+        else:
+            parts.append("; reflection off")
         return "".join(parts)
 
     def usage(self) -> str | None:
@@ -146,11 +158,13 @@ def plan_split(
         if workers > 1:
             loader = language_planner_loader(spec, decoding, reasoning=reasoning)
             pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
-    valid = 0
+    valid = reflected = replaced = 0
 
     def counted(plans: list) -> None:
-        nonlocal valid
+        nonlocal valid, reflected, replaced
         valid += sum(plan.valid for plan in plans)
+        reflected += sum(plan.reflection is not None for plan in plans)
+        replaced += sum(plan.reflection is not None and plan.reflection.changed for plan in plans)
         if on_batch is not None:
             on_batch(plans)
 
@@ -170,5 +184,12 @@ def plan_split(
     if pool is not None:
         planner.backend.stats = pool.stats
     return SplitPlanning(
-        planner, outcome, out, valid, time.perf_counter() - started, None if spec.is_openai else decoding
+        planner,
+        outcome,
+        out,
+        valid,
+        time.perf_counter() - started,
+        None if spec.is_openai else decoding,
+        reflected=reflected,
+        replaced=replaced,
     )

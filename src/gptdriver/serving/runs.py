@@ -26,7 +26,8 @@ def app_for_run(
     batched. Clients see a run directory's name as the model's.
 
     decoding: how the model decodes; with ``decoding.samples`` K > 1 every answer carries the
-    median of K sampled trajectories.
+    median of K sampled trajectories; ``decoding.reflection`` re-plans ``/v1/plan`` answers that
+    collide with a predicted object.
     api_key: the bearer token clients must send (None: none needed).
     """
     from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -39,7 +40,14 @@ def app_for_run(
     def around(backend: TextBackend) -> LanguageModelPlanner:
         # The same prompts, parser and reasoning setting, answering through the batching backend.
         return LanguageModelPlanner(
-            backend, loaded.encoder, reasoning=loaded.reasoning, strict=loaded.strict, run_dir=loaded.run_dir
+            backend,
+            loaded.encoder,
+            reasoning=loaded.reasoning,
+            strict=loaded.strict,
+            run_dir=loaded.run_dir,
+            reflection=loaded.reflection,
+            second_turn=loaded.second_turn,
+            candidate_sources=loaded.candidate_sources,
         )
 
     return create_app(

@@ -38,6 +38,8 @@ class DecodingConfig:
     dtype: ``auto`` (bfloat16 where the hardware makes it fast, else float32), ``float32`` or ``bfloat16``.
     threads: torch CPU threads while decoding; None: one for small models (see
         :data:`~gptdriver.planners.lm.local_backend.SMALL_MODEL_PARAMETERS`), torch's setting for larger ones.
+    reflection: check each answer against the objects' predicted futures and, where it collides,
+        re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
     """
 
     batch_size: int = 32
@@ -52,6 +54,7 @@ class DecodingConfig:
     seed: int = 0
     dtype: str = "auto"
     threads: int | None = None
+    reflection: bool = True
 
     def __post_init__(self):
         for name in ("batch_size", "max_new_tokens", "samples"):

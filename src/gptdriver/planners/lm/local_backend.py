@@ -13,12 +13,18 @@ samples is a better estimate (docs/models.md has what it measured).
 With ``DecodingConfig.weigh_meta_actions`` (the default), an answer's greedy thoughts are followed by every likely
 meta action in turn, and the answer writes the mean of their trajectories weighted by the model's
 belief in each (:mod:`gptdriver.planners.lm.meta_mixture`).
+
+Each Completion also carries the trajectories the decoder wrote on the way (each likely meta
+action's, each sample's) as ``alternatives``: the candidates self-reflection chooses from
+(:mod:`gptdriver.planners.reflection`).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+
+import numpy as np
 
 from gptdriver.language import formatting
 from gptdriver.language.chat import ChatPrompt, Completion
@@ -49,6 +55,8 @@ class LocalBackend:
         a chat template (see :func:`~gptdriver.planners.lm.templates.ensure_chat_template`).
     decoding: every decoding setting (:class:`~gptdriver.planners.lm.decoding.DecodingConfig`; None:
         the defaults), kept whole as ``self.decoding``; its ``dtype`` is the loader's, not this class's.
+    converses: the model is a chat model that can answer a follow-up turn (an ``hf:`` model); models
+        trained here to plan answer one turn only.
     """
 
     def __init__(
@@ -58,8 +66,10 @@ class LocalBackend:
         decoding: DecodingConfig | None = None,
         *,
         name: str = "local",
+        converses: bool = False,
     ):
         self.name = name
+        self.converses = converses
         self.model = model
         self.tokenizer = tokenizer
         self.decoding = decoding = decoding or DecodingConfig()
@@ -141,9 +151,13 @@ class LocalBackend:
                         [encoded[i] for i in batch], [prompts[i].system for i in batch], reasoning, budget
                     )
                     latency = (time.perf_counter() - started) / len(batch)
-                    for index, (text, generated) in zip(batch, answers):
+                    for index, (text, generated, alternatives) in zip(batch, answers):
                         completions[index] = Completion(
-                            text=text, prompt_tokens=len(encoded[index]), completion_tokens=generated, latency_s=latency
+                            text=text,
+                            prompt_tokens=len(encoded[index]),
+                            completion_tokens=generated,
+                            latency_s=latency,
+                            alternatives=alternatives,
                         )
         finally:
             self.model.train(was_training)
@@ -160,8 +174,9 @@ class LocalBackend:
 
     def _answers(
         self, batch: list[list[int]], systems: list[str], reasoning: bool, budget: int
-    ) -> list[tuple[str, int]]:
-        """Per prompt of the batch, its answer's text and the tokens the decoder wrote for it."""
+    ) -> list[tuple[str, int, tuple[tuple[str, np.ndarray], ...]]]:
+        """Per prompt of the batch, its answer's text, the tokens the decoder wrote for it and the
+        other trajectories it wrote (labelled)."""
         weighing = (
             MetaActionWeighing() if self.decoding.weighs_meta_actions and reasoning and self.constrained else None
         )
@@ -200,24 +215,37 @@ class LocalBackend:
             return candidate
         return None
 
-    def _joined(self, samples: list[list[int]]) -> tuple[str, int]:
+    def _joined(self, samples: list[list[int]], label: str = "") -> tuple[str, int, tuple]:
         """One answer from its samples' token ids (the median trajectory of several), with the
-        tokens written."""
+        tokens written and, of several samples, each sample's trajectory (labelled after ``label``)."""
         texts = [self.tokenizer.decode(ids, skip_special_tokens=True) for ids in samples]
-        return (texts[0] if len(texts) == 1 else median_answer(texts)), _generated_tokens(samples)
+        if len(texts) == 1:
+            return texts[0], _generated_tokens(samples), ()
+        return median_answer(texts), _generated_tokens(samples), _parsed(texts, f"{label}sample ")
 
-    def _weighed(self, answer: WeighedAnswer) -> tuple[str, int]:
+    def _weighed(self, answer: WeighedAnswer) -> tuple[str, int, tuple]:
         """The answer whose trajectory is the belief-weighted mean of its branches' trajectories
-        (see :mod:`~gptdriver.planners.lm.meta_mixture`); its text names the most likely action."""
+        (see :mod:`~gptdriver.planners.lm.meta_mixture`); its text names the most likely action.
+        Each branch's trajectory (and samples) are the alternatives."""
         head = meta_mixture.answer_head(self.tokenizer.decode(answer.thoughts, skip_special_tokens=True))
-        trajectories, written = [], len(answer.thoughts)
-        for _, _, samples in answer.branches:
-            text, generated = self._joined(samples)
+        trajectories, written, alternatives = [], len(answer.thoughts), []
+        for action, _, samples in answer.branches:
+            text, generated, sampled = self._joined(samples, f"meta action {action}, ")
             trajectories.append(parse_output(text).trajectory)
             written += generated
+            if trajectories[-1] is not None:
+                alternatives.append((f"meta action {action}", trajectories[-1]))
+            alternatives += sampled
         mixed = meta_mixture.mixed_trajectory(trajectories, [weight for _, weight, _ in answer.branches])
         action = answer.branches[0][0]
-        return meta_mixture.continued_answer(head, action) + "\n" + formatting.point_list(mixed), written
+        text = meta_mixture.continued_answer(head, action) + "\n" + formatting.point_list(mixed)
+        return text, written, tuple(alternatives)
+
+
+def _parsed(texts: list[str], label: str) -> tuple[tuple[str, np.ndarray], ...]:
+    """The trajectories of the texts that parse, labelled ``label`` and their number from 1."""
+    parsed = ((f"{label}{number}", parse_output(text).trajectory) for number, text in enumerate(texts, start=1))
+    return tuple((name, trajectory) for name, trajectory in parsed if trajectory is not None)
 
 
 def _generated_tokens(samples: list[list[int]]) -> int:

@@ -166,6 +166,8 @@ class OpenAIBackend:
     progress: show a progress bar while a batch is answered.
     """
 
+    converses = True  # chat models answer a follow-up turn (self-reflection's second turn)
+
     def __init__(
         self,
         model: str,

@@ -5,23 +5,40 @@ reads the trajectory (and the reasoning) back. A frame whose answer does not par
 ``trajectory=None`` with the parser's (or the backend's) failure reason, so evaluation counts it
 invalid and fills its declared fallback; closed-loop driving uses :meth:`fallback_trajectory`
 (constant velocity) for it. Every Plan records the answer's text, token counts and latency.
+
+With ``reflection`` (the default), each answer is checked against the objects' predicted futures
+(:mod:`gptdriver.planners.reflection`). Where it collides, a chat model (``openai:``, ``hf:``) is
+first asked again in a second turn that names the object and the time, and its revised answer is
+taken if it is collision-free; otherwise the plan follows the collision-free candidate nearest to
+the answer (what the decoder also wrote, constant velocity, the answer's path braked, the extra
+``candidate_sources``), and keeps the answer when none is. ``Plan.reflection`` records what happened.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from gptdriver.frames.plan import TRANSPORT_FAILURE, Plan
 from gptdriver.frames.types import Observation
-from gptdriver.language.chat import PROMPT_TOO_LONG, chat_prompt
+from gptdriver.language.chat import PROMPT_TOO_LONG, ChatPrompt, Completion, chat_prompt
 from gptdriver.language.ego_motion import constant_velocity_rollout
 from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.backend import TextBackend
+from gptdriver.planners.reflection import (
+    CandidateSource,
+    Hit,
+    PredictedCollisions,
+    analytic_candidates,
+    follow_up_question,
+    nearest_clean,
+    source_candidates,
+)
 
 BACKEND_ERROR = TRANSPORT_FAILURE  # a resumed run retries these frames
 
@@ -33,6 +50,11 @@ class LanguageModelPlanner(Planner):
     encoder: how observations become prompts (GPT-Driver's defaults when None).
     reasoning: ask for thoughts and a meta action before the trajectory.
     strict: accept only the exact target format (the parser's strict mode).
+    reflection: check answers against the predicted objects and re-plan where they collide.
+    second_turn: ask a colliding answer again in a second chat turn; None: where the backend
+        ``converses`` (chat models; a model trained here to plan answers one turn).
+    candidate_sources: extra candidates for reflection, by name (e.g. a learned proposal, the
+        experience memory): each ``(observation) -> (6, 2) or None``, called only where an answer collides.
     """
 
     name = "language-model"
@@ -45,42 +67,115 @@ class LanguageModelPlanner(Planner):
         reasoning: bool = True,
         strict: bool = False,
         run_dir: Path | None = None,
+        reflection: bool = True,
+        second_turn: bool | None = None,
+        candidate_sources: Mapping[str, CandidateSource] | None = None,
     ):
         self.backend = backend
         self.encoder = encoder or PromptEncoder()
         self.reasoning = reasoning
         self.strict = strict
         self.run_dir = run_dir
+        self.reflection = reflection
+        self.second_turn = getattr(backend, "converses", False) if second_turn is None else second_turn
+        self.candidate_sources = dict(candidate_sources or {})
 
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         prompts = [chat_prompt(o, self.encoder, reasoning=self.reasoning) for o in observations]
         completions = self.backend.complete(prompts, reasoning=self.reasoning)
-        plans = []
-        for observation, completion in zip(observations, completions, strict=True):
-            common = dict(
-                token=observation.token,
-                text=completion.text,
-                prompt_tokens=completion.prompt_tokens,
-                completion_tokens=completion.completion_tokens,
-                latency_s=completion.latency_s,
-            )
-            if completion.error is not None:
-                # A prompt too long for the model is final; any other backend error is retried by a resumed run.
-                final = completion.error.startswith(PROMPT_TOO_LONG)
-                failure = completion.error if final else f"{BACKEND_ERROR}: {completion.error}"
-                plans.append(Plan(trajectory=None, failure=failure, **common))
-                continue
-            parsed = parse_output(completion.text, strict=self.strict)
-            plans.append(
-                Plan(
-                    trajectory=parsed.trajectory,
-                    failure=parsed.failure,
-                    meta_action=parsed.meta_action,
-                    notable_objects=parsed.notable_objects,
-                    **common,
-                )
-            )
+        plans = [self._plan_of(o, c) for o, c in zip(observations, completions, strict=True)]
+        if self.reflection:
+            plans = self._reflected(observations, prompts, completions, plans)
         return plans
+
+    def _plan_of(self, observation: Observation, completion: Completion) -> Plan:
+        common = dict(
+            token=observation.token,
+            text=completion.text,
+            prompt_tokens=completion.prompt_tokens,
+            completion_tokens=completion.completion_tokens,
+            latency_s=completion.latency_s,
+        )
+        if completion.error is not None:
+            # A prompt too long for the model is final; any other backend error is retried by a resumed run.
+            final = completion.error.startswith(PROMPT_TOO_LONG)
+            failure = completion.error if final else f"{BACKEND_ERROR}: {completion.error}"
+            return Plan(trajectory=None, failure=failure, **common)
+        parsed = parse_output(completion.text, strict=self.strict)
+        return Plan(
+            trajectory=parsed.trajectory,
+            failure=parsed.failure,
+            meta_action=parsed.meta_action,
+            notable_objects=parsed.notable_objects,
+            **common,
+        )
+
+    def _reflected(
+        self,
+        observations: Sequence[Observation],
+        prompts: list[ChatPrompt],
+        completions: list[Completion],
+        plans: list[Plan],
+    ) -> list[Plan]:
+        """The plans after self-reflection: those whose answer collides with a predicted object re-planned."""
+        colliding: list[tuple[int, PredictedCollisions, Hit]] = []
+        for index, (observation, plan) in enumerate(zip(observations, plans)):
+            if plan.trajectory is None:
+                continue
+            check = PredictedCollisions(observation)
+            hit = check.first_hit(plan.trajectory)
+            if hit is not None:
+                colliding.append((index, check, hit))
+        revised: list[Completion | None] = [None] * len(colliding)
+        if self.second_turn and colliding:
+            questions = [
+                prompts[i].followed_up(completions[i].text, follow_up_question(observations[i], hit))
+                for i, _, hit in colliding
+            ]
+            revised = list(self.backend.complete(questions, reasoning=self.reasoning))
+        plans = list(plans)
+        for (index, check, hit), second in zip(colliding, revised, strict=True):
+            plans[index] = self._replanned(observations[index], plans[index], completions[index], check, hit, second)
+        return plans
+
+    def _replanned(
+        self,
+        observation: Observation,
+        plan: Plan,
+        completion: Completion,
+        check: PredictedCollisions,
+        hit: Hit,
+        second: Completion | None,
+    ) -> Plan:
+        """The plan of a colliding answer: the second turn's answer where it parses and is
+        collision-free, else the nearest collision-free candidate, else the answer itself."""
+        answer = plan.trajectory
+        candidates = list(completion.alternatives)
+        if second is not None:
+            # Both turns cost: the plan counts their tokens and time whichever answer it keeps.
+            plan = replace(
+                plan,
+                prompt_tokens=(plan.prompt_tokens or 0) + second.prompt_tokens,
+                completion_tokens=(plan.completion_tokens or 0) + second.completion_tokens,
+                latency_s=(plan.latency_s or 0.0) + second.latency_s,
+            )
+            revised = self._plan_of(observation, second)
+            if revised.trajectory is not None and check.first_hit(revised.trajectory) is None:
+                return replace(
+                    revised,
+                    prompt_tokens=plan.prompt_tokens,
+                    completion_tokens=plan.completion_tokens,
+                    latency_s=plan.latency_s,
+                    reflection=hit.reflection("second turn", first_answer=plan.text),
+                )
+            candidates += second.alternatives
+        candidates += analytic_candidates(observation, answer)
+        candidates += source_candidates(observation, self.candidate_sources)
+        chosen = nearest_clean(answer, candidates, check)
+        if chosen is None:
+            return replace(plan, reflection=hit.reflection(None))
+        label, trajectory = chosen
+        return replace(plan, trajectory=np.asarray(trajectory, dtype=np.float64), reflection=hit.reflection(label))
 
     @staticmethod
     def fallback_trajectory(observation: Observation) -> np.ndarray:

@@ -1,0 +1,196 @@
+"""Self-reflection: the plan is checked against the predicted objects (never the truth) and a
+colliding answer is replaced by the nearest collision-free candidate, or kept when there is none."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gptdriver.dataset.predictions import read_predictions, write_predictions
+from gptdriver.evaluation.collision import object_steps, trajectory_collisions
+from gptdriver.evaluation.evaluate import evaluate_plans
+from gptdriver.frames.categories import ROAD_USERS
+from gptdriver.frames.collision import predicted_futures, predicted_object_steps
+from gptdriver.frames.plan import Plan
+from gptdriver.frames.types import FUTURE_TIMES
+from gptdriver.language import formatting
+from gptdriver.language.chat import ChatPrompt, Completion
+from gptdriver.planners.lm.planner import LanguageModelPlanner
+from gptdriver.planners.reflection import PredictedCollisions, braked, follow_up_question
+from gptdriver.testing import make_frame
+
+SPEED = 10.0
+STRAIGHT = np.column_stack([np.zeros(6), SPEED * FUTURE_TIMES])  # (6, 2): 5 .. 30 m ahead
+# A lane change to the left, 3.5 m over: passes a car parked 15 m ahead in the ego's lane.
+LEFT = np.column_stack([[-0.5, -1.5, -3.0, -3.5, -3.5, -3.5], SPEED * FUTURE_TIMES])
+RIGHT = np.column_stack([[0.5, 2.0, 4.0, 5.0, 5.0, 5.0], SPEED * FUTURE_TIMES])
+NUDGE = STRAIGHT + np.array([0.4, 0.0])  # still through the parked car
+PARKED_AHEAD = {"xy": (0.0, 15.0), "predicted": np.tile([0.0, 15.0], (6, 1))}
+
+
+def answer(trajectory: np.ndarray) -> str:
+    return "Meta Action: MOVE FORWARD\nTrajectory:\n" + formatting.point_list(trajectory)
+
+
+class AnswerBackend:
+    """Answers every prompt with one trajectory, offering the given alternatives; records the prompts."""
+
+    name = "answers"
+
+    def __init__(self, trajectory, alternatives=(), converses=False, revised=None):
+        self.trajectory, self.alternatives, self.converses, self.revised = (
+            trajectory,
+            tuple(alternatives),
+            converses,
+            revised,
+        )
+        self.prompts: list[list[ChatPrompt]] = []
+
+    def complete(self, prompts, *, reasoning=True):
+        self.prompts.append(list(prompts))
+        completions = []
+        for prompt in prompts:
+            second = bool(prompt.exemplars)  # a second turn continues the first
+            trajectory = self.revised if second else self.trajectory
+            completions.append(
+                Completion(answer(trajectory), 100, 20, 0.1, alternatives=() if second else self.alternatives)
+            )
+        return completions
+
+
+def plan_one(frame, backend, **options) -> Plan:
+    (plan,) = LanguageModelPlanner(backend, **options).plan([frame.observation])
+    return plan
+
+
+def test_a_plan_through_a_predicted_car_is_replaced_by_a_collision_free_candidate():
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("meta action CHANGE LANE TO LEFT", LEFT)]))
+    np.testing.assert_allclose(plan.trajectory, LEFT)
+    assert PredictedCollisions(frame.observation).first_hit(plan.trajectory) is None
+    record = plan.reflection
+    assert record.replaced_by == "meta action CHANGE LANE TO LEFT" and record.changed
+    assert (record.object_index, record.category, record.position, record.time_s) == (0, "car", (0.0, 15.0), 1.5)
+    assert plan.text == answer(STRAIGHT)  # the model's answer is kept as written; the record says what replaced it
+
+
+def test_a_clean_plan_is_untouched():
+    frame = make_frame(speed=SPEED, objects=[{"xy": (-3.5, 15.0), "predicted": np.tile([-3.5, 15.0], (6, 1))}])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("meta action CHANGE LANE TO LEFT", LEFT)]))
+    np.testing.assert_array_equal(plan.trajectory, np.round(STRAIGHT, 2))
+    assert plan.reflection is None
+
+
+def test_the_truth_is_never_read():
+    # The truth has the car parked ahead, the prediction has it in the next lane: nothing fires...
+    in_the_next_lane = np.tile([-3.5, 15.0], (6, 1))
+    truth_only = make_frame(
+        speed=SPEED, objects=[{"xy": (0.0, 15.0), "future": STRAIGHT * 0 + [0.0, 15.0], "predicted": in_the_next_lane}]
+    )
+    assert trajectory_collisions(STRAIGHT[None], object_steps([truth_only], ROAD_USERS), "exact").any()
+    plan = plan_one(truth_only, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
+    assert plan.reflection is None and np.allclose(plan.trajectory, STRAIGHT)
+    # ...and the other way round, it fires though the truth is clear.
+    predicted_only = make_frame(
+        speed=SPEED,
+        objects=[
+            {"xy": (-3.5, 15.0), "future": np.tile([-3.5, 15.0], (6, 1)), "predicted": np.tile([0.0, 15.0], (6, 1))}
+        ],
+    )
+    assert not trajectory_collisions(STRAIGHT[None], object_steps([predicted_only], ROAD_USERS), "exact").any()
+    plan = plan_one(predicted_only, AnswerBackend(STRAIGHT, alternatives=[("right", RIGHT)]))
+    assert plan.reflection is not None and plan.reflection.replaced_by == "right"
+
+
+def test_the_nearest_collision_free_candidate_is_chosen():
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    alternatives = [("right", RIGHT), ("nudge", NUDGE), ("left", LEFT)]  # nudge is nearest but collides
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=alternatives))
+    assert plan.reflection.replaced_by == "left"  # mean L2 2.58 m, right's 2.92 m
+    # Without the decoder's alternatives the analytic candidates remain: only a hard stop clears the car.
+    plan = plan_one(frame, AnswerBackend(STRAIGHT))
+    assert plan.reflection.replaced_by == "braking 8 m/s^2"
+    np.testing.assert_allclose(plan.trajectory, braked(np.round(STRAIGHT, 2), SPEED, 8.0))
+    assert np.allclose(plan.trajectory[:, 0], 0) and plan.trajectory[-1, 1] == pytest.approx(SPEED**2 / 16)
+
+
+def test_extra_candidate_sources_join_the_candidates_and_are_called_only_when_it_fires():
+    calls = []
+
+    def proposal(observation):
+        calls.append(observation.token)
+        return LEFT + np.array([0.2, 0.0])
+
+    clean = make_frame(token="clean", speed=SPEED)
+    hit = make_frame(token="hit", speed=SPEED, objects=[PARKED_AHEAD])
+    planner = LanguageModelPlanner(AnswerBackend(STRAIGHT), candidate_sources={"proposal": proposal})
+    plans = planner.plan([clean.observation, hit.observation])
+    assert calls == ["hit"] and plans[0].reflection is None and plans[1].reflection.replaced_by == "proposal"
+
+
+def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
+    # A bus across the road, 30 m wide, starting 1 m ahead: every candidate meets it at 0.5 s.
+    wall = {"category": "bus", "xy": (0.0, 16.0), "size": (30.0, 40.0), "predicted": np.tile([0.0, 16.0], (6, 1))}
+    frame = make_frame(speed=SPEED, objects=[wall])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
+    np.testing.assert_array_equal(plan.trajectory, np.round(STRAIGHT, 2))
+    assert plan.reflection.replaced_by is None and not plan.reflection.changed and plan.reflection.time_s == 0.5
+    result = evaluate_plans([frame], {frame.token: plan}, collision="exact")
+    assert (result.reflection_fired, result.reflection_changed) == (1, 0)
+    assert result.to_dict()["reflection"] == {"fired": 1, "changed": 0, "fired_share": 1.0, "changed_share": 0.0}
+    # The record survives the predictions file; a record without one (an older file) reads as None.
+    write_predictions(tmp_path / "p.jsonl", [plan, Plan(token="old", trajectory=STRAIGHT)])
+    read = read_predictions(tmp_path / "p.jsonl")
+    assert read[frame.token].reflection == plan.reflection and read["old"].reflection is None
+
+
+def test_no_reflection_leaves_plans_exactly_as_answered():
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    backend = AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)])
+    off = plan_one(frame, backend, reflection=False)
+    on = plan_one(frame, backend)
+    assert off.reflection is None and np.array_equal(off.trajectory, np.round(STRAIGHT, 2))
+    assert off.text == on.text and on.reflection is not None and not np.array_equal(on.trajectory, off.trajectory)
+
+
+def test_a_chat_model_is_asked_again_naming_the_object_and_the_time():
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    backend = AnswerBackend(STRAIGHT, converses=True, revised=RIGHT)
+    plan = plan_one(frame, backend)
+    first, second = backend.prompts
+    (question,) = second
+    assert question.exemplars[-1] == (first[0].user, answer(STRAIGHT))  # the conversation goes on
+    assert question.user == follow_up_question(
+        frame.observation, PredictedCollisions(frame.observation).first_hit(STRAIGHT)
+    )
+    assert "car now at (0.00,15.00)" in question.user and "1.5 s" in question.user
+    np.testing.assert_allclose(plan.trajectory, RIGHT)
+    assert plan.reflection.replaced_by == "second turn" and plan.reflection.first_answer == answer(STRAIGHT)
+    assert plan.text == answer(RIGHT) and (plan.prompt_tokens, plan.completion_tokens) == (200, 40)
+
+
+def test_a_revised_answer_that_still_collides_gives_way_to_the_candidates():
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, converses=True, revised=NUDGE))
+    assert plan.reflection.replaced_by == "braking 8 m/s^2" and plan.text == answer(STRAIGHT)
+
+
+def test_a_predicted_box_heads_where_its_prediction_moves():
+    # A car now heading along the ego (yaw pi/2), predicted to cross from the right (-x): its box
+    # turns across the road, so it blocks the ego's lane 3 m to its side.
+    crossing = np.column_stack([6.0 - 4.0 * np.arange(1, 7), np.full(6, 12.0)])
+    frame = make_frame(speed=SPEED, objects=[{"xy": (6.0, 12.0), "predicted": crossing}])
+    futures = predicted_futures(frame.observation.objects)
+    np.testing.assert_allclose(futures.yaw[0], np.pi)
+    stopped = make_frame(objects=[{"xy": (6.0, 12.0), "predicted": np.tile([6.0, 12.0], (6, 1))}])
+    np.testing.assert_allclose(predicted_futures(stopped.observation.objects).yaw[0], np.pi / 2)
+    table = predicted_object_steps([frame.observation], ROAD_USERS)
+    assert table.length.tolist() == [4.5] * 6 and table.obj.tolist() == [0] * 6
+
+
+def test_static_objects_and_unknown_predictions_are_not_avoided():
+    cone = {"category": "trafficcone", "xy": (0.0, 15.0), "size": (0.5, 0.5), "predicted": np.tile([0.0, 15.0], (6, 1))}
+    unknown = dict(PARKED_AHEAD, predicted_mask=np.zeros(6, bool))
+    for objects in ([cone], [unknown]):
+        frame = make_frame(speed=SPEED, objects=objects)
+        assert plan_one(frame, AnswerBackend(STRAIGHT)).reflection is None

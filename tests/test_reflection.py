@@ -14,7 +14,7 @@ from gptdriver.frames.collision import predicted_futures, predicted_object_steps
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.language import formatting
-from gptdriver.language.chat import ChatPrompt, Completion
+from gptdriver.language.chat import ChatPrompt, Completion, chat_prompt
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.reflection import PredictedCollisions, braked, follow_up_question
 from gptdriver.testing import make_frame
@@ -194,3 +194,50 @@ def test_static_objects_and_unknown_predictions_are_not_avoided():
     for objects in ([cone], [unknown]):
         frame = make_frame(speed=SPEED, objects=objects)
         assert plan_one(frame, AnswerBackend(STRAIGHT)).reflection is None
+
+
+def test_the_embedded_model_plans_the_same_texts_with_and_without_reflection():
+    """On the shipped checkpoint: reflection changes trajectories only where the answer hits a
+    predicted car, never a token of the answers; the weighed meta actions are among the candidates."""
+    from gptdriver.planners.lm.decoding import DecodingConfig
+    from gptdriver.planners.spec import load_language_planner
+
+    planner = load_language_planner("embedded", DecodingConfig(reflection=False))
+    frames = [
+        make_frame(
+            token=f"car-{distance}",
+            speed=SPEED,
+            objects=[{"xy": (0.0, distance), "predicted": np.tile([0.0, distance], (6, 1))}],
+        )
+        for distance in (9.0, 14.0, 20.0, 45.0)
+    ]
+    observations = [frame.observation for frame in frames]
+    completions = planner.backend.complete([chat_prompt(o, planner.encoder) for o in observations])
+    assert all(label.startswith("meta action ") for c in completions for label, _ in c.alternatives)
+    off = planner.plan(observations)
+    planner.reflection = True
+    on = planner.plan(observations)
+    assert [p.text for p in on] == [p.text for p in off]
+    assert any(p.reflection is not None and p.reflection.changed for p in on)
+    for before, after, observation in zip(off, on, observations):
+        if after.reflection is None:
+            np.testing.assert_array_equal(after.trajectory, before.trajectory)
+            assert PredictedCollisions(observation).first_hit(before.trajectory) is None
+        elif after.reflection.changed:
+            assert PredictedCollisions(observation).first_hit(after.trajectory) is None
+
+
+def test_the_server_answers_the_reflection_record_with_the_plan():
+    from gptdriver.serving.schemas import PlanResponse
+
+    frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
+    body = PlanResponse.from_plan(plan).model_dump(mode="json")
+    assert body["reflection"] == {
+        "object_index": 0,
+        "category": "car",
+        "position": [0.0, 15.0],
+        "time_s": 1.5,
+        "replaced_by": "left",
+    }
+    np.testing.assert_allclose(body["trajectory"], LEFT)

@@ -13,6 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
+from gptdriver.dataset.predictions import reflection_record
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.lm.openai_backend import OpenAIBackend
 from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -59,6 +60,7 @@ def test_plan_endpoint_answers_the_planners_trajectory(server, local_planner):
     assert answer["token"] == frame.token and answer["valid"] is True  # constrained decoding always parses
     np.testing.assert_allclose(np.array(answer["trajectory"]), expected.trajectory)
     assert answer["text"] == expected.text and answer["prompt_tokens"] == expected.prompt_tokens
+    assert answer["reflection"] == (None if expected.reflection is None else reflection_record(expected.reflection))
     assert httpx.get(server.base_url + "/health").json()["planner"] is True
 
 

@@ -89,13 +89,14 @@ def plan_to_record(plan: Plan) -> dict:
         "prompt_tokens": plan.prompt_tokens,
         "completion_tokens": plan.completion_tokens,
         "latency_s": plan.latency_s,
-        "reflection": None if plan.reflection is None else _reflection_record(plan.reflection),
+        "reflection": None if plan.reflection is None else reflection_record(plan.reflection),
     }
     record.update({key: value for key, value in optional.items() if value is not None})
     return record
 
 
-def _reflection_record(reflection: Reflection) -> dict:
+def reflection_record(reflection: Reflection) -> dict:
+    """The JSON form of a plan's self-reflection (the predictions file's and the server's)."""
     record = {
         "object_index": reflection.object_index,
         "category": reflection.category,

@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from gptdriver.dataset.predictions import reflection_record
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Command, EgoState, Observation, PerceivedObjects
 from gptdriver.language.chat import ChatPrompt
@@ -256,6 +257,8 @@ class PlanResponse(BaseModel):
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
     latency_s: float | None = None
+    # Where the answer collided with a predicted object: what self-reflection did (the predictions file's record).
+    reflection: dict | None = None
 
     @staticmethod
     def from_plan(plan: Plan) -> PlanResponse:
@@ -270,6 +273,7 @@ class PlanResponse(BaseModel):
             prompt_tokens=plan.prompt_tokens,
             completion_tokens=plan.completion_tokens,
             latency_s=plan.latency_s,
+            reflection=None if plan.reflection is None else reflection_record(plan.reflection),
         )
 
 

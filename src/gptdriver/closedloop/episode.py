@@ -39,6 +39,7 @@ import numpy as np
 from gptdriver.closedloop.controller import PlanTracker, TrackedPlan, ego_to_world, plan_to_world
 from gptdriver.closedloop.metrics import EgoTrace, EpisodeMetrics, episode_metrics, ttc_to_leader
 from gptdriver.closedloop.render import EpisodeFilm, prepare_headless
+from gptdriver.dataset.predictions import reflection_record
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.roadmap import follow_route
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Observation
@@ -224,6 +225,7 @@ class _Planning:
             self.failures += 1
             trajectory = self.fallback.plan([observation])[0].trajectory
         self.latencies.append(latency)
+        reflection = getattr(plan, "reflection", None)  # what self-reflection did, where it fired
         self.records.append(
             {
                 "token": observation.token,
@@ -238,6 +240,7 @@ class _Planning:
                 "meta_action": getattr(plan, "meta_action", None),
                 "notable_objects": list(getattr(plan, "notable_objects", None) or []),
                 "latency_s": round(latency, 6),
+                "reflection": None if reflection is None else reflection_record(reflection),
             }
         )
         return trajectory

@@ -199,3 +199,14 @@ def test_cli_route_steering_is_recorded_and_a_rerun_without_it_is_refused(tmp_pa
     assert records and all("route_followed" in record for record in records)
     code, _, stderr = run_cli(capsys, *args, "--duration", "2", "--episodes", "1", "--out", str(out))
     assert code != 0 and "route_steering" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_a_run_records_reflection_for_language_models_only():
+    from dataclasses import replace
+
+    embedded = ClosedLoopConfig(planner="embedded", episode=TINY)
+    assert embedded.to_json()["reflection"] is True and embedded.decoding().reflection
+    # Without it the record is what runs made before reflection existed wrote, so they resume.
+    off = replace(embedded, reflection=False)
+    assert "reflection" not in off.to_json() and not off.decoding().reflection
+    assert "reflection" not in CV.to_json() and "reflection" not in replace(CV, planner="idm").to_json()

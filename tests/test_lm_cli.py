@@ -76,6 +76,10 @@ def test_train_then_plan_writes_one_record_per_frame_and_resumes(run_dir, data, 
     assert f"planned {len(val) - 3} frames" in printed and "3 already in" in printed
     plans = read_predictions(out)
     assert list(plans) == val and all(p.valid for p in plans.values())
+    # The summary counts self-reflection as this run's records hold it.
+    fired = [plans[token].reflection for token in val[3:] if plans[token].reflection is not None]
+    changed = sum(reflection.changed for reflection in fired)
+    assert f"reflection fired on {len(fired)} of {len(val) - 3} frames ({changed} re-planned" in printed
     record = json.loads(out.read_text().splitlines()[0])
     assert {"token", "trajectory", "failure", "text", "prompt_tokens", "completion_tokens", "latency_s"} <= set(record)
 

@@ -103,3 +103,16 @@ def test_commands_refuse_specs_they_cannot_use_in_one_line(arguments, message, t
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "icl").exists()  # nothing written before the spec is refused
+
+
+def test_chat_models_get_a_second_turn_and_models_trained_to_plan_do_not():
+    from gptdriver.planners.lm.decoding import DecodingConfig
+    from gptdriver.planners.lm.run import packaged_embedded_dir
+    from gptdriver.planners.spec import load_language_planner, load_spec_planner
+
+    embedded = load_language_planner("embedded")
+    hf = load_language_planner(f"hf:{packaged_embedded_dir() / 'model'}", DecodingConfig(reflection=False))
+    assert embedded.reflection and not embedded.second_turn
+    assert hf.second_turn and not hf.reflection  # the decoding config's reflection reaches the planner
+    api = load_spec_planner("openai:gpt-4o-mini", DecodingConfig(reflection=False), base_url="http://127.0.0.1:9/v1")
+    assert api.second_turn and not api.reflection

@@ -109,13 +109,15 @@ class FewShotConfig:
         return list(baseline_names() if self.baselines is None else self.baselines)
 
     def decoding(self) -> DecodingConfig:
-        """How the language model decodes when it plans val (its samples seeded with the study's seed)."""
+        """How the language model decodes when it plans val (its samples seeded with the study's seed),
+        without self-reflection: the study measures what the training data makes of the model."""
         return DecodingConfig(
             batch_size=self.plan_batch_size,
             max_new_tokens=self.max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
             samples=self.samples,
             temperature=self.temperature,
             seed=self.seed,
+            reflection=False,
         )
 
     def training_config(self) -> TrainingConfig | None:

@@ -135,9 +135,12 @@ def is_embedded_spec(spec: str) -> bool:
 
 
 def language_planner(spec: str, config: ICLConfig, ledger: Path | None = None):
-    """A LanguageModelPlanner for any model spec this experiment takes."""
+    """A LanguageModelPlanner for any model spec this experiment takes. It plans without
+    self-reflection: the study measures what the prompts make of the model."""
     decoding = DecodingConfig(
-        batch_size=config.batch_size, max_new_tokens=config.max_new_tokens or DEFAULT_MAX_NEW_TOKENS
+        batch_size=config.batch_size,
+        max_new_tokens=config.max_new_tokens or DEFAULT_MAX_NEW_TOKENS,
+        reflection=False,
     )
     return load_spec_planner(
         parse_model_spec(spec, MODEL_KINDS),

@@ -97,7 +97,8 @@ class ValidationL2:
         if self.planner is None:
             decoding = DecodingConfig(batch_size=len(self.frames), max_new_tokens=self.max_new_tokens)
             backend = LocalBackend(model, self.tokenizer, decoding)
-            self.planner = LanguageModelPlanner(backend, self.encoder, reasoning=self.reasoning)
+            # The model's own L2 selects checkpoints: no self-reflection in between.
+            self.planner = LanguageModelPlanner(backend, self.encoder, reasoning=self.reasoning, reflection=False)
         self.planner.backend.weights_changed()
         plans = self.planner.plan([f.observation for f in self.frames])
         pairs = [(p.trajectory, f.truth.future) for p, f in zip(plans, self.frames) if p.trajectory is not None]

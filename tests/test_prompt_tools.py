@@ -93,6 +93,7 @@ def test_a_run_trained_with_its_tools_plans_with_them_and_memory_data_rebuilds_t
     rebuilt = load_language_planner(run, memory_data=other)
     assert chat_prompt(val[0].observation, rebuilt.encoder, reasoning=False).user != user
     assert len(rebuilt.encoder.experiences.__self__) == len(load_dataset(other).split("train"))
+    assert set(rebuilt.candidate_sources) == {"proposal", "memory"}  # reflection falls back on the tools
 
     plain = train_language_model(data, tmp_path / "plain", replace(config, memory_k=0, proposal=None)).run_dir
     assert not (plain / PROPOSAL_DIR).exists()
@@ -114,3 +115,14 @@ def test_plan_memory_data_is_refused_for_models_without_a_memory(data, tmp_path,
     out = str(tmp_path / "p.jsonl")
     code = main(["plan", "--model", "openai:gpt-4o-mini", "--data", str(data), "--out", out, "--memory", str(data)])
     assert code != 0 and "openai: models have none" in capsys.readouterr().err
+
+
+def test_the_tools_are_self_reflections_extra_candidates(data):
+    dataset = load_dataset(data)
+    tools = PromptTools.of_dataset(PromptConfig(memory_k=1, proposal="ego-mlp"), dataset)
+    sources = tools.candidate_sources()
+    assert set(sources) == {"proposal", "memory"}
+    val = dataset.split("val")[0].observation
+    np.testing.assert_array_equal(sources["proposal"](val), tools.proposal.proposal(val))
+    np.testing.assert_array_equal(sources["memory"](val), tools.memory.experiences(val, 1)[0][0])
+    assert PromptTools().candidate_sources() == {}

@@ -18,11 +18,14 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+import numpy as np
+
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.types import Frame
+from gptdriver.frames.types import Frame, Observation
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.memory import ExperienceMemory
 from gptdriver.planners.proposal import ProposalTool
+from gptdriver.planners.reflection import CandidateSource
 from gptdriver.planners.registry import fit_baseline, load_planner, planner_spec
 
 PROPOSAL_DIR = "proposal"
@@ -81,6 +84,22 @@ class PromptTools:
                 f"{dataset.path}: the memory and the proposal learn from the train split, which is empty"
             )
         return cls.build(config, train_frames, seed)
+
+    def candidate_sources(self) -> dict[str, CandidateSource]:
+        """What the tools would drive, as self-reflection's extra candidates (planners.reflection):
+        the proposal, and the future of the nearest experience in the memory."""
+        sources: dict[str, CandidateSource] = {}
+        if self.proposal is not None:
+            sources["proposal"] = self.proposal.proposal
+        if self.memory is not None:
+            memory = self.memory
+
+            def nearest_experience(observation: Observation) -> np.ndarray | None:
+                found = memory.experiences(observation, 1)
+                return found[0][0] if found else None
+
+            sources["memory"] = nearest_experience
+        return sources
 
     def encoder(self, config: PromptConfig) -> PromptEncoder:
         """The prompt encoder of ``config``, reading these tools."""

@@ -204,13 +204,13 @@ def load_language_planner(
             raise GptDriverError(f"--memory rebuilds a run's experience memory; {spec.text} was not trained with one")
         model, tokenizer = runs.load_hf_model(spec.target, device, decoding.dtype)
         encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, spec.text, None
+        tools = PromptTools()
     else:
         run_dir = _embedded_run_dir() if spec.kind == "embedded" else Path(spec.target)
         config = runs.read_run_config(run_dir)
         prompt_config = config.prompt_config(run_dir)
-        encoder = PromptTools.load(run_dir, prompt_config, _memory_frames(memory_data, prompt_config, run_dir)).encoder(
-            prompt_config
-        )
+        tools = PromptTools.load(run_dir, prompt_config, _memory_frames(memory_data, prompt_config, run_dir))
+        encoder = tools.encoder(prompt_config)
         model, tokenizer = runs.load_run_model(run_dir, config, device, decoding.dtype)
         trained_reasoning, name = config.reasoning, f"local:{run_dir.name}"
     backend = LocalBackend(model, tokenizer, decoding, name=name, converses=spec.kind == "hf")
@@ -220,6 +220,7 @@ def load_language_planner(
         reasoning=trained_reasoning if reasoning is None else reasoning,
         run_dir=run_dir,
         reflection=decoding.reflection,
+        candidate_sources=tools.candidate_sources(),
     )
 
 

@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gptdriver.evaluation.collision import object_steps, trajectory_collisions
+from gptdriver.evaluation.collision import trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon
 from gptdriver.evaluation.occupancy import EGO_FORWARD_OFFSET_M, EGO_LENGTH_M
+from gptdriver.frames.collision import object_steps
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import Frame
 from gptdriver.testing import make_frame

@@ -16,10 +16,11 @@ from eval_vad_reference import (
     random_plans,
     stp3_metrics,
 )
-from gptdriver.evaluation.collision import object_steps, trajectory_collisions
+from gptdriver.evaluation.collision import trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.evaluation.metrics import Convention
 from gptdriver.evaluation.occupancy import EGO_COL_OFFSETS, EGO_ROW_OFFSETS, box_vertices_px, polygon_fill_contains
+from gptdriver.frames.collision import object_steps
 from gptdriver.frames.plan import Plan
 
 CELLS = 200

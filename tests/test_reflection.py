@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from gptdriver.dataset.predictions import read_predictions, write_predictions
-from gptdriver.evaluation.collision import object_steps, trajectory_collisions
+from gptdriver.evaluation.collision import trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.frames.categories import ROAD_USERS
-from gptdriver.frames.collision import predicted_futures, predicted_object_steps
+from gptdriver.frames.collision import object_steps, predicted_futures, predicted_object_steps
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.language import formatting

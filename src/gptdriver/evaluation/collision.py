@@ -23,10 +23,8 @@ from enum import Enum
 import numpy as np
 
 from gptdriver.evaluation.occupancy import grid_collisions
-from gptdriver.frames.collision import ObjectSteps, exact_collisions, object_steps
+from gptdriver.frames.collision import ObjectSteps, exact_collisions
 from gptdriver.frames.types import FUTURE_STEPS
-
-__all__ = ["CollisionMethod", "ObjectSteps", "object_steps", "trajectory_collisions"]
 
 
 class CollisionMethod(str, Enum):

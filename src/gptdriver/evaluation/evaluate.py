@@ -30,8 +30,9 @@ import numpy as np
 
 from gptdriver.dataset.predictions import trajectory_problem
 from gptdriver.errors import GptDriverError
-from gptdriver.evaluation.collision import CollisionMethod, object_steps, trajectory_collisions
+from gptdriver.evaluation.collision import CollisionMethod, trajectory_collisions
 from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon
+from gptdriver.frames.collision import object_steps
 from gptdriver.frames.geometry import l2_per_step
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_STEPS, Command, Frame

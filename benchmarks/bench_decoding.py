@@ -18,10 +18,12 @@ checkpoint) in float32:
 Each rate is from wall time and, alongside, from this process's CPU time (one thread: CPU time is
 the work, whatever else the machine runs). ``--against SRC`` runs the same measurements with the
 package sources in SRC (for example ``git worktree add /tmp/before HEAD~3`` and ``--against
-/tmp/before/src``) in a child process, right after, and prints the ratios.
+/tmp/before/src``), and ``--against-dtype D`` with the model in dtype D, in a child process, right
+after, and prints the ratios.
 
     .venv/bin/python benchmarks/bench_decoding.py --data DATA
     .venv/bin/python benchmarks/bench_decoding.py --data DATA --frames 64 --against /tmp/before/src
+    .venv/bin/python benchmarks/bench_decoding.py --data DATA --dtype int8 --against-dtype float32
 """
 
 from __future__ import annotations
@@ -129,12 +131,15 @@ def workers_rate(args, observations) -> float | None:
     """Plans/s of two worker processes over the frames, their start included (None: this code
     has no worker pool)."""
     try:
-        from gptdriver.planners.lm.run import language_planner_loader
+        from gptdriver.planners.lm.decoding import DecodingConfig
+        from gptdriver.planners.spec import language_planner_loader
         from gptdriver.planners.workers import PlannerPool
     except ImportError:
         return None
     started = time.perf_counter()
-    with PlannerPool(language_planner_loader(args.run, dtype="float32", reasoning=False), workers=2) as pool:
+    with PlannerPool(
+        language_planner_loader(args.run, DecodingConfig(dtype=args.dtype), reasoning=False), workers=2
+    ) as pool:
         for start in range(0, len(observations), 64):
             pool.plan(observations[start : start + 64])
     return len(observations) / (time.perf_counter() - started)
@@ -212,6 +217,9 @@ def main() -> None:
     parser.add_argument(
         "--against", type=Path, default=None, help="package sources (a src/ folder) to measure too, for ratios"
     )
+    parser.add_argument(
+        "--against-dtype", default=None, help="measure this dtype too (e.g. float32 against --dtype int8), for ratios"
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON only")
     args = parser.parse_args()
     figures = measure(args)
@@ -219,7 +227,7 @@ def main() -> None:
         print(json.dumps(figures))
         return
     against = None
-    if args.against is not None:
+    if args.against is not None or args.against_dtype is not None:
         command = [
             sys.executable,
             __file__,
@@ -231,9 +239,12 @@ def main() -> None:
             str(args.frames),
             "--single-frames",
             str(args.single_frames),
+            "--dtype",
+            args.against_dtype or args.dtype,
             "--json",
         ]
-        environment = {**os.environ, "PYTHONPATH": str(args.against.resolve())}
+        sources = args.against.resolve() if args.against is not None else Path(__file__).parents[1] / "src"
+        environment = {**os.environ, "PYTHONPATH": str(sources)}
         printed = subprocess.run(command, env=environment, check=True, capture_output=True, text=True).stdout
         against = json.loads(printed.strip().splitlines()[-1])
     report(figures, against)

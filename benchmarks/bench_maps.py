@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from gptdriver.dataset import load_dataset
+from gptdriver.evaluation.bootstrap import scene_spread
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.language.tokens import load_tokenizer
@@ -35,20 +36,7 @@ from gptdriver.planners.registry import fit_baseline, make_planner
 
 PLANNERS = ("constant-velocity", "constant-acceleration", "lane-velocity")
 LEARNED = ("ego-mlp", "object-mlp", "context-mlp")
-UNIAD_STEPS = [1, 3, 5]  # the waypoints at 1, 2 and 3 s
 EMBEDDED_TOKENIZER = Path(__file__).resolve().parents[1] / "src/gptdriver/checkpoints/embedded/model"
-
-
-def scene_bootstrap(values: np.ndarray, scenes: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
-    """95 % interval of the mean of per-frame ``values`` (F,) when whole scenes are resampled."""
-    names, index = np.unique(scenes, return_inverse=True)
-    sums = np.bincount(index, weights=values, minlength=len(names))
-    counts = np.bincount(index, minlength=len(names))
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(names), size=(resamples, len(names)))
-    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(low), float(high)
 
 
 def token_cost(frames, tokenizers) -> dict[str, tuple[float, float, int]]:
@@ -68,12 +56,10 @@ def token_cost(frames, tokenizers) -> dict[str, tuple[float, float, int]]:
 def compare(frames, planners: dict[str, Planner], reference: str, resamples: int, seed: int) -> None:
     """Print each planner's UniAD L2 and collision on ``frames`` (overall and by command) and the
     difference of each to ``reference`` in average L2 with its scene-bootstrap interval."""
-    scenes = np.array([f.scene_id for f in frames])
-    per_frame_l2 = {}
+    results = {}
     for name, planner in planners.items():
         plans = {p.token: p for p in planner.plan(Planner.observations(frames))}
-        result = evaluate_plans(frames, plans, convention="uniad")
-        per_frame_l2[name] = result.l2_steps[:, UNIAD_STEPS].mean(axis=1)
+        results[name] = result = evaluate_plans(frames, plans, convention="uniad")
         by_command = "  ".join(
             f"{command} ({group.frames}) {group.l2['avg']:.2f} m / {group.collision['avg']:.2f} %"
             for command, group in result.by_command.items()
@@ -82,15 +68,15 @@ def compare(frames, planners: dict[str, Planner], reference: str, resamples: int
             f"  {name:<22} L2 {result.l2['avg']:.3f} m  collision {result.collision['avg']:.2f} %  "
             f"invalid {result.invalid}   by command: {by_command}"
         )
-    for name in planners:
-        if name == reference:
-            continue
-        difference = per_frame_l2[name] - per_frame_l2[reference]
-        low, high = scene_bootstrap(difference, scenes, resamples, seed)
-        print(
-            f"  {name} - {reference}, avg L2: {difference.mean():+.3f} m "
-            f"(95 % scene bootstrap {low:+.3f} .. {high:+.3f})"
-        )
+    ordered = {reference: results[reference], **{n: r for n, r in results.items() if n != reference}}
+    spread = scene_spread(ordered, {f.token: f.scene_id for f in frames}, resamples, seed)
+    for name, row in spread.items():
+        if row.l2_difference is not None:
+            difference = row.l2_difference
+            print(
+                f"  {name} - {reference}, avg L2: {difference.mean:+.3f} m "
+                f"(95 % scene bootstrap {difference.low:+.3f} .. {difference.high:+.3f})"
+            )
 
 
 def evaluate_dataset(path: str, split: str, resamples: int, seed: int, tokenizers) -> None:

@@ -47,11 +47,12 @@ def main() -> None:
     from gptdriver.language.chat import build_chat
     from gptdriver.language.prompts import PromptConfig, PromptEncoder
     from gptdriver.planners.baselines import ConstantVelocityPlanner
+    from gptdriver.planners.lm.decoding import DecodingConfig
     from gptdriver.planners.lm.embedded import EmbeddedModelConfig, build_embedded_model
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
-    from gptdriver.planners.lm.run import load_language_planner
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+    from gptdriver.planners.spec import load_language_planner
 
     hf_logging.disable_progress_bar()
     if args.threads:
@@ -85,7 +86,9 @@ def main() -> None:
             "train_tokens_per_s": metrics["train_tokens_per_second"],
         }
         for constrained in (True, False):
-            planner = load_language_planner(run_dir, batch_size=32, constrained=constrained, max_new_tokens=160)
+            planner = load_language_planner(
+                run_dir, DecodingConfig(batch_size=32, constrained=constrained, max_new_tokens=160)
+            )
             started = time.perf_counter()
             plans = planner.plan(observations)
             seconds = time.perf_counter() - started

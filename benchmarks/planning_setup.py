@@ -1,5 +1,5 @@
 """What the planning benchmarks share: their command-line options, and the frames and planner they
-measure (an even spread of a dataset's val split, the model in float32)."""
+measure (an even spread of a dataset's val split, the model in float32 unless --dtype says otherwise)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,9 @@ def add_planning_options(parser: argparse.ArgumentParser, frames: int) -> None:
     parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
     parser.add_argument("--frames", type=int, default=frames)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--dtype", default="float32", help="float32 (the default here), bfloat16 or int8 (plan --dtype)"
+    )
 
 
 @dataclass
@@ -34,7 +37,8 @@ def planning_setup(args: argparse.Namespace) -> PlanningSetup:
     from transformers.utils import logging as hf_logging
 
     from gptdriver.dataset import even_spread, load_dataset
-    from gptdriver.planners.lm.run import load_language_planner
+    from gptdriver.planners.lm.decoding import DecodingConfig
+    from gptdriver.planners.spec import load_language_planner
 
     hf_logging.disable_progress_bar()
     if args.threads:
@@ -44,5 +48,5 @@ def planning_setup(args: argparse.Namespace) -> PlanningSetup:
         frames=frames,
         observations=[f.observation for f in frames],
         truth=np.stack([f.truth.future for f in frames]),
-        planner=load_language_planner(args.run, dtype="float32"),
+        planner=load_language_planner(args.run, DecodingConfig(dtype=args.dtype)),
     )

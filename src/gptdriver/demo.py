@@ -280,7 +280,12 @@ def run_demo(
     results = {
         name: evaluate_plans(frames, by_token, convention="uniad", collision="grid") for name, by_token in plans.items()
     }
-    write_report(out, results, title=f"gptdriver demo ({preset.name}){_decoding_note(preset)}")
+    write_report(
+        out,
+        results,
+        title=f"gptdriver demo ({preset.name}){_decoding_note(preset)}",
+        scene_of={frame.token: frame.scene_id for frame in frames},
+    )
     figures = draw_auto(dataset, plans[LM_NAME], out / "figures", preset.figures, split="val")
     lap("report")
 

@@ -19,6 +19,7 @@ from gptdriver.cli.common import (
     say,
 )
 from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.bootstrap import DEFAULT_RESAMPLES
 from gptdriver.reports.scoring import ScoredFrames, read_plans_for, score_predictions, split_frames
 
 
@@ -90,9 +91,17 @@ def report(
     collision: str = typer.Option("grid", "--collision", help=COLLISION_HELP),
     snap_small: float = typer.Option(0.0, "--snap-small", help=SNAP_HELP),
     sample: int | None = typer.Option(None, "--sample", min=1, help=SAMPLE_HELP),
+    resamples: int = typer.Option(
+        DEFAULT_RESAMPLES,
+        "--resamples",
+        min=1,
+        help="Resamples of the bootstrap over whole scenes: each planner's 95 % interval of avg L2 and "
+        "collision, and of its difference from the first --pred (paired: the same scenes drawn for all).",
+    ),
     out: Path = typer.Option(..., "--out", help="Directory for report.md, l2.png, collision.png and metrics.json."),
 ) -> None:
-    """Compare planners: a Markdown table, PNG charts per horizon and every number as JSON.
+    """Compare planners: a Markdown table, the spread over scenes, PNG charts per horizon and every
+    number as JSON. The first --pred is the reference the others' differences are taken from.
 
     Example: gptdriver report --data runs/nuscenes --pred runs/cv.jsonl --pred runs/gpt.jsonl
     --name CV --name GPT --out runs/report
@@ -110,11 +119,20 @@ def report(
         planner: score_predictions(scored, path, convention=convention, collision=collision, snap_below_m=snap_small)
         for planner, path in zip(names, pred)
     }
-    files = write_report(out, results)
+    files = write_report(
+        out, results, scene_of={frame.token: frame.scene_id for frame in scored.frames}, resamples=resamples
+    )
     for planner, result in results.items():
+        difference = files.spread[planner].l2_difference
         say(
             f"{planner}: L2 avg {result.l2['avg']:.2f} m, collision avg {result.collision['avg']:.2f} %, "
             f"{result.invalid} invalid of {result.frames}"
+            + (
+                f"; L2 minus {names[0]}'s {difference.mean:+.2f} m (95 % over scenes "
+                f"{difference.low:+.2f} .. {difference.high:+.2f})"
+                if difference
+                else ""
+            )
         )
     say(f"wrote {files.markdown}, {files.metrics} and {len(files.charts)} charts")
 

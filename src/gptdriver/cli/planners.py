@@ -148,7 +148,8 @@ def plan(
     dtype: str = typer.Option(
         DecodingConfig.dtype,
         "--dtype",
-        help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16.",
+        help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32, bfloat16, "
+        "or int8 (CPU: the linear layers quantised to int8, faster; answers may differ slightly).",
     ),
     threads: int | None = typer.Option(
         DecodingConfig.threads,

@@ -46,7 +46,7 @@ class Convention(str, Enum):
         return VEHICLES if self is Convention.UNIAD else ROAD_USERS
 
 
-def _per_frame_by_horizon(values: np.ndarray, convention: Convention, reduce_any: bool) -> np.ndarray:
+def per_frame_by_horizon(values: np.ndarray, convention: Convention, reduce_any: bool) -> np.ndarray:
     """(F, 3): each frame's value at 1, 2 and 3 s under the convention."""
     columns: list[np.ndarray] = []
     for seconds in HORIZONS_S:
@@ -75,7 +75,7 @@ def l2_by_horizon(errors: np.ndarray, convention: Convention | str) -> dict[str,
     errors = np.asarray(errors, dtype=np.float64).reshape(-1, FUTURE_STEPS)
     convention = Convention(convention)
     # BEV-Planner's "any" changes the collision rule only; its L2 is ST-P3's.
-    return _summary(_per_frame_by_horizon(errors, convention, reduce_any=False), 1.0)
+    return _summary(per_frame_by_horizon(errors, convention, reduce_any=False), 1.0)
 
 
 def collision_by_horizon(collisions: np.ndarray, convention: Convention | str) -> dict[str, float | None]:
@@ -85,4 +85,4 @@ def collision_by_horizon(collisions: np.ndarray, convention: Convention | str) -
     """
     collisions = np.asarray(collisions, dtype=bool).reshape(-1, FUTURE_STEPS)
     convention = Convention(convention)
-    return _summary(_per_frame_by_horizon(collisions, convention, reduce_any=convention is Convention.ANY), 100.0)
+    return _summary(per_frame_by_horizon(collisions, convention, reduce_any=convention is Convention.ANY), 100.0)

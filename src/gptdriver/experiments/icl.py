@@ -226,7 +226,12 @@ def run_icl(
             )
         )
 
-    report = write_report(out, results, title="In-context learning against fine-tuning").markdown
+    report = write_report(
+        out,
+        results,
+        title="In-context learning against fine-tuning",
+        scene_of={frame.token: frame.scene_id for frame in frames},
+    ).markdown
     prompt_tokens = {name: _mean_prompt_tokens(read_predictions(path), frames) for name, _, path in runs}
     markdown, metrics = _write_table(out, results, prompt_tokens, config, len(frames), warnings)
     return ICLResult(results=results, warnings=warnings, markdown=markdown, metrics=metrics, report=report)

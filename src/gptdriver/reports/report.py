@@ -10,10 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gptdriver.errors import GptDriverError
+from gptdriver.evaluation.bootstrap import DEFAULT_RESAMPLES, SceneSpread, scene_spread
 from gptdriver.evaluation.evaluate import FALLBACK, EvaluationResult
 from gptdriver.io import write_json_atomically, write_text_atomically
 from gptdriver.reports.charts import horizon_chart
-from gptdriver.reports.tables import markdown_tables
+from gptdriver.reports.tables import markdown_tables, spread_table
 
 REPORT_FILE = "report.md"
 METRICS_FILE = "metrics.json"
@@ -22,9 +23,12 @@ CHART_FILES = {"l2": "l2.png", "collision": "collision.png"}
 
 @dataclass(frozen=True)
 class ReportFiles:
+    """What was written, and the spread over scenes (empty without ``scene_of``)."""
+
     markdown: Path
     metrics: Path
     charts: dict[str, Path]
+    spread: dict[str, SceneSpread]
 
 
 def write_json(path: Path, data) -> None:
@@ -36,9 +40,16 @@ def write_json(path: Path, data) -> None:
 
 
 def write_report(
-    out_dir: str | Path, results: Mapping[str, EvaluationResult], title: str = "Open-loop planning results"
+    out_dir: str | Path,
+    results: Mapping[str, EvaluationResult],
+    title: str = "Open-loop planning results",
+    scene_of: Mapping[str, str] | None = None,
+    resamples: int = DEFAULT_RESAMPLES,
 ) -> ReportFiles:
-    """Write the report of ``results`` (planner name -> result) into ``out_dir``."""
+    """Write the report of ``results`` (planner name -> result) into ``out_dir``. With ``scene_of``
+    (frame token -> scene), it adds each planner's spread over scenes and its difference from the
+    first planner (:mod:`~gptdriver.evaluation.bootstrap`), in the markdown and in ``metrics.json``
+    under ``scene_bootstrap``."""
     if not results:
         raise GptDriverError("a report needs at least one evaluated planner")
     out_dir = Path(out_dir)
@@ -60,6 +71,7 @@ def write_report(
         "- Frames without a complete 6-step human future are excluded; steps where the human trajectory "
         "itself collides never count as collisions.",
     ]
+    spread = scene_spread(results, scene_of, resamples) if scene_of is not None and len(results) else {}
     snaps = {r.snap_below_m for r in results.values()}
     if snaps != {0.0}:
         notes.append(
@@ -70,6 +82,7 @@ def write_report(
             f"# {title}",
             "\n".join(notes),
             markdown_tables(results),
+            *([spread_table(spread)] if spread else []),
             "### Charts",
             f"![L2 by horizon]({CHART_FILES['l2']})\n\n![Collision by horizon]({CHART_FILES['collision']})",
         ]
@@ -80,5 +93,8 @@ def write_report(
     except OSError as exc:
         raise GptDriverError(f"cannot write {markdown_path}: {exc.strerror or exc}") from None
     metrics_path = out_dir / METRICS_FILE
-    write_json(metrics_path, {name: result.to_dict() for name, result in results.items()})
-    return ReportFiles(markdown=markdown_path, metrics=metrics_path, charts=charts)
+    metrics = {name: result.to_dict() for name, result in results.items()}
+    for name, row in spread.items():
+        metrics[name]["scene_bootstrap"] = {"resamples": resamples, **row.to_dict()}
+    write_json(metrics_path, metrics)
+    return ReportFiles(markdown=markdown_path, metrics=metrics_path, charts=charts, spread=spread)

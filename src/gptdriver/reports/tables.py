@@ -10,6 +10,7 @@ from collections.abc import Mapping
 
 from rich.table import Table
 
+from gptdriver.evaluation.bootstrap import Interval, SceneSpread
 from gptdriver.evaluation.evaluate import FALLBACK, EvaluationResult, GroupMetrics
 from gptdriver.evaluation.metrics import HORIZON_KEYS
 
@@ -101,3 +102,31 @@ def result_tables(result: EvaluationResult) -> list[Table]:
     if result.by_meta_action is not None:
         tables.append(_breakdown_table("by meta action of the human future", "meta action", result.by_meta_action))
     return tables
+
+
+def spread_table(spread: Mapping[str, SceneSpread]) -> str:
+    """A markdown table of :func:`~gptdriver.evaluation.bootstrap.scene_spread`'s result (the first
+    planner is the reference)."""
+    if not spread:
+        return ""
+    reference = next(iter(spread))
+    scenes = next(iter(spread.values())).scenes
+    lines = [
+        f"### Spread over scenes (95 % bootstrap over {scenes} scenes; differences against {reference})",
+        "",
+        f"| planner | L2 avg (m) | minus {reference} | collision avg (%) | minus {reference} |",
+        "|---|---|---|---|---|",
+    ]
+    for name, row in spread.items():
+        lines.append(
+            f"| {name} | {_shown(row.l2)} | {_shown(row.l2_difference, signed=True)} | {_shown(row.collision)} | "
+            f"{_shown(row.collision_difference, signed=True)} |"
+        )
+    return "\n".join(lines)
+
+
+def _shown(interval: Interval | None, signed: bool = False) -> str:
+    if interval is None:
+        return ""
+    number = "{:+.2f}" if signed else "{:.2f}"
+    return f"{number.format(interval.mean)} ({number.format(interval.low)} .. {number.format(interval.high)})"

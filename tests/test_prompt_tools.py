@@ -14,7 +14,8 @@ from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.chat import chat_prompt
 from gptdriver.language.prompts import MISSION_GOAL_SECTION, PROPOSAL_SECTION, PromptConfig, PromptEncoder
-from gptdriver.planners.lm.training import train_language_model
+from gptdriver.planners.lm.run import read_run_config
+from gptdriver.planners.lm.training import NO_PROPOSAL, train_language_model
 from gptdriver.planners.memory import MEMORY_INDEX_FILE
 from gptdriver.planners.prompt_tools import PROPOSAL_DIR, PromptTools
 from gptdriver.planners.registry import load_planner
@@ -89,14 +90,24 @@ def test_a_run_trained_with_its_tools_plans_with_them_and_memory_data_rebuilds_t
     assert f"{PROPOSAL_SECTION} {formatting.point_list(saved)}" in user
     assert all(plan.valid for plan in planner.plan([f.observation for f in val[:2]]))
 
-    other = write_varied_dataset(tmp_path / "other", count=24, seed=7, scenes=6)
+    other = write_varied_dataset(tmp_path / "other", count=32, seed=7, scenes=8)
     rebuilt = load_language_planner(run, memory_data=other)
     assert chat_prompt(val[0].observation, rebuilt.encoder, reasoning=False).user != user
     assert len(rebuilt.encoder.experiences.__self__) == len(load_dataset(other).split("train"))
     assert set(rebuilt.candidate_sources) == {"proposal", "memory"}  # reflection falls back on the tools
 
-    plain = train_language_model(data, tmp_path / "plain", replace(config, memory_k=0, proposal=None)).run_dir
-    assert not (plain / PROPOSAL_DIR).exists()
+    # A run started from this one keeps its tools unless told otherwise, rebuilt from its own data...
+    following = replace(config, memory_k=None, proposal=None, init_from=str(run), max_steps=1)
+    follower = train_language_model(other, tmp_path / "follower", following).run_dir
+    assert (
+        read_run_config(follower).prompt["memory_k"] == 1 and read_run_config(follower).prompt["proposal"] == "ego-mlp"
+    )
+    assert len(load_language_planner(follower).encoder.experiences.__self__) == len(load_dataset(other).split("train"))
+    # ...and "--memory 0 --proposal none" trains without them.
+    off = replace(following, memory_k=0, proposal=NO_PROPOSAL)
+    plain = train_language_model(data, tmp_path / "plain", off).run_dir
+    assert not (plain / PROPOSAL_DIR).exists() and not (plain / MEMORY_INDEX_FILE).exists()
+    assert read_run_config(plain).prompt["proposal"] is None
     with pytest.raises(GptDriverError, match="trained without --memory"):
         load_language_planner(plain, memory_data=other)
     with pytest.raises(GptDriverError, match="other settings"):  # a resume must keep its tools

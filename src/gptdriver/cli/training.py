@@ -94,18 +94,20 @@ def train(
         help="Put the map section (the route's lane-following rollout, the adjacent lanes' "
         "offsets) in the prompt (not in the paper; default: as the starting run was trained, else off).",
     ),
-    memory_k: int = typer.Option(
-        0,
+    memory_k: int | None = typer.Option(
+        None,
         "--memory",
         min=0,
         help="Put the K past scenes of the train split most similar by ego status, and what the human drove "
-        "there, in the prompt (never the frame's own scene; Agent-Driver's memory). Saved in the run.",
+        "there, in the prompt (never the frame's own scene; Agent-Driver's memory). Saved in the run. "
+        "0: none (default: as the starting run was trained, rebuilt from these train frames; else none).",
     ),
     proposal: str | None = typer.Option(
         None,
         "--proposal",
         help="Put this learned baseline's trajectory in the prompt (ego-mlp, context-mlp...): out of fold on "
-        "the train frames (5 folds by scene), so the model learns how far to trust it. Saved in the run.",
+        "the train frames (5 folds by scene), so the model learns how far to trust it. Saved in the run. "
+        "'none': no proposal (default: as the starting run was trained, refitted on these train frames; else none).",
     ),
     number_loss_weight: float = typer.Option(
         0.0,

@@ -58,9 +58,10 @@ _RESUME_KEYS = (
 )
 # Prompt settings that, unset, follow the run training starts from, else take these values; they
 # are also what a run written before a setting existed trained with.
-_PROMPT_DEFAULTS = {"motion_hint": False, "map_section": False}
+_PROMPT_DEFAULTS = {"motion_hint": False, "map_section": False, "memory_k": 0, "proposal": None}
 # Training settings that runs written before they existed trained with.
-_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0, "memory_k": 0, "proposal": None}
+_SETTING_DEFAULTS = {**_PROMPT_DEFAULTS, "number_loss_weight": 0.0}
+NO_PROPOSAL = "none"  # --proposal none: no proposal, even where the starting run had one
 
 
 FINE_TUNE_LEARNING_RATE = 3e-4  # the embedded model, starting from a trained run
@@ -98,10 +99,12 @@ class TrainingConfig:
     map_section: put the map section (route lane-following rollout, adjacent lanes) in the prompt;
         None: as the ``init_from`` run was trained, else off.
     memory_k: put this many past scenes of an experience memory of the train frames in the prompt
-        (never the frame's own scene); 0: none. The memory is saved in the run.
+        (never the frame's own scene); 0: none; None: as the ``init_from`` run was trained, else
+        none. The memory is rebuilt from this run's train frames and saved in the run.
     proposal: put this learned baseline's trajectory in the prompt (e.g. ``ego-mlp``): out of fold
         on the train frames (5 folds by scene), from the baseline fitted on them all elsewhere; the
-        fitted baseline is saved in the run. None: none.
+        fitted baseline is saved in the run. ``"none"``: none; None: as the ``init_from`` run was
+        trained (refitted on this run's train frames), else none.
     bf16: bfloat16 autocast (mixed precision, float32 weights); None: where the hardware makes it
         fast (CUDA with bf16, CPUs with AMX or AVX512-BF16).
     number_loss_weight: the weight of the trajectory numbers' regression loss
@@ -133,7 +136,7 @@ class TrainingConfig:
     bf16: bool | None = None
     motion_hint: bool | None = None
     map_section: bool | None = None
-    memory_k: int = 0
+    memory_k: int | None = None
     proposal: str | None = None
     number_loss_weight: float = 0.0
 
@@ -159,7 +162,7 @@ class TrainingConfig:
                 "eval_frames", "", f"must be >= 0 and evaluations >= 1, got {self.eval_frames}, {self.evaluations}"
             )
         TokenizerConfig(number_split=self.number_split, word_vocab_size=self.word_vocab_size)
-        if not isinstance(self.memory_k, int) or self.memory_k < 0:
+        if self.memory_k is not None and (not isinstance(self.memory_k, int) or self.memory_k < 0):
             raise _invalid("memory_k", "--memory", f"must be 0 or more past scenes, got {self.memory_k!r}")
         if not self.number_loss_weight >= 0:
             raise _invalid("number_loss_weight", "--number-loss", f"must be 0 or more, got {self.number_loss_weight}")
@@ -193,6 +196,8 @@ class TrainingConfig:
             key: start_prompt.get(key, default) if getattr(self, key) is None else getattr(self, key)
             for key, default in _PROMPT_DEFAULTS.items()
         }
+        if inherited["proposal"] == NO_PROPOSAL:
+            inherited["proposal"] = None
         return replace(
             self,
             learning_rate=rate,

@@ -14,7 +14,7 @@ import shapely
 from gptdriver.dataset import load_dataset, write_dataset
 from gptdriver.dataset.schema import MAP_COLUMNS
 from gptdriver.errors import DatasetError, FrameError
-from gptdriver.frames.lane_graph import LaneGraph, road_map_at
+from gptdriver.frames.lane_graph import LaneGraph, current_lane, road_map_at
 from gptdriver.frames.roadmap import Lane, RoadMap, adjacent_lane_offsets, follow_route, route_rollout
 from gptdriver.frames.types import FUTURE_TIMES, Command
 from gptdriver.testing.factory import make_frame, straight_road_map
@@ -55,6 +55,21 @@ def test_the_route_follows_the_command_at_a_junction(command, turn):
     np.testing.assert_allclose(road_map.lane("approach").centreline, [[0.0, -10.0], [0.0, 40.0]], atol=1e-9)
     end = road_map.lane(turn).centreline[-1]
     assert {"left": end[0] < -5, "right": end[0] > 5, "straight": abs(end[0]) < 1e-6}[turn]
+
+
+@pytest.mark.parametrize(
+    "command, turn", [(Command.LEFT, "left"), (Command.RIGHT, "right"), (Command.FORWARD, "straight")]
+)
+def test_on_the_connectors_shared_start_the_route_takes_the_commands_connector(command, turn):
+    """Half a metre past the junction's entry all three connectors lie under the ego, and geometry
+    alone names the nearest (straight); the route still turns as the command says. Ten metres on,
+    the connectors have parted, and the ego stays on the one it is on."""
+    graph = _junction()
+    at_entry = np.array([0.0, 50.5])
+    assert current_lane(graph, at_entry, np.pi / 2) == "straight"
+    assert road_map_at(graph, at_entry, np.pi / 2, "straight", command).route[0] == turn
+    assert road_map_at(graph, np.array([0.0, 60.0]), np.pi / 2, "straight", command).route[0] == "straight"
+    assert road_map_at(graph, np.array([0.0, 10.0]), np.pi / 2, "approach", command).route[0] == "approach"
 
 
 def test_a_route_needs_a_known_current_lane():

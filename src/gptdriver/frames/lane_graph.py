@@ -103,17 +103,42 @@ def current_lane(graph: LaneGraph, position: np.ndarray, heading: float) -> str 
     distances = shapely.distance(graph._lines, point)
     best, best_key = None, None
     for index in np.flatnonzero(distances <= np.array([lane.width for lane in lanes]) / 2 + CURRENT_LANE_MARGIN_M):
-        line = graph._lines[index]
-        along = line.project(point)
-        ahead = np.asarray(line.interpolate(min(along + 0.5, line.length)).coords[0])
-        behind = np.asarray(line.interpolate(max(along - 0.5, 0.0)).coords[0])
-        dx, dy = ahead - behind
-        if abs(float(wrap_angle(np.arctan2(dy, dx) - heading))) > CURRENT_LANE_MAX_HEADING_RAD:
-            continue
-        key = (float(distances[index]), along >= line.length - 1e-6)
-        if best_key is None or key < best_key:
+        key = _fit(graph._lines[index], float(distances[index]), point, heading)
+        if key is not None and (best_key is None or key < best_key):
             best, best_key = lanes[index].lane_id, key
     return best
+
+
+def _fit(line, distance: float, point, heading: float) -> tuple[float, bool] | None:
+    """(distance, at the very end) of a lane whose centreline ``line`` runs within 45 degrees of
+    ``heading`` where it passes ``point``; None where it runs another way."""
+    along = line.project(point)
+    ahead = np.asarray(line.interpolate(min(along + 0.5, line.length)).coords[0])
+    behind = np.asarray(line.interpolate(max(along - 0.5, 0.0)).coords[0])
+    dx, dy = ahead - behind
+    if abs(float(wrap_angle(np.arctan2(dy, dx) - heading))) > CURRENT_LANE_MAX_HEADING_RAD:
+        return None
+    return distance, along >= line.length - 1e-6
+
+
+def _sibling_for_command(graph: LaneGraph, lane_id: str, position: np.ndarray, heading: float, command: Command) -> str:
+    """Where a junction's connectors leave one lane together, their first metres overlap, and which
+    of them is nearest the ego is chance. On such a shared start the ego is on the sibling that the
+    command takes; elsewhere on ``lane_id``."""
+    parents = sorted(parent for parent, lane in graph.lanes.items() if lane_id in lane.successors)
+    if not parents:
+        return lane_id
+    point = shapely.Point(float(position[0]), float(position[1]))
+    fitting = [lane_id]
+    for sibling in graph.lanes[parents[0]].successors:
+        lane = graph.lanes.get(sibling)
+        if lane is None or sibling == lane_id:
+            continue
+        line = shapely.LineString(lane.centreline)
+        distance = float(line.distance(point))
+        if distance <= lane.width / 2 + CURRENT_LANE_MARGIN_M and _fit(line, distance, point, heading) is not None:
+            fitting.append(sibling)
+    return lane_id if len(fitting) == 1 else choose_successor(graph, parents[0], fitting, command)
 
 
 def _clean_polyline(points) -> np.ndarray | None:
@@ -171,7 +196,8 @@ def road_map_at(
     """The ego-frame map at one moment.
 
     ego_position: (2,) y-up world; ego_heading: CCW from world +x; current_lane: the id of the lane
-    the ego is on (None or unknown: no route).
+    the ego is on (None or unknown: no route). On the shared start of a junction's connectors the
+    route begins on the one the command takes, whichever of them ``current_lane`` names.
     """
     lanes: dict[str, Lane] = {}
     skipped = graph.skipped
@@ -187,6 +213,8 @@ def road_map_at(
 
     route: list[str] = []
     dead_end = False
+    if current_lane in graph.lanes:
+        current_lane = _sibling_for_command(graph, current_lane, ego_position, ego_heading, command)
     if current_lane in lanes:
         route.append(current_lane)
         first = shapely.LineString(lanes[current_lane].centreline)

@@ -23,7 +23,7 @@ after, and prints the ratios.
 
     .venv/bin/python benchmarks/bench_decoding.py --data DATA
     .venv/bin/python benchmarks/bench_decoding.py --data DATA --frames 64 --against /tmp/before/src
-    .venv/bin/python benchmarks/bench_decoding.py --data DATA --dtype int8 --against-dtype float32
+    .venv/bin/python benchmarks/bench_decoding.py --data DATA --dtype bfloat16 --against-dtype float32
 """
 
 from __future__ import annotations
@@ -218,7 +218,7 @@ def main() -> None:
         "--against", type=Path, default=None, help="package sources (a src/ folder) to measure too, for ratios"
     )
     parser.add_argument(
-        "--against-dtype", default=None, help="measure this dtype too (e.g. float32 against --dtype int8), for ratios"
+        "--against-dtype", default=None, help="measure this dtype too (float32 against --dtype bfloat16), for ratios"
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON only")
     args = parser.parse_args()

@@ -17,9 +17,7 @@ def add_planning_options(parser: argparse.ArgumentParser, frames: int) -> None:
     parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
     parser.add_argument("--frames", type=int, default=frames)
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument(
-        "--dtype", default="float32", help="float32 (the default here), bfloat16 or int8 (plan --dtype)"
-    )
+    parser.add_argument("--dtype", default="float32", help="float32 (the default here) or bfloat16 (plan --dtype)")
 
 
 @dataclass

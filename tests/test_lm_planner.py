@@ -144,36 +144,6 @@ def test_the_shipped_checkpoint_loads_through_the_registry_and_plans():
     assert plan.text and "Trajectory:" in plan.text
 
 
-def test_int8_planning_quantises_the_transformer_body_and_plans_like_float32():
-    """--dtype int8: the decoder layers' linear layers become dynamic int8, the output layer stays
-    float32 and tied to the embeddings, and the plan stays close to float32's."""
-    import torch
-
-    from gptdriver.planners.lm.decoding import DecodingConfig
-    from gptdriver.planners.spec import load_language_planner
-    from gptdriver.testing import make_frame
-
-    observation = make_frame(objects=[{"xy": (0.0, 15.0)}]).observation
-    plans = {}
-    for dtype in ("float32", "int8"):
-        planner = load_language_planner("embedded", DecodingConfig(dtype=dtype, reflection=False))
-        model = planner.backend.model
-        quantised = [m for m in model.base_model.modules() if isinstance(m, torch.ao.nn.quantized.dynamic.Linear)]
-        assert len(quantised) == (7 * len(model.base_model.layers) if dtype == "int8" else 0)  # q k v o, 3 MLP
-        assert type(model.get_output_embeddings()) is torch.nn.Linear
-        assert model.get_output_embeddings().weight is model.get_input_embeddings().weight
-        (plans[dtype],) = planner.plan([observation])
-    assert plans["int8"].valid and plans["int8"].trajectory.shape == (6, 2)
-    assert np.abs(plans["int8"].trajectory - plans["float32"].trajectory).max() < 1.0
-
-
-def test_int8_refuses_a_gpu_with_a_one_line_error():
-    from gptdriver.planners.lm import run as runs
-
-    with pytest.raises(GptDriverError, match="int8 quantises for the CPU, and the model runs on cuda"):
-        runs._placed(object(), "cuda", "int8")
-
-
 def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():
     """Its config names the corpus relative to where the recipe ran, and the recipe that made it."""
     from gptdriver.planners.lm.run import packaged_embedded_dir, read_run_config

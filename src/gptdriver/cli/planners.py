@@ -148,8 +148,7 @@ def plan(
     dtype: str = typer.Option(
         DecodingConfig.dtype,
         "--dtype",
-        help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32, bfloat16, "
-        "or int8 (CPU: the linear layers quantised to int8, faster; answers may differ slightly).",
+        help="auto (bfloat16 on GPUs and CPUs with bf16 units, else float32), float32 or bfloat16.",
     ),
     threads: int | None = typer.Option(
         DecodingConfig.threads,

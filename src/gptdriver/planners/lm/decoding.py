@@ -14,7 +14,7 @@ from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
-DTYPES = ("auto", "float32", "bfloat16", "int8")
+DTYPES = ("auto", "float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -35,9 +35,7 @@ class DecodingConfig:
     sample_reasoning: with samples > 1, sample each answer's reasoning too, so samples may choose
         other meta actions (False: one greedy reasoning that every sample follows).
     seed: of the sampled trajectories (with each prompt's tokens, so batches do not matter).
-    dtype: ``auto`` (bfloat16 where the hardware makes it fast, else float32), ``float32``, ``bfloat16``,
-        or ``int8``: float32 with the transformer's linear layers quantised to int8 on the fly (CPU only;
-        faster, and the answers may differ: docs/speed.md measures both).
+    dtype: ``auto`` (bfloat16 where the hardware makes it fast, else float32), ``float32`` or ``bfloat16``.
     threads: torch CPU threads while decoding; None: one for small models (see
         :data:`~gptdriver.planners.lm.local_backend.SMALL_MODEL_PARAMETERS`), torch's setting for larger ones.
     reflection: check each answer against the objects' predicted futures and, where it collides,

@@ -192,8 +192,7 @@ def cpu_has_fast_bf16() -> bool:
 
 
 def inference_dtype(name: str, device: str):
-    """The torch dtype for planning: ``auto`` is bfloat16 where it is fast, else float32; ``int8``
-    plans in float32 around int8 linear layers (see :func:`quantized`)."""
+    """The torch dtype for planning: ``auto`` is bfloat16 where it is fast, else float32."""
     import torch
 
     if name not in DTYPES:
@@ -201,34 +200,12 @@ def inference_dtype(name: str, device: str):
     if name == "auto":
         fast = torch.cuda.is_bf16_supported() if device.startswith("cuda") else cpu_has_fast_bf16()
         name = "bfloat16" if fast else "float32"
-    return torch.float32 if name == "int8" else getattr(torch, name)
-
-
-def quantized(model):
-    """``model`` with the linear layers of its transformer body quantised to int8 (dynamic: the
-    activations are quantised per call), in place. The output layer stays float32, tied to the
-    embeddings: the decoder reads its vocabulary off it, and at one position a step it is cheap."""
-    import warnings
-
-    import torch
-
-    # torch.ao's eager quantisation is deprecated for torchao, whose int8 path has no fast CPU
-    # kernels (docs/speed.md measured it 20x slower than float32 here); this one is faster.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        warnings.filterwarnings("ignore", message=".*quantize_per_tensor")
-        torch.ao.quantization.quantize_dynamic(model.base_model, {torch.nn.Linear}, dtype=torch.qint8, inplace=True)
-    return model
+    return getattr(torch, name)
 
 
 def _placed(model, device: str | None, dtype: str):
     device = device or default_device()
-    if dtype == "int8" and device != "cpu":
-        raise GptDriverError(
-            f"--dtype int8 quantises for the CPU, and the model runs on {device}: choose float32 or bfloat16"
-        )
-    model = model.to(device=device, dtype=inference_dtype(dtype, device)).eval()
-    return quantized(model) if dtype == "int8" else model
+    return model.to(device=device, dtype=inference_dtype(dtype, device)).eval()
 
 
 def load_hf_model(path: str, device: str | None = None, dtype: str = "auto"):

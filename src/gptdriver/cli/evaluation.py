@@ -123,7 +123,8 @@ def report(
         out, results, scene_of={frame.token: frame.scene_id for frame in scored.frames}, resamples=resamples
     )
     for planner, result in results.items():
-        difference = files.spread[planner].l2_difference
+        row = files.spread.get(planner)
+        difference = row.l2_difference if row is not None else None
         say(
             f"{planner}: L2 avg {result.l2['avg']:.2f} m, collision avg {result.collision['avg']:.2f} %, "
             f"{result.invalid} invalid of {result.frames}"

@@ -88,7 +88,7 @@ def scene_spread(
     if resamples < 1:
         raise GptDriverError(f"the scene bootstrap needs at least 1 resample, got {resamples}")
     names = list(results)
-    if not names:
+    if not names or not results[names[0]].tokens:
         return {}
     tokens = results[names[0]].tokens
     for name in names[1:]:
@@ -102,7 +102,7 @@ def scene_spread(
     scenes = np.array([scene_of[token] for token in tokens])
     averages = [per_frame_averages(results[name]) for name in names]
     columns = np.stack([column for pair in averages for column in pair], axis=1)  # l2, collision per planner
-    means = scene_means(columns, scenes, resamples, seed) if len(tokens) else np.zeros((resamples, columns.shape[1]))
+    means = scene_means(columns, scenes, resamples, seed)
     spread = {}
     for position, name in enumerate(names):
         l2, collision = 2 * position, 2 * position + 1
@@ -121,7 +121,5 @@ def scene_spread(
 
 
 def _interval(per_frame: np.ndarray, resampled: np.ndarray) -> Interval:
-    if not len(per_frame):
-        return Interval(float("nan"), float("nan"), float("nan"))
     low, high = np.percentile(resampled, [2.5, 97.5])
     return Interval(float(per_frame.mean()), float(low), float(high))

@@ -3,8 +3,8 @@
 Measures, on an even spread of a dataset's val split, with a run's model (default: the shipped
 checkpoint) in float32:
 
-* batched plans/s (batch 32): the default decoding (reasoning, weighed meta actions), greedy with
-  reasoning, and the trajectory alone;
+* batched plans/s (``--batch-size``, default 16 as ``plan``'s): the default decoding (reasoning,
+  weighed meta actions), greedy with reasoning, and the trajectory alone;
 * single-frame latency (batch 1), p50 and p95: the trajectory alone, greedy reasoning, default;
 * the trajectory alone, batched, with 1 and with 2 torch threads, and where the two threads' time
   goes (``torch.profiler``'s top operators); and one linear layer at a decoding step's size and at
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planning_setup import add_planning_options, planning_setup
+from planning_setup import add_planning_options, planning_setup, redecode
 
 TARGETS = {  # issue targets on a 2-core CPU: (figure, direction, value)
     "default_plans_per_s": (">=", 8.0),
@@ -53,8 +53,7 @@ TARGETS = {  # issue targets on a 2-core CPU: (figure, direction, value)
 
 def configure(planner, reasoning: bool, weigh: bool, batch: int) -> None:
     planner.reasoning = reasoning
-    planner.backend.weigh_meta_actions = weigh
-    planner.backend.batch_size = batch
+    redecode(planner, weigh_meta_actions=weigh, batch_size=batch)
 
 
 def timed(planner, observations, batch: int) -> dict:
@@ -160,8 +159,8 @@ def measure(args) -> dict:
         ("greedy_reasoning", True, False),
         ("trajectory", False, False),
     ):
-        configure(planner, reasoning, weigh, 32)
-        batched = timed(planner, observations, 32)
+        configure(planner, reasoning, weigh, args.batch_size)
+        batched = timed(planner, observations, args.batch_size)
         figures[f"{name}_plans_per_s"] = batched["plans_per_s"]
         figures[f"{name}_cpu_plans_per_s"] = batched["cpu_plans_per_s"]
         figures[f"{name}_tokens_per_plan"] = batched["tokens_per_plan"]
@@ -215,6 +214,9 @@ def main() -> None:
     add_planning_options(parser, frames=64)
     parser.add_argument("--single-frames", type=int, default=16, help="frames planned one at a time for the latencies")
     parser.add_argument(
+        "--batch-size", type=int, default=16, help="frames decoded together, batched (plan's default: 16)"
+    )
+    parser.add_argument(
         "--against", type=Path, default=None, help="package sources (a src/ folder) to measure too, for ratios"
     )
     parser.add_argument(
@@ -239,6 +241,8 @@ def main() -> None:
             str(args.frames),
             "--single-frames",
             str(args.single_frames),
+            "--batch-size",
+            str(args.batch_size),
             "--dtype",
             args.against_dtype or args.dtype,
             "--json",

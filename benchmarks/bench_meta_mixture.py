@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from planning_setup import add_planning_options, planning_setup
+from planning_setup import add_planning_options, planning_setup, redecode
 
 
 def main() -> None:
@@ -39,7 +39,7 @@ def main() -> None:
     print(f"{args.run}: {len(frames)} val frames of {args.data}, torch threads {torch.get_num_threads()}")
 
     def plan(weigh: bool) -> tuple[np.ndarray, float, DecodeStats]:
-        backend.weigh_meta_actions = weigh
+        redecode(planner, weigh_meta_actions=weigh)
         backend.stats = DecodeStats()
         started = time.perf_counter()
         plans = planner.plan(observations)

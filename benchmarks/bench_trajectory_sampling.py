@@ -49,8 +49,8 @@ def main() -> None:
         backend.sampling = sampling
         started = time.perf_counter()
         plans = []
-        for i in range(0, len(observations), backend.batch_size):
-            plans += planner.plan(observations[i : i + backend.batch_size])
+        for i in range(0, len(observations), backend.decoding.batch_size):
+            plans += planner.plan(observations[i : i + backend.decoding.batch_size])
         seconds = time.perf_counter() - started
         return np.stack(
             [p.trajectory if p.valid else planner.fallback_trajectory(o) for p, o in zip(plans, observations)]

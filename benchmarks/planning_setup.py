@@ -4,7 +4,7 @@ measure (an even spread of a dataset's val split, the model in float32 unless --
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,3 +48,11 @@ def planning_setup(args: argparse.Namespace) -> PlanningSetup:
         truth=np.stack([f.truth.future for f in frames]),
         planner=load_language_planner(args.run, DecodingConfig(dtype=args.dtype)),
     )
+
+
+def redecode(planner, **changes) -> None:
+    """Plan on with these :class:`~gptdriver.planners.lm.decoding.DecodingConfig` fields changed:
+    the backend reads its settings from its config, so setting attributes on it changes nothing."""
+    backend = planner.backend
+    backend.decoding = replace(backend.decoding, **changes)
+    backend.sampling = backend.decoding.sampling()

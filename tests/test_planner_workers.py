@@ -17,7 +17,7 @@ from gptdriver.cli import main
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.registry import make_planner
-from gptdriver.planners.workers import PlannerPool, default_workers
+from gptdriver.planners.workers import FRAMES_PER_WORKER, PlannerPool, default_workers
 from lm_support import TINY_MODEL, corpus, decoding_config, varied_frames, write_varied_dataset
 
 
@@ -57,10 +57,10 @@ def test_workers_are_one_per_core_with_enough_batches_and_one_on_a_gpu(monkeypat
     from gptdriver.planners import workers
 
     monkeypatch.setattr(workers, "available_cores", lambda: 2)
-    assert default_workers("cpu", 2 * 4 * 32, 32) == 2
-    assert default_workers("cpu", 10_000, 32) == 2
-    assert default_workers("cpu", 4 * 32, 32) == 1  # too few batches to pay for a second worker's start
-    assert default_workers("cuda", 10_000, 32) == 1
+    assert default_workers("cpu", 2 * FRAMES_PER_WORKER) == 2
+    assert default_workers("cpu", 10_000) == 2
+    assert default_workers("cpu", 2 * FRAMES_PER_WORKER - 1) == 1  # too few frames to pay for a second worker's start
+    assert default_workers("cuda", 10_000) == 1
 
 
 @pytest.mark.slow  # starts planning processes

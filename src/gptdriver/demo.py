@@ -255,7 +255,7 @@ def run_demo(
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
     decoding = DecodingConfig(samples=preset.samples, seed=preset.seed)
-    workers = default_workers(default_device(), len(frames), PLAN_BATCH)
+    workers = default_workers(default_device(), len(frames))
     if workers > 1:  # one planning process per core (see gptdriver.planners.workers)
         with PlannerPool(language_planner_loader(run_dir, decoding), workers) as pool:
             _plan_with_progress(

@@ -162,7 +162,7 @@ def plan_split(
     )
     pool = None
     if not spec.is_openai:
-        workers = workers or default_workers(planner.backend.model.device.type, len(frames), decoding.batch_size)
+        workers = workers or default_workers(planner.backend.model.device.type, len(frames))
         if workers > 1:
             loader = language_planner_loader(spec, decoding, reasoning=reasoning, memory_data=memory_data)
             pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)

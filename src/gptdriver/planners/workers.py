@@ -33,15 +33,17 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-BATCHES_PER_WORKER = 4  # a worker's start (imports, the model) costs about as much as planning a few batches
+# A worker's start (imports, the model) costs several seconds: about what planning a hundred frames
+# or so costs one process (docs/speed.md, "Threads and workers").
+FRAMES_PER_WORKER = 128
 
 
-def default_workers(device: str, frames: int, batch_size: int) -> int:
-    """One worker per core on a CPU, but only as many as have ``BATCHES_PER_WORKER`` batches each
-    to plan; one on a GPU."""
+def default_workers(device: str, frames: int) -> int:
+    """One worker per core on a CPU, but only as many as have ``FRAMES_PER_WORKER`` frames each to
+    plan; one on a GPU."""
     if device != "cpu":
         return 1
-    return max(1, min(available_cores(), frames // (batch_size * BATCHES_PER_WORKER)))
+    return max(1, min(available_cores(), frames // FRAMES_PER_WORKER))
 
 
 _planner: Planner | None = None  # the worker process's own planner

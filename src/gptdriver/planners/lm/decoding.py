@@ -19,7 +19,8 @@ DTYPES = ("auto", "float32", "bfloat16")
 
 @dataclass(frozen=True)
 class DecodingConfig:
-    """batch_size: prompts decoded together.
+    """batch_size: prompts decoded together. On a CPU, 16 planned as fast as 8 and faster than 32 or
+        64, with less memory than 32 (docs/speed.md); a GPU wants more.
     constrained: force the trajectory's format (every answer parses); False lets the model write
         freely until it ends its answer.
     max_new_tokens: the budget of free tokens (the reasoning) per answer.
@@ -42,7 +43,7 @@ class DecodingConfig:
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
     """
 
-    batch_size: int = 32
+    batch_size: int = 16
     constrained: bool = True
     max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS
     consistent_numbers: bool = True

@@ -111,3 +111,21 @@ def test_frames_the_tool_never_trained_with_get_the_full_planners_answer():
     np.testing.assert_array_equal(answers[1], np.zeros((6, 2)))
     loaded = ProposalTool(tool.planner)
     np.testing.assert_array_equal(loaded([frames[4].observation])[0], frames[4].truth.future)
+
+
+def test_fewer_scenes_than_folds_give_one_fold_a_scene_and_one_scene_is_refused():
+    """A few-shot fraction may hold 3 train scenes: each is planned by the planner fitted on the
+    other two, never by one that saw it."""
+    frames = frames_of(3)
+    fitted: list[MemorisingPlanner] = []
+
+    def fit_planner(train):
+        fitted.append(MemorisingPlanner().fit(train))
+        return fitted[-1]
+
+    tool = ProposalTool.fit(frames, fit_planner, folds=5)
+    assert len(fitted) == 3 + 1  # a planner per held-out scene, and the full one
+    assert all(len(planner.scenes) == 2 for planner in fitted[:3])
+    assert all(np.array_equal(tool.known[f.token], np.zeros((6, 2))) for f in frames)
+    with pytest.raises(GptDriverError, match="2 or more train scenes"):
+        ProposalTool.fit(frames_of(1), fit_planner)

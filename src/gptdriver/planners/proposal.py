@@ -76,8 +76,14 @@ class ProposalTool:
     def fit(
         cls, frames: Sequence[Frame], fit_planner: PlannerFit, folds: int = PROPOSAL_FOLDS, seed: int = 0
     ) -> ProposalTool:
-        """Fit the full planner and the train frames' out-of-fold proposals."""
-        trajectories = out_of_fold_trajectories(frames, fit_planner, folds, seed)
+        """Fit the full planner and the train frames' out-of-fold proposals: in ``folds`` folds, or
+        one per scene where there are fewer scenes (a few-shot fraction, a small data set)."""
+        scenes = len({f.scene_id for f in frames})
+        if scenes < 2:
+            raise GptDriverError(
+                f"a learned proposal needs 2 or more train scenes for its out-of-fold proposals, got {scenes}"
+            )
+        trajectories = out_of_fold_trajectories(frames, fit_planner, min(folds, scenes), seed)
         known = {f.token: t for f, t in zip(frames, trajectories) if np.isfinite(t).all()}
         return cls(fit_planner(frames), known)
 

@@ -218,8 +218,6 @@ def plan(
     spec = parse_model_spec(model, LANGUAGE_MODELS)
     if spec.is_openai and samples > 1:
         raise GptDriverError("--samples works with local models; openai: models decode on their server")
-    if spec.is_openai and memory_data is not None:
-        raise GptDriverError("--memory rebuilds a local run's experience memory; openai: models have none")
     if spec.is_openai and workers is not None and workers > 1:
         raise GptDriverError("--workers is for local models; openai: models take --concurrency")
     configure_torch(threads)

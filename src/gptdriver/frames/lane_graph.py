@@ -66,6 +66,20 @@ class LaneGraph:
         """(L,) shapely centrelines in the order of ``lanes``, for nearest-lane queries."""
         return np.array([shapely.LineString(lane.centreline) for lane in self.lanes.values()], dtype=object)
 
+    @cached_property
+    def _line_of(self) -> dict[str, shapely.LineString]:
+        """Lane id -> its shapely centreline (the same objects as ``_lines``)."""
+        return dict(zip(self.lanes, self._lines))
+
+    @cached_property
+    def _predecessors(self) -> dict[str, tuple[str, ...]]:
+        """Lane id -> the ids of the lanes it succeeds, sorted."""
+        before: dict[str, list[str]] = {}
+        for lane_id, lane in self.lanes.items():
+            for successor in lane.successors:
+                before.setdefault(successor, []).append(lane_id)
+        return {lane_id: tuple(sorted(parents)) for lane_id, parents in before.items()}
+
     @staticmethod
     def build(lanes: Iterable[tuple[str, np.ndarray, float, Iterable[str] | None]]) -> LaneGraph:
         """A graph from ``(lane_id, centreline (P, 2) y-up world, width, successors)``; where
@@ -103,15 +117,18 @@ def current_lane(graph: LaneGraph, position: np.ndarray, heading: float) -> str 
     distances = shapely.distance(graph._lines, point)
     best, best_key = None, None
     for index in np.flatnonzero(distances <= np.array([lane.width for lane in lanes]) / 2 + CURRENT_LANE_MARGIN_M):
-        key = _fit(graph._lines[index], float(distances[index]), point, heading)
+        key = _fit(graph._lines[index], lanes[index].width, float(distances[index]), point, heading)
         if key is not None and (best_key is None or key < best_key):
             best, best_key = lanes[index].lane_id, key
     return best
 
 
-def _fit(line, distance: float, point, heading: float) -> tuple[float, bool] | None:
-    """(distance, at the very end) of a lane whose centreline ``line`` runs within 45 degrees of
-    ``heading`` where it passes ``point``; None where it runs another way."""
+def _fit(line, width: float, distance: float, point, heading: float) -> tuple[float, bool] | None:
+    """(distance, at the very end) of a lane of centreline ``line`` that passes within half its
+    width (plus the margin) of ``point``, ``distance`` away, and runs within 45 degrees of
+    ``heading`` there; None for any other lane."""
+    if distance > width / 2 + CURRENT_LANE_MARGIN_M:
+        return None
     along = line.project(point)
     ahead = np.asarray(line.interpolate(min(along + 0.5, line.length)).coords[0])
     behind = np.asarray(line.interpolate(max(along - 0.5, 0.0)).coords[0])
@@ -125,18 +142,16 @@ def _sibling_for_command(graph: LaneGraph, lane_id: str, position: np.ndarray, h
     """Where a junction's connectors leave one lane together, their first metres overlap, and which
     of them is nearest the ego is chance. On such a shared start the ego is on the sibling that the
     command takes; elsewhere on ``lane_id``."""
-    parents = sorted(parent for parent, lane in graph.lanes.items() if lane_id in lane.successors)
+    parents = graph._predecessors.get(lane_id)
     if not parents:
         return lane_id
     point = shapely.Point(float(position[0]), float(position[1]))
     fitting = [lane_id]
     for sibling in graph.lanes[parents[0]].successors:
-        lane = graph.lanes.get(sibling)
-        if lane is None or sibling == lane_id:
+        if sibling == lane_id or sibling not in graph.lanes:
             continue
-        line = shapely.LineString(lane.centreline)
-        distance = float(line.distance(point))
-        if distance <= lane.width / 2 + CURRENT_LANE_MARGIN_M and _fit(line, distance, point, heading) is not None:
+        line = graph._line_of[sibling]
+        if _fit(line, graph.lanes[sibling].width, float(line.distance(point)), point, heading) is not None:
             fitting.append(sibling)
     return lane_id if len(fitting) == 1 else choose_successor(graph, parents[0], fitting, command)
 

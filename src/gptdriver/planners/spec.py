@@ -36,6 +36,7 @@ BASELINE_PREFIX = "baseline:"
 KINDS = ("embedded", "run", "hf", "openai", "baseline", "saved")
 LOCAL_LANGUAGE_MODELS = ("embedded", "run", "hf")
 LANGUAGE_MODELS = (*LOCAL_LANGUAGE_MODELS, "openai")
+RUN_KINDS = ("embedded", "run")  # trained here: a run directory, which may hold an experience memory
 TRAINABLE = ("embedded", "hf")  # what training starts from: a new (or the shipped) embedded model, or hf:PATH
 _FORMS = {
     "embedded": "embedded",
@@ -153,6 +154,8 @@ def load_spec_planner(
     and ``openai:`` models). decoding None: the defaults. memory_data: see :func:`load_language_planner`."""
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, accepted)
+    if memory_data is not None and spec.kind not in RUN_KINDS:
+        raise _no_memory(spec)
     if spec.kind == "openai":
         from gptdriver.planners.lm.openai_backend import backend_from_spec
         from gptdriver.planners.lm.planner import LanguageModelPlanner
@@ -164,8 +167,6 @@ def load_spec_planner(
         return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning, reflection=reflection)
     if spec.kind in LOCAL_LANGUAGE_MODELS:
         return load_language_planner(spec, decoding, reasoning=reasoning, memory_data=memory_data)
-    if memory_data is not None:
-        raise GptDriverError(f"--memory rebuilds a language-model run's experience memory; {spec.text} has none")
     from gptdriver.planners.registry import load_planner, make_planner
 
     if spec.kind == "baseline":
@@ -199,9 +200,9 @@ def load_language_planner(
     decoding = decoding or DecodingConfig()
     if not isinstance(spec, ModelSpec):
         spec = parse_model_spec(spec, LOCAL_LANGUAGE_MODELS)
+    if memory_data is not None and spec.kind not in RUN_KINDS:
+        raise _no_memory(spec)
     if spec.kind == "hf":
-        if memory_data is not None:
-            raise GptDriverError(f"--memory rebuilds a run's experience memory; {spec.text} was not trained with one")
         model, tokenizer = runs.load_hf_model(spec.target, device, decoding.dtype)
         encoder, trained_reasoning, name, run_dir = PromptEncoder(), True, spec.text, None
         tools = PromptTools()
@@ -222,6 +223,10 @@ def load_language_planner(
         reflection=decoding.reflection,
         candidate_sources=tools.candidate_sources(),
     )
+
+
+def _no_memory(spec: ModelSpec) -> GptDriverError:
+    return GptDriverError(f"--memory rebuilds a run's experience memory; {spec.kind}: models have none")
 
 
 def _memory_frames(memory_data: str | Path | None, prompt_config, run_dir: Path):

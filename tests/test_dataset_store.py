@@ -177,6 +177,33 @@ def test_splits_are_disjoint_by_scene_and_deterministic(dataset_dir):
         dataset.split("test")
 
 
+def test_a_split_reads_only_its_own_rows(dataset_dir):
+    """Planning val never decodes train: a damaged train row fails train alone, with its frame named."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    dataset = load_dataset(dataset_dir)
+    val_tokens = [f.token for f in dataset.split("val")]
+    train_scenes = set(dataset.splits["train"])
+    table = pq.read_table(dataset_dir / "frames.parquet")
+    scene_ids = table.column("scene_id").to_pylist()
+    damaged = next(i for i, scene in enumerate(scene_ids) if scene in train_scenes)
+    commands = table.column("command").to_pylist()
+    commands[damaged] = "BACKWARD"
+    table = table.set_column(table.schema.get_field_index("command"), "command", pa.array(commands))
+    pq.write_table(table, dataset_dir / "frames.parquet")
+
+    reopened = load_dataset(dataset_dir)
+    assert reopened.scene_ids == scene_ids
+    val = reopened.split("val")
+    assert [f.token for f in val] == val_tokens and {f.scene_id for f in val}.isdisjoint(train_scenes)
+    token = table.column("token")[damaged].as_py()
+    with pytest.raises(DatasetError, match=rf"frames\.parquet: frame '{token}', field 'command'"):
+        reopened.split("train")
+    with pytest.raises(DatasetError, match="field 'command'"):
+        _ = reopened.frames
+
+
 def test_split_fractions_are_checked():
     with pytest.raises(GptDriverError, match="val fraction"):
         assign_splits(["a", "b"], val_fraction=1.0)

@@ -208,7 +208,7 @@ def test_map_columns_that_disagree_name_the_frame(tmp_path):
     table = table.set_column(index, field, pa.array(sizes, type=field.type))
     pq.write_table(table, path / "frames.parquet")
     with pytest.raises(DatasetError, match="frame 'a', map columns disagree"):
-        load_dataset(path)
+        _ = load_dataset(path).frames  # frames are read when asked for
 
 
 def test_an_unknown_schema_version_is_refused(tmp_path):

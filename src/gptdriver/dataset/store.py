@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Annotated
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, RootModel
 
@@ -66,24 +67,38 @@ class _Splits(RootModel[dict[str, list[Annotated[str, Field(min_length=1)]]]]):
 
 @dataclass
 class Dataset:
-    """A loaded dataset: all frames in file order, the manifest, and the scene ids of each split."""
+    """A dataset directory: its manifest, the scene ids of each split, and its frames, read from
+    the Parquet file when first asked for. A split reads only its own rows, so planning the val
+    split of a large corpus never holds its train frames in memory.
+
+    scene_ids: the scene of every frame, in file order.
+    """
 
     path: Path
-    frames: list[Frame]
     manifest: dict
-    splits: dict[str, list[str]] = field(default_factory=dict)
+    splits: dict[str, list[str]]
+    scene_ids: list[str]
+    _read: dict[str | None, list[Frame]] = field(default_factory=dict, repr=False)  # None: all frames
+
+    @property
+    def frames(self) -> list[Frame]:
+        """All frames in file order."""
+        if None not in self._read:
+            self._read[None] = read_frames(self.path / FRAMES_FILE)
+        return self._read[None]
 
     def split(self, name: str | None) -> list[Frame]:
-        """The frames of one split (all frames for None or ``all``)."""
+        """The frames of one split (all frames for None or ``all``), in file order."""
         if name in (None, "all"):
             return list(self.frames)
         if name not in self.splits:
             raise DatasetError(f"{self.path}: no split {name!r}; it has {sorted(self.splits)} (or 'all')")
         scenes = set(self.splits[name])
-        return [f for f in self.frames if f.scene_id in scenes]
-
-    def split_of_scene(self) -> dict[str, str]:
-        return {scene: name for name, scenes in self.splits.items() for scene in scenes}
+        if None in self._read:
+            return [f for f in self._read[None] if f.scene_id in scenes]
+        if name not in self._read:
+            self._read[name] = read_frames(self.path / FRAMES_FILE, scenes)
+        return list(self._read[name])
 
 
 def describe(frames: Sequence[Frame], splits: dict[str, list[str]]) -> dict:
@@ -183,14 +198,14 @@ def read_manifest(path: str | Path) -> dict:
     return manifest
 
 
-def read_splits(path: str | Path, frames: Sequence[Frame]) -> dict[str, list[str]]:
-    """``splits.json`` of the dataset at ``path``, checked against its frames. A scene the file
+def read_splits(path: str | Path, scene_ids: Sequence[str]) -> dict[str, list[str]]:
+    """``splits.json`` of the dataset at ``path``, checked against its frames' scene ids. A scene the file
     names that has no frame (then some frames may silently be in no split: it says how many), or a
     scene in two splits, is a warning."""
     splits_path = Path(path) / SPLITS_FILE
     raw = read_json(splits_path, "splits file", error=DatasetError)
     splits = validated(_Splits, raw, str(splits_path), error=DatasetError).root
-    scenes = {frame.scene_id for frame in frames}
+    scenes = set(scene_ids)
     split_of: dict[str, str] = {}
     names_missing_scenes = False
     for name, ids in splits.items():
@@ -201,7 +216,7 @@ def read_splits(path: str | Path, frames: Sequence[Frame]) -> dict[str, list[str
         for scene in sorted(set(ids) & scenes):
             if split_of.setdefault(scene, name) != name:
                 _warn(f"{splits_path}: scene {scene!r} is in both split {split_of[scene]!r} and {name!r}")
-    in_no_split = sum(1 for frame in frames if frame.scene_id not in split_of)
+    in_no_split = sum(1 for scene in scene_ids if scene not in split_of)
     if names_missing_scenes and in_no_split:
         _warn(f"{splits_path}: {in_no_split} frames are in no split")
     return splits
@@ -212,17 +227,48 @@ def _warn(message: str) -> None:
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    """Load a dataset directory written by :func:`write_dataset`."""
+    """Open a dataset directory written by :func:`write_dataset`: the manifest, the splits and the
+    frames' scene ids are read and checked now, the frames themselves when asked for."""
     path = Path(path)
     manifest = read_manifest(path)
     frames_path = path / FRAMES_FILE
     try:
-        table = pq.read_table(frames_path)
+        schema = pq.read_schema(frames_path)
+    except (OSError, pa.ArrowException) as exc:
+        raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
+    table_to_frames(schema.empty_table(), where=str(frames_path))  # the columns and their types, now
+    try:
+        scene_ids = pq.read_table(frames_path, columns=["scene_id"]).column("scene_id").to_pylist()
+    except (OSError, pa.ArrowException) as exc:
+        raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
+    if None in scene_ids:
+        raise DatasetError(f"{frames_path}: column 'scene_id' has missing rows")
+    splits = read_splits(path, scene_ids)
+    expected = (manifest.get("counts") or {}).get("frames")
+    if expected is not None and expected != len(scene_ids):
+        raise DatasetError(f"{frames_path}: {len(scene_ids)} frames, the manifest says {expected}")
+    return Dataset(path=path, manifest=manifest, splits=splits, scene_ids=scene_ids)
+
+
+# Rows decoded at a time: a Parquet file is decompressed a batch at a time, so reading one split
+# holds that split and one batch, not the whole file.
+_READ_BATCH_ROWS = 1024
+
+
+def read_frames(frames_path: Path, scenes: set[str] | None = None) -> list[Frame]:
+    """The frames of a dataset's Parquet file, in file order; only those of ``scenes`` if given."""
+    try:
+        batches = [
+            batch
+            if scenes is None
+            else batch.filter(pc.is_in(batch.column("scene_id"), value_set=pa.array(sorted(scenes), type=pa.string())))
+            for batch in pq.ParquetFile(frames_path).iter_batches(batch_size=_READ_BATCH_ROWS)
+        ]
+        table = pa.Table.from_batches(batches) if batches else pq.read_schema(frames_path).empty_table()
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
     frames = table_to_frames(table, where=str(frames_path))
-    splits = read_splits(path, frames)
-    expected = (manifest.get("counts") or {}).get("frames")
-    if expected is not None and expected != len(frames):
-        raise DatasetError(f"{frames_path}: {len(frames)} frames, the manifest says {expected}")
-    return Dataset(path=path, frames=frames, manifest=manifest, splits=splits)
+    del batches, table
+    # The decompression buffers stay in arrow's pool unless handed back.
+    pa.default_memory_pool().release_unused()
+    return frames

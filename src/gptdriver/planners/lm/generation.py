@@ -21,19 +21,22 @@ Prompts that share a prefix (the system message and the chat template's opening)
 cache: it is computed once (:class:`PrefixCache`) and copied into each batch.
 
 With :class:`TrajectorySampling`, a row that reaches its trajectory forks into ``samples`` rows
-that share its reasoning and its KV cache rows (the cache rows are copied, not recomputed), and
-each samples its numbers. The reasoning is written once, greedily.
+that share its reasoning and its KV cache (nothing is recomputed), and each samples its numbers.
+The reasoning is written once, greedily. From a batch's first fork on, the cache as it stood is a
+trunk that every fork attends to in place (:mod:`~gptdriver.planners.lm.shared_prefix`); the
+cache rows then hold only what each row feeds after it.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 from gptdriver.errors import GptDriverError
 from gptdriver.language.reasoning import TRAJECTORY_HEADER
-from gptdriver.planners.lm import meta_mixture
+from gptdriver.planners.lm import meta_mixture, shared_prefix
 from gptdriver.planners.lm.constrained import GrammarState, TrajectoryGrammar
 from gptdriver.planners.lm.meta_mixture import ActionTree, MetaActionBelief
 
@@ -153,6 +156,11 @@ def new_cache(model):
 
 
 def _growing_layer():
+    return growing_layer_type()()
+
+
+@functools.cache
+def growing_layer_type():
     """A DynamicLayer whose keys and values live in a buffer with spare room.
 
     ``DynamicLayer`` concatenates at every call, copying the whole cache each time: with a batch of
@@ -165,6 +173,9 @@ def _growing_layer():
     (``update``, ``get_seq_length``, ``batch_repeat_interleave``, ``batch_select_indices``, ``crop``).
     pyproject.toml pins the range it ran on; tests/test_lm_cache.py checks that it decodes exactly
     as ``DynamicLayer`` does.
+
+    After a batch's first fork (:mod:`~gptdriver.planners.lm.shared_prefix`) the layer holds only
+    the positions fed since: ``offset`` counts the trunk's positions before them.
     """
     from transformers import DynamicLayer
 
@@ -172,7 +183,12 @@ def _growing_layer():
         def lazy_initialization(self, key_states, value_states):
             super().lazy_initialization(key_states, value_states)
             self.length = 0
+            self.offset = 0
             self.buffers = None
+
+        def restart(self, offset: int) -> None:
+            """Hold nothing from here on; the ``offset`` positions before live in a trunk."""
+            self.length, self.offset, self.buffers = 0, offset, None
 
         def update(self, key_states, value_states, *args, **kwargs):
             if not self.is_initialized:
@@ -202,24 +218,24 @@ def _growing_layer():
             self.values = self.buffers[1][:, :, : self.length]
 
         def get_seq_length(self) -> int:
-            return self.length if self.is_initialized else 0
+            return self.offset + self.length if self.is_initialized else 0
 
         def batch_repeat_interleave(self, repeats: int) -> None:
-            if self.get_seq_length() > 0:
+            if self.buffers is not None:
                 self.buffers = tuple(b.repeat_interleave(repeats, dim=0) for b in self.buffers)
                 self._expose()
 
         def batch_select_indices(self, indices) -> None:
-            if self.get_seq_length() > 0:
+            if self.buffers is not None:
                 self.buffers = tuple(b[indices] for b in self.buffers)
                 self._expose()
 
         def crop(self, tokens_to_remove: int) -> None:
-            if tokens_to_remove < 0 and self.get_seq_length() > 0:
+            if tokens_to_remove < 0 and self.length > 0:
                 self.length = max(0, self.length + tokens_to_remove)
                 self._expose()
 
-    return GrowingLayer()
+    return GrowingLayer
 
 
 class PrefixCache:
@@ -313,7 +329,7 @@ def decode(
 
     if weighing is not None and (grammar is None or not reasoning or (sampling is not None and sampling.reasoning)):
         raise GptDriverError("weighed meta actions need constrained decoding with greedy reasoning")
-    with torch.inference_mode():
+    with torch.inference_mode(), shared_prefix.attending(model):
         return _decode(
             model,
             tokenizer,
@@ -371,6 +387,8 @@ def _decode(
         row.pending = list(ids[start:]) + row.generated
         row.length = start
     cache = prefix_cache.get(model, prefix, len(rows)) if prefix else new_cache(model)
+    # From the batch's first fork on, the cache before it is a trunk that the forks share.
+    shares_trunk, trunk = shared_prefix.supported(model, cache), None
     device = model.device
     mask = torch.ones((len(rows), start), dtype=torch.long, device=device)
     active = list(range(len(rows)))
@@ -390,7 +408,7 @@ def _decode(
             + [1 + len(row.draft) for row in batch_rows],
             default=1,
         )
-        attention = _tree_mask(batch_rows, mask, chunk_mask) if trees else None
+        attention = _chunk_attention(batch_rows, mask, chunk_mask) if trees or trunk is not None else None
         mask = torch.cat([mask, chunk_mask], dim=1)
         logits = (
             model(
@@ -400,6 +418,7 @@ def _decode(
                 cache=cache,
                 use_cache=True,
                 logits_to_keep=keep_logits,
+                **({} if trunk is None else {"trunk": trunk}),
             )
             .logits.float()
             .cpu()
@@ -477,7 +496,12 @@ def _decode(
             hidden = [columns for i, columns in enumerate(hidden) if i not in gone]
         if keep != list(range(len(active))):
             index = torch.tensor(keep, dtype=torch.long, device=device)
-            cache.batch_select_indices(index)  # drops finished rows, copies forked ones
+            if trunk is None and shares_trunk and len(set(keep)) < len(keep):
+                trunk = shared_prefix.freeze(cache, index)
+            else:
+                cache.batch_select_indices(index)  # drops finished rows, copies forked ones (no trunk)
+                if trunk is not None:
+                    trunk.select(index)
             mask = mask[index]
         for i, columns in enumerate(hidden):
             if columns:
@@ -532,18 +556,18 @@ def _plant_trees(rows: list[_Row], active: list[int], prompts, mask, tokenizer, 
     return trees
 
 
-def _tree_mask(rows: list[_Row], mask, chunk_mask):
+def _chunk_attention(rows: list[_Row], mask, chunk_mask):
     """(rows, 1, width, cached + width) boolean attention of a call in which some rows feed
-    meta-action trees: every token sees the row's cached tokens and, within the chunk, itself and
-    its ancestors (the tokens before it for a plain chunk; the shared part and its branch for a tree)."""
+    meta-action trees, or whose cache has a trunk: every token sees the row's cached tokens and,
+    within the chunk, itself and its ancestors (the tokens before it for a plain chunk; the shared
+    part and its branch for a tree)."""
     import torch
 
     batch, width = chunk_mask.shape
-    within = torch.zeros((batch, width, width), dtype=torch.bool)
     causal = torch.ones((width, width), dtype=torch.bool).tril()
+    within = causal & chunk_mask.bool().cpu()[:, None, :]
     for i, row in enumerate(rows):
         n = len(row.pending)
-        within[i] = causal & chunk_mask[i].bool().cpu()[None, :]
         if row.tree is not None:
             tree, shared = row.tree, n - len(row.tree.tokens)
             sees = torch.zeros((n, n), dtype=torch.bool)
@@ -554,7 +578,8 @@ def _tree_mask(rows: list[_Row], mask, chunk_mask):
                 sees[at, shared:] = sees[shared + parent, shared:] if parent >= 0 else False
                 sees[at, at] = True
             within[i, width - n :, width - n :] = sees
-        within[i].fill_diagonal_(True)  # padding sees itself: no query attends to nothing
+    diagonal = torch.arange(width)
+    within[:, diagonal, diagonal] = True  # padding sees itself: no query attends to nothing
     cached = mask.bool()[:, None, :].expand(batch, width, mask.shape[1]).cpu()
     return torch.cat([cached, within], dim=2)[:, None].to(mask.device)
 

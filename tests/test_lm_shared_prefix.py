@@ -1,0 +1,161 @@
+"""Forks attend to the cache they forked from in place (planners/lm/shared_prefix.py): the same
+logits as copying the cache rows, for the embedded model and a grouped-query Llama, without the copies."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gptdriver.language.chat import ChatPrompt
+from gptdriver.planners.lm import generation, shared_prefix
+from gptdriver.planners.lm.embedded import build_embedded_model
+from gptdriver.planners.lm.generation import TrajectorySampling, decode
+from gptdriver.planners.lm.local_backend import LocalBackend
+from gptdriver.planners.lm.templates import prompt_ids
+from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    return train_tokenizer(corpus(varied_frames(3)), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
+
+
+def _grouped_query_llama(vocabulary: int):
+    """A random Llama with two query heads per key-value head, as ``hf:PATH`` may load."""
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    torch.manual_seed(3)
+    config = LlamaConfig(
+        vocab_size=vocabulary,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        max_position_embeddings=512,
+        tie_word_embeddings=False,
+    )
+    return LlamaForCausalLM(config).eval()
+
+
+@pytest.fixture(scope="module", params=["embedded", "grouped-query"])
+def model(request, tokenizer):
+    if request.param == "embedded":
+        return build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
+    return _grouped_query_llama(len(tokenizer))
+
+
+def _attention(mask: torch.Tensor, width: int) -> torch.Tensor:
+    """(rows, 1, width, cached + width) boolean: the cached columns ``mask`` shows, causal within the chunk."""
+    rows, cached = mask.shape
+    within = torch.ones((width, width), dtype=torch.bool).tril().expand(rows, width, width)
+    return torch.cat([mask.bool()[:, None, :].expand(rows, width, cached), within], dim=2)[:, None]
+
+
+def _feed(model, cache, ids, mask, past, trunk=None):
+    """Logits of ``ids`` (rows, width) after ``past`` positions whose visible columns ``mask`` holds."""
+    positions = torch.arange(past, past + ids.shape[1]).expand(ids.shape[0], -1)
+    extra = {} if trunk is None else {"trunk": trunk}
+    return model(
+        input_ids=ids, attention_mask=_attention(mask, ids.shape[1]), position_ids=positions, cache=cache, **extra
+    ).logits
+
+
+def test_forks_on_a_trunk_see_what_copied_rows_see(model):
+    """Prefill three rows (one padded), fork them unevenly (one row forks three ways, one not at
+    all), hide other branches' columns per fork, decode, fork again and drop rows: every call's
+    logits are the copying cache's, and the cache rows hold only what was fed after the fork."""
+    generator = torch.Generator().manual_seed(0)
+    vocabulary = model.config.vocab_size
+    prompt = torch.randint(vocabulary, (3, 20), generator=generator)
+    prompt_mask = torch.ones((3, 20), dtype=torch.long)
+    prompt_mask[2, :3] = 0  # left padding
+    steps = [torch.randint(vocabulary, (6, width), generator=generator) for width in (1, 3, 1)]
+    later = [torch.randint(vocabulary, (4, width), generator=generator) for width in (2, 1)]
+    fork, regroup = torch.tensor([0, 0, 1, 2, 2, 2]), torch.tensor([0, 1, 3, 3])
+
+    def run(shared: bool) -> list[torch.Tensor]:
+        logits, cache = [], generation.new_cache(model)
+        with torch.inference_mode(), shared_prefix.attending(model):
+            model(input_ids=prompt, attention_mask=prompt_mask, cache=cache)
+            mask, trunk = prompt_mask, None
+            if shared:
+                assert shared_prefix.supported(model, cache)
+                kept = cache.layers[0].keys.data_ptr()
+                trunk = shared_prefix.freeze(cache, fork)
+                assert trunk.keys[0].data_ptr() == kept and trunk.length == 20  # the trunk is not copied
+            else:
+                cache.batch_select_indices(fork)
+            mask = mask[fork]
+            mask[1, 7] = mask[4, 12] = 0  # each fork hides other branches' columns
+            past = 20
+            for ids in steps:
+                logits.append(_feed(model, cache, ids, mask, past, trunk))
+                mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
+                past += ids.shape[1]
+            cache.batch_select_indices(regroup)
+            if trunk is not None:
+                trunk.select(regroup)
+                assert [layer.keys.shape[-2] for layer in cache.layers] == [5] * len(cache.layers)
+            mask = mask[regroup]
+            for ids in later:
+                logits.append(_feed(model, cache, ids, mask, past, trunk))
+                mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
+                past += ids.shape[1]
+            assert cache.get_seq_length() == past
+        return logits
+
+    for shared, copied in zip(run(shared=True), run(shared=False), strict=True):
+        torch.testing.assert_close(shared, copied, rtol=1e-5, atol=1e-5)
+
+
+def test_sampled_forks_decode_the_same_answers_on_a_trunk(model, tokenizer, monkeypatch):
+    """Three sampled trajectories a prompt fork the batch: the same tokens with the trunk as with
+    copied rows, and the trunk was used."""
+    backend = LocalBackend(model, tokenizer, decoding_config())
+    prompts = [
+        prompt_ids(tokenizer, ChatPrompt(system="You drive.", user=user)) for user in ("Plan.", "Plan the next 3 s.")
+    ]
+    frozen, freeze = [], shared_prefix.freeze
+
+    def spied(cache, index):
+        frozen.append(len(index))
+        return freeze(cache, index)
+
+    def answers():
+        decoded, _ = decode(
+            model,
+            tokenizer,
+            prompts,
+            grammar=backend.grammar,
+            reasoning=False,
+            max_new_tokens=50,
+            sampling=TrajectorySampling(3, temperature=1.0, seed=4),
+        )
+        return decoded
+
+    monkeypatch.setattr(shared_prefix, "freeze", spied)
+    on_trunk = answers()
+    assert frozen == [6]
+    monkeypatch.setattr(shared_prefix, "supported", lambda model, cache: False)
+    assert answers() == on_trunk and frozen == [6]
+
+
+def test_the_attention_is_switched_for_sdpa_models_alone_and_restored(model):
+    """Decoding leaves the model's attention setting as it found it (nothing saved names ours),
+    and a model on another attention keeps it and copies its forks' rows."""
+    assert model.config._attn_implementation == "sdpa"
+    with shared_prefix.attending(model):
+        assert model.config._attn_implementation == shared_prefix.ATTENTION
+        assert shared_prefix.supported(model, generation.new_cache(model))
+    assert model.config._attn_implementation == "sdpa"
+    model.config._attn_implementation = "eager"
+    try:
+        with shared_prefix.attending(model):
+            assert model.config._attn_implementation == "eager"
+            assert not shared_prefix.supported(model, generation.new_cache(model))
+    finally:
+        model.config._attn_implementation = "sdpa"

@@ -159,3 +159,22 @@ def test_the_attention_is_switched_for_sdpa_models_alone_and_restored(model):
             assert not shared_prefix.supported(model, generation.new_cache(model))
     finally:
         model.config._attn_implementation = "sdpa"
+
+
+def test_other_model_families_copy_their_forks_rows(tokenizer):
+    """A family whose attention layers were not checked against copied rows keeps copying them."""
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    config = Qwen2Config(
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        max_position_embeddings=256,
+    )
+    model = Qwen2ForCausalLM(config).eval()
+    with shared_prefix.attending(model):
+        assert model.config._attn_implementation == shared_prefix.ATTENTION
+        assert not shared_prefix.supported(model, generation.new_cache(model))

@@ -19,9 +19,9 @@ The sums run in another order than one softmax over the concatenated keys does, 
 differs from it in the last float bits (tests/test_lm_shared_prefix.py bounds the difference);
 the decoded answers can differ where the model's belief sits on a tie.
 
-It serves the models whose every cache layer is a full-attention
-:func:`~gptdriver.planners.lm.generation.new_cache` layer and that run transformers' SDPA
-attention (the embedded model, Llama-style Hugging Face models); others copy the forks' rows.
+It serves Llama models (the embedded model, ``hf:`` Llamas) whose every cache layer is a
+full-attention :func:`~gptdriver.planners.lm.generation.new_cache` layer and that run
+transformers' SDPA attention; other models copy the forks' rows.
 The attention function is registered with transformers' ``AttentionInterface`` and reads the
 trunk from the ``trunk`` keyword that the model passes down to each layer's attention.
 """
@@ -32,6 +32,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 ATTENTION = "gptdriver_shared_prefix"
+# The model families tests/test_lm_shared_prefix.py checks against copied rows (the embedded model
+# is a Llama); other families copy their forks' rows.
+TRUNK_MODEL_TYPES = ("llama",)
 
 
 @dataclass
@@ -73,11 +76,15 @@ class Trunk:
 
 
 def supported(model, cache) -> bool:
-    """Whether forks of this model's batch can share their trunk (see the module docstring): the
-    model attends through :func:`attention` and every cache layer can restart (the growing layer
-    of :func:`~gptdriver.planners.lm.generation.new_cache`; sliding-window layers cannot)."""
-    return model.config._attn_implementation == ATTENTION and all(
-        callable(getattr(layer, "restart", None)) for layer in cache.layers
+    """Whether forks of this model's batch can share their trunk (see the module docstring): a
+    model family whose attention layers are known to hand the ``trunk`` keyword to the attention
+    function (a layer that dropped it would attend to its own rows alone), attending through
+    :func:`attention`, and every cache layer able to restart (the growing layer of
+    :func:`~gptdriver.planners.lm.generation.new_cache`; sliding-window layers cannot)."""
+    return (
+        getattr(model.config, "model_type", None) in TRUNK_MODEL_TYPES
+        and model.config._attn_implementation == ATTENTION
+        and all(callable(getattr(layer, "restart", None)) for layer in cache.layers)
     )
 
 

@@ -178,3 +178,20 @@ def test_other_model_families_copy_their_forks_rows(tokenizer):
     with shared_prefix.attending(model):
         assert model.config._attn_implementation == shared_prefix.ATTENTION
         assert not shared_prefix.supported(model, generation.new_cache(model))
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_each_part_is_a_softmax_with_its_log_sum_exp(fused):
+    """The fused CPU kernel and the matrix products (other devices) give one attention and its
+    log-sum-exp, masked keys left out."""
+    generator = torch.Generator().manual_seed(5)
+    query, keys, values = (
+        torch.randn(shape, generator=generator) for shape in ((3, 2, 4, 8), (3, 2, 9, 8), (3, 2, 9, 8))
+    )
+    sees = torch.rand((3, 1, 4, 9), generator=generator) > 0.4
+    sees[..., 0] = True
+    bias = torch.zeros(sees.shape).masked_fill(~sees, -float("inf"))
+    out, lse = shared_prefix._attend(query, keys, values, bias, 0.3, fused=fused)
+    scores = (query @ keys.transpose(-1, -2)) * 0.3 + bias
+    torch.testing.assert_close(lse, torch.logsumexp(scores, dim=-1))
+    torch.testing.assert_close(out, torch.softmax(scores, dim=-1) @ values)

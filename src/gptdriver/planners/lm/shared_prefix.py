@@ -6,13 +6,13 @@ positions. Copying them into every fork's cache rows made the forks most of the 
 memory and of the trajectories' attention time. Instead, at a batch's first fork the cache as it
 stands becomes the :class:`Trunk`, one row per row of the batch then, and is never copied; the
 cache rows start empty and hold only what each row feeds from then on. A query attends to the
-trunk row it continues and to its own row, in two parts whose softmax statistics are merged::
+trunk row it continues and to its own row, in two parts whose softmax outputs are merged by
+their log-sum-exps (as FlashAttention and cascade inference merge them)::
 
-    out = (e1 * o1 + e2 * o2) / (e1 * l1 + e2 * l2),  e_i = exp(m_i - max(m1, m2))
+    out = o1 * exp(s1 - s) + o2 * exp(s2 - s),  s = log(exp(s1) + exp(s2))
 
-where each part ``i`` has the scores' maximum ``m_i``, the sum ``l_i`` of their exponentials
-(after subtracting ``m_i``) and their weighted values ``o_i`` (as FlashAttention and cascade
-inference compute it). Queries of the forks of one trunk row are stacked into one matrix product
+where part ``i`` has the output ``o_i`` of a softmax over its own keys and the log ``s_i`` of the
+sum of its scores' exponentials. Queries of the forks of one trunk row are stacked into one matrix product
 against that row's keys, so the trunk is read once per call, not once per fork.
 
 The sums run in another order than one softmax over the concatenated keys does, so the output
@@ -49,6 +49,7 @@ class Trunk:
     values: list
     parent: object
     _groups: tuple | None = field(default=None, repr=False)  # groups() of the current parent
+    _biases: tuple | None = field(default=None, repr=False)  # biases() of the current call
 
     @property
     def length(self) -> int:
@@ -58,7 +59,7 @@ class Trunk:
     def select(self, index) -> None:
         """Rows ``index`` (a long tensor) of the batch go on, in that order (as the cache's rows)."""
         self.parent = self.parent[index]
-        self._groups = None
+        self._groups = self._biases = None
 
     def groups(self):
         """(slot, forks): each row's place among the rows of its trunk row, and the most rows a
@@ -73,6 +74,30 @@ class Trunk:
             slot[order] = torch.arange(len(order)) - starts
             self._groups = (slot, int(slot.max()) + 1 if len(slot) else 1)
         return self._groups
+
+    def biases(self, attention_mask, group: int, dtype):
+        """The additive masks (0 where a query sees a key, -inf elsewhere) of one call, the same for
+        every layer: the trunk's, its queries stacked as :func:`attention` stacks them, (trunk rows,
+        1, group x forks x queries, length); and the rows' own, (rows, 1, queries, own columns).
+        An empty stacking slot sees the whole trunk (its output is never read)."""
+        import torch
+
+        if self._biases is not None and self._biases[0] is attention_mask and self._biases[1:3] == (group, dtype):
+            return self._biases[3]
+        slot, forks = self.groups()
+        visible = attention_mask.bool()
+        rows, length, queries = self.keys[0].shape[0], self.length, visible.shape[2]
+        sees = visible.new_ones((rows, forks, queries, length))
+        sees[self.parent, slot] = visible[:, 0, :, :length]
+        sees = sees.reshape(rows, 1, 1, forks * queries, length).expand(rows, 1, group, forks * queries, length)
+        sees = sees.reshape(rows, 1, group * forks * queries, length)
+
+        def bias(mask):
+            return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, -float("inf"))
+
+        # The mask is held so that its memory, and so its identity, cannot pass to the next call's.
+        self._biases = (attention_mask, group, dtype, (bias(sees), bias(visible[:, :, :, length:])))
+        return self._biases[3]
 
 
 def supported(model, cache) -> bool:
@@ -134,54 +159,53 @@ def attention(module, query, key, value, attention_mask, dropout: float = 0.0, s
     import torch
 
     scale = scaling if scaling is not None else query.shape[-1] ** -0.5
-    dtype = query.dtype
-    query = query.float()
     batch, heads, queries, dim = query.shape
-    kv_heads = key.shape[1]
-    group = heads // kv_heads
-    length = trunk.length
+    group = heads // key.shape[1]
+    trunk_bias, own_bias = trunk.biases(attention_mask, group, query.dtype)
+    slot, forks = trunk.groups()
     layer = module.layer_idx
-    visible = attention_mask.bool()
+    rows, kv_heads = trunk.keys[layer].shape[:2]
 
     # The trunk part: the queries of each trunk row's forks side by side, (trunk rows, kv heads,
     # group x forks x queries, dim), so grouped-query heads share their key head too.
-    slot, forks = trunk.groups()
-    rows = trunk.keys[layer].shape[0]
     stacked = query.new_zeros((rows, forks, heads, queries, dim))
     stacked[trunk.parent, slot] = query
     stacked = stacked.permute(0, 2, 1, 3, 4).reshape(rows, kv_heads, group * forks * queries, dim)
-    sees = visible.new_zeros((rows, forks, queries, length))
-    sees[trunk.parent, slot] = visible[:, 0, :, :length]
-    sees = sees.reshape(rows, 1, 1, forks * queries, length).expand(rows, 1, group, forks * queries, length)
-    sees = sees.reshape(rows, 1, group * forks * queries, length)
-    scores = (stacked @ trunk.keys[layer].float().transpose(-1, -2)) * scale
-    high, total, weighted = _softmax_parts(scores.masked_fill(~sees, -float("inf")), trunk.values[layer].float())
+    out1, lse1 = _attend(stacked, trunk.keys[layer], trunk.values[layer], trunk_bias, scale)
 
     def unstack(part):  # (trunk rows, kv heads, group x forks x queries, ...) -> (batch, heads, queries, ...)
         tail = part.shape[3:]
         part = part.reshape(rows, heads, forks, queries, *tail).transpose(1, 2)
         return part[trunk.parent, slot]
 
-    high1, total1, weighted1 = unstack(high), unstack(total), unstack(weighted)
+    out1, lse1 = unstack(out1), unstack(lse1[..., None])
 
     # The rows' own part.
-    own_keys = key.float().repeat_interleave(group, dim=1) if group > 1 else key.float()
-    own_values = value.float().repeat_interleave(group, dim=1) if group > 1 else value.float()
-    scores = (query @ own_keys.transpose(-1, -2)) * scale
-    high2, total2, weighted2 = _softmax_parts(scores.masked_fill(~visible[:, :, :, length:], -float("inf")), own_values)
+    own_keys = key.repeat_interleave(group, dim=1) if group > 1 else key
+    own_values = value.repeat_interleave(group, dim=1) if group > 1 else value
+    out2, lse2 = _attend(query, own_keys, own_values, own_bias, scale)
+    lse2 = lse2[..., None]
 
-    top = torch.maximum(high1, high2)
-    first, second = torch.exp(high1 - top), torch.exp(high2 - top)
-    out = (weighted1 * first + weighted2 * second) / (total1 * first + total2 * second)
-    return out.to(dtype).transpose(1, 2).contiguous(), None
+    total = torch.logaddexp(lse1, lse2)
+    out = out1.float() * torch.exp(lse1 - total) + out2.float() * torch.exp(lse2 - total)
+    return out.to(query.dtype).transpose(1, 2).contiguous(), None
 
 
-def _softmax_parts(scores, values):
-    """(max, sum of exponentials, exponential-weighted values) of masked scores over their last
-    axis; a query that sees nothing has max -inf and sums 0."""
+def _attend(query, keys, values, bias, scale, fused: bool | None = None):
+    """Softmax attention of (batch, heads, queries, dim) queries over (batch, heads, keys, dim),
+    ``bias`` (batch, 1, queries, keys) added to the scores (0 or -inf): the output and, float32,
+    the (batch, heads, queries) log of each query's sum of exponentials (every query sees a key).
+
+    On a CPU it is torch's fused flash-attention kernel, the one ``scaled_dot_product_attention``
+    runs there, which also returns that log-sum-exp; elsewhere (or ``fused`` False), the matrix
+    products."""
     import torch
 
-    high = scores.amax(dim=-1, keepdim=True)
-    safe = torch.where(torch.isfinite(high), high, torch.zeros_like(high))
-    weights = torch.exp(scores - safe)
-    return high, weights.sum(dim=-1, keepdim=True), weights @ values
+    if query.device.type == "cpu" if fused is None else fused:
+        out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(
+            query, keys, values, 0.0, False, attn_mask=bias, scale=scale
+        )
+        return out, lse.float()
+    scores = (query.float() @ keys.float().transpose(-1, -2)) * scale + bias.float()
+    lse = torch.logsumexp(scores, dim=-1)
+    return torch.exp(scores - lse[..., None]) @ values.float(), lse

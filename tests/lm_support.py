@@ -30,6 +30,30 @@ TINY_TRAINING = TrainingConfig(
 TIMES = 0.5 * np.arange(1, 7)
 
 
+def tiny_hf_model(tokenizer, family: str = "llama", seed: int = 0, **changes):
+    """A random 2-layer Hugging Face causal LM of ``family`` (llama, qwen2) for ``tokenizer``, as
+    ``hf:PATH`` loads one; ``changes`` override its config (heads, key-value heads, positions...)."""
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM, Qwen2Config, Qwen2ForCausalLM
+
+    config_class, model_class = {"llama": (LlamaConfig, LlamaForCausalLM), "qwen2": (Qwen2Config, Qwen2ForCausalLM)}[
+        family
+    ]
+    settings = dict(
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        max_position_embeddings=1024,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+    )
+    torch.manual_seed(seed)
+    return model_class(config_class(**{**settings, **changes}))
+
+
 def varied_frames(count: int, seed: int = 0, scenes: int = 6, prefix: str = "f"):
     """Frames with speeds 0-25 m/s, braking or accelerating, drifting sideways, 0-3 neighbours."""
     rng = np.random.default_rng(seed)

@@ -15,28 +15,15 @@ from gptdriver.planners.lm.run import read_run_config
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
 from gptdriver.planners.lm.training import TrainingConfig, train_language_model
 from gptdriver.planners.spec import load_language_planner
-from lm_support import corpus, varied_frames, write_varied_dataset
+from lm_support import corpus, tiny_hf_model, varied_frames, write_varied_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
 
 def save_tiny_llama(path, with_chat_template: bool = True):
     """A random 2-layer Llama and a tokenizer trained here, saved as a Hugging Face directory."""
-    from transformers import LlamaConfig, LlamaForCausalLM
-
     tokenizer = train_tokenizer(corpus(varied_frames(8)), TokenizerConfig())
-    config = LlamaConfig(
-        vocab_size=len(tokenizer),
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=2,
-        max_position_embeddings=4096,
-        pad_token_id=tokenizer.pad_token_id,
-        eos_token_id=tokenizer.eos_token_id,
-    )
-    LlamaForCausalLM(config).save_pretrained(path)
+    tiny_hf_model(tokenizer, max_position_embeddings=4096).save_pretrained(path)
     tokenizer.save_pretrained(path)
     if not with_chat_template:
         (path / "chat_template.jinja").unlink()

@@ -16,7 +16,7 @@ from gptdriver.planners.lm.generation import MetaActionWeighing, PrefixCache, Tr
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import answer_ids, prompt_ids, shared_prefix_ids, text_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, tiny_hf_model, varied_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -56,23 +56,8 @@ def two_minded(tokenizer):
 def two_minded_hf(tokenizer):
     """The same answers fitted by a Hugging Face Llama of another shape, as ``hf:PATH`` loads one:
     grouped-query attention (one key-value head for two query heads), untied embeddings."""
-    import torch
-    from transformers import LlamaConfig, LlamaForCausalLM
-
-    config = LlamaConfig(
-        vocab_size=len(tokenizer),
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=1,
-        max_position_embeddings=1024,
-        pad_token_id=tokenizer.pad_token_id,
-        eos_token_id=tokenizer.eos_token_id,
-        tie_word_embeddings=False,
-    )
-    torch.manual_seed(2)
-    return _fit_two_minded(LlamaForCausalLM(config), tokenizer)
+    model = tiny_hf_model(tokenizer, seed=2, num_key_value_heads=1, tie_word_embeddings=False)
+    return _fit_two_minded(model, tokenizer)
 
 
 def _fit_two_minded(model, tokenizer):

@@ -13,7 +13,7 @@ from gptdriver.planners.lm.generation import TrajectorySampling, decode
 from gptdriver.planners.lm.local_backend import LocalBackend
 from gptdriver.planners.lm.templates import prompt_ids
 from gptdriver.planners.lm.tokenizer import TokenizerConfig, train_tokenizer
-from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, varied_frames
+from lm_support import TINY_MODEL, TINY_WORD_VOCAB, corpus, decoding_config, tiny_hf_model, varied_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: one torch thread on shared cores
 
@@ -23,29 +23,12 @@ def tokenizer():
     return train_tokenizer(corpus(varied_frames(3)), TokenizerConfig(word_vocab_size=TINY_WORD_VOCAB))
 
 
-def _grouped_query_llama(vocabulary: int):
-    """A random Llama with two query heads per key-value head, as ``hf:PATH`` may load."""
-    from transformers import LlamaConfig, LlamaForCausalLM
-
-    torch.manual_seed(3)
-    config = LlamaConfig(
-        vocab_size=vocabulary,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        max_position_embeddings=512,
-        tie_word_embeddings=False,
-    )
-    return LlamaForCausalLM(config).eval()
-
-
 @pytest.fixture(scope="module", params=["embedded", "grouped-query"])
 def model(request, tokenizer):
     if request.param == "embedded":
         return build_embedded_model(TINY_MODEL, tokenizer, seed=0).eval()
-    return _grouped_query_llama(len(tokenizer))
+    # Two query heads per key-value head, as an hf: Llama may have.
+    return tiny_hf_model(tokenizer, seed=3, num_attention_heads=4, tie_word_embeddings=False).eval()
 
 
 def _attention(mask: torch.Tensor, width: int) -> torch.Tensor:
@@ -163,18 +146,7 @@ def test_the_attention_is_switched_for_sdpa_models_alone_and_restored(model):
 
 def test_other_model_families_copy_their_forks_rows(tokenizer):
     """A family whose attention layers were not checked against copied rows keeps copying them."""
-    from transformers import Qwen2Config, Qwen2ForCausalLM
-
-    config = Qwen2Config(
-        vocab_size=len(tokenizer),
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=1,
-        max_position_embeddings=256,
-    )
-    model = Qwen2ForCausalLM(config).eval()
+    model = tiny_hf_model(tokenizer, family="qwen2", num_key_value_heads=1).eval()
     with shared_prefix.attending(model):
         assert model.config._attn_implementation == shared_prefix.ATTENTION
         assert not shared_prefix.supported(model, generation.new_cache(model))

@@ -47,10 +47,10 @@ def _feed(model, cache, ids, mask, past, trunk=None):
     ).logits
 
 
-def test_forks_on_a_trunk_see_what_copied_rows_see(model):
-    """Prefill three rows (one padded), fork them unevenly (one row forks three ways, one not at
-    all), hide other branches' columns per fork, decode, fork again and drop rows: every call's
-    logits are the copying cache's, and the cache rows hold only what was fed after the fork."""
+def _logits_through_forks(model, shared: bool) -> list[torch.Tensor]:
+    """Prefill three rows (one padded), fork them unevenly (one row three ways, one not at all),
+    hide other branches' columns per fork, decode, fork again and drop rows: every call's logits,
+    on a trunk (``shared``) or with copied rows."""
     generator = torch.Generator().manual_seed(0)
     vocabulary = model.config.vocab_size
     prompt = torch.randint(vocabulary, (3, 20), generator=generator)
@@ -59,40 +59,50 @@ def test_forks_on_a_trunk_see_what_copied_rows_see(model):
     steps = [torch.randint(vocabulary, (6, width), generator=generator) for width in (1, 3, 1)]
     later = [torch.randint(vocabulary, (4, width), generator=generator) for width in (2, 1)]
     fork, regroup = torch.tensor([0, 0, 1, 2, 2, 2]), torch.tensor([0, 1, 3, 3])
+    logits, cache = [], generation.new_cache(model)
+    with torch.inference_mode(), shared_prefix.attending(model):
+        model(input_ids=prompt, attention_mask=prompt_mask, cache=cache)
+        mask, trunk = prompt_mask, None
+        if shared:
+            assert shared_prefix.supported(model, cache)
+            kept = cache.layers[0].keys.data_ptr()
+            trunk = shared_prefix.freeze(cache, fork)
+            assert trunk.keys[0].data_ptr() == kept and trunk.length == 20  # the trunk is not copied
+        else:
+            cache.batch_select_indices(fork)
+        mask = mask[fork]
+        mask[1, 7] = mask[4, 12] = 0  # each fork hides other branches' columns
+        past = 20
+        for ids in steps:
+            logits.append(_feed(model, cache, ids, mask, past, trunk))
+            mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
+            past += ids.shape[1]
+        cache.batch_select_indices(regroup)
+        if trunk is not None:
+            trunk.select(regroup)
+            assert [layer.keys.shape[-2] for layer in cache.layers] == [5] * len(cache.layers)
+        mask = mask[regroup]
+        for ids in later:
+            logits.append(_feed(model, cache, ids, mask, past, trunk))
+            mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
+            past += ids.shape[1]
+        assert cache.get_seq_length() == past
+    return logits
 
-    def run(shared: bool) -> list[torch.Tensor]:
-        logits, cache = [], generation.new_cache(model)
-        with torch.inference_mode(), shared_prefix.attending(model):
-            model(input_ids=prompt, attention_mask=prompt_mask, cache=cache)
-            mask, trunk = prompt_mask, None
-            if shared:
-                assert shared_prefix.supported(model, cache)
-                kept = cache.layers[0].keys.data_ptr()
-                trunk = shared_prefix.freeze(cache, fork)
-                assert trunk.keys[0].data_ptr() == kept and trunk.length == 20  # the trunk is not copied
-            else:
-                cache.batch_select_indices(fork)
-            mask = mask[fork]
-            mask[1, 7] = mask[4, 12] = 0  # each fork hides other branches' columns
-            past = 20
-            for ids in steps:
-                logits.append(_feed(model, cache, ids, mask, past, trunk))
-                mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
-                past += ids.shape[1]
-            cache.batch_select_indices(regroup)
-            if trunk is not None:
-                trunk.select(regroup)
-                assert [layer.keys.shape[-2] for layer in cache.layers] == [5] * len(cache.layers)
-            mask = mask[regroup]
-            for ids in later:
-                logits.append(_feed(model, cache, ids, mask, past, trunk))
-                mask = torch.cat([mask, torch.ones(ids.shape, dtype=torch.long)], dim=1)
-                past += ids.shape[1]
-            assert cache.get_seq_length() == past
-        return logits
 
-    for shared, copied in zip(run(shared=True), run(shared=False), strict=True):
+def test_forks_on_a_trunk_see_what_copied_rows_see(model):
+    """The same logits at every call, and the cache rows hold only what was fed after the fork."""
+    for shared, copied in zip(_logits_through_forks(model, True), _logits_through_forks(model, False), strict=True):
         torch.testing.assert_close(shared, copied, rtol=1e-5, atol=1e-5)
+
+
+def test_forks_on_a_trunk_under_bfloat16_autocast(model):
+    """Under autocast (a fine-tune's evaluations on a bf16 CPU) queries, cache and trunk differ in
+    dtype: the trunk still gives the copied rows' logits, to bfloat16's precision."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        shared, copied = _logits_through_forks(model, True), _logits_through_forks(model, False)
+    for a, b in zip(shared, copied, strict=True):
+        torch.testing.assert_close(a.float(), b.float(), rtol=0.05, atol=0.05)
 
 
 def test_sampled_forks_decode_the_same_answers_on_a_trunk(model, tokenizer, monkeypatch):

@@ -171,7 +171,10 @@ def attention(module, query, key, value, attention_mask, dropout: float = 0.0, s
     stacked = query.new_zeros((rows, forks, heads, queries, dim))
     stacked[trunk.parent, slot] = query
     stacked = stacked.permute(0, 2, 1, 3, 4).reshape(rows, kv_heads, group * forks * queries, dim)
-    out1, lse1 = _attend(stacked, trunk.keys[layer], trunk.values[layer], trunk_bias, scale)
+    # Under autocast the queries, the cache and the trunk need not share a dtype: the queries' rules.
+    out1, lse1 = _attend(
+        stacked, trunk.keys[layer].to(query.dtype), trunk.values[layer].to(query.dtype), trunk_bias, scale
+    )
 
     def unstack(part):  # (trunk rows, kv heads, group x forks x queries, ...) -> (batch, heads, queries, ...)
         tail = part.shape[3:]
@@ -181,6 +184,7 @@ def attention(module, query, key, value, attention_mask, dropout: float = 0.0, s
     out1, lse1 = unstack(out1), unstack(lse1[..., None])
 
     # The rows' own part.
+    key, value = key.to(query.dtype), value.to(query.dtype)
     own_keys = key.repeat_interleave(group, dim=1) if group > 1 else key
     own_values = value.repeat_interleave(group, dim=1) if group > 1 else value
     out2, lse2 = _attend(query, own_keys, own_values, own_bias, scale)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# How the shipped `embedded` checkpoint was made (docs/model-card.md): a corpus of four simulated
-# environments and NGSIM US-101, then five training stages, each continuing the one before
-# (--init-from). On the project's 2-core CPU the stages took about 265 minutes in all.
+# How the shipped `embedded` checkpoint was made (its model card:
+# src/gptdriver/checkpoints/embedded/README.md): a corpus of four simulated environments and NGSIM
+# US-101, then six training stages, each continuing the one before (--init-from). On the project's
+# 2-core CPU the stages took about 350 minutes in all.
 #
 #   scripts/pretrain_embedded.sh                  # the full recipe, into pretrain/
 #   SMOKE=1 scripts/pretrain_embedded.sh          # every command, tiny, in a few minutes: checks the recipe runs
@@ -15,7 +16,7 @@
 #   SCENES       every environment's scene count, instead of the recipe's
 #   MAX_STEPS    cap on every stage's optimizer steps (the schedule is then that short)
 #   MAX_MINUTES  cap on every stage's time limit
-#   SHIP         a directory to copy the last stage into as a checkpoint (config.json, metrics.json, model/)
+#   SHIP         a directory to copy the last stage into as a checkpoint (config.json, metrics.json, model/, proposal/)
 #   SMOKE=1      SCENES=2, MAX_STEPS=2, MAX_MINUTES=2, PROCS=1 (unless set), --size tiny, one NGSIM file
 #
 # Every command resumes when rerun after a kill (datasets are skipped once written, runs continue
@@ -80,29 +81,36 @@ fi
 # 4. 5,000 steps of batch 8, one thread (4,195 steps at the 95-minute limit, beside another run).
 gptdriver train --data corpus/all --init-from run3 --out run4 --epochs 10 --max-steps "$(steps 5000)" \
     --max-minutes "$(minutes 95)" --lr 1e-3 --threads 1 --seed 1
-# 5. 3,600 steps of batch 8, one thread, the schedule run to its end (68 minutes): the checkpoint.
+# 5. 3,600 steps of batch 8, one thread, the schedule run to its end (68 minutes).
 gptdriver train --data corpus/all --init-from run4 --out run5 --epochs 10 --max-steps "$(steps 3600)" \
     --max-minutes "$(minutes 95)" --lr 1e-3 --threads 1 --seed 2
 
-# Install run5 as a checkpoint: the weights and the run's records, without checkpoints/ and logs/.
+# 6. The learned proposal (a context MLP, out of fold on the train frames) in the prompt, where the
+#    constant-velocity rollout was: 85 minutes of batch 8, one thread, the schedule fitted to the time
+#    (4,408 steps beside another run): the checkpoint.
+gptdriver train --data corpus/all --init-from run5 --out run6 --proposal context-mlp --no-motion-hint \
+    --epochs 10 ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --max-minutes "$(minutes 85)" --fit-to-time --lr 1e-3 \
+    --threads 1 --seed 3
+# Install run6 as a checkpoint: the weights, its proposal and the run's records, without checkpoints/ and logs/.
 # Its config records the corpus by its name relative to OUT and the command that made it, never
 # this machine's paths.
 if [[ -n "${SHIP:-}" ]]; then
     case "$SHIP" in /*) ship=$SHIP ;; *) ship=$OLDPWD/$SHIP ;; esac
     mkdir -p "$ship"
-    rm -rf "$ship/model"
-    cp -r run5/model "$ship/model"
+    rm -rf "$ship/model" "$ship/proposal"
+    cp -r run6/model "$ship/model"
+    cp -r run6/proposal "$ship/proposal"
     rm -f "$ship/model/training_args.bin"  # the Trainer's pickle: not needed to load or fine-tune
-    cp run5/metrics.json "$ship/metrics.json"
-    python3 - run5/config.json "$ship/config.json" <<'PY'
+    cp run6/metrics.json "$ship/metrics.json"
+    python3 - run6/config.json "$ship/config.json" <<'PY'
 import json, sys
 source, target = sys.argv[1:]
 config = json.load(open(source))
-config["training"].update(data="corpus/all", init_from="run4", recipe="scripts/pretrain_embedded.sh (stage 5)")
+config["training"].update(data="corpus/all", init_from="run5", recipe="scripts/pretrain_embedded.sh (stage 6)")
 with open(target, "w") as handle:
     json.dump(config, handle, indent=2)
     handle.write("\n")
 PY
-    echo "installed run5 into $ship" >&2
+    echo "installed run6 into $ship" >&2
 fi
-echo "done: $OUT/run5" >&2
+echo "done: $OUT/run6" >&2

@@ -151,7 +151,7 @@ def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():
     config_text = (packaged_embedded_dir() / "config.json").read_text()
     assert '"/' not in config_text  # no absolute path anywhere
     training = read_run_config(packaged_embedded_dir()).training
-    assert training["data"] == "corpus/all" and training["init_from"] == "run4"  # a run name, as --init-from takes
+    assert training["data"] == "corpus/all" and training["init_from"] == "run5"  # a run name, as --init-from takes
     script = Path(__file__).resolve().parents[1] / training["recipe"].split()[0]
     recipe = script.read_text()
-    assert "--out corpus/all" in recipe and "--init-from run4 --out run5" in recipe
+    assert "--out corpus/all" in recipe and "--init-from run5 --out run6" in recipe

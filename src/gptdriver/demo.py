@@ -198,10 +198,10 @@ def run_demo(
     from gptdriver.dataset.predictions import read_predictions
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.experiments.figures import draw_auto
-    from gptdriver.language.prompts import PromptEncoder
     from gptdriver.planners.lm.decoding import DecodingConfig
     from gptdriver.planners.lm.run import default_device, embedded_start
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+    from gptdriver.planners.prompt_tools import PromptTools
     from gptdriver.planners.registry import baseline_names, fit_baseline
     from gptdriver.planners.spec import language_planner_loader, load_language_planner
     from gptdriver.planners.workers import PlannerPool, default_workers
@@ -237,7 +237,10 @@ def run_demo(
     )
 
     _stage(console, 2, "prompts and chain-of-thought labels")
-    _export_language(dataset, PromptEncoder(config.resolved().prompt_config()), out, console)
+    prompt_config = config.resolved().prompt_config()
+    # The prompts read the tools the fine-tune will (a start that plans with a proposal or a memory).
+    encoder = PromptTools.of_dataset(prompt_config, dataset, seed=config.seed).encoder(prompt_config)
+    _export_language(dataset, encoder, out, console)
     lap("language")
 
     _stage(console, 3, "fine-tune the embedded language model")

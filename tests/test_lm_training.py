@@ -301,9 +301,14 @@ def test_a_run_trained_with_a_retired_setting_is_a_one_line_error(trained, tmp_p
 def test_the_shipped_checkpoint_config_still_reads():
     from gptdriver.planners.lm import run as runs
 
-    config = runs.read_run_config(runs.packaged_embedded_dir())
-    encoder = PromptEncoder(config.prompt_config(runs.packaged_embedded_dir()))
-    assert config.status == "done" and encoder.config.motion_hint and encoder.config.system_variant == "short"
+    from gptdriver.planners.prompt_tools import PromptTools
+
+    run_dir = runs.packaged_embedded_dir()
+    config = runs.read_run_config(run_dir)
+    prompt_config = config.prompt_config(run_dir)
+    encoder = PromptTools.load(run_dir, prompt_config).encoder(prompt_config)  # its saved proposal reads
+    assert config.status == "done" and encoder.config.system_variant == "short"
+    assert encoder.config.proposal == "context-mlp" and not encoder.config.motion_hint
     assert not set(runs.RETIRED_SETTINGS) & (set(config.prompt) | set(config.training))
 
 

@@ -300,7 +300,6 @@ def test_a_run_trained_with_a_retired_setting_is_a_one_line_error(trained, tmp_p
 
 def test_the_shipped_checkpoint_config_still_reads():
     from gptdriver.planners.lm import run as runs
-
     from gptdriver.planners.prompt_tools import PromptTools
 
     run_dir = runs.packaged_embedded_dir()

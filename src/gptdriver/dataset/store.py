@@ -234,10 +234,7 @@ def load_dataset(path: str | Path) -> Dataset:
     frames_path = path / FRAMES_FILE
     try:
         schema = pq.read_schema(frames_path)
-    except (OSError, pa.ArrowException) as exc:
-        raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
-    table_to_frames(schema.empty_table(), where=str(frames_path))  # the columns and their types, now
-    try:
+        table_to_frames(schema.empty_table(), where=str(frames_path))  # the columns and their types, now
         scene_ids = pq.read_table(frames_path, columns=["scene_id"]).column("scene_id").to_pylist()
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
@@ -257,11 +254,10 @@ _READ_BATCH_ROWS = 1024
 
 def read_frames(frames_path: Path, scenes: set[str] | None = None) -> list[Frame]:
     """The frames of a dataset's Parquet file, in file order; only those of ``scenes`` if given."""
+    wanted = None if scenes is None else pa.array(sorted(scenes), type=pa.string())
     try:
         batches = [
-            batch
-            if scenes is None
-            else batch.filter(pc.is_in(batch.column("scene_id"), value_set=pa.array(sorted(scenes), type=pa.string())))
+            batch if wanted is None else batch.filter(pc.is_in(batch.column("scene_id"), value_set=wanted))
             for batch in pq.ParquetFile(frames_path).iter_batches(batch_size=_READ_BATCH_ROWS)
         ]
         table = pa.Table.from_batches(batches) if batches else pq.read_schema(frames_path).empty_table()

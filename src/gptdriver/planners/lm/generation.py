@@ -156,11 +156,11 @@ def new_cache(model):
 
 
 def _growing_layer():
-    return growing_layer_type()()
+    return _growing_layer_class()()
 
 
 @functools.cache
-def growing_layer_type():
+def _growing_layer_class():
     """A DynamicLayer whose keys and values live in a buffer with spare room.
 
     ``DynamicLayer`` concatenates at every call, copying the whole cache each time: with a batch of

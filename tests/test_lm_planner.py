@@ -13,8 +13,10 @@ from gptdriver.errors import GptDriverError
 from gptdriver.language import formatting
 from gptdriver.language.chat import Completion
 from gptdriver.language.prompts import PromptEncoder
+from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
+from gptdriver.planners.spec import load_language_planner
 from gptdriver.testing import make_frame
 
 
@@ -72,6 +74,30 @@ def test_parsed_answers_become_plans_and_failures_stay_invalid(frames):
     assert (
         plans[2].trajectory is None and plans[2].failure.startswith("backend_error") and "timeout" in plans[2].failure
     )
+
+
+def test_a_proposal_blend_mixes_each_answer_with_the_proposal(frames):
+    backend = ScriptedBackend(frames, broken={"t1"})
+    offset = np.array([[0.5, -1.0]] * 6)
+    proposals = {f.token: f.truth.future + offset for f in frames}
+    asked = []
+
+    def proposal(observation):
+        asked.append(observation.token)
+        return None if observation.token == "t3" else proposals[observation.token]
+
+    planner = LanguageModelPlanner(
+        backend, reflection=False, candidate_sources={"proposal": proposal}, proposal_blend=0.25
+    )
+    plans = planner.plan([f.observation for f in frames])
+    answer = np.round(frames[0].truth.future, 2)
+    np.testing.assert_allclose(plans[0].trajectory, 0.75 * answer + 0.25 * proposals["t0"])
+    assert plans[0].text.endswith(formatting.point_list(answer))  # the text stays the model's answer
+    assert plans[1].trajectory is None and plans[1].failure == "wrong_count"  # a failure is not rescued
+    np.testing.assert_allclose(plans[3].trajectory, np.round(frames[3].truth.future, 2))  # no proposal: the answer
+    assert "t1" not in asked  # the proposal is asked for valid answers only
+    with pytest.raises(GptDriverError, match="reads a learned proposal"):
+        LanguageModelPlanner(backend, proposal_blend=0.5)
 
 
 def test_fallback_is_constant_velocity_from_the_velocity_vector():
@@ -142,6 +168,9 @@ def test_the_shipped_checkpoint_loads_through_the_registry_and_plans():
     (plan,) = planner.plan([make_frame(objects=[{"xy": (0.0, 15.0)}]).observation])
     assert plan.valid and plan.trajectory.shape == (6, 2)  # constrained decoding always parses
     assert plan.text and "Trajectory:" in plan.text
+    assert planner.proposal_blend == DEFAULT_PROPOSAL_BLEND  # it reads its proposal, and blends it in
+    alone = load_language_planner("embedded", DecodingConfig(proposal_blend=0.0))
+    assert alone.proposal_blend == 0.0
 
 
 def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():

@@ -128,6 +128,30 @@ def test_extra_candidate_sources_join_the_candidates_and_are_called_only_when_it
     assert calls == ["hit"] and plans[0].reflection is None and plans[1].reflection.replaced_by == "proposal"
 
 
+def test_a_proposal_blend_that_meets_a_predicted_object_moves_to_the_nearest_clear_share():
+    # The answer passes the parked car on the left, the proposal on the right: halfway, the blend meets it.
+    clean = make_frame(token="clean", speed=SPEED)
+    hit = make_frame(token="hit", speed=SPEED, objects=[PARKED_AHEAD])
+    left = np.round(LEFT, 2)
+    check = PredictedCollisions(hit.observation)
+    share = lambda s: (1 - s) * left + s * RIGHT  # noqa: E731
+    clear = [s for s in np.linspace(0, 1, 11) if check.first_hit(share(s)) is None]
+    assert check.first_hit(share(0.5)) is not None and 0.0 in clear and 1.0 in clear
+    nearest = min(clear, key=lambda s: (abs(s - 0.5), s))
+    options = dict(candidate_sources={"proposal": lambda observation: RIGHT}, proposal_blend=0.5)
+    plans = LanguageModelPlanner(AnswerBackend(LEFT), **options).plan([clean.observation, hit.observation])
+    np.testing.assert_allclose(plans[0].trajectory, share(0.5))  # nothing in the way: blended
+    np.testing.assert_allclose(plans[1].trajectory, share(nearest))  # the nearest share whose path is clear
+    unchecked = LanguageModelPlanner(AnswerBackend(LEFT), reflection=False, **options).plan([hit.observation])
+    np.testing.assert_allclose(unchecked[0].trajectory, share(0.5))  # without reflection nothing is checked
+    # Where no share is clear (a proposal through the car too), the plan is the answer.
+    blocked = dict(candidate_sources={"proposal": lambda observation: STRAIGHT}, proposal_blend=0.5)
+    wall = {"category": "bus", "xy": (0.0, 16.0), "size": (30.0, 40.0), "predicted": np.tile([0.0, 16.0], (6, 1))}
+    walled = make_frame(token="wall", speed=SPEED, objects=[wall])
+    (kept,) = LanguageModelPlanner(AnswerBackend(LEFT), **blocked).plan([walled.observation])
+    np.testing.assert_allclose(kept.trajectory, np.round(LEFT, 2))
+
+
 def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
     # A bus across the road, 30 m wide, starting 1 m ahead: every candidate meets it at 0.5 s.
     wall = {"category": "bus", "xy": (0.0, 16.0), "size": (30.0, 40.0), "predicted": np.tile([0.0, 16.0], (6, 1))}

@@ -11,7 +11,7 @@ from rich.markup import escape
 
 from gptdriver.cli.common import REFLECTION, SAMPLES, TEMPERATURE, config_from, console, err_console
 from gptdriver.errors import GptDriverError
-from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
 
 
 def baseline(
@@ -159,6 +159,14 @@ def plan(
         "torch's choice for larger ones).",
     ),
     reflection: bool = REFLECTION,
+    proposal_blend: float | None = typer.Option(
+        DecodingConfig.proposal_blend,
+        "--proposal-blend",
+        min=0.0,
+        max=1.0,
+        help="A run trained with --proposal: the proposal's share in the plan, (1 - share) x the model's answer + "
+        f"share x the proposal it read (default {DEFAULT_PROPOSAL_BLEND} for such a run; 0: the answer alone).",
+    ),
     workers: int | None = typer.Option(
         None,
         "--workers",

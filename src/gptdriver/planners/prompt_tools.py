@@ -25,7 +25,7 @@ from gptdriver.frames.types import Frame, Observation
 from gptdriver.language.prompts import PromptConfig, PromptEncoder
 from gptdriver.planners.memory import ExperienceMemory
 from gptdriver.planners.proposal import ProposalTool
-from gptdriver.planners.reflection import CandidateSource
+from gptdriver.planners.reflection import PROPOSAL_SOURCE, CandidateSource
 from gptdriver.planners.registry import fit_baseline, load_planner, planner_spec
 
 PROPOSAL_DIR = "proposal"
@@ -90,7 +90,7 @@ class PromptTools:
         the proposal, and the future of the nearest experience in the memory."""
         sources: dict[str, CandidateSource] = {}
         if self.proposal is not None:
-            sources["proposal"] = self.proposal.proposal
+            sources[PROPOSAL_SOURCE] = self.proposal.proposal
         if self.memory is not None:
             memory = self.memory
 

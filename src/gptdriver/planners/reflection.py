@@ -31,6 +31,7 @@ from gptdriver.language.ego_motion import constant_velocity_rollout
 
 # An extra candidate: a (6, 2) trajectory (ego frame, metres, 0.5 .. 3 s) for an observation, or None.
 CandidateSource = Callable[[Observation], np.ndarray | None]
+PROPOSAL_SOURCE = "proposal"  # the candidate source that is the prompt's learned proposal
 # Braking candidates: the plan's path, never faster than braking from the current speed at these (m/s^2).
 BRAKING_DECELERATIONS = (1.0, 2.0, 4.0, 8.0)
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm import run as runs
-from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
 from gptdriver.planners.lm.openai_backend import OPENAI_PREFIX
 
 EMBEDDED = runs.EMBEDDED
@@ -215,6 +215,11 @@ def load_language_planner(
         model, tokenizer = runs.load_run_model(run_dir, config, device, decoding.dtype)
         trained_reasoning, name = config.reasoning, f"local:{run_dir.name}"
     backend = LocalBackend(model, tokenizer, decoding, name=name, converses=spec.kind == "hf")
+    blend = decoding.proposal_blend
+    if blend is None:
+        blend = DEFAULT_PROPOSAL_BLEND if tools.proposal is not None else 0.0
+    elif blend and tools.proposal is None:
+        raise GptDriverError(f"--proposal-blend {blend}: {spec.text} reads no learned proposal (train --proposal)")
     return LanguageModelPlanner(
         backend,
         encoder,
@@ -222,6 +227,7 @@ def load_language_planner(
         run_dir=run_dir,
         reflection=decoding.reflection,
         candidate_sources=tools.candidate_sources(),
+        proposal_blend=blend,
     )
 
 

@@ -15,6 +15,9 @@ from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 DTYPES = ("auto", "float32", "bfloat16")
+# The proposal's share in the plan of a run that reads one, chosen on 256 train frames of the
+# corpus (out-of-fold proposals) for the shipped checkpoint: 0.6 and 0.7 scored alike (docs/models.md).
+DEFAULT_PROPOSAL_BLEND = 0.6
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,10 @@ class DecodingConfig:
         :data:`~gptdriver.planners.lm.local_backend.SMALL_MODEL_PARAMETERS`), torch's setting for larger ones.
     reflection: check each answer against the objects' predicted futures and, where it collides,
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
+    proposal_blend: for a run that reads a learned proposal (``train --proposal``), its share in
+        the plan: the trajectory is (1 - share) x the model's answer + share x the proposal its
+        prompt showed, before self-reflection checks it. None: :data:`DEFAULT_PROPOSAL_BLEND` for
+        such a run, 0 for others; 0: the answer as decoded.
     """
 
     batch_size: int = 16
@@ -56,6 +63,7 @@ class DecodingConfig:
     dtype: str = "auto"
     threads: int | None = None
     reflection: bool = True
+    proposal_blend: float | None = None
 
     def __post_init__(self):
         for name in ("batch_size", "max_new_tokens", "samples"):
@@ -63,6 +71,8 @@ class DecodingConfig:
                 raise GptDriverError(f"decoding {name} must be at least 1, got {getattr(self, name)}")
         if self.threads is not None and self.threads < 1:
             raise GptDriverError(f"decoding threads must be at least 1, got {self.threads}")
+        if self.proposal_blend is not None and not 0.0 <= self.proposal_blend <= 1.0:
+            raise GptDriverError(f"decoding proposal_blend is a share from 0 to 1, got {self.proposal_blend}")
         if self.dtype not in DTYPES:
             raise GptDriverError(f"unknown dtype {self.dtype!r} (decoding dtype); choose {', '.join(DTYPES)}")
         if self.sample_reasoning and self.samples == 1:

@@ -12,6 +12,12 @@ first asked again in a second turn that names the object and the time, and its r
 taken if it is collision-free; otherwise the plan follows the collision-free candidate nearest to
 the answer (what the decoder also wrote, constant velocity, the answer's path braked, the extra
 ``candidate_sources``), and keeps the answer when none is. ``Plan.reflection`` records what happened.
+
+With ``proposal_blend`` (a run that reads a learned proposal), the plan is then mixed with the
+proposal the prompt showed: the model's errors and its tool's are partly independent, so their
+weighted mean is closer than either (docs/models.md). With reflection on, where that mix collides
+with a predicted object, the plan takes the nearest share whose path is clear. The plan's text
+stays the model's answer.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gptdriver.errors import GptDriverError
 from gptdriver.frames.plan import TRANSPORT_FAILURE, Plan
 from gptdriver.frames.types import Observation
 from gptdriver.language.chat import PROMPT_TOO_LONG, ChatPrompt, Completion, chat_prompt
@@ -31,6 +38,7 @@ from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.backend import TextBackend
 from gptdriver.planners.reflection import (
+    PROPOSAL_SOURCE,
     CandidateSource,
     Hit,
     PredictedCollisions,
@@ -55,6 +63,7 @@ class LanguageModelPlanner(Planner):
         ``converses`` (chat models; a model trained here to plan answers one turn).
     candidate_sources: extra candidates for reflection, by name (e.g. a learned proposal, the
         experience memory): each ``(observation) -> (6, 2) or None``, called only where an answer collides.
+    proposal_blend: the share of ``candidate_sources[PROPOSAL_SOURCE]`` in each valid plan (0: none).
     """
 
     name = "language-model"
@@ -70,6 +79,7 @@ class LanguageModelPlanner(Planner):
         reflection: bool = True,
         second_turn: bool | None = None,
         candidate_sources: Mapping[str, CandidateSource] | None = None,
+        proposal_blend: float = 0.0,
     ):
         self.backend = backend
         self.encoder = encoder or PromptEncoder()
@@ -79,6 +89,11 @@ class LanguageModelPlanner(Planner):
         self.reflection = reflection
         self.second_turn = getattr(backend, "converses", False) if second_turn is None else second_turn
         self.candidate_sources = dict(candidate_sources or {})
+        if proposal_blend and PROPOSAL_SOURCE not in self.candidate_sources:
+            raise GptDriverError(
+                f"a proposal blend of {proposal_blend} needs a model that reads a learned proposal (train --proposal)"
+            )
+        self.proposal_blend = proposal_blend
 
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         prompts = [chat_prompt(o, self.encoder, reasoning=self.reasoning) for o in observations]
@@ -86,6 +101,8 @@ class LanguageModelPlanner(Planner):
         plans = [self._plan_of(o, c) for o, c in zip(observations, completions, strict=True)]
         if self.reflection:
             plans = self._reflected(observations, prompts, completions, plans)
+        if self.proposal_blend:
+            plans = [self._blended(o, plan) for o, plan in zip(observations, plans)]
         return plans
 
     def _plan_of(self, observation: Observation, completion: Completion) -> Plan:
@@ -109,6 +126,25 @@ class LanguageModelPlanner(Planner):
             notable_objects=parsed.notable_objects,
             **common,
         )
+
+    def _blended(self, observation: Observation, plan: Plan) -> Plan:
+        if plan.trajectory is None:
+            return plan
+        proposal = self.candidate_sources[PROPOSAL_SOURCE](observation)
+        if proposal is None:
+            return plan
+        answer, proposal = plan.trajectory, np.asarray(proposal, dtype=np.float64)
+        if not self.reflection:
+            return replace(plan, trajectory=(1.0 - self.proposal_blend) * answer + self.proposal_blend * proposal)
+        # Two paths that pass an object on either side can meet on it. Where the blend collides with
+        # a predicted object, the plan takes the nearest share (in tenths) whose path is clear, and
+        # keeps the answer where none is.
+        check = PredictedCollisions(observation)
+        for share in sorted(np.linspace(0.0, 1.0, 11), key=lambda share: (abs(share - self.proposal_blend), share)):
+            blended = (1.0 - share) * answer + share * proposal
+            if check.first_hit(blended) is None:
+                return replace(plan, trajectory=blended)
+        return plan
 
     def _reflected(
         self,

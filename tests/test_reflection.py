@@ -226,7 +226,8 @@ def test_the_embedded_model_plans_the_same_texts_with_and_without_reflection():
     from gptdriver.planners.lm.decoding import DecodingConfig
     from gptdriver.planners.spec import load_language_planner
 
-    planner = load_language_planner("embedded", DecodingConfig(reflection=False))
+    # The answers alone: a proposal blend moves plans of its own (tested above).
+    planner = load_language_planner("embedded", DecodingConfig(reflection=False, proposal_blend=0.0))
     frames = [
         make_frame(
             token=f"car-{distance}",

@@ -45,9 +45,9 @@ class DecodingConfig:
     reflection: check each answer against the objects' predicted futures and, where it collides,
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
     proposal_blend: for a run that reads a learned proposal (``train --proposal``), its share in
-        the plan: the trajectory is (1 - share) x the model's answer + share x the proposal its
-        prompt showed, before self-reflection checks it. None: :data:`DEFAULT_PROPOSAL_BLEND` for
-        such a run, 0 for others; 0: the answer as decoded.
+        the plan: after self-reflection, the trajectory is (1 - share) x the answer + share x the
+        proposal its prompt showed (see :mod:`~gptdriver.planners.lm.planner`). None:
+        :data:`DEFAULT_PROPOSAL_BLEND` for such a run, 0 for others; 0: the answer as decoded.
     """
 
     batch_size: int = 16

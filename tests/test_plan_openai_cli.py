@@ -54,6 +54,16 @@ def test_plan_with_openai_needs_a_key(tmp_path, monkeypatch, capsys):
     assert "OPENAI_API_KEY" in capsys.readouterr().err
 
 
+def test_plan_with_openai_refuses_a_proposal_blend(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test")
+    data = write_dataset(tmp_path / "data", [make_frame()], source="test", splits={"train": [], "val": ["scene-0"]})
+    out = tmp_path / "p.jsonl"
+    command = ["plan", "--model", "openai:gpt-4o-mini", "--data", str(data), "--out", str(out)]
+    command += ["--proposal-blend", "0.5"]
+    assert main(command) == 1
+    assert "reads no learned proposal" in capsys.readouterr().err and not out.exists()
+
+
 def _dead_base_url() -> str:
     """A loopback URL where nothing listens (connections are refused at once)."""
     import socket

@@ -160,6 +160,8 @@ def load_spec_planner(
         from gptdriver.planners.lm.openai_backend import backend_from_spec
         from gptdriver.planners.lm.planner import LanguageModelPlanner
 
+        if decoding is not None and decoding.proposal_blend:
+            raise _no_proposal(spec, decoding.proposal_blend)
         backend = backend_from_spec(
             spec.text, base_url=base_url, max_concurrency=concurrency, ledger=ledger, progress=False
         )
@@ -219,7 +221,7 @@ def load_language_planner(
     if blend is None:
         blend = DEFAULT_PROPOSAL_BLEND if tools.proposal is not None else 0.0
     elif blend and tools.proposal is None:
-        raise GptDriverError(f"--proposal-blend {blend}: {spec.text} reads no learned proposal (train --proposal)")
+        raise _no_proposal(spec, blend)
     return LanguageModelPlanner(
         backend,
         encoder,
@@ -229,6 +231,10 @@ def load_language_planner(
         candidate_sources=tools.candidate_sources(),
         proposal_blend=blend,
     )
+
+
+def _no_proposal(spec: ModelSpec, blend: float) -> GptDriverError:
+    return GptDriverError(f"--proposal-blend {blend}: {spec.text} reads no learned proposal (train --proposal)")
 
 
 def _no_memory(spec: ModelSpec) -> GptDriverError:

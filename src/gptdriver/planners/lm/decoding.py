@@ -15,9 +15,10 @@ from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 DTYPES = ("auto", "float32", "bfloat16")
-# The proposal's share in the plan of a run that reads one, chosen on 256 train frames of the
-# corpus (out-of-fold proposals) for the shipped checkpoint: 0.6 and 0.7 scored alike (docs/models.md).
-DEFAULT_PROPOSAL_BLEND = 0.6
+# The proposal's share in the plan of a run that reads one, chosen on all 11,099 train frames of the
+# corpus (out-of-fold proposals) for the shipped checkpoint: it scored best of the tenths 0.6 to 0.9 on
+# L2 and collision both (docs/models.md).
+DEFAULT_PROPOSAL_BLEND = 0.8
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,7 @@ def test_an_untrained_hub_style_model_plans_directly(base, data):
     planner, plans = plan_val(f"hf:{base}", data)
     assert planner.reasoning is True and all(p.valid for p in plans)
     assert all(np.all(np.abs(p.trajectory) < 100) for p in plans)
-    assert planner.proposal_blend == 0.0  # it reads no proposal, so none is blended in
+    assert planner.proposal_blend is None  # it reads no proposal, so none is blended in
     with pytest.raises(GptDriverError, match="reads no learned proposal"):
         load_language_planner(f"hf:{base}", DecodingConfig(proposal_blend=0.5))
 

@@ -4,8 +4,8 @@ One module per command group, in the order data flows: :mod:`.data` (info, simul
 merge), :mod:`.imports` (import commonroad, nuscenes, gptdriver-cache), :mod:`.language` (export,
 prompt, tokens), :mod:`.planners` (baseline, plan), :mod:`.training` (train, finetune-openai),
 :mod:`.evaluation` (evaluate, report, viz, demo), :mod:`.experiments` (experiment few-shot,
-experiment icl) and :mod:`.serving` (serve, closed-loop). :data:`COMMANDS` and the two groups'
-tables name them all, in the order ``--help`` lists them.
+experiment icl, experiment proposal-blend) and :mod:`.serving` (serve, closed-loop).
+:data:`COMMANDS` and the two groups' tables name them all, in the order ``--help`` lists them.
 
 Errors the user can fix (:class:`~gptdriver.errors.GptDriverError`) print as one line and exit 1;
 usage errors exit 2, as click does.
@@ -37,7 +37,10 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 import_app = typer.Typer(help="Import recorded driving data into a gptdriver dataset.", no_args_is_help=True)
-experiment_app = typer.Typer(help="The paper's experiments: few-shot study, in-context learning.", no_args_is_help=True)
+experiment_app = typer.Typer(
+    help="The paper's experiments: few-shot study, in-context learning; fitting a run's proposal blend.",
+    no_args_is_help=True,
+)
 
 # Every command and the module that holds it, in the order data flows (the order of --help).
 COMMANDS = {
@@ -64,7 +67,11 @@ IMPORT_COMMANDS = {
     "nuscenes": imports.import_nuscenes,
     "gptdriver-cache": imports.import_gptdriver_cache,
 }
-EXPERIMENT_COMMANDS = {"few-shot": experiments.few_shot, "icl": experiments.icl}
+EXPERIMENT_COMMANDS = {
+    "few-shot": experiments.few_shot,
+    "icl": experiments.icl,
+    "proposal-blend": experiments.proposal_blend,
+}
 for typer_app, commands in ((app, COMMANDS), (import_app, IMPORT_COMMANDS), (experiment_app, EXPERIMENT_COMMANDS)):
     for name, command in commands.items():
         typer_app.command(name)(command)

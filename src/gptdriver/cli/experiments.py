@@ -1,4 +1,5 @@
-"""The paper's experiments: the few-shot study (Table 2) and in-context learning (Table 3)."""
+"""The paper's experiments: the few-shot study (Table 2) and in-context learning (Table 3); fitting a
+run's proposal blend."""
 
 from __future__ import annotations
 
@@ -209,3 +210,53 @@ def icl(
 
     result = run_icl(data, out, config, console=err_console, echo=echo)
     say(f"wrote {result.markdown}, {result.metrics} and {result.report}")
+
+
+def proposal_blend(
+    model: str = typer.Option(
+        ..., "--model", help="A run directory of 'gptdriver train --proposal NAME', or 'embedded' (the shipped one)."
+    ),
+    data: Path = typer.Option(
+        ..., "--data", help="The dataset the run trained on: the fit plans its train split (val is never read)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Study directory; rerunning into it resumes the planning."),
+    sample: int | None = typer.Option(
+        None, "--sample", min=1, help="Fit on an even spread of N train frames (default: all of them)."
+    ),
+    min_frames: int = typer.Option(
+        30, "--min-frames", min=1, help="A meta action gets a share of its own only with at least N frames."
+    ),
+    into_run: bool = typer.Option(
+        True,
+        "--into-run/--no-into-run",
+        help="Also save the blend in the run directory, where plan, closed-loop and serve read it "
+        "(never into the shipped checkpoint).",
+    ),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="CPU threads for torch (default: one for the embedded model's size)."
+    ),
+) -> None:
+    """Fit how much of its learned proposal a run blends into each plan, on its own train frames.
+
+    The run plans the train frames with the default decoding, each prompt showing the frame's
+    out-of-fold proposal (5 folds by scene, the run's seed), so it trusts the proposal as it would
+    on val. Every share in tenths is then applied as plan applies it, self-reflection included, and
+    the best share overall and per meta action (with at least --min-frames frames) is kept: the
+    model may know when to stop better than its proposal, and how to turn worse.
+
+    Writes OUT/proposal_blend.json, OUT/proposal_blend_study.json (each share's L2 and collision,
+    the fit, and the fit on held-out scenes) and the answers (OUT/answers.jsonl, resumable); with
+    --into-run, the run's own proposal_blend.json, which a later `plan --model RUN` uses unless
+    --proposal-blend names one share.
+
+    Example: gptdriver experiment proposal-blend --model runs/lm --data runs/data --sample 4000 --out runs/blend
+    """
+    from gptdriver.experiments.proposal_blend import fit_run_blend, study_lines
+    from gptdriver.planners.lm.run import configure_torch
+
+    configure_torch(threads)
+    study = fit_run_blend(
+        model, data, out, sample=sample, min_frames=min_frames, into_run=into_run, console=err_console
+    )
+    for line in study_lines(study):
+        say(line)

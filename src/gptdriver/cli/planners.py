@@ -165,7 +165,8 @@ def plan(
         min=0.0,
         max=1.0,
         help="A run trained with --proposal: the proposal's share in the plan, (1 - share) x the model's answer + "
-        f"share x the proposal it read (default {DEFAULT_PROPOSAL_BLEND} for such a run; 0: the answer alone).",
+        "share x the proposal it read (default: the shares by meta action the run saved with `experiment "
+        f"proposal-blend`, else {DEFAULT_PROPOSAL_BLEND}; one share given here overrides them; 0: the answer alone).",
     ),
     workers: int | None = typer.Option(
         None,

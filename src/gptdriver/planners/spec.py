@@ -187,7 +187,9 @@ def load_language_planner(
     """A :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner` for a local model: a run
     directory, ``hf:PATH`` or ``embedded`` (the packaged checkpoint), decoding with ``decoding``
     (None: the defaults). A run's prompt reads the tools it was trained with (its experience
-    memory, its proposal's planner: :mod:`~gptdriver.planners.prompt_tools`).
+    memory, its proposal's planner: :mod:`~gptdriver.planners.prompt_tools`), and a run with a
+    proposal blends it in at the shares its ``proposal_blend.json`` holds, if it has one
+    (``decoding.proposal_blend`` None; :mod:`~gptdriver.planners.lm.blend`).
 
     reasoning: None plans the way the run was trained (with reasoning for ``hf:`` models).
     device: ``cuda`` when available, else ``cpu``.
@@ -195,6 +197,7 @@ def load_language_planner(
         trained with ``--memory K``), instead of the memory saved in the run.
     """
     from gptdriver.language.prompts import PromptEncoder
+    from gptdriver.planners.lm.blend import ProposalBlend
     from gptdriver.planners.lm.local_backend import LocalBackend
     from gptdriver.planners.lm.planner import LanguageModelPlanner
     from gptdriver.planners.prompt_tools import PromptTools
@@ -217,11 +220,15 @@ def load_language_planner(
         model, tokenizer = runs.load_run_model(run_dir, config, device, decoding.dtype)
         trained_reasoning, name = config.reasoning, f"local:{run_dir.name}"
     backend = LocalBackend(model, tokenizer, decoding, name=name, converses=spec.kind == "hf")
-    blend = decoding.proposal_blend
-    if blend is None:
-        blend = DEFAULT_PROPOSAL_BLEND if tools.proposal is not None else 0.0
-    elif blend and tools.proposal is None:
-        raise _no_proposal(spec, blend)
+    blend: ProposalBlend | float = 0.0
+    if decoding.proposal_blend is not None:
+        if decoding.proposal_blend and tools.proposal is None:
+            raise _no_proposal(spec, decoding.proposal_blend)
+        blend = decoding.proposal_blend
+    elif tools.proposal is not None:
+        # The run's own fit (experiment proposal-blend), else the default share.
+        saved = ProposalBlend.load(run_dir) if run_dir is not None else None
+        blend = saved if saved is not None else DEFAULT_PROPOSAL_BLEND
     return LanguageModelPlanner(
         backend,
         encoder,

@@ -117,6 +117,10 @@ class SplitPlanning:
             )
         else:
             parts.append("; reflection off")
+        blend = getattr(self.planner, "proposal_blend", None)
+        if blend is not None:
+            by_action = f", {len(blend.by_meta_action)} meta actions at their own" if blend.by_meta_action else ""
+            parts.append(f"; proposal blended in at share {blend.share:g}{by_action}")
         return "".join(parts)
 
     def usage(self) -> str | None:

@@ -47,7 +47,8 @@ class DecodingConfig:
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
     proposal_blend: for a run that reads a learned proposal (``train --proposal``), its share in
         the plan: after self-reflection, the trajectory is (1 - share) x the answer + share x the
-        proposal its prompt showed (see :mod:`~gptdriver.planners.lm.planner`). None:
+        proposal its prompt showed (see :mod:`~gptdriver.planners.lm.planner`). None: the shares
+        by meta action the run saved (``experiment proposal-blend``), else
         :data:`DEFAULT_PROPOSAL_BLEND` for such a run, 0 for others; 0: the answer as decoded.
     """
 

@@ -14,10 +14,11 @@ the answer (what the decoder also wrote, constant velocity, the answer's path br
 ``candidate_sources``), and keeps the answer when none is. ``Plan.reflection`` records what happened.
 
 With ``proposal_blend`` (a run that reads a learned proposal), the plan is then mixed with the
-proposal the prompt showed: the model's errors and its tool's are partly independent, so their
-weighted mean is closer than either (docs/models.md). With reflection on, where that mix collides
-with a predicted object, the plan takes the nearest share whose path is clear. The plan's text
-stays the model's answer.
+proposal the prompt showed, at a share that may follow the answer's meta action
+(:mod:`gptdriver.planners.lm.blend`): the model's errors and its tool's are partly independent, so
+their weighted mean is closer than either (docs/models.md). With reflection on, where that mix
+collides with a predicted object, the plan takes the nearest share whose path is clear. The plan's
+text stays the model's answer.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from gptdriver.language.parser import parse_output
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.backend import TextBackend
+from gptdriver.planners.lm.blend import SHARES, ProposalBlend, mixed
 from gptdriver.planners.reflection import (
     PROPOSAL_SOURCE,
     CandidateSource,
@@ -63,7 +65,8 @@ class LanguageModelPlanner(Planner):
         ``converses`` (chat models; a model trained here to plan answers one turn).
     candidate_sources: extra candidates for reflection, by name (e.g. a learned proposal, the
         experience memory): each ``(observation) -> (6, 2) or None``, called only where an answer collides.
-    proposal_blend: the share of ``candidate_sources[PROPOSAL_SOURCE]`` in each valid plan (0: none).
+    proposal_blend: the share of ``candidate_sources[PROPOSAL_SOURCE]`` in each valid plan: one
+        share, or a :class:`~gptdriver.planners.lm.blend.ProposalBlend` by meta action (0: none).
     """
 
     name = "language-model"
@@ -79,7 +82,7 @@ class LanguageModelPlanner(Planner):
         reflection: bool = True,
         second_turn: bool | None = None,
         candidate_sources: Mapping[str, CandidateSource] | None = None,
-        proposal_blend: float = 0.0,
+        proposal_blend: ProposalBlend | float = 0.0,
     ):
         self.backend = backend
         self.encoder = encoder or PromptEncoder()
@@ -93,7 +96,10 @@ class LanguageModelPlanner(Planner):
             raise GptDriverError(
                 f"a proposal blend of {proposal_blend} needs a model that reads a learned proposal (train --proposal)"
             )
-        self.proposal_blend = proposal_blend
+        if not isinstance(proposal_blend, ProposalBlend):
+            self.proposal_blend = ProposalBlend(share=proposal_blend) if proposal_blend else None
+        else:
+            self.proposal_blend = proposal_blend
 
     def plan(self, observations: Sequence[Observation]) -> list[Plan]:
         prompts = [chat_prompt(o, self.encoder, reasoning=self.reasoning) for o in observations]
@@ -101,8 +107,9 @@ class LanguageModelPlanner(Planner):
         plans = [self._plan_of(o, c) for o, c in zip(observations, completions, strict=True)]
         if self.reflection:
             plans = self._reflected(observations, prompts, completions, plans)
-        if self.proposal_blend:
-            plans = [self._blended(o, plan) for o, plan in zip(observations, plans)]
+        if self.proposal_blend is not None:
+            blend = self.proposal_blend
+            plans = [self.blended(o, plan, blend.share_for(plan.meta_action)) for o, plan in zip(observations, plans)]
         return plans
 
     def _plan_of(self, observation: Observation, completion: Completion) -> Plan:
@@ -127,23 +134,25 @@ class LanguageModelPlanner(Planner):
             **common,
         )
 
-    def _blended(self, observation: Observation, plan: Plan) -> Plan:
+    def blended(self, observation: Observation, plan: Plan, share: float) -> Plan:
+        """``plan`` with ``share`` of the observation's proposal mixed in (after reflection, as
+        :meth:`plan` does); a plan without a trajectory, or a frame without a proposal, stays as it is."""
         if plan.trajectory is None:
             return plan
         proposal = self.candidate_sources[PROPOSAL_SOURCE](observation)
         if proposal is None:
             return plan
-        answer, proposal = plan.trajectory, np.asarray(proposal, dtype=np.float64)
         if not self.reflection:
-            return replace(plan, trajectory=(1.0 - self.proposal_blend) * answer + self.proposal_blend * proposal)
+            return replace(plan, trajectory=mixed(plan.trajectory, proposal, share))
         # Two paths that pass an object on either side can meet on it. Where the blend collides with
         # a predicted object, the plan takes the nearest share (in tenths) whose path is clear, and
         # keeps the answer where none is.
         check = PredictedCollisions(observation)
-        for share in sorted(np.linspace(0.0, 1.0, 11), key=lambda share: (abs(share - self.proposal_blend), share)):
-            blended = (1.0 - share) * answer + share * proposal
-            if check.first_hit(blended) is None:
-                return replace(plan, trajectory=blended)
+        ladder = sorted((other for other in SHARES if other != share), key=lambda other: (abs(other - share), other))
+        for nearest in (share, *ladder):
+            candidate = mixed(plan.trajectory, proposal, nearest)
+            if check.first_hit(candidate) is None:
+                return replace(plan, trajectory=candidate)
         return plan
 
     def _reflected(

@@ -14,7 +14,7 @@ from gptdriver.language import formatting
 from gptdriver.language.chat import Completion
 from gptdriver.language.prompts import PromptEncoder
 from gptdriver.planners.lm.blend import ProposalBlend
-from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
+from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.lm.planner import LanguageModelPlanner
 from gptdriver.planners.planning import plan_to_file
 from gptdriver.planners.spec import load_language_planner
@@ -169,10 +169,9 @@ def test_the_shipped_checkpoint_loads_through_the_registry_and_plans():
     (plan,) = planner.plan([make_frame(objects=[{"xy": (0.0, 15.0)}]).observation])
     assert plan.valid and plan.trajectory.shape == (6, 2)  # constrained decoding always parses
     assert plan.text and "Trajectory:" in plan.text
-    # It reads its proposal, and blends it in at the shares it carries, else the default share.
-    assert planner.proposal_blend == (
-        ProposalBlend.load(packaged_embedded_dir()) or ProposalBlend(share=DEFAULT_PROPOSAL_BLEND)
-    )
+    # It reads its proposal, and blends it in at the shares by meta action fitted for it and shipped with it.
+    shipped = ProposalBlend.load(packaged_embedded_dir())
+    assert shipped is not None and shipped.by_meta_action and planner.proposal_blend == shipped
     alone = load_language_planner("embedded", DecodingConfig(proposal_blend=0.0))
     assert alone.proposal_blend is None
 

@@ -135,7 +135,10 @@ def run_dir(data, tmp_path_factory):
 @pytest.mark.slow
 def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_dir, data, tmp_path, capsys):
     one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
+    # In float32 the batches' make-up leaves the answers alone; in bfloat16 it moves their last bits, and
+    # two workers plan rounds of several batches each (BATCHES_PER_WORKER_ROUND), batched otherwise.
     common = ["plan", "--model", str(run_dir), "--data", str(data), "--batch-size", "2", "--max-new-tokens", "16"]
+    common += ["--dtype", "float32"]
     assert main(common + ["--out", str(one), "--workers", "1"]) == 0
     assert main(common + ["--out", str(two), "--workers", "2", "--limit", "3"]) == 0
     assert main(common + ["--out", str(two), "--workers", "2"]) == 0

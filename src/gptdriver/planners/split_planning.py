@@ -150,7 +150,7 @@ def plan_split(
     run's experience memory is rebuilt from. on_batch: called with each batch of new plans.
     """
     from gptdriver.planners.planning import plan_to_file
-    from gptdriver.planners.workers import PlannerPool, default_workers
+    from gptdriver.planners.workers import BATCHES_PER_WORKER_ROUND, PlannerPool, default_workers
 
     out, decoding = Path(out), decoding or DecodingConfig()
     ledger = out.with_suffix(".ledger.jsonl") if spec.is_openai else None
@@ -186,7 +186,7 @@ def plan_split(
             pool or planner,
             frames,
             out,
-            batch_size=decoding.batch_size * (pool.workers if pool else 1),
+            batch_size=decoding.batch_size * (pool.workers * BATCHES_PER_WORKER_ROUND if pool else 1),
             retry_failed=retry_failed,
             on_batch=counted,
         )

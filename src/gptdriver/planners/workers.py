@@ -36,6 +36,10 @@ def available_cores() -> int:
 # A worker's start (imports, the model) costs several seconds: about what planning a hundred frames
 # or so costs one process (docs/speed.md, "Threads and workers").
 FRAMES_PER_WORKER = 128
+# Each planning round waits for its slowest worker, so a round gives every worker several batches:
+# their times even out. With one batch a worker, two workers planned greedy answers at 14.7 plans/s;
+# with four, 21.1 (docs/speed.md, "Threads and workers").
+BATCHES_PER_WORKER_ROUND = 4
 
 
 def default_workers(device: str, frames: int) -> int:

@@ -17,7 +17,7 @@ from gptdriver.cli import main
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.registry import make_planner
-from gptdriver.planners.workers import FRAMES_PER_WORKER, PlannerPool, default_workers
+from gptdriver.planners.workers import BATCHES_PER_WORKER_ROUND, FRAMES_PER_WORKER, PlannerPool, default_workers
 from lm_support import TINY_MODEL, corpus, decoding_config, varied_frames, write_varied_dataset
 
 
@@ -133,7 +133,10 @@ def run_dir(data, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_dir, data, tmp_path, capsys):
+def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_dir, data, tmp_path, capsys, monkeypatch):
+    rounds = []
+    pool_plan = PlannerPool.plan
+    monkeypatch.setattr(PlannerPool, "plan", lambda pool, obs: rounds.append(len(obs)) or pool_plan(pool, obs))
     one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
     # In float32 the batches' make-up leaves the answers alone; in bfloat16 it moves their last bits, and
     # two workers plan rounds of several batches each (BATCHES_PER_WORKER_ROUND), batched otherwise.
@@ -146,6 +149,9 @@ def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_di
     first, second = read_predictions(one), read_predictions(two)
     assert list(first) == list(second)
     assert [p.text for p in first.values()] == [p.text for p in second.values()]
+    # A round gives both workers several batches of 2 (it waits for the slower): the 5 frames left are one round.
+    assert BATCHES_PER_WORKER_ROUND > 1 and len(first) - 3 <= 2 * 2 * BATCHES_PER_WORKER_ROUND
+    assert rounds == [3, len(first) - 3] and len(first) - 3 > 2 * 2
 
 
 def test_workers_are_for_local_models(data, tmp_path, capsys):

@@ -24,10 +24,10 @@ from gptdriver.experiments.common import check_settings, progress_counter
 from gptdriver.io import write_json_atomically
 from gptdriver.planners.lm.blend import BLEND_FILE, SHARES, ProposalBlend, fit_proposal_blend
 from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.proposal import PROPOSAL_FOLDS, scene_folds
 
 ANSWERS_FILE = "answers.jsonl"
 STUDY_FILE = "proposal_blend_study.json"
-FOLDS = 5
 
 
 @dataclass(frozen=True)
@@ -121,16 +121,13 @@ def _folds_l2(
     l2: np.ndarray, meta_actions: list[str | None], scenes: list[str], min_frames: int
 ) -> tuple[float, float]:
     """(one share, the table): avg L2 of each frame under a blend fitted on the other folds' scenes."""
-    names = np.unique(scenes)
-    fold_of_scene = dict(zip(names, np.random.default_rng(0).permutation(len(names)) % FOLDS))
-    folds = np.array([fold_of_scene[scene] for scene in scenes])
+    folds = scene_folds(scenes, min(PROPOSAL_FOLDS, max(2, len(set(scenes)))))  # a small sample may span few scenes
     one, table = np.empty(len(l2)), np.empty(len(l2))
-    no_actions = [None] * len(l2)
     for fold in np.unique(folds):
         held, fit_on = folds == fold, folds != fold
         actions_fit = [action for action, keep in zip(meta_actions, fit_on) if keep]
         blends = (
-            fit_proposal_blend(l2[fit_on], no_actions[: int(fit_on.sum())], min_frames),
+            fit_proposal_blend(l2[fit_on], [None] * len(actions_fit), min_frames),
             fit_proposal_blend(l2[fit_on], actions_fit, min_frames),
         )
         for values, fitted in zip((one, table), blends):
@@ -159,7 +156,7 @@ def study_lines(study: BlendStudy) -> list[str]:
     lines.append(f"fitted: share {study.blend.share:.1f}; by meta action: {table}")
     lines.append(f"  the fit on these frames: avg L2 {study.fitted[0]:.3f} m, collision {study.fitted[1]:.3f} %")
     lines.append(
-        f"  on held-out scenes ({FOLDS} folds): one share {study.folds_l2[0]:.3f} m, "
+        f"  on held-out scenes ({PROPOSAL_FOLDS} folds): one share {study.folds_l2[0]:.3f} m, "
         f"by meta action {study.folds_l2[1]:.3f} m"
     )
     lines.append("wrote " + ", ".join(str(path) for path in study.saved))

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # How the shipped `embedded` checkpoint was made (its model card:
 # src/gptdriver/checkpoints/embedded/README.md): a corpus of four simulated environments and NGSIM
-# US-101, then six training stages, each continuing the one before (--init-from). On the project's
-# 2-core CPU the stages took about 350 minutes in all.
+# US-101 (and light highway traffic from stage 7), then seven training stages, each continuing the one
+# before (--init-from), and the last stage's proposal blend. On the project's 2-core CPU the stages
+# took about 400 minutes in all.
 #
 #   scripts/pretrain_embedded.sh                  # the full recipe, into pretrain/
 #   SMOKE=1 scripts/pretrain_embedded.sh          # every command, tiny, in a few minutes: checks the recipe runs
@@ -16,7 +17,9 @@
 #   SCENES       every environment's scene count, instead of the recipe's
 #   MAX_STEPS    cap on every stage's optimizer steps (the schedule is then that short)
 #   MAX_MINUTES  cap on every stage's time limit
-#   SHIP         a directory to copy the last stage into as a checkpoint (config.json, metrics.json, model/, proposal/)
+#   BLEND_FRAMES train frames the proposal blend is fitted on                     (3000)
+#   SHIP         a directory to copy the last stage into as a checkpoint (config.json, metrics.json,
+#                proposal_blend.json, model/, proposal/)
 #   SMOKE=1      SCENES=2, MAX_STEPS=2, MAX_MINUTES=2, PROCS=1 (unless set), --size tiny, one NGSIM file
 #
 # Every command resumes when rerun after a kill (datasets are skipped once written, runs continue
@@ -30,6 +33,7 @@ GPTDRIVER=${GPTDRIVER:-gptdriver}
 SIZE=small
 if [[ "${SMOKE:-0}" == 1 ]]; then
     SCENES=${SCENES:-2} MAX_STEPS=${MAX_STEPS:-2} MAX_MINUTES=${MAX_MINUTES:-2} PROCS=${PROCS:-1} SIZE=tiny
+    BLEND_FRAMES=${BLEND_FRAMES:-16}
 fi
 PROCS=${PROCS:-2}
 
@@ -91,26 +95,38 @@ gptdriver train --data corpus/all --init-from run4 --out run5 --epochs 10 --max-
 gptdriver train --data corpus/all --init-from run5 --out run6 --proposal context-mlp --no-motion-hint \
     --epochs 10 ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --max-minutes "$(minutes 85)" --fit-to-time --lr 1e-3 \
     --threads 1 --seed 3
-# Install run6 as a checkpoint: the weights, its proposal and the run's records, without checkpoints/ and logs/.
-# Its config records the corpus by its name relative to OUT and the command that made it, never
-# this machine's paths.
+
+# The light highway traffic of DiLu's setting (15 vehicles at density 2.0, seed 104): the highway
+# above is dense, and there the ego seldom drove above 20 m/s.
+[[ -f corpus/highway-sparse/manifest.json ]] || gptdriver simulate --env highway --vehicles 15 --density 2.0 \
+    --scenes "$(scenes 40)" --seed 104 --out corpus/highway-sparse
+[[ -f corpus/all-sparse/manifest.json ]] || gptdriver merge corpus/all corpus/highway-sparse --out corpus/all-sparse
+# 7. Fine-tuned on that corpus (the fine-tuning rate, 3e-4), its proposal refitted on it: 50 minutes of
+#    batch 8, one thread, the schedule fitted to the time (2,861 steps beside other work): the checkpoint.
+gptdriver train --data corpus/all-sparse --init-from run6 --out run7 --proposal context-mlp --no-motion-hint \
+    --epochs 2 ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --max-minutes "$(minutes 50)" --fit-to-time --threads 1 --seed 3
+# Its proposal blend by meta action, fitted on 3,000 of its train frames (written into run7).
+gptdriver experiment proposal-blend --model run7 --data corpus/all-sparse --sample "${BLEND_FRAMES:-3000}" --out blend7
+# Install run7 as a checkpoint: the weights, its proposal and blend, and the run's records, without
+# checkpoints/ and logs/. Its config records the corpus by its name relative to OUT and the command
+# that made it, never this machine's paths.
 if [[ -n "${SHIP:-}" ]]; then
     case "$SHIP" in /*) ship=$SHIP ;; *) ship=$OLDPWD/$SHIP ;; esac
     mkdir -p "$ship"
     rm -rf "$ship/model" "$ship/proposal"
-    cp -r run6/model "$ship/model"
-    cp -r run6/proposal "$ship/proposal"
+    cp -r run7/model "$ship/model"
+    cp -r run7/proposal "$ship/proposal"
     rm -f "$ship/model/training_args.bin"  # the Trainer's pickle: not needed to load or fine-tune
-    cp run6/metrics.json "$ship/metrics.json"
-    python3 - run6/config.json "$ship/config.json" <<'PY'
+    cp run7/metrics.json run7/proposal_blend.json "$ship/"
+    python3 - run7/config.json "$ship/config.json" <<'PY'
 import json, sys
 source, target = sys.argv[1:]
 config = json.load(open(source))
-config["training"].update(data="corpus/all", init_from="run5", recipe="scripts/pretrain_embedded.sh (stage 6)")
+config["training"].update(data="corpus/all-sparse", init_from="run6", recipe="scripts/pretrain_embedded.sh (stage 7)")
 with open(target, "w") as handle:
     json.dump(config, handle, indent=2)
     handle.write("\n")
 PY
-    echo "installed run6 into $ship" >&2
+    echo "installed run7 into $ship" >&2
 fi
-echo "done: $OUT/run6" >&2
+echo "done: $OUT/run7" >&2

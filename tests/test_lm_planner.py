@@ -183,7 +183,8 @@ def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():
     config_text = (packaged_embedded_dir() / "config.json").read_text()
     assert '"/' not in config_text  # no absolute path anywhere
     training = read_run_config(packaged_embedded_dir()).training
-    assert training["data"] == "corpus/all" and training["init_from"] == "run5"  # a run name, as --init-from takes
+    # A run name, as --init-from takes.
+    assert training["data"] == "corpus/all-sparse" and training["init_from"] == "run6"
     script = Path(__file__).resolve().parents[1] / training["recipe"].split()[0]
     recipe = script.read_text()
-    assert "--out corpus/all" in recipe and "--init-from run5 --out run6" in recipe
+    assert "--out corpus/all-sparse" in recipe and "--init-from run6 --out run7" in recipe

@@ -204,6 +204,44 @@ def test_a_split_reads_only_its_own_rows(dataset_dir):
         _ = reopened.frames
 
 
+def test_reading_rows_across_row_groups_gives_those_frames_alone(tmp_path, monkeypatch):
+    """Rows read by number, through files written and read in groups of 4 rows, are the split's
+    frames at those rows, in file order, whatever order they were asked in; a row past the end is named."""
+    monkeypatch.setattr(store, "_READ_BATCH_ROWS", 4)
+    frames = _frames(scenes=5, per_scene=3)
+    dataset = load_dataset(write_dataset(tmp_path / "ds", frames, source="test", seed=1))
+    import pyarrow.parquet as pq
+
+    assert pq.ParquetFile(dataset.path / "frames.parquet").metadata.num_row_groups == 4  # 15 rows
+    rows = dataset.rows("val")
+    assert [frames[r].token for r in rows] == [f.token for f in dataset.split("val")]
+    wanted = [14, 0, 3, 4, 9, 3]
+    read = dataset.read(wanted)
+    assert [f.token for f in read] == [frames[r].token for r in (0, 3, 4, 9, 14)]
+    np.testing.assert_array_equal(read[-1].objects.predicted_mask, frames[14].objects.predicted_mask)
+    np.testing.assert_array_equal(read[1].ego.history, frames[3].ego.history)
+    assert dataset.read([]) == []
+    with pytest.raises(DatasetError, match=r"frames\.parquet: rows 2 to 15 asked for, it has 15"):
+        dataset.read([2, 15])
+    with pytest.raises(DatasetError, match="no split 'test'"):
+        dataset.rows("test")
+
+
+def test_reading_a_dataset_leaves_pandas_unimported(dataset_dir):
+    """pyarrow imports pandas for most conversions, and it stays resident (about 50 MiB) in the
+    planner's process; reading frames goes around them."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys; from gptdriver.dataset import load_dataset; d = load_dataset(sys.argv[1]); "
+        "assert d.split('val') and d.read(d.rows('train')[:2]) and d.frames; print('pandas' in sys.modules)"
+    )
+    result = subprocess.run([sys.executable, "-c", script, str(dataset_dir)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
 def test_split_fractions_are_checked():
     with pytest.raises(GptDriverError, match="val fraction"):
         assign_splits(["a", "b"], val_fraction=1.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -94,3 +95,16 @@ def test_missing_hf_model_is_a_user_error(data, tmp_path):
         train_language_model(data, tmp_path / "run", replace(CONFIG, model=f"hf:{tmp_path / 'nowhere'}"))
     with pytest.raises(GptDriverError, match="hf:PATH needs a path"):
         load_language_planner("hf:")
+
+
+def test_loading_a_planning_model_caps_onednn_primitive_cache_unless_the_user_set_it(base, monkeypatch):
+    """oneDNN's cache of a primitive per matrix shape held 155-173 MiB of a bfloat16 plan's peak;
+    the cap must be in the environment before the model first runs (docs/speed.md)."""
+    from gptdriver.planners.lm.run import load_hf_model
+
+    monkeypatch.delenv("ONEDNN_PRIMITIVE_CACHE_CAPACITY", raising=False)
+    load_hf_model(str(base), device="cpu", dtype="float32")
+    assert os.environ["ONEDNN_PRIMITIVE_CACHE_CAPACITY"] == "8"
+    monkeypatch.setenv("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "64")
+    load_hf_model(str(base), device="cpu", dtype="float32")
+    assert os.environ["ONEDNN_PRIMITIVE_CACHE_CAPACITY"] == "64"

@@ -132,14 +132,37 @@ def frames_to_table(frames: Sequence[Frame]) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=SCHEMA)
 
 
-def _flat(table: pa.Table, name: str, dtype) -> tuple[np.ndarray, np.ndarray]:
-    """A list column as (flat values, offsets)."""
-    column = table.column(name).combine_chunks()
-    if column.null_count:
+def _flat(table: pa.Table, name: str, dtype, *, nullable: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A list column as (flat values, offsets); a null row (where ``nullable``) holds no values."""
+    chunked = table.column(name)
+    if not chunked.num_chunks:  # an empty table's; combine_chunks would build an array with pa.array
+        return np.empty(0, dtype), np.zeros(1, np.int32)
+    column = chunked.combine_chunks()
+    if column.null_count and not nullable:
         raise DatasetError(f"column {name!r} has missing rows")
-    values = column.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
-    offsets = column.offsets.to_numpy()
-    return values, offsets
+    return _numpy(column.values).astype(dtype, copy=False), _numpy(column.offsets)
+
+
+# The numpy dtype of each primitive type in SCHEMA's list columns and their offsets.
+_NUMPY_DTYPES = {pa.float64(): np.float64, pa.int32(): np.int32}
+
+
+def _numpy(array: pa.Array) -> np.ndarray:
+    """A primitive Arrow array without nulls as numpy, read from its data buffer.
+
+    Not ``Array.to_numpy``: that imports pandas on its first call, which stays resident (about
+    50 MiB) in every process that reads a dataset, the planner's among them.
+    """
+    if array.null_count:
+        raise DatasetError(f"a list column holds {array.null_count} missing values")
+    data = array.buffers()[1]
+    if data is None:  # an empty array may have no buffer
+        return np.empty(0, bool if array.type == pa.bool_() else _NUMPY_DTYPES[array.type])
+    if array.type == pa.bool_():  # one bit a value, least significant first
+        bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
+        return bits[array.offset : array.offset + len(array)].astype(bool)
+    dtype = _NUMPY_DTYPES[array.type]
+    return np.frombuffer(data, dtype, count=array.offset + len(array))[array.offset :]
 
 
 def _conform(table: pa.Table, where: str) -> pa.Table:
@@ -266,9 +289,7 @@ def table_to_frames(table: pa.Table, where: str = "dataset") -> list[Frame]:
 def _road_maps(table: pa.Table, where: str, tokens: list[str]) -> list[RoadMap | None]:
     """The map of every row (None where its ``map_lane_ids`` is null), not yet validated."""
     columns = {name: table.column(name).to_pylist() for name in MAP_COLUMNS if name != "map_lane_points"}
-    points = table.column("map_lane_points").combine_chunks()
-    values = points.values.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
-    offsets = points.offsets.to_numpy()
+    values, offsets = _flat(table, "map_lane_points", np.float64, nullable=True)  # null: a frame with no map
     maps: list[RoadMap | None] = []
     for i, token in enumerate(tokens):
         ids = columns["map_lane_ids"][i]

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, RootModel
 
@@ -42,6 +42,9 @@ from gptdriver.safejson import validated
 FRAMES_FILE = "frames.parquet"
 MANIFEST_FILE = "manifest.json"
 SPLITS_FILE = "splits.json"
+# Rows decoded at a time, and the row groups a dataset is written in: a Parquet file is
+# decompressed a batch at a time, so reading some rows holds them and one batch, not the whole file.
+_READ_BATCH_ROWS = 1024
 
 
 class _ManifestCounts(BaseModel):
@@ -68,8 +71,8 @@ class _Splits(RootModel[dict[str, list[Annotated[str, Field(min_length=1)]]]]):
 @dataclass
 class Dataset:
     """A dataset directory: its manifest, the scene ids of each split, and its frames, read from
-    the Parquet file when first asked for. A split reads only its own rows, so planning the val
-    split of a large corpus never holds its train frames in memory.
+    the Parquet file when first asked for. A split reads only its own rows, and :meth:`read` only the
+    rows asked for, so planning a sample of a large corpus holds that sample alone in memory.
 
     scene_ids: the scene of every frame, in file order.
     """
@@ -87,18 +90,29 @@ class Dataset:
             self._read[None] = read_frames(self.path / FRAMES_FILE)
         return self._read[None]
 
-    def split(self, name: str | None) -> list[Frame]:
-        """The frames of one split (all frames for None or ``all``), in file order."""
+    def rows(self, name: str | None) -> list[int]:
+        """The row numbers of one split's frames (all frames for None or ``all``), in file order."""
         if name in (None, "all"):
-            return list(self.frames)
+            return list(range(len(self.scene_ids)))
         if name not in self.splits:
             raise DatasetError(f"{self.path}: no split {name!r}; it has {sorted(self.splits)} (or 'all')")
         scenes = set(self.splits[name])
+        return [row for row, scene in enumerate(self.scene_ids) if scene in scenes]
+
+    def split(self, name: str | None) -> list[Frame]:
+        """The frames of one split (all frames for None or ``all``), in file order."""
+        rows = self.rows(name)
+        if name in (None, "all"):
+            return list(self.frames)
         if None in self._read:
-            return [f for f in self._read[None] if f.scene_id in scenes]
+            return [self._read[None][row] for row in rows]
         if name not in self._read:
-            self._read[name] = read_frames(self.path / FRAMES_FILE, scenes)
+            self._read[name] = read_frames(self.path / FRAMES_FILE, rows)
         return list(self._read[name])
+
+    def read(self, rows: Sequence[int]) -> list[Frame]:
+        """The frames at these row numbers (from :meth:`rows`), in file order, read now and not kept."""
+        return read_frames(self.path / FRAMES_FILE, rows)
 
 
 def describe(frames: Sequence[Frame], splits: dict[str, list[str]]) -> dict:
@@ -163,7 +177,9 @@ def write_dataset(
     except OSError as exc:
         raise DatasetError(f"cannot write to {path.parent}: {exc.strerror or exc}") from None
     try:
-        pq.write_table(frames_to_table(frames), staging / FRAMES_FILE, compression="zstd")
+        pq.write_table(
+            frames_to_table(frames), staging / FRAMES_FILE, compression="zstd", row_group_size=_READ_BATCH_ROWS
+        )
         (staging / SPLITS_FILE).write_text(json.dumps(splits, indent=1) + "\n")
         # The manifest goes last: a directory without one is never taken for a dataset.
         (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
@@ -233,9 +249,9 @@ def load_dataset(path: str | Path) -> Dataset:
     manifest = read_manifest(path)
     frames_path = path / FRAMES_FILE
     try:
-        schema = pq.read_schema(frames_path)
-        table_to_frames(schema.empty_table(), where=str(frames_path))  # the columns and their types, now
-        scene_ids = pq.read_table(frames_path, columns=["scene_id"]).column("scene_id").to_pylist()
+        table_to_frames(_empty_table(frames_path), where=str(frames_path))  # the columns and their types, now
+        # ParquetFile, not pq.read_table: that goes through pyarrow.dataset, which imports pandas.
+        scene_ids = pq.ParquetFile(frames_path).read(columns=["scene_id"]).column("scene_id").to_pylist()
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
     if None in scene_ids:
@@ -247,20 +263,24 @@ def load_dataset(path: str | Path) -> Dataset:
     return Dataset(path=path, manifest=manifest, splits=splits, scene_ids=scene_ids)
 
 
-# Rows decoded at a time: a Parquet file is decompressed a batch at a time, so reading one split
-# holds that split and one batch, not the whole file.
-_READ_BATCH_ROWS = 1024
-
-
-def read_frames(frames_path: Path, scenes: set[str] | None = None) -> list[Frame]:
-    """The frames of a dataset's Parquet file, in file order; only those of ``scenes`` if given."""
-    wanted = None if scenes is None else pa.array(sorted(scenes), type=pa.string())
+def read_frames(frames_path: Path, rows: Sequence[int] | None = None) -> list[Frame]:
+    """The frames of a dataset's Parquet file, in file order; only those at row numbers ``rows`` if given."""
+    wanted = None if rows is None else np.unique(np.asarray(rows, dtype=np.int64))
     try:
-        batches = [
-            batch if wanted is None else batch.filter(pc.is_in(batch.column("scene_id"), value_set=wanted))
-            for batch in pq.ParquetFile(frames_path).iter_batches(batch_size=_READ_BATCH_ROWS)
-        ]
-        table = pa.Table.from_batches(batches) if batches else pq.read_schema(frames_path).empty_table()
+        batches, start = [], 0
+        for batch in pq.ParquetFile(frames_path).iter_batches(batch_size=_READ_BATCH_ROWS):
+            if wanted is None:
+                batches.append(batch)
+            else:
+                local = wanted[(wanted >= start) & (wanted < start + batch.num_rows)] - start
+                if local.size:
+                    # the indices from their buffer: pa.array imports pandas (see schema._numpy)
+                    indices = pa.Array.from_buffers(pa.int64(), local.size, [None, pa.py_buffer(local)])
+                    batches.append(batch.take(indices))
+            start += batch.num_rows
+        if wanted is not None and wanted.size and (wanted[0] < 0 or wanted[-1] >= start):
+            raise DatasetError(f"{frames_path}: rows {wanted[0]} to {wanted[-1]} asked for, it has {start}")
+        table = pa.Table.from_batches(batches) if batches else _empty_table(frames_path)
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{frames_path}: unreadable or truncated Parquet ({exc})") from None
     frames = table_to_frames(table, where=str(frames_path))
@@ -268,3 +288,8 @@ def read_frames(frames_path: Path, scenes: set[str] | None = None) -> list[Frame
     # The decompression buffers stay in arrow's pool unless handed back.
     pa.default_memory_pool().release_unused()
     return frames
+
+
+def _empty_table(frames_path: Path) -> pa.Table:
+    """A table with the file's columns and no rows (``Schema.empty_table`` imports pandas)."""
+    return pa.Table.from_batches([], schema=pq.read_schema(frames_path))

@@ -63,9 +63,11 @@ def planned_frames(data: str | Path, split: str, *, limit: int | None = None, sa
 
     if limit is not None and sample is not None:
         raise GptDriverError("choose --limit (the first N frames) or --sample (an even spread of N), not both")
-    frames = load_dataset(data).split(split)[:limit]
+    dataset = load_dataset(data)
+    rows = dataset.rows(split)[:limit]
     if sample is not None:
-        frames = even_spread(frames, sample)
+        rows = even_spread(rows, sample)
+    frames = dataset.read(rows)  # only the frames planned are held
     if not frames:
         raise GptDriverError(f"{data}: split {split!r} has no frames to plan")
     return frames

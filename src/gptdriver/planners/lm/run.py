@@ -18,6 +18,7 @@ with the functions here.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -204,6 +205,12 @@ def inference_dtype(name: str, device: str):
 
 
 def _placed(model, device: str | None, dtype: str):
+    # oneDNN keeps a compiled primitive for every matrix shape it has met, 1,024 by default, and
+    # decoding meets new ones at every batch (its prompt lengths and rows). In bfloat16 they held
+    # 155-173 MiB of a 640-frame plan's peak; capped at 8 it planned no slower (docs/speed.md).
+    # oneDNN reads it when it makes its first primitive, so it is set before the model first runs;
+    # a user's own setting stands.
+    os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8")
     device = device or default_device()
     return model.to(device=device, dtype=inference_dtype(dtype, device)).eval()
 

@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from planning_setup import add_whole_plan_options
+
 # The child: the CLI, with the dataset's reads put back the way they were for the arm "split".
 _CHILD = """
 import sys
@@ -62,10 +64,7 @@ def run_arm(arm: str, command: list[str]) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; its val split is planned")
-    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
-    parser.add_argument("--frames", type=int, default=640)
-    parser.add_argument("--dtype", default="auto", help="auto (plan's default), float32 or bfloat16")
+    add_whole_plan_options(parser, frames=640)
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
 

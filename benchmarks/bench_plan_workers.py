@@ -17,13 +17,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from planning_setup import add_whole_plan_options
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; its val split is planned")
-    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
-    parser.add_argument("--frames", type=int, default=640)
-    parser.add_argument("--dtype", default="auto", help="auto (plan's default), float32 or bfloat16")
+    add_whole_plan_options(parser, frames=640)
     args = parser.parse_args()
 
     from gptdriver.dataset import even_spread, load_dataset

@@ -20,6 +20,14 @@ def add_planning_options(parser: argparse.ArgumentParser, frames: int) -> None:
     parser.add_argument("--dtype", default="float32", help="float32 (the default here) or bfloat16 (plan --dtype)")
 
 
+def add_whole_plan_options(parser: argparse.ArgumentParser, frames: int) -> None:
+    """The options of benchmarks that run whole ``plan`` commands, in ``plan``'s own dtype."""
+    parser.add_argument("--data", type=Path, required=True, help="a dataset directory; its val split is planned")
+    parser.add_argument("--run", default="embedded", help="a run directory, or 'embedded' (the shipped checkpoint)")
+    parser.add_argument("--frames", type=int, default=frames)
+    parser.add_argument("--dtype", default="auto", help="auto (plan's default), float32 or bfloat16")
+
+
 @dataclass
 class PlanningSetup:
     """frames: the planned val frames; truth: (N, 6, 2) their human futures, ego frame, metres."""

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # How the shipped `embedded` checkpoint was made (its model card:
 # src/gptdriver/checkpoints/embedded/README.md): a corpus of four simulated environments and NGSIM
-# US-101 (and light highway traffic from stage 7), then seven training stages, each continuing the one
-# before (--init-from), and the last stage's proposal blend. On the project's 2-core CPU the stages
-# took about 400 minutes in all.
+# US-101 (and lighter highway traffic from stage 7 on), then eight training stages, each continuing the
+# one before (--init-from), and the last stage's proposal blend. On the project's 2-core CPU the stages
+# took about 450 minutes in all.
 #
 #   scripts/pretrain_embedded.sh                  # the full recipe, into pretrain/
 #   SMOKE=1 scripts/pretrain_embedded.sh          # every command, tiny, in a few minutes: checks the recipe runs
@@ -102,31 +102,43 @@ gptdriver train --data corpus/all --init-from run5 --out run6 --proposal context
     --scenes "$(scenes 40)" --seed 104 --out corpus/highway-sparse
 [[ -f corpus/all-sparse/manifest.json ]] || gptdriver merge corpus/all corpus/highway-sparse --out corpus/all-sparse
 # 7. Fine-tuned on that corpus (the fine-tuning rate, 3e-4), its proposal refitted on it: 50 minutes of
-#    batch 8, one thread, the schedule fitted to the time (2,861 steps beside other work): the checkpoint.
+#    batch 8, one thread, the schedule fitted to the time (2,861 steps beside other work).
 gptdriver train --data corpus/all-sparse --init-from run6 --out run7 --proposal context-mlp --no-motion-hint \
     --epochs 2 ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --max-minutes "$(minutes 50)" --fit-to-time --threads 1 --seed 3
-# Its proposal blend by meta action, fitted on 3,000 of its train frames (written into run7).
-gptdriver experiment proposal-blend --model run7 --data corpus/all-sparse --sample "${BLEND_FRAMES:-3000}" --out blend7
-# Install run7 as a checkpoint: the weights, its proposal and blend, and the run's records, without
+
+# More light traffic (seed 105) and medium traffic (25 vehicles at density 1.5, seed 106): in DiLu's
+# setting the seventh stage still drove 18.9 m/s where the IDM driver drove 21.1.
+[[ -f corpus/highway-light2/manifest.json ]] || gptdriver simulate --env highway --vehicles 15 --density 2.0 \
+    --scenes "$(scenes 60)" --seed 105 --out corpus/highway-light2
+[[ -f corpus/highway-medium/manifest.json ]] || gptdriver simulate --env highway --vehicles 25 --density 1.5 \
+    --scenes "$(scenes 40)" --seed 106 --out corpus/highway-medium
+[[ -f corpus/all-light/manifest.json ]] || gptdriver merge corpus/all corpus/highway-sparse corpus/highway-light2 \
+    corpus/highway-medium --out corpus/all-light
+# 8. Fine-tuned on that corpus the same way, 45 minutes (2,577 steps beside other work): the checkpoint.
+gptdriver train --data corpus/all-light --init-from run7 --out run8 --proposal context-mlp --no-motion-hint \
+    --epochs 2 ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --max-minutes "$(minutes 45)" --fit-to-time --threads 1 --seed 3
+# Its proposal blend by meta action, fitted on 3,000 of its train frames (written into run8).
+gptdriver experiment proposal-blend --model run8 --data corpus/all-light --sample "${BLEND_FRAMES:-3000}" --out blend8
+# Install run8 as a checkpoint: the weights, its proposal and blend, and the run's records, without
 # checkpoints/ and logs/. Its config records the corpus by its name relative to OUT and the command
 # that made it, never this machine's paths.
 if [[ -n "${SHIP:-}" ]]; then
     case "$SHIP" in /*) ship=$SHIP ;; *) ship=$OLDPWD/$SHIP ;; esac
     mkdir -p "$ship"
     rm -rf "$ship/model" "$ship/proposal"
-    cp -r run7/model "$ship/model"
-    cp -r run7/proposal "$ship/proposal"
+    cp -r run8/model "$ship/model"
+    cp -r run8/proposal "$ship/proposal"
     rm -f "$ship/model/training_args.bin"  # the Trainer's pickle: not needed to load or fine-tune
-    cp run7/metrics.json run7/proposal_blend.json "$ship/"
-    python3 - run7/config.json "$ship/config.json" <<'PY'
+    cp run8/metrics.json run8/proposal_blend.json "$ship/"
+    python3 - run8/config.json "$ship/config.json" <<'PY'
 import json, sys
 source, target = sys.argv[1:]
 config = json.load(open(source))
-config["training"].update(data="corpus/all-sparse", init_from="run6", recipe="scripts/pretrain_embedded.sh (stage 7)")
+config["training"].update(data="corpus/all-light", init_from="run7", recipe="scripts/pretrain_embedded.sh (stage 8)")
 with open(target, "w") as handle:
     json.dump(config, handle, indent=2)
     handle.write("\n")
 PY
-    echo "installed run7 into $ship" >&2
+    echo "installed run8 into $ship" >&2
 fi
-echo "done: $OUT/run7" >&2
+echo "done: $OUT/run8" >&2

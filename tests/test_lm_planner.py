@@ -184,7 +184,7 @@ def test_the_shipped_checkpoint_records_reproducible_data_not_machine_paths():
     assert '"/' not in config_text  # no absolute path anywhere
     training = read_run_config(packaged_embedded_dir()).training
     # A run name, as --init-from takes.
-    assert training["data"] == "corpus/all-sparse" and training["init_from"] == "run6"
+    assert training["data"] == "corpus/all-light" and training["init_from"] == "run7"
     script = Path(__file__).resolve().parents[1] / training["recipe"].split()[0]
     recipe = script.read_text()
-    assert "--out corpus/all-sparse" in recipe and "--init-from run6 --out run7" in recipe
+    assert "--out corpus/all-light" in recipe and "--init-from run7 --out run8" in recipe

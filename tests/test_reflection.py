@@ -16,7 +16,7 @@ from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.language import formatting
 from gptdriver.language.chat import ChatPrompt, Completion, chat_prompt
 from gptdriver.planners.lm.planner import LanguageModelPlanner
-from gptdriver.planners.reflection import PredictedCollisions, braked, follow_up_question
+from gptdriver.planners.reflection import PredictedCollisions, braked, follow_up_question, stopping_tail
 from gptdriver.testing import make_frame
 
 SPEED = 10.0
@@ -112,6 +112,39 @@ def test_the_nearest_collision_free_candidate_is_chosen():
     assert plan.reflection.replaced_by == "braking 8 m/s^2"
     np.testing.assert_allclose(plan.trajectory, braked(np.round(STRAIGHT, 2), SPEED, 8.0))
     assert np.allclose(plan.trajectory[:, 0], 0) and plan.trajectory[-1, 1] == pytest.approx(SPEED**2 / 16)
+
+
+def test_the_stopping_tail_brakes_along_the_last_heading_and_stays_stopped():
+    tail = stopping_tail(STRAIGHT, 4.0)  # 10 m/s at 30 m: 10 t - 2 t^2, stopped after 2.5 s
+    np.testing.assert_allclose(tail, np.column_stack([np.zeros(6), 30 + np.array([4.5, 8, 10.5, 12, 12.5, 12.5])]))
+    diagonal = np.column_stack([FUTURE_TIMES * 3.0, FUTURE_TIMES * 4.0])  # 5 m/s heading (0.6, 0.8)
+    np.testing.assert_allclose(stopping_tail(diagonal, 5.0)[-1], diagonal[-1] + 2.5 * np.array([0.6, 0.8]))
+    np.testing.assert_array_equal(stopping_tail(np.tile([1.0, 2.0], (6, 1)), 4.0), np.tile([1.0, 2.0], (6, 1)))
+
+
+def _car_ahead(distance_m: float, speed_mps: float) -> dict:
+    ahead = distance_m + speed_mps * FUTURE_TIMES
+    return {"xy": (0.0, distance_m), "velocity": (0.0, speed_mps), "predicted": np.column_stack([np.zeros(6), ahead])}
+
+
+def test_a_plan_closing_on_a_slower_car_must_leave_room_to_stop():
+    """At 25 m/s behind a car 60 m ahead doing 10 m/s, holding the speed is clear for the plan's 3 s,
+    but braking at 4 m/s^2 after it, the car braking as hard, meets the car at 4 s: reflection fires,
+    and the gentlest brake that leaves room to stop replaces it (braking at 2 m/s^2 leaves 24 m at
+    3 s, and the stops then need 26.5). With the car 100 m ahead, nothing fires."""
+    fast = np.column_stack([np.zeros(6), 25.0 * FUTURE_TIMES])
+    frame = make_frame(speed=25.0, objects=[_car_ahead(60.0, 10.0)])
+    hit = PredictedCollisions(frame.observation).first_hit(fast)
+    assert (hit.step, hit.time_s, hit.while_stopping) == (7, 4.0, True)
+    np.testing.assert_allclose(hit.position, [0.0, 98.0])  # the car braking too, from 10 m/s at 90 m
+    assert "leaves no room to stop: braking at 4 m/s^2 after its last waypoint" in follow_up_question(
+        frame.observation, hit
+    )
+    plan = plan_one(frame, AnswerBackend(fast))
+    assert plan.reflection.replaced_by == "braking 4 m/s^2" and plan.reflection.time_s == 4.0
+    far = make_frame(speed=25.0, objects=[_car_ahead(100.0, 10.0)])
+    assert PredictedCollisions(far.observation).first_hit(fast) is None
+    assert plan_one(far, AnswerBackend(fast)).reflection is None
 
 
 def test_extra_candidate_sources_join_the_candidates_and_are_called_only_when_it_fires():

@@ -23,7 +23,7 @@ import shapely
 
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
 from gptdriver.frames.geometry import box_corners
-from gptdriver.frames.types import FUTURE_STEPS, Frame, Observation, PerceivedObjects
+from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, STEP_SECONDS, Frame, Observation, PerceivedObjects
 
 EGO_LENGTH_M = 4.084
 EGO_WIDTH_M = 1.85
@@ -107,6 +107,29 @@ def object_steps(frames: Sequence[Frame], classes: Collection[OccupancyClass]) -
 def predicted_object_steps(observations: Sequence[Observation], classes: Collection[OccupancyClass]) -> ObjectSteps:
     """The table of ``observations``' objects of the given occupancy classes at their predicted futures."""
     return _object_table(((o.objects, predicted_futures(o.objects)) for o in observations), len(observations), classes)
+
+
+def continued_futures(futures: ObjectFutures, deceleration: float) -> ObjectFutures:
+    """The 6 steps after ``futures``' last: each object braking at ``deceleration`` m/s^2 from its last
+    predicted velocity along its last heading, until it stops; known where its last two steps are."""
+    last_step = futures.centre[:, -1] - futures.centre[:, -2]  # (N, 2) metres in the last step
+    length = np.hypot(last_step[:, 0], last_step[:, 1])
+    speed = length / STEP_SECONDS  # (N,)
+    times = np.minimum(FUTURE_TIMES[None, :], speed[:, None] / deceleration)  # (N, 6)
+    reach = speed[:, None] * times - deceleration * times**2 / 2
+    heading = np.divide(last_step, length[:, None], out=np.zeros_like(last_step), where=length[:, None] > 0)
+    centre = futures.centre[:, -1:, :] + reach[:, :, None] * heading[:, None, :]
+    known = np.repeat((futures.known[:, -1] & futures.known[:, -2])[:, None], FUTURE_STEPS, axis=1)
+    return ObjectFutures(centre, np.repeat(futures.yaw[:, -1:], FUTURE_STEPS, axis=1), known)
+
+
+def continued_object_steps(
+    observation: Observation, classes: Collection[OccupancyClass], deceleration: float
+) -> ObjectSteps:
+    """The table of one observation's objects of these classes at the 6 steps after their predictions,
+    braking (:func:`continued_futures`)."""
+    futures = continued_futures(predicted_futures(observation.objects), deceleration)
+    return _object_table([(observation.objects, futures)], 1, classes)
 
 
 def _object_table(

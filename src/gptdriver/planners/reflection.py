@@ -4,7 +4,10 @@ The check: the ego box along the plan against the boxes of the objects' *predict
 Observation (never the truth), with the evaluation's box geometry (:mod:`gptdriver.frames.collision`:
 the same ego box, the exact box-vs-box test), counting the road users the collision metrics count
 (vehicles and pedestrians, :data:`~gptdriver.frames.categories.ROAD_USERS`). A predicted box heads
-where its prediction moves.
+where its prediction moves. A plan must also leave room to stop: after its last waypoint the ego
+brakes along its last heading at :data:`STOPPING_DECELERATION` for 3 s more, and so does each object
+from its last predicted velocity (a car ahead may brake as hard as the ego), and a contact then
+counts too.
 
 Where the plan collides, the planner takes the collision-free **candidate** nearest to it (mean
 waypoint L2): what the decoder also wrote (the other likely meta actions' trajectories, samples),
@@ -23,7 +26,7 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import ROAD_USERS, short_name
-from gptdriver.frames.collision import exact_contacts, predicted_object_steps
+from gptdriver.frames.collision import ObjectSteps, continued_object_steps, exact_contacts, predicted_object_steps
 from gptdriver.frames.plan import Reflection
 from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, Observation
 from gptdriver.language import formatting
@@ -34,14 +37,20 @@ CandidateSource = Callable[[Observation], np.ndarray | None]
 PROPOSAL_SOURCE = "proposal"  # the candidate source that is the prompt's learned proposal
 # Braking candidates: the plan's path, never faster than braking from the current speed at these (m/s^2).
 BRAKING_DECELERATIONS = (1.0, 2.0, 4.0, 8.0)
+# A plan leaves room to stop when braking at this rate (m/s^2) after its last waypoint, with every
+# object braking as hard, meets no predicted object. Without it, a plan that closed on a slower car
+# at highway speed passed the 3 s check at every replanning with a gentle brake, until no brake could
+# stop it (docs/results.md).
+STOPPING_DECELERATION = 4.0
 
 
 @dataclass(frozen=True)
 class Hit:
     """The first collision of a trajectory with a predicted object.
 
-    object_index: among the Observation's objects; step: the waypoint (0 .. 5);
-    position: (2,) the object's predicted centre then, ego frame metres.
+    object_index: among the Observation's objects; step: the waypoint (0 .. 5), or 6 .. 11 for the
+    steps of braking after the last one (:data:`STOPPING_DECELERATION`); position: (2,) the object's
+    predicted centre then, ego frame metres.
     """
 
     object_index: int
@@ -51,7 +60,12 @@ class Hit:
 
     @property
     def time_s(self) -> float:
-        return float(FUTURE_TIMES[self.step])
+        return float(FUTURE_TIMES[0] * (self.step + 1))
+
+    @property
+    def while_stopping(self) -> bool:
+        """The hit comes after the plan's last waypoint, while the ego brakes to stop."""
+        return self.step >= FUTURE_STEPS
 
     def reflection(self, replaced_by: str | None, first_answer: str | None = None) -> Reflection:
         return Reflection(
@@ -70,20 +84,41 @@ class PredictedCollisions:
     def __init__(self, observation: Observation):
         self.observation = observation
         self.objects = predicted_object_steps([observation], ROAD_USERS)
+        self.continued = continued_object_steps(observation, ROAD_USERS, STOPPING_DECELERATION)
 
     def first_hit(self, trajectory: np.ndarray) -> Hit | None:
-        """The earliest collision of a (6, 2) trajectory (ego frame, metres), None when it is collision-free."""
-        rows = exact_contacts(np.asarray(trajectory, dtype=np.float64).reshape(FUTURE_STEPS, 2), self.objects)
+        """The earliest collision of a (6, 2) trajectory (ego frame, metres), then of its stopping
+        tail; None when both are collision-free."""
+        trajectory = np.asarray(trajectory, dtype=np.float64).reshape(FUTURE_STEPS, 2)
+        hit = self._first(exact_contacts(trajectory, self.objects), self.objects, first_step=0)
+        if hit is None:
+            tail = stopping_tail(trajectory, STOPPING_DECELERATION)
+            hit = self._first(exact_contacts(tail, self.continued), self.continued, first_step=FUTURE_STEPS)
+        return hit
+
+    def _first(self, rows: np.ndarray, objects: ObjectSteps, first_step: int) -> Hit | None:
         if rows.size == 0:
             return None
-        first = rows[np.argmin(self.objects.waypoint[rows])]  # ties: the lowest row, the first object
-        index = int(self.objects.obj[first])
+        first = rows[np.argmin(objects.waypoint[rows])]  # ties: the lowest row, the first object
+        index = int(objects.obj[first])
         return Hit(
             object_index=index,
             category=self.observation.objects.categories[index],
-            step=int(self.objects.waypoint[first]),
-            position=self.objects.centre[first],
+            step=first_step + int(objects.waypoint[first]),
+            position=objects.centre[first],
         )
+
+
+def stopping_tail(trajectory: np.ndarray, deceleration: float) -> np.ndarray:
+    """(6, 2) where the ego is at 0.5 .. 3 s after the last waypoint of ``trajectory`` (ego frame,
+    metres) when it brakes at ``deceleration`` m/s^2 along its last step's heading, at its last step's speed."""
+    last_step = trajectory[-1] - (trajectory[-2] if len(trajectory) > 1 else 0.0)
+    speed = float(np.hypot(*last_step)) / float(FUTURE_TIMES[0])
+    if speed == 0.0:
+        return np.repeat(trajectory[-1:], FUTURE_STEPS, axis=0)
+    times = np.minimum(FUTURE_TIMES, speed / deceleration)
+    reach = speed * times - deceleration * times**2 / 2  # (6,) metres
+    return trajectory[-1] + reach[:, None] * (last_step / np.hypot(*last_step))
 
 
 def braked(trajectory: np.ndarray, speed_mps: float, deceleration: float) -> np.ndarray:
@@ -140,8 +175,13 @@ def follow_up_question(observation: Observation, hit: Hit) -> str:
     """The second turn's user message for a chat model: the object, where it is now and where it is
     predicted at the collision, and when; asks for the whole answer again in the same format."""
     now = observation.objects.boxes[hit.object_index, :2]
+    collides = (
+        f"leaves no room to stop: braking at {STOPPING_DECELERATION:g} m/s^2 after its last waypoint, it meets"
+        if hit.while_stopping
+        else "collides"
+    )
     return (
-        f"Self-reflection: your planned trajectory collides at {hit.time_s:g} s with the "
+        f"Self-reflection: your planned trajectory {collides} at {hit.time_s:g} s with the "
         f"{short_name(hit.category)} now at {formatting.point(now)}, predicted at "
         f"{formatting.point(hit.position)} then. Revise your plan to avoid it, and answer again in the same format."
     )

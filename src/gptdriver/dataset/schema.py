@@ -144,7 +144,7 @@ def _flat(table: pa.Table, name: str, dtype, *, nullable: bool = False) -> tuple
 
 
 # The numpy dtype of each primitive type in SCHEMA's list columns and their offsets.
-_NUMPY_DTYPES = {pa.float64(): np.float64, pa.int32(): np.int32}
+_NUMPY_DTYPES = {pa.float64(): np.float64, pa.int32(): np.int32, pa.bool_(): np.bool_}
 
 
 def _numpy(array: pa.Array) -> np.ndarray:
@@ -157,7 +157,7 @@ def _numpy(array: pa.Array) -> np.ndarray:
         raise DatasetError(f"a list column holds {array.null_count} missing values")
     data = array.buffers()[1]
     if data is None:  # an empty array may have no buffer
-        return np.empty(0, bool if array.type == pa.bool_() else _NUMPY_DTYPES[array.type])
+        return np.empty(0, _NUMPY_DTYPES[array.type])
     if array.type == pa.bool_():  # one bit a value, least significant first
         bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
         return bits[array.offset : array.offset + len(array)].astype(bool)

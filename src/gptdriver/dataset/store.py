@@ -101,13 +101,12 @@ class Dataset:
 
     def split(self, name: str | None) -> list[Frame]:
         """The frames of one split (all frames for None or ``all``), in file order."""
-        rows = self.rows(name)
         if name in (None, "all"):
             return list(self.frames)
-        if None in self._read:
-            return [self._read[None][row] for row in rows]
         if name not in self._read:
-            self._read[name] = read_frames(self.path / FRAMES_FILE, rows)
+            rows = self.rows(name)
+            every = self._read.get(None)
+            self._read[name] = [every[row] for row in rows] if every is not None else self.read(rows)
         return list(self._read[name])
 
     def read(self, rows: Sequence[int]) -> list[Frame]:

@@ -109,18 +109,30 @@ def predicted_object_steps(observations: Sequence[Observation], classes: Collect
     return _object_table(((o.objects, predicted_futures(o.objects)) for o in observations), len(observations), classes)
 
 
-def continued_futures(futures: ObjectFutures, deceleration: float) -> ObjectFutures:
-    """The 6 steps after ``futures``' last: each object braking at ``deceleration`` m/s^2 from its last
-    predicted velocity along its last heading, until it stops; known where its last two steps are."""
-    last_step = futures.centre[:, -1] - futures.centre[:, -2]  # (N, 2) metres in the last step
+def braking_reach(speed_mps: np.ndarray | float, deceleration: float) -> np.ndarray:
+    """(..., 6) metres travelled by 0.5 .. 3 s braking at ``deceleration`` m/s^2 from ``speed_mps``
+    (any shape), standing still once stopped."""
+    speed = np.asarray(speed_mps, dtype=np.float64)[..., None]
+    times = np.minimum(FUTURE_TIMES, speed / deceleration)
+    return speed * times - deceleration * times**2 / 2
+
+
+def braked_continuation(paths: np.ndarray, deceleration: float) -> np.ndarray:
+    """(N, 6, 2) the 6 steps after ``paths`` (N, 6, 2): braking at ``deceleration`` m/s^2 from each
+    path's last-step velocity, along that step's heading, until stopped."""
+    last_step = paths[:, -1] - paths[:, -2]  # (N, 2) metres in the last step
     length = np.hypot(last_step[:, 0], last_step[:, 1])
-    speed = length / STEP_SECONDS  # (N,)
-    times = np.minimum(FUTURE_TIMES[None, :], speed[:, None] / deceleration)  # (N, 6)
-    reach = speed[:, None] * times - deceleration * times**2 / 2
     heading = np.divide(last_step, length[:, None], out=np.zeros_like(last_step), where=length[:, None] > 0)
-    centre = futures.centre[:, -1:, :] + reach[:, :, None] * heading[:, None, :]
+    reach = braking_reach(length / STEP_SECONDS, deceleration)  # (N, 6)
+    return paths[:, -1:, :] + reach[:, :, None] * heading[:, None, :]
+
+
+def continued_futures(futures: ObjectFutures, deceleration: float) -> ObjectFutures:
+    """The 6 steps after ``futures``' last: each object braking (:func:`braked_continuation`) from its
+    last predicted velocity; known where its last two steps are."""
     known = np.repeat((futures.known[:, -1] & futures.known[:, -2])[:, None], FUTURE_STEPS, axis=1)
-    return ObjectFutures(centre, np.repeat(futures.yaw[:, -1:], FUTURE_STEPS, axis=1), known)
+    yaw = np.repeat(futures.yaw[:, -1:], FUTURE_STEPS, axis=1)
+    return ObjectFutures(braked_continuation(futures.centre, deceleration), yaw, known)
 
 
 def continued_object_steps(

@@ -26,9 +26,16 @@ import numpy as np
 
 from gptdriver.errors import GptDriverError
 from gptdriver.frames.categories import ROAD_USERS, short_name
-from gptdriver.frames.collision import ObjectSteps, continued_object_steps, exact_contacts, predicted_object_steps
+from gptdriver.frames.collision import (
+    ObjectSteps,
+    braked_continuation,
+    braking_reach,
+    continued_object_steps,
+    exact_contacts,
+    predicted_object_steps,
+)
 from gptdriver.frames.plan import Reflection
-from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, Observation
+from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Observation
 from gptdriver.language import formatting
 from gptdriver.language.ego_motion import constant_velocity_rollout
 
@@ -60,7 +67,7 @@ class Hit:
 
     @property
     def time_s(self) -> float:
-        return float(FUTURE_TIMES[0] * (self.step + 1))
+        return STEP_SECONDS * (self.step + 1)
 
     @property
     def while_stopping(self) -> bool:
@@ -110,15 +117,9 @@ class PredictedCollisions:
 
 
 def stopping_tail(trajectory: np.ndarray, deceleration: float) -> np.ndarray:
-    """(6, 2) where the ego is at 0.5 .. 3 s after the last waypoint of ``trajectory`` (ego frame,
-    metres) when it brakes at ``deceleration`` m/s^2 along its last step's heading, at its last step's speed."""
-    last_step = trajectory[-1] - (trajectory[-2] if len(trajectory) > 1 else 0.0)
-    speed = float(np.hypot(*last_step)) / float(FUTURE_TIMES[0])
-    if speed == 0.0:
-        return np.repeat(trajectory[-1:], FUTURE_STEPS, axis=0)
-    times = np.minimum(FUTURE_TIMES, speed / deceleration)
-    reach = speed * times - deceleration * times**2 / 2  # (6,) metres
-    return trajectory[-1] + reach[:, None] * (last_step / np.hypot(*last_step))
+    """(6, 2) where the ego is at 0.5 .. 3 s after the last waypoint of ``trajectory`` (6, 2, ego
+    frame, metres) braking at ``deceleration`` m/s^2, as an object's prediction is continued."""
+    return braked_continuation(trajectory[None], deceleration)[0]
 
 
 def braked(trajectory: np.ndarray, speed_mps: float, deceleration: float) -> np.ndarray:
@@ -126,9 +127,7 @@ def braked(trajectory: np.ndarray, speed_mps: float, deceleration: float) -> np.
     braking from ``speed_mps`` at ``deceleration`` m/s^2 reaches: the same path, slower."""
     path = np.vstack([np.zeros((1, 2)), np.asarray(trajectory, dtype=np.float64)])  # (7, 2) from the origin
     along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])  # (7,) arc length
-    stop_s = speed_mps / deceleration
-    times = np.minimum(FUTURE_TIMES, stop_s)
-    reach = np.minimum(along[1:], speed_mps * times - deceleration * times**2 / 2)
+    reach = np.minimum(along[1:], braking_reach(speed_mps, deceleration))
     return np.stack([np.interp(reach, along, path[:, 0]), np.interp(reach, along, path[:, 1])], axis=1)
 
 

@@ -116,7 +116,7 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
         "--mode-numbers",
     ]
     greedy += ["--greedy-meta-action", "--seed", "5", "--dtype", "float32", "--threads", "1", "--temperature", "0.9"]
-    greedy += ["--no-reflection", "--proposal-blend", "0.25"]
+    greedy += ["--no-reflection", "--reflection-margin", "0.2", "--proposal-blend", "0.25"]
     assert main(common + greedy) == 0
     assert main(common + ["--samples", "2", "--sample-reasoning"]) == 0
     expected = [
@@ -132,6 +132,7 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
             threads=1,
             temperature=0.9,
             reflection=False,
+            reflection_margin_m=0.2,
             proposal_blend=0.25,
         ),
         dict(samples=2, sample_reasoning=True, reflection=True),

@@ -360,7 +360,7 @@ def test_a_colliding_answer_gets_a_second_turn_naming_the_object_and_the_time():
     from gptdriver.language import formatting
 
     straight = np.column_stack([np.zeros(6), 5.0 * np.arange(1, 7)])
-    left = np.column_stack([[-0.5, -1.5, -3.0, -3.5, -3.5, -3.5], 5.0 * np.arange(1, 7)])
+    left = np.column_stack([[-1.0, -2.5, -3.5, -3.5, -3.5, -3.5], 5.0 * np.arange(1, 7)])
     requests = []
     chat = FastAPI()
 
@@ -391,9 +391,9 @@ def test_a_colliding_answer_gets_a_second_turn_naming_the_object_and_the_time():
     assert [m["role"] for m in second] == ["system", "user", "assistant", "user"]
     assert second[2]["content"].endswith(formatting.point_list(straight))
     question = second[3]["content"]
-    assert "car now at (0.00,15.00)" in question and "at 1.5 s" in question
+    assert "car now at (0.00,15.00)" in question and "at 1 s" in question
     hit, clear = plans
     np.testing.assert_allclose(hit.trajectory, left)
-    assert hit.reflection.replaced_by == "second turn" and hit.reflection.time_s == 1.5
+    assert hit.reflection.replaced_by == "second turn" and hit.reflection.time_s == 1.0
     assert (hit.prompt_tokens, hit.completion_tokens) == (100 + 200, 60)  # both turns are paid for
     assert clear.reflection is None and np.allclose(clear.trajectory, straight)

@@ -16,14 +16,21 @@ from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.language import formatting
 from gptdriver.language.chat import ChatPrompt, Completion, chat_prompt
 from gptdriver.planners.lm.planner import LanguageModelPlanner
-from gptdriver.planners.reflection import PredictedCollisions, braked, follow_up_question, stopping_tail
+from gptdriver.planners.reflection import (
+    DEFAULT_EGO_MARGIN_M,
+    PredictedCollisions,
+    braked,
+    follow_up_question,
+    stopping_tail,
+)
 from gptdriver.testing import make_frame
 
 SPEED = 10.0
 STRAIGHT = np.column_stack([np.zeros(6), SPEED * FUTURE_TIMES])  # (6, 2): 5 .. 30 m ahead
-# A lane change to the left, 3.5 m over: passes a car parked 15 m ahead in the ego's lane.
-LEFT = np.column_stack([[-0.5, -1.5, -3.0, -3.5, -3.5, -3.5], SPEED * FUTURE_TIMES])
-RIGHT = np.column_stack([[0.5, 2.0, 4.0, 5.0, 5.0, 5.0], SPEED * FUTURE_TIMES])
+# A lane change to the left, 3.5 m over: passes a car parked 15 m ahead in the ego's lane (between
+# its waypoints too: moving over 0.5 s later, it would clip the car's corner at 1.1 s).
+LEFT = np.column_stack([[-1.0, -2.5, -3.5, -3.5, -3.5, -3.5], SPEED * FUTURE_TIMES])
+RIGHT = np.column_stack([[1.5, 3.5, 5.0, 5.0, 5.0, 5.0], SPEED * FUTURE_TIMES])
 NUDGE = STRAIGHT + np.array([0.4, 0.0])  # still through the parked car
 PARKED_AHEAD = {"xy": (0.0, 15.0), "predicted": np.tile([0.0, 15.0], (6, 1))}
 
@@ -70,8 +77,61 @@ def test_a_plan_through_a_predicted_car_is_replaced_by_a_collision_free_candidat
     assert PredictedCollisions(frame.observation).first_hit(plan.trajectory) is None
     record = plan.reflection
     assert record.replaced_by == "meta action CHANGE LANE TO LEFT" and record.changed
-    assert (record.object_index, record.category, record.position, record.time_s) == (0, "car", (0.0, 15.0), 1.5)
+    assert (record.object_index, record.category, record.position, record.time_s) == (0, "car", (0.0, 15.0), 1.0)
     assert plan.text == answer(STRAIGHT)  # the model's answer is kept as written; the record says what replaced it
+
+
+def test_a_car_crossing_between_two_waypoints_is_seen():
+    """Entering a junction at 9 m/s with a car crossing from the right at 8 m/s, 10 m ahead (a crash
+    of the closed loop's intersection): at the waypoints alone the boxes never touch (0.5 m apart in
+    x at 1 s, the car has gone past at 1.5 s), but between them they overlap from 1.1 s."""
+    start, velocity = np.array([12.0, 10.0]), np.array([-8.0, 0.0])
+    crossing = {
+        "xy": start,
+        "velocity": velocity,
+        "yaw": np.pi,
+        "size": (5.0, 2.0),
+        "predicted": start + velocity * FUTURE_TIMES[:, None],
+    }
+    frame = make_frame(speed=9.0, objects=[crossing])
+    through = np.column_stack([np.zeros(6), 9.0 * FUTURE_TIMES])
+    at_waypoints = trajectory_collisions(
+        through[None], predicted_object_steps([frame.observation], ROAD_USERS), "exact"
+    )
+    assert not at_waypoints.any()
+    hit = PredictedCollisions(frame.observation).first_hit(through)
+    assert (hit.object_index, hit.time_s, hit.while_stopping) == (0, 1.1, False)
+    np.testing.assert_allclose(hit.position, start + 1.1 * velocity)
+    plan = plan_one(frame, AnswerBackend(through))
+    assert plan.reflection.time_s == 1.1 and plan.reflection.replaced_by.startswith("braking")
+    assert PredictedCollisions(frame.observation).first_hit(plan.trajectory) is None
+
+
+def test_the_ego_box_keeps_a_margin_on_every_side():
+    """A car parked beside the path, its box 0.3 m from the ego's (centre 2.2 m to the left, 1.9 m
+    wide), is closer than the default margin: the check fires, though the boxes never touch. 0.6 m
+    off (centre 2.5 m left), it does not; with no margin, neither does."""
+    assert DEFAULT_EGO_MARGIN_M == 0.5
+    for offset, fires in ((-2.2, True), (-2.5, False)):
+        beside = {"xy": (offset, 15.0), "predicted": np.tile([offset, 15.0], (6, 1))}
+        frame = make_frame(speed=SPEED, objects=[beside])
+        assert not trajectory_collisions(STRAIGHT[None], object_steps([frame], ROAD_USERS), "exact").any()
+        assert (PredictedCollisions(frame.observation).first_hit(STRAIGHT) is not None) == fires
+        assert PredictedCollisions(frame.observation, margin_m=0.0).first_hit(STRAIGHT) is None
+        # The planner's option reaches the check: with no margin the close car is no reason to re-plan.
+        loose = plan_one(frame, AnswerBackend(STRAIGHT), reflection_margin_m=0.0)
+        assert loose.reflection is None
+        assert (plan_one(frame, AnswerBackend(STRAIGHT)).reflection is not None) == fires
+
+
+def test_a_margin_out_of_range_is_refused():
+    from gptdriver.errors import GptDriverError
+    from gptdriver.planners.lm.decoding import DecodingConfig
+
+    assert DecodingConfig().reflection_margin_m == DEFAULT_EGO_MARGIN_M
+    for bad in (-0.1, 5.5):
+        with pytest.raises(GptDriverError, match="reflection_margin_m is metres from 0 to 5"):
+            DecodingConfig(reflection_margin_m=bad)
 
 
 def test_a_clean_plan_is_untouched():
@@ -82,10 +142,10 @@ def test_a_clean_plan_is_untouched():
 
 
 def test_the_truth_is_never_read():
-    # The truth has the car parked ahead, the prediction has it in the next lane: nothing fires...
+    # The car is in the next lane and predicted to stay there; the truth has it cut in ahead: nothing fires...
     in_the_next_lane = np.tile([-3.5, 15.0], (6, 1))
     truth_only = make_frame(
-        speed=SPEED, objects=[{"xy": (0.0, 15.0), "future": STRAIGHT * 0 + [0.0, 15.0], "predicted": in_the_next_lane}]
+        speed=SPEED, objects=[{"xy": (-3.5, 15.0), "future": STRAIGHT * 0 + [0.0, 15.0], "predicted": in_the_next_lane}]
     )
     assert trajectory_collisions(STRAIGHT[None], object_steps([truth_only], ROAD_USERS), "exact").any()
     plan = plan_one(truth_only, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
@@ -106,7 +166,7 @@ def test_the_nearest_collision_free_candidate_is_chosen():
     frame = make_frame(speed=SPEED, objects=[PARKED_AHEAD])
     alternatives = [("right", RIGHT), ("nudge", NUDGE), ("left", LEFT)]  # nudge is nearest but collides
     plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=alternatives))
-    assert plan.reflection.replaced_by == "left"  # mean L2 2.58 m, right's 2.92 m
+    assert plan.reflection.replaced_by == "left"  # mean L2 2.92 m, right's 4.17 m
     # Without the decoder's alternatives the analytic candidates remain: only a hard stop clears the car.
     plan = plan_one(frame, AnswerBackend(STRAIGHT))
     assert plan.reflection.replaced_by == "braking 8 m/s^2"
@@ -129,19 +189,21 @@ def _car_ahead(distance_m: float, speed_mps: float) -> dict:
 
 def test_a_plan_closing_on_a_slower_car_must_leave_room_to_stop():
     """At 25 m/s behind a car 60 m ahead doing 10 m/s, holding the speed is clear for the plan's 3 s,
-    but braking at 4 m/s^2 after it, the car braking as hard, meets the car at 4 s: reflection fires,
-    and the gentlest brake that leaves room to stop replaces it (braking at 2 m/s^2 leaves 24 m at
-    3 s, and the stops then need 26.5). With the car 100 m ahead, nothing fires."""
+    but braking at 4 m/s^2 after it, the car braking as hard, the gap between the boxes (10.21 m at
+    3 s) closes at 15 m/s: contact at 3.68 s, seen at 3.7 s. Reflection fires, and the gentlest brake
+    that leaves room to stop replaces it (braking at 2 m/s^2, the ego is still at 19.5 m/s 24 m behind
+    the car at 3 s, and meets it 2 s into the stop). With the car 100 m ahead, nothing fires."""
     fast = np.column_stack([np.zeros(6), 25.0 * FUTURE_TIMES])
     frame = make_frame(speed=25.0, objects=[_car_ahead(60.0, 10.0)])
     hit = PredictedCollisions(frame.observation).first_hit(fast)
-    assert (hit.step, hit.time_s, hit.while_stopping) == (7, 4.0, True)
-    np.testing.assert_allclose(hit.position, [0.0, 98.0])  # the car braking too, from 10 m/s at 90 m
+    assert (hit.time_s, hit.while_stopping) == (3.7, True)
+    # The car brakes too: 94.5 m at 3.5 s, 98 m at 4 s, and 0.1 s is linear between them.
+    np.testing.assert_allclose(hit.position, [0.0, 94.5 + 0.4 * 3.5])
     assert "leaves no room to stop: braking at 4 m/s^2 after its last waypoint" in follow_up_question(
         frame.observation, hit
     )
     plan = plan_one(frame, AnswerBackend(fast))
-    assert plan.reflection.replaced_by == "braking 4 m/s^2" and plan.reflection.time_s == 4.0
+    assert plan.reflection.replaced_by == "braking 4 m/s^2" and plan.reflection.time_s == 3.7
     far = make_frame(speed=25.0, objects=[_car_ahead(100.0, 10.0)])
     assert PredictedCollisions(far.observation).first_hit(fast) is None
     assert plan_one(far, AnswerBackend(fast)).reflection is None
@@ -152,7 +214,7 @@ def test_extra_candidate_sources_join_the_candidates_and_are_called_only_when_it
 
     def proposal(observation):
         calls.append(observation.token)
-        return LEFT + np.array([0.2, 0.0])
+        return LEFT - np.array([0.2, 0.0])
 
     clean = make_frame(token="clean", speed=SPEED)
     hit = make_frame(token="hit", speed=SPEED, objects=[PARKED_AHEAD])
@@ -186,12 +248,12 @@ def test_a_proposal_blend_that_meets_a_predicted_object_moves_to_the_nearest_cle
 
 
 def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
-    # A bus across the road, 30 m wide, starting 1 m ahead: every candidate meets it at 0.5 s.
+    # A bus across the road, 30 m wide, starting 1 m ahead: every candidate meets it within 0.1 s.
     wall = {"category": "bus", "xy": (0.0, 16.0), "size": (30.0, 40.0), "predicted": np.tile([0.0, 16.0], (6, 1))}
     frame = make_frame(speed=SPEED, objects=[wall])
     plan = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
     np.testing.assert_array_equal(plan.trajectory, np.round(STRAIGHT, 2))
-    assert plan.reflection.replaced_by is None and not plan.reflection.changed and plan.reflection.time_s == 0.5
+    assert plan.reflection.replaced_by is None and not plan.reflection.changed and plan.reflection.time_s == 0.1
     result = evaluate_plans([frame], {frame.token: plan}, collision="exact")
     assert (result.reflection_fired, result.reflection_changed) == (1, 0)
     assert result.to_dict()["reflection"] == {"fired": 1, "changed": 0, "fired_share": 1.0, "changed_share": 0.0}
@@ -220,7 +282,7 @@ def test_a_chat_model_is_asked_again_naming_the_object_and_the_time():
     assert question.user == follow_up_question(
         frame.observation, PredictedCollisions(frame.observation).first_hit(STRAIGHT)
     )
-    assert "car now at (0.00,15.00)" in question.user and "1.5 s" in question.user
+    assert "car now at (0.00,15.00)" in question.user and "at 1 s" in question.user
     np.testing.assert_allclose(plan.trajectory, RIGHT)
     assert plan.reflection.replaced_by == "second turn" and plan.reflection.first_answer == answer(STRAIGHT)
     assert plan.text == answer(RIGHT) and (plan.prompt_tokens, plan.completion_tokens) == (200, 40)
@@ -295,7 +357,7 @@ def test_the_server_answers_the_reflection_record_with_the_plan():
         "object_index": 0,
         "category": "car",
         "position": [0.0, 15.0],
-        "time_s": 1.5,
+        "time_s": 1.0,
         "replaced_by": "left",
     }
     np.testing.assert_allclose(body["trajectory"], LEFT)

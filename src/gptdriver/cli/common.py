@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from gptdriver.language.prompts import PromptConfig
-from gptdriver.planners.lm.decoding import DecodingConfig
+from gptdriver.planners.lm.decoding import MAX_REFLECTION_MARGIN_M, DecodingConfig
 
 console = Console()
 err_console = Console(stderr=True)
@@ -127,4 +127,13 @@ REFLECTION = typer.Option(
     "geometry); where it collides, chat models (openai:, hf:) are asked again naming the object and the time, and "
     "the plan takes the collision-free candidate nearest the answer (other meta actions, samples, constant "
     "velocity, the path braked). Each such frame's record says what happened.",
+)
+REFLECTION_MARGIN = typer.Option(
+    DecodingConfig.reflection_margin_m,
+    "--reflection-margin",
+    min=0.0,
+    max=MAX_REFLECTION_MARGIN_M,
+    help="Metres the ego's box grows on every side in self-reflection's check: a safety buffer for driving "
+    "(closed loop: fewer collisions at roundabouts). 0 checks the evaluation's box alone, and plans closer to the "
+    "logs (lower open-loop L2; docs/models.md).",
 )

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from gptdriver.cli.common import REFLECTION, SAMPLES, TEMPERATURE, config_from, console, err_console
+from gptdriver.cli.common import REFLECTION, REFLECTION_MARGIN, SAMPLES, TEMPERATURE, config_from, console, err_console
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
 
@@ -159,6 +159,7 @@ def plan(
         "torch's choice for larger ones).",
     ),
     reflection: bool = REFLECTION,
+    reflection_margin_m: float = REFLECTION_MARGIN,
     proposal_blend: float | None = typer.Option(
         DecodingConfig.proposal_blend,
         "--proposal-blend",

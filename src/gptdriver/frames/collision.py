@@ -74,7 +74,8 @@ def predicted_futures(objects: PerceivedObjects) -> ObjectFutures:
 class ObjectSteps:
     """Object boxes of many frames, one row per (frame, object, future step) counted.
 
-    waypoint: (M,) index of the (frame, step) pair, ``frame * 6 + step``.
+    waypoint: (M,) index of the (frame, step) pair, ``frame * 6 + step`` (``frame * S + step`` for
+        futures of S steps).
     obj: (M,) index of the object among its frame's objects.
     centre: (M, 2) ego frame metres; yaw: (M,) CCW from +x; length, width: (M,) metres.
     n_frames: how many frames the table covers.
@@ -135,13 +136,32 @@ def continued_futures(futures: ObjectFutures, deceleration: float) -> ObjectFutu
     return ObjectFutures(braked_continuation(futures.centre, deceleration), yaw, known)
 
 
-def continued_object_steps(
-    observation: Observation, classes: Collection[OccupancyClass], deceleration: float
+def interpolated_steps(start: np.ndarray, steps: np.ndarray, substeps: int) -> np.ndarray:
+    """(N, S * substeps, 2) positions at every ``1 / substeps`` of a step, linear from ``start``
+    (N, 2) through ``steps`` (N, S, 2); the last of each ``substeps`` is the step itself."""
+    points = np.concatenate([start[:, None, :], steps], axis=1)  # (N, S + 1, 2)
+    fraction = np.arange(1, substeps + 1) / substeps  # (substeps,)
+    dense = points[:, :-1, None, :] + fraction[None, None, :, None] * (points[:, 1:, None, :] - points[:, :-1, None, :])
+    return dense.reshape(len(points), steps.shape[1] * substeps, 2)
+
+
+def interpolated_futures(start: np.ndarray, futures: ObjectFutures, substeps: int) -> ObjectFutures:
+    """``futures`` at every ``1 / substeps`` of a step (:func:`interpolated_steps` from ``start``,
+    (N, 2)). A point between two steps is known where both ends are (``start`` always is), and
+    heads as the step it leads to."""
+    previous_known = np.concatenate([np.ones((len(futures.known), 1), dtype=bool), futures.known[:, :-1]], axis=1)
+    known = np.repeat(futures.known & previous_known, substeps, axis=1)
+    known[:, substeps - 1 :: substeps] = futures.known
+    centre = interpolated_steps(np.asarray(start, dtype=np.float64), futures.centre, substeps)
+    return ObjectFutures(centre, np.repeat(futures.yaw, substeps, axis=1), known)
+
+
+def futures_object_steps(
+    objects: PerceivedObjects, futures: ObjectFutures, classes: Collection[OccupancyClass]
 ) -> ObjectSteps:
-    """The table of one observation's objects of these classes at the 6 steps after their predictions,
-    braking (:func:`continued_futures`)."""
-    futures = continued_futures(predicted_futures(observation.objects), deceleration)
-    return _object_table([(observation.objects, futures)], 1, classes)
+    """The table of one frame's objects of these classes at ``futures`` (any number of steps: a
+    row's ``waypoint`` is then its step)."""
+    return _object_table([(objects, futures)], 1, classes)
 
 
 def _object_table(
@@ -160,7 +180,7 @@ def _object_table(
         obj, step = np.nonzero(futures.known & counted[:, None])  # (N, 6) mask
         if obj.size == 0:
             continue
-        waypoints.append(index * FUTURE_STEPS + step)
+        waypoints.append(index * futures.known.shape[1] + step)
         objs.append(obj)
         centres.append(futures.centre[obj, step])
         yaws.append(futures.yaw[obj, step])
@@ -180,27 +200,32 @@ def _object_table(
     )
 
 
-def ego_box_corners(positions: np.ndarray) -> np.ndarray:
-    """(W, 4, 2) corners of the axis-aligned ego box at waypoints (W, 2), ego frame metres."""
+def ego_box_corners(positions: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+    """(W, 4, 2) corners of the axis-aligned ego box at waypoints (W, 2), ego frame metres, grown by
+    ``margin_m`` on every side."""
     centre = positions + np.array([0.0, EGO_FORWARD_OFFSET_M])
-    half = np.array([EGO_WIDTH_M / 2, EGO_LENGTH_M / 2])
+    half = np.array([EGO_WIDTH_M / 2, EGO_LENGTH_M / 2]) + margin_m
     signs = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64)
     return centre[:, None, :] + signs[None] * half
 
 
-def exact_contacts(positions: np.ndarray, objects: ObjectSteps) -> np.ndarray:
-    """Rows of the table (sorted) whose box the ego box touches at its waypoint.
+def exact_contacts(positions: np.ndarray, objects: ObjectSteps, margin_m: float = 0.0) -> np.ndarray:
+    """Rows of the table (sorted) whose box the ego box (grown by ``margin_m`` on every side)
+    touches at its waypoint.
 
     positions: (W, 2) ego frame metres, one per (frame, step) of the table (``W = n_frames * 6``)."""
     if len(objects) == 0:
         return np.zeros(0, dtype=np.int64)
     ego_position = positions[objects.waypoint] + np.array([0.0, EGO_FORWARD_OFFSET_M])
     # Pre-filter by bounding circles; shapely then decides the few pairs that are close.
-    reach = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2 + np.hypot(objects.length, objects.width) / 2
+    reach = (
+        np.hypot(EGO_LENGTH_M + 2 * margin_m, EGO_WIDTH_M + 2 * margin_m) / 2
+        + np.hypot(objects.length, objects.width) / 2
+    )
     close = np.flatnonzero(np.hypot(*(objects.centre - ego_position).T) <= reach)
     if close.size == 0:
         return close
-    ego = shapely.polygons(ego_box_corners(positions[objects.waypoint[close]]))
+    ego = shapely.polygons(ego_box_corners(positions[objects.waypoint[close]], margin_m))
     others = shapely.polygons(objects.corners(close))
     return close[shapely.intersects(ego, others)]
 

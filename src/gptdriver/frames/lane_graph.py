@@ -117,13 +117,13 @@ def current_lane(graph: LaneGraph, position: np.ndarray, heading: float) -> str 
     distances = shapely.distance(graph._lines, point)
     best, best_key = None, None
     for index in np.flatnonzero(distances <= np.array([lane.width for lane in lanes]) / 2 + CURRENT_LANE_MARGIN_M):
-        key = _fit(graph._lines[index], lanes[index].width, float(distances[index]), point, heading)
+        key = lane_fit(graph._lines[index], lanes[index].width, float(distances[index]), point, heading)
         if key is not None and (best_key is None or key < best_key):
             best, best_key = lanes[index].lane_id, key
     return best
 
 
-def _fit(line, width: float, distance: float, point, heading: float) -> tuple[float, bool] | None:
+def lane_fit(line, width: float, distance: float, point, heading: float) -> tuple[float, bool] | None:
     """(distance, at the very end) of a lane of centreline ``line`` that passes within half its
     width (plus the margin) of ``point``, ``distance`` away, and runs within 45 degrees of
     ``heading`` there; None for any other lane."""
@@ -151,7 +151,7 @@ def _sibling_for_command(graph: LaneGraph, lane_id: str, position: np.ndarray, h
         if sibling == lane_id or sibling not in graph.lanes:
             continue
         line = graph._line_of[sibling]
-        if _fit(line, graph.lanes[sibling].width, float(line.distance(point)), point, heading) is not None:
+        if lane_fit(line, graph.lanes[sibling].width, float(line.distance(point)), point, heading) is not None:
             fitting.append(sibling)
     return lane_id if len(fitting) == 1 else choose_successor(graph, parents[0], fitting, command)
 

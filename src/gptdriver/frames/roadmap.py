@@ -142,14 +142,19 @@ def route_rollout(road_map: RoadMap, speed: float, times: np.ndarray) -> np.ndar
         return None
     first = shapely.LineString(road_map.lane(road_map.route[0]).centreline)
     start = first.project(shapely.Point(0.0, 0.0))  # arc length of the ego on its lane
-    centreline = road_map.route_centreline()
-    path = shapely.LineString(centreline)
     distances = start + max(float(speed), 0.0) * np.asarray(times, dtype=np.float64)
-    inside = np.minimum(distances, path.length)
-    points = shapely.get_coordinates(shapely.line_interpolate_point(path, inside))
+    return points_along(road_map.route_centreline(), distances)
+
+
+def points_along(path: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """(T, 2) the points ``distances`` (T,) metres along the polyline ``path`` (P, 2) from its start,
+    straight on along its last segment past its end."""
+    line = shapely.LineString(path)
+    inside = np.minimum(distances, line.length)
+    points = shapely.get_coordinates(shapely.line_interpolate_point(line, inside))
     beyond = distances - inside
     if np.any(beyond > 0):
-        last = centreline[-1] - centreline[-2]
+        last = path[-1] - path[-2]
         points = points + beyond[:, None] * (last / np.linalg.norm(last))[None, :]
     return points
 

@@ -1,13 +1,17 @@
 """Self-reflection (Agent-Driver's): check a plan against what the planner may see, and re-plan.
 
-The check: the ego box along the plan against the boxes of the objects' *predicted* futures in the
-Observation (never the truth), with the evaluation's box geometry (:mod:`gptdriver.frames.collision`:
-the same ego box, the exact box-vs-box test), counting the road users the collision metrics count
-(vehicles and pedestrians, :data:`~gptdriver.frames.categories.ROAD_USERS`). A predicted box heads
-where its prediction moves. A plan must also leave room to stop: after its last waypoint the ego
-brakes along its last heading at :data:`STOPPING_DECELERATION` for 3 s more, and so does each object
-from its last predicted velocity (a car ahead may brake as hard as the ego), and a contact then
-counts too.
+The check: the ego box along the plan against the boxes of the objects' *predicted* futures
+(never the truth), with the evaluation's box geometry (:mod:`gptdriver.frames.collision`: the ego
+box, grown by a margin on every side, by default :data:`DEFAULT_EGO_MARGIN_M`, and the exact
+box-vs-box test), counting the road
+users the collision metrics count (vehicles and pedestrians,
+:data:`~gptdriver.frames.categories.ROAD_USERS`), every 0.1 s: at the waypoints and on the straight
+lines between them (:data:`SUBSTEPS`). The predictions are the Observation's own and, where it has a
+map, each object's lane-following paths (:mod:`gptdriver.frames.lane_prediction`: on along its lane
+at its speed, into every branch). A predicted box heads where its prediction moves. A plan must also
+leave room to stop: after its last waypoint the ego brakes along its last heading at
+:data:`STOPPING_DECELERATION` for 3 s more, and so does each object from its last predicted velocity
+(a car ahead may brake as hard as the ego), and a contact then counts too.
 
 Where the plan collides, the planner takes the collision-free **candidate** nearest to it (mean
 waypoint L2): what the decoder also wrote (the other likely meta actions' trajectories, samples),
@@ -30,10 +34,14 @@ from gptdriver.frames.collision import (
     ObjectSteps,
     braked_continuation,
     braking_reach,
-    continued_object_steps,
+    continued_futures,
     exact_contacts,
-    predicted_object_steps,
+    futures_object_steps,
+    interpolated_futures,
+    interpolated_steps,
+    predicted_futures,
 )
+from gptdriver.frames.lane_prediction import lane_following_paths, objects_with_paths
 from gptdriver.frames.plan import Reflection
 from gptdriver.frames.types import FUTURE_STEPS, STEP_SECONDS, Observation
 from gptdriver.language import formatting
@@ -49,30 +57,34 @@ BRAKING_DECELERATIONS = (1.0, 2.0, 4.0, 8.0)
 # at highway speed passed the 3 s check at every replanning with a gentle brake, until no brake could
 # stop it (docs/results.md).
 STOPPING_DECELERATION = 4.0
+# The check looks at every 1/SUBSTEPS of a step (0.1 s), the ego and the objects moving linearly
+# between their waypoints. At 0.5 s alone a car crossing at 8 m/s moves 4 m between two looks, twice
+# its width, and the ego entering an intersection passed through it unseen (docs/results.md).
+SUBSTEPS = 5
+# By default the ego's box grows by this on every side in the check (m). The evaluation's box is
+# nuScenes' ego, 4.08 x 1.85 m, smaller than highway-env's cars (5 x 2 m), and a plan that passes a
+# predicted box by centimetres meets the real car, which also strays from its prediction.
+DEFAULT_EGO_MARGIN_M = 0.5
 
 
 @dataclass(frozen=True)
 class Hit:
     """The first collision of a trajectory with a predicted object.
 
-    object_index: among the Observation's objects; step: the waypoint (0 .. 5), or 6 .. 11 for the
-    steps of braking after the last one (:data:`STOPPING_DECELERATION`); position: (2,) the object's
-    predicted centre then, ego frame metres.
+    object_index: among the Observation's objects; time_s: seconds from now, past 3 s while the ego
+    brakes to stop after the plan's last waypoint (:data:`STOPPING_DECELERATION`); position: (2,) the
+    object's predicted centre then, ego frame metres.
     """
 
     object_index: int
     category: str
-    step: int
+    time_s: float
     position: np.ndarray
-
-    @property
-    def time_s(self) -> float:
-        return STEP_SECONDS * (self.step + 1)
 
     @property
     def while_stopping(self) -> bool:
         """The hit comes after the plan's last waypoint, while the ego brakes to stop."""
-        return self.step >= FUTURE_STEPS
+        return self.time_s > FUTURE_STEPS * STEP_SECONDS
 
     def reflection(self, replaced_by: str | None, first_answer: str | None = None) -> Reflection:
         return Reflection(
@@ -86,32 +98,49 @@ class Hit:
 
 
 class PredictedCollisions:
-    """The predicted road users of one Observation, ready to check trajectories against."""
+    """The predicted road users of one Observation (their own predictions and their lane-following
+    paths), ready to check trajectories against, every 1/:data:`SUBSTEPS` of a step over the plan's
+    3 s and its stopping tail's 3 s more."""
 
-    def __init__(self, observation: Observation):
+    def __init__(self, observation: Observation, margin_m: float = DEFAULT_EGO_MARGIN_M):
         self.observation = observation
-        self.objects = predicted_object_steps([observation], ROAD_USERS)
-        self.continued = continued_object_steps(observation, ROAD_USERS, STOPPING_DECELERATION)
+        self.margin_m = margin_m
+        paths = lane_following_paths(observation.objects, observation.road_map)
+        objects = objects_with_paths(observation.objects, paths)
+        self.owner = np.concatenate([np.arange(len(observation.objects)), paths.obj])  # row -> object index
+        futures = predicted_futures(objects)
+        self.objects = futures_object_steps(
+            objects, interpolated_futures(objects.boxes[:, :2], futures, SUBSTEPS), ROAD_USERS
+        )
+        self.continued = futures_object_steps(
+            objects,
+            interpolated_futures(futures.centre[:, -1], continued_futures(futures, STOPPING_DECELERATION), SUBSTEPS),
+            ROAD_USERS,
+        )
 
     def first_hit(self, trajectory: np.ndarray) -> Hit | None:
         """The earliest collision of a (6, 2) trajectory (ego frame, metres), then of its stopping
         tail; None when both are collision-free."""
         trajectory = np.asarray(trajectory, dtype=np.float64).reshape(FUTURE_STEPS, 2)
-        hit = self._first(exact_contacts(trajectory, self.objects), self.objects, first_step=0)
+        path = interpolated_steps(np.zeros((1, 2)), trajectory[None], SUBSTEPS)[0]
+        hit = self._first(exact_contacts(path, self.objects, self.margin_m), self.objects, start_s=0.0)
         if hit is None:
             tail = stopping_tail(trajectory, STOPPING_DECELERATION)
-            hit = self._first(exact_contacts(tail, self.continued), self.continued, first_step=FUTURE_STEPS)
+            path = interpolated_steps(trajectory[-1:], tail[None], SUBSTEPS)[0]
+            hit = self._first(
+                exact_contacts(path, self.continued, self.margin_m), self.continued, start_s=FUTURE_STEPS * STEP_SECONDS
+            )
         return hit
 
-    def _first(self, rows: np.ndarray, objects: ObjectSteps, first_step: int) -> Hit | None:
+    def _first(self, rows: np.ndarray, objects: ObjectSteps, start_s: float) -> Hit | None:
         if rows.size == 0:
             return None
         first = rows[np.argmin(objects.waypoint[rows])]  # ties: the lowest row, the first object
-        index = int(objects.obj[first])
+        index = int(self.owner[objects.obj[first]])
         return Hit(
             object_index=index,
             category=self.observation.objects.categories[index],
-            step=first_step + int(objects.waypoint[first]),
+            time_s=round(start_s + STEP_SECONDS * (int(objects.waypoint[first]) + 1) / SUBSTEPS, 6),
             position=objects.centre[first],
         )
 

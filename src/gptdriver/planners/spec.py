@@ -165,8 +165,13 @@ def load_spec_planner(
         backend = backend_from_spec(
             spec.text, base_url=base_url, max_concurrency=concurrency, ledger=ledger, progress=False
         )
-        reflection = (decoding or DecodingConfig()).reflection
-        return LanguageModelPlanner(backend, reasoning=True if reasoning is None else reasoning, reflection=reflection)
+        decoding = decoding or DecodingConfig()
+        return LanguageModelPlanner(
+            backend,
+            reasoning=True if reasoning is None else reasoning,
+            reflection=decoding.reflection,
+            reflection_margin_m=decoding.reflection_margin_m,
+        )
     if spec.kind in LOCAL_LANGUAGE_MODELS:
         return load_language_planner(spec, decoding, reasoning=reasoning, memory_data=memory_data)
     from gptdriver.planners.registry import load_planner, make_planner
@@ -235,6 +240,7 @@ def load_language_planner(
         reasoning=trained_reasoning if reasoning is None else reasoning,
         run_dir=run_dir,
         reflection=decoding.reflection,
+        reflection_margin_m=decoding.reflection_margin_m,
         candidate_sources=tools.candidate_sources(),
         proposal_blend=blend,
     )

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.generation import TrajectorySampling, sampling_for
+from gptdriver.planners.reflection import DEFAULT_EGO_MARGIN_M
 
 DEFAULT_MAX_NEW_TOKENS = 384  # free text (reasoning) per answer; the constrained trajectory comes on top
 DTYPES = ("auto", "float32", "bfloat16")
@@ -19,6 +20,7 @@ DTYPES = ("auto", "float32", "bfloat16")
 # corpus (out-of-fold proposals) for the shipped checkpoint: it scored best of the tenths 0.6 to 0.9 on
 # L2 and collision both (docs/models.md).
 DEFAULT_PROPOSAL_BLEND = 0.8
+MAX_REFLECTION_MARGIN_M = 5.0  # wider, and a lane change passes no car in the next lane
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,8 @@ class DecodingConfig:
         :data:`~gptdriver.planners.lm.local_backend.SMALL_MODEL_PARAMETERS`), torch's setting for larger ones.
     reflection: check each answer against the objects' predicted futures and, where it collides,
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
+    reflection_margin_m: metres the ego's box grows on every side in that check (0: the
+        evaluation's box; the default drives safer in closed loop and costs open-loop L2, docs/models.md).
     proposal_blend: for a run that reads a learned proposal (``train --proposal``), its share in
         the plan: after self-reflection, the trajectory is (1 - share) x the answer + share x the
         proposal its prompt showed (see :mod:`~gptdriver.planners.lm.planner`). None: the shares
@@ -65,6 +69,7 @@ class DecodingConfig:
     dtype: str = "auto"
     threads: int | None = None
     reflection: bool = True
+    reflection_margin_m: float = DEFAULT_EGO_MARGIN_M
     proposal_blend: float | None = None
 
     def __post_init__(self):
@@ -73,6 +78,11 @@ class DecodingConfig:
                 raise GptDriverError(f"decoding {name} must be at least 1, got {getattr(self, name)}")
         if self.threads is not None and self.threads < 1:
             raise GptDriverError(f"decoding threads must be at least 1, got {self.threads}")
+        if not 0.0 <= self.reflection_margin_m <= MAX_REFLECTION_MARGIN_M:
+            raise GptDriverError(
+                f"decoding reflection_margin_m is metres from 0 to {MAX_REFLECTION_MARGIN_M:g}, "
+                f"got {self.reflection_margin_m}"
+            )
         if self.proposal_blend is not None and not 0.0 <= self.proposal_blend <= 1.0:
             raise GptDriverError(f"decoding proposal_blend is a share from 0 to 1, got {self.proposal_blend}")
         if self.dtype not in DTYPES:

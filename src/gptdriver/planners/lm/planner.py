@@ -40,6 +40,7 @@ from gptdriver.planners.base import Planner
 from gptdriver.planners.lm.backend import TextBackend
 from gptdriver.planners.lm.blend import SHARES, ProposalBlend, mixed
 from gptdriver.planners.reflection import (
+    DEFAULT_EGO_MARGIN_M,
     PROPOSAL_SOURCE,
     CandidateSource,
     Hit,
@@ -61,6 +62,7 @@ class LanguageModelPlanner(Planner):
     reasoning: ask for thoughts and a meta action before the trajectory.
     strict: accept only the exact target format (the parser's strict mode).
     reflection: check answers against the predicted objects and re-plan where they collide.
+    reflection_margin_m: how far (m) the ego's box grows on every side in that check.
     second_turn: ask a colliding answer again in a second chat turn; None: where the backend
         ``converses`` (chat models; a model trained here to plan answers one turn).
     candidate_sources: extra candidates for reflection, by name (e.g. a learned proposal, the
@@ -80,6 +82,7 @@ class LanguageModelPlanner(Planner):
         strict: bool = False,
         run_dir: Path | None = None,
         reflection: bool = True,
+        reflection_margin_m: float = DEFAULT_EGO_MARGIN_M,
         second_turn: bool | None = None,
         candidate_sources: Mapping[str, CandidateSource] | None = None,
         proposal_blend: ProposalBlend | float = 0.0,
@@ -90,6 +93,7 @@ class LanguageModelPlanner(Planner):
         self.strict = strict
         self.run_dir = run_dir
         self.reflection = reflection
+        self.reflection_margin_m = reflection_margin_m
         self.second_turn = getattr(backend, "converses", False) if second_turn is None else second_turn
         self.candidate_sources = dict(candidate_sources or {})
         if proposal_blend and PROPOSAL_SOURCE not in self.candidate_sources:
@@ -147,7 +151,7 @@ class LanguageModelPlanner(Planner):
         # Two paths that pass an object on either side can meet on it. Where the blend collides with
         # a predicted object, the plan takes the nearest share (in tenths) whose path is clear, and
         # keeps the answer where none is.
-        check = PredictedCollisions(observation)
+        check = PredictedCollisions(observation, self.reflection_margin_m)
         ladder = sorted((other for other in SHARES if other != share), key=lambda other: (abs(other - share), other))
         for nearest in (share, *ladder):
             candidate = mixed(plan.trajectory, proposal, nearest)
@@ -167,7 +171,7 @@ class LanguageModelPlanner(Planner):
         for index, (observation, plan) in enumerate(zip(observations, plans)):
             if plan.trajectory is None:
                 continue
-            check = PredictedCollisions(observation)
+            check = PredictedCollisions(observation, self.reflection_margin_m)
             hit = check.first_hit(plan.trajectory)
             if hit is not None:
                 colliding.append((index, check, hit))

@@ -10,7 +10,7 @@ from gptdriver.dataset.predictions import read_predictions, write_predictions
 from gptdriver.evaluation.collision import trajectory_collisions
 from gptdriver.evaluation.evaluate import evaluate_plans
 from gptdriver.frames.categories import ROAD_USERS
-from gptdriver.frames.collision import object_steps, predicted_futures, predicted_object_steps
+from gptdriver.frames.collision import futures_object_steps, object_steps, predicted_futures
 from gptdriver.frames.plan import Plan
 from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.language import formatting
@@ -96,7 +96,9 @@ def test_a_car_crossing_between_two_waypoints_is_seen():
     frame = make_frame(speed=9.0, objects=[crossing])
     through = np.column_stack([np.zeros(6), 9.0 * FUTURE_TIMES])
     at_waypoints = trajectory_collisions(
-        through[None], predicted_object_steps([frame.observation], ROAD_USERS), "exact"
+        through[None],
+        futures_object_steps(frame.observation.objects, predicted_futures(frame.observation.objects), ROAD_USERS),
+        "exact",
     )
     assert not at_waypoints.any()
     hit = PredictedCollisions(frame.observation).first_hit(through)
@@ -303,7 +305,7 @@ def test_a_predicted_box_heads_where_its_prediction_moves():
     np.testing.assert_allclose(futures.yaw[0], np.pi)
     stopped = make_frame(objects=[{"xy": (6.0, 12.0), "predicted": np.tile([6.0, 12.0], (6, 1))}])
     np.testing.assert_allclose(predicted_futures(stopped.observation.objects).yaw[0], np.pi / 2)
-    table = predicted_object_steps([frame.observation], ROAD_USERS)
+    table = futures_object_steps(frame.observation.objects, predicted_futures(frame.observation.objects), ROAD_USERS)
     assert table.length.tolist() == [4.5] * 6 and table.obj.tolist() == [0] * 6
 
 

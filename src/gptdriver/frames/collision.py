@@ -23,7 +23,7 @@ import shapely
 
 from gptdriver.frames.categories import OccupancyClass, occupancy_class
 from gptdriver.frames.geometry import box_corners
-from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, STEP_SECONDS, Frame, Observation, PerceivedObjects
+from gptdriver.frames.types import FUTURE_STEPS, FUTURE_TIMES, STEP_SECONDS, Frame, PerceivedObjects
 
 EGO_LENGTH_M = 4.084
 EGO_WIDTH_M = 1.85
@@ -103,11 +103,6 @@ class ObjectSteps:
 def object_steps(frames: Sequence[Frame], classes: Collection[OccupancyClass]) -> ObjectSteps:
     """The table of ``frames``' objects of the given occupancy classes at their ground-truth futures."""
     return _object_table(((frame.objects, truth_futures(frame)) for frame in frames), len(frames), classes)
-
-
-def predicted_object_steps(observations: Sequence[Observation], classes: Collection[OccupancyClass]) -> ObjectSteps:
-    """The table of ``observations``' objects of the given occupancy classes at their predicted futures."""
-    return _object_table(((o.objects, predicted_futures(o.objects)) for o in observations), len(observations), classes)
 
 
 def braking_reach(speed_mps: np.ndarray | float, deceleration: float) -> np.ndarray:

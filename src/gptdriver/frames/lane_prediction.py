@@ -46,14 +46,14 @@ def lane_following_paths(objects: PerceivedObjects, road_map: RoadMap | None) ->
     centres: list[np.ndarray] = []
     if road_map is not None and road_map.lanes and len(objects):
         lanes = {lane.lane_id: lane for lane in road_map.lanes}
-        lines = [shapely.LineString(lane.centreline) for lane in road_map.lanes]
+        lines = np.array([shapely.LineString(lane.centreline) for lane in road_map.lanes], dtype=object)
         widths = np.array([lane.width for lane in road_map.lanes])
         speeds = np.hypot(objects.velocities[:, 0], objects.velocities[:, 1])
         for index in np.flatnonzero(speeds >= MIN_SPEED_MPS):
             point = shapely.Point(*objects.boxes[index, :2])
             heading = float(np.arctan2(objects.velocities[index, 1], objects.velocities[index, 0]))
             reach = float(speeds[index] * FUTURE_TIMES[-1])
-            distances = shapely.distance(np.array(lines, dtype=object), point)
+            distances = shapely.distance(lines, point)
             paths_of_object = 0
             for lane_index in np.flatnonzero(distances <= widths / 2 + CURRENT_LANE_MARGIN_M):
                 fit = lane_fit(lines[lane_index], widths[lane_index], float(distances[lane_index]), point, heading)
@@ -61,7 +61,7 @@ def lane_following_paths(objects: PerceivedObjects, road_map: RoadMap | None) ->
                     continue
                 along = float(lines[lane_index].project(point))
                 lane = road_map.lanes[lane_index]
-                for path in _branches(lane.centreline, lane.successors, lanes, along + reach):
+                for path in _branches(lane, lanes, along + reach):
                     if paths_of_object == MAX_PATHS:
                         break
                     paths_of_object += 1
@@ -72,15 +72,13 @@ def lane_following_paths(objects: PerceivedObjects, road_map: RoadMap | None) ->
     return LanePaths(np.array(obj, dtype=np.int64), np.stack(centres))
 
 
-def _branches(
-    centreline: np.ndarray, successors: tuple[str, ...], lanes: dict[str, Lane], length_needed: float
-) -> list[np.ndarray]:
-    """The polylines that continue ``centreline`` through successors in ``lanes`` until each is
+def _branches(first: Lane, lanes: dict[str, Lane], length_needed: float) -> list[np.ndarray]:
+    """The polylines that continue ``first``'s centreline through successors in ``lanes`` until each is
     ``length_needed`` long or runs out of map (a lane is not entered twice on one path)."""
     done: list[np.ndarray] = []
     # (the path's points, the ids that may continue it, its length, the lanes entered on it)
     stack: list[tuple[np.ndarray, tuple[str, ...], float, tuple[str, ...]]] = [
-        (centreline, successors, _length(centreline), ())
+        (first.centreline, first.successors, first.length, ())
     ]
     while stack and len(done) < MAX_PATHS:
         points, nexts, length, seen = stack.pop()

@@ -118,7 +118,7 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
     greedy += ["--greedy-meta-action", "--seed", "5", "--dtype", "float32", "--threads", "1", "--temperature", "0.9"]
     greedy += ["--no-reflection", "--reflection-margin", "0.2", "--proposal-blend", "0.25"]
     assert main(common + greedy) == 0
-    assert main(common + ["--samples", "2", "--sample-reasoning"]) == 0
+    assert main(common + ["--samples", "2", "--sample-reasoning", "--reflection-lanes"]) == 0
     expected = [
         dict(
             batch_size=3,
@@ -135,7 +135,7 @@ def test_every_plan_option_reaches_its_decoding_field(data, tmp_path, monkeypatc
             reflection_margin_m=0.2,
             proposal_blend=0.25,
         ),
-        dict(samples=2, sample_reasoning=True, reflection=True),
+        dict(samples=2, sample_reasoning=True, reflection=True, reflection_lanes=True),
     ]
     for decoding, values in zip(seen, expected, strict=True):
         assert {name: getattr(decoding, name) for name in values} == values

@@ -11,6 +11,7 @@ from gptdriver.frames.roadmap import Lane, RoadMap
 from gptdriver.frames.types import FUTURE_TIMES
 from gptdriver.planners.reflection import PredictedCollisions
 from gptdriver.testing import make_frame
+from test_reflection import AnswerBackend, plan_one
 
 RADIUS = 20.0
 CENTRE = np.array([0.0, 30.0])  # a ring of 20 m radius around (0, 30), driven counter-clockwise
@@ -112,8 +113,15 @@ def test_reflection_sees_a_ring_car_turning_into_the_ego_that_constant_velocity_
     crawl = np.column_stack([np.zeros(6), 3.0 * FUTURE_TIMES])
     without_map = make_frame(speed=3.0, objects=[car])
     with_map = make_frame(speed=3.0, objects=[car], road_map=ring)
-    assert PredictedCollisions(without_map.observation).first_hit(crawl) is None
-    hit = PredictedCollisions(with_map.observation).first_hit(crawl)
+    assert PredictedCollisions(without_map.observation, lanes=True).first_hit(crawl) is None
+    # With the map but without the lanes (the default), the frame's own prediction misses it too.
+    assert PredictedCollisions(with_map.observation).first_hit(crawl) is None
+    hit = PredictedCollisions(with_map.observation, lanes=True).first_hit(crawl)
     assert hit is not None and hit.object_index == 0 and not hit.while_stopping
     assert 2.0 <= hit.time_s <= 2.5
     assert np.hypot(*(hit.position - (CENTRE + [0.0, -RADIUS]))) < 6.0  # near the ring's south point
+    # The planner checks the lanes only when asked (plan --reflection-lanes).
+    assert plan_one(with_map, AnswerBackend(crawl)).reflection is None
+    lanes = plan_one(with_map, AnswerBackend(crawl), reflection_lanes=True)
+    assert lanes.reflection is not None and lanes.reflection.object_index == 0
+    assert PredictedCollisions(with_map.observation, lanes=True).first_hit(lanes.trajectory) is None

@@ -137,3 +137,10 @@ REFLECTION_MARGIN = typer.Option(
     "(closed loop: fewer collisions at roundabouts). 0 checks the evaluation's box alone, and plans closer to the "
     "logs (lower open-loop L2; docs/models.md).",
 )
+REFLECTION_LANES = typer.Option(
+    DecodingConfig.reflection_lanes,
+    "--reflection-lanes/--no-reflection-lanes",
+    help="Self-reflection also checks each object driving on along its lane of the map, into every branch "
+    "(frames with a map). Off by default: at junctions the branches leave no plan clear, and it measured more "
+    "collisions at intersections (docs/results.md).",
+)

@@ -9,7 +9,16 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from gptdriver.cli.common import REFLECTION, REFLECTION_MARGIN, SAMPLES, TEMPERATURE, config_from, console, err_console
+from gptdriver.cli.common import (
+    REFLECTION,
+    REFLECTION_LANES,
+    REFLECTION_MARGIN,
+    SAMPLES,
+    TEMPERATURE,
+    config_from,
+    console,
+    err_console,
+)
 from gptdriver.errors import GptDriverError
 from gptdriver.planners.lm.decoding import DEFAULT_PROPOSAL_BLEND, DecodingConfig
 
@@ -160,6 +169,7 @@ def plan(
     ),
     reflection: bool = REFLECTION,
     reflection_margin_m: float = REFLECTION_MARGIN,
+    reflection_lanes: bool = REFLECTION_LANES,
     proposal_blend: float | None = typer.Option(
         DecodingConfig.proposal_blend,
         "--proposal-blend",

@@ -6,9 +6,11 @@ box, grown by a margin on every side, by default :data:`DEFAULT_EGO_MARGIN_M`, a
 box-vs-box test), counting the road
 users the collision metrics count (vehicles and pedestrians,
 :data:`~gptdriver.frames.categories.ROAD_USERS`), every 0.1 s: at the waypoints and on the straight
-lines between them (:data:`SUBSTEPS`). The predictions are the Observation's own and, where it has a
-map, each object's lane-following paths (:mod:`gptdriver.frames.lane_prediction`: on along its lane
-at its speed, into every branch). A predicted box heads where its prediction moves. A plan must also
+lines between them (:data:`SUBSTEPS`). The predictions are the Observation's own and, with ``lanes``
+where it has a map, each object's lane-following paths as well (:mod:`gptdriver.frames.lane_prediction`:
+on along its lane at its speed, into every branch; off by default, since at a junction a car's paths
+fan out three ways and leave no plan clear, docs/results.md). A predicted box heads where its
+prediction moves. A plan must also
 leave room to stop: after its last waypoint the ego brakes along its last heading at
 :data:`STOPPING_DECELERATION` for 3 s more, and so does each object from its last predicted velocity
 (a car ahead may brake as hard as the ego), and a contact then counts too.
@@ -98,14 +100,15 @@ class Hit:
 
 
 class PredictedCollisions:
-    """The predicted road users of one Observation (their own predictions and their lane-following
-    paths), ready to check trajectories against, every 1/:data:`SUBSTEPS` of a step over the plan's
-    3 s and its stopping tail's 3 s more."""
+    """The predicted road users of one Observation (their own predictions and, with ``lanes``, their
+    lane-following paths), ready to check trajectories against, every 1/:data:`SUBSTEPS` of a step
+    over the plan's 3 s and its stopping tail's 3 s more. margin_m: metres the ego's box grows on
+    every side."""
 
-    def __init__(self, observation: Observation, margin_m: float = DEFAULT_EGO_MARGIN_M):
+    def __init__(self, observation: Observation, margin_m: float = DEFAULT_EGO_MARGIN_M, lanes: bool = False):
         self.observation = observation
         self.margin_m = margin_m
-        paths = lane_following_paths(observation.objects, observation.road_map)
+        paths = lane_following_paths(observation.objects, observation.road_map if lanes else None)
         objects = objects_with_paths(observation.objects, paths)
         self.owner = np.concatenate([np.arange(len(observation.objects)), paths.obj])  # row -> object index
         futures = predicted_futures(objects)

@@ -171,6 +171,7 @@ def load_spec_planner(
             reasoning=True if reasoning is None else reasoning,
             reflection=decoding.reflection,
             reflection_margin_m=decoding.reflection_margin_m,
+            reflection_lanes=decoding.reflection_lanes,
         )
     if spec.kind in LOCAL_LANGUAGE_MODELS:
         return load_language_planner(spec, decoding, reasoning=reasoning, memory_data=memory_data)
@@ -241,6 +242,7 @@ def load_language_planner(
         run_dir=run_dir,
         reflection=decoding.reflection,
         reflection_margin_m=decoding.reflection_margin_m,
+        reflection_lanes=decoding.reflection_lanes,
         candidate_sources=tools.candidate_sources(),
         proposal_blend=blend,
     )

@@ -49,6 +49,8 @@ class DecodingConfig:
         re-plan (:mod:`~gptdriver.planners.reflection`); False leaves the answers as decoded.
     reflection_margin_m: metres the ego's box grows on every side in that check (0: the
         evaluation's box; the default drives safer in closed loop and costs open-loop L2, docs/models.md).
+    reflection_lanes: also check each object's lane-following paths where the frame has a map
+        (:mod:`~gptdriver.frames.lane_prediction`); off: the frame's own predictions alone.
     proposal_blend: for a run that reads a learned proposal (``train --proposal``), its share in
         the plan: after self-reflection, the trajectory is (1 - share) x the answer + share x the
         proposal its prompt showed (see :mod:`~gptdriver.planners.lm.planner`). None: the shares
@@ -70,6 +72,7 @@ class DecodingConfig:
     threads: int | None = None
     reflection: bool = True
     reflection_margin_m: float = DEFAULT_EGO_MARGIN_M
+    reflection_lanes: bool = False
     proposal_blend: float | None = None
 
     def __post_init__(self):

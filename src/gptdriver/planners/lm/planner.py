@@ -63,6 +63,7 @@ class LanguageModelPlanner(Planner):
     strict: accept only the exact target format (the parser's strict mode).
     reflection: check answers against the predicted objects and re-plan where they collide.
     reflection_margin_m: how far (m) the ego's box grows on every side in that check.
+    reflection_lanes: check the objects' lane-following paths too, where a frame has a map.
     second_turn: ask a colliding answer again in a second chat turn; None: where the backend
         ``converses`` (chat models; a model trained here to plan answers one turn).
     candidate_sources: extra candidates for reflection, by name (e.g. a learned proposal, the
@@ -83,6 +84,7 @@ class LanguageModelPlanner(Planner):
         run_dir: Path | None = None,
         reflection: bool = True,
         reflection_margin_m: float = DEFAULT_EGO_MARGIN_M,
+        reflection_lanes: bool = False,
         second_turn: bool | None = None,
         candidate_sources: Mapping[str, CandidateSource] | None = None,
         proposal_blend: ProposalBlend | float = 0.0,
@@ -94,6 +96,7 @@ class LanguageModelPlanner(Planner):
         self.run_dir = run_dir
         self.reflection = reflection
         self.reflection_margin_m = reflection_margin_m
+        self.reflection_lanes = reflection_lanes
         self.second_turn = getattr(backend, "converses", False) if second_turn is None else second_turn
         self.candidate_sources = dict(candidate_sources or {})
         if proposal_blend and PROPOSAL_SOURCE not in self.candidate_sources:
@@ -151,13 +154,16 @@ class LanguageModelPlanner(Planner):
         # Two paths that pass an object on either side can meet on it. Where the blend collides with
         # a predicted object, the plan takes the nearest share (in tenths) whose path is clear, and
         # keeps the answer where none is.
-        check = PredictedCollisions(observation, self.reflection_margin_m)
+        check = self._check(observation)
         ladder = sorted((other for other in SHARES if other != share), key=lambda other: (abs(other - share), other))
         for nearest in (share, *ladder):
             candidate = mixed(plan.trajectory, proposal, nearest)
             if check.first_hit(candidate) is None:
                 return replace(plan, trajectory=candidate)
         return plan
+
+    def _check(self, observation: Observation) -> PredictedCollisions:
+        return PredictedCollisions(observation, self.reflection_margin_m, lanes=self.reflection_lanes)
 
     def _reflected(
         self,
@@ -171,7 +177,7 @@ class LanguageModelPlanner(Planner):
         for index, (observation, plan) in enumerate(zip(observations, plans)):
             if plan.trajectory is None:
                 continue
-            check = PredictedCollisions(observation, self.reflection_margin_m)
+            check = self._check(observation)
             hit = check.first_hit(plan.trajectory)
             if hit is not None:
                 colliding.append((index, check, hit))

@@ -241,12 +241,16 @@ def test_a_proposal_blend_that_meets_a_predicted_object_moves_to_the_nearest_cle
     np.testing.assert_allclose(plans[1].trajectory, share(nearest))  # the nearest share whose path is clear
     unchecked = LanguageModelPlanner(AnswerBackend(LEFT), reflection=False, **options).plan([hit.observation])
     np.testing.assert_allclose(unchecked[0].trajectory, share(0.5))  # without reflection nothing is checked
-    # Where no share is clear (a proposal through the car too), the plan is the answer.
-    blocked = dict(candidate_sources={"proposal": lambda observation: STRAIGHT}, proposal_blend=0.5)
+    # Where no share is clear (a proposal through the car too), the plan is reflection's, unblended.
+    sources = {"proposal": lambda observation: STRAIGHT}
     wall = {"category": "bus", "xy": (0.0, 16.0), "size": (30.0, 40.0), "predicted": np.tile([0.0, 16.0], (6, 1))}
     walled = make_frame(token="wall", speed=SPEED, objects=[wall])
-    (kept,) = LanguageModelPlanner(AnswerBackend(LEFT), **blocked).plan([walled.observation])
-    np.testing.assert_allclose(kept.trajectory, np.round(LEFT, 2))
+    (kept,) = LanguageModelPlanner(AnswerBackend(LEFT), candidate_sources=sources, proposal_blend=0.5).plan(
+        [walled.observation]
+    )
+    (unblended,) = LanguageModelPlanner(AnswerBackend(LEFT), candidate_sources=sources).plan([walled.observation])
+    np.testing.assert_allclose(kept.trajectory, unblended.trajectory)
+    assert not np.allclose(kept.trajectory, share(0.5))
 
 
 def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
@@ -263,6 +267,28 @@ def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
     write_predictions(tmp_path / "p.jsonl", [plan, Plan(token="old", trajectory=STRAIGHT)])
     read = read_predictions(tmp_path / "p.jsonl")
     assert read[frame.token].reflection == plan.reflection and read["old"].reflection is None
+
+
+def test_with_nothing_clear_the_candidate_that_meets_the_objects_latest_is_taken(tmp_path):
+    """A car coming head-on in the ego's lane, 40 m ahead at 10 m/s, and no way round it: holding 10
+    m/s meets it at 1.8 s; braking at 1, 2, 4 and 8 m/s^2, at 1.9, 2.0, 2.3 and 2.9 s. The hardest
+    brake meets it last, so the plan takes it (the next replanning has more room), and says when."""
+    oncoming = {"xy": (0.0, 40.0), "velocity": (0.0, -10.0), "yaw": -np.pi / 2}
+    oncoming["predicted"] = np.column_stack([np.zeros(6), 40.0 - 10.0 * FUTURE_TIMES])
+    frame = make_frame(speed=SPEED, objects=[oncoming])
+    check = PredictedCollisions(frame.observation)
+    answer_hit = check.first_hit(STRAIGHT)
+    contacts = [check.first_hit(braked(STRAIGHT, SPEED, d)).time_s for d in (1.0, 2.0, 4.0, 8.0)]
+    assert (answer_hit.time_s, contacts) == (1.8, [1.9, 2.0, 2.3, 2.9])
+    plan = plan_one(frame, AnswerBackend(STRAIGHT))
+    assert plan.reflection.replaced_by == "braking 8 m/s^2" and plan.reflection.changed
+    assert plan.reflection.time_s == answer_hit.time_s  # the answer's contact, as before
+    assert plan.reflection.contact_s == contacts[-1] == check.first_hit(plan.trajectory).time_s
+    # A clean candidate still wins over a late one, and says no contact.
+    swerve = plan_one(frame, AnswerBackend(STRAIGHT, alternatives=[("left", LEFT)]))
+    assert swerve.reflection.replaced_by == "left" and swerve.reflection.contact_s is None
+    write_predictions(tmp_path / "p.jsonl", [plan])
+    assert read_predictions(tmp_path / "p.jsonl")[frame.token].reflection == plan.reflection
 
 
 def test_no_reflection_leaves_plans_exactly_as_answered():
@@ -345,8 +371,11 @@ def test_the_embedded_model_plans_the_same_texts_with_and_without_reflection():
         if after.reflection is None:
             np.testing.assert_array_equal(after.trajectory, before.trajectory)
             assert PredictedCollisions(observation).first_hit(before.trajectory) is None
-        elif after.reflection.changed:
+        elif after.reflection.contact_s is None and after.reflection.changed:
             assert PredictedCollisions(observation).first_hit(after.trajectory) is None
+        elif after.reflection.changed:  # nothing clear: it meets the object later than the answer did
+            assert PredictedCollisions(observation).first_hit(after.trajectory).time_s == after.reflection.contact_s
+            assert after.reflection.contact_s > after.reflection.time_s
 
 
 def test_the_server_answers_the_reflection_record_with_the_plan():

@@ -6,7 +6,7 @@ JSON lines (``.jsonl``), one record per frame token::
      "text": ..., "meta_action": ..., "notable_objects": [...],
      "prompt_tokens": ..., "completion_tokens": ..., "latency_s": ...,
      "reflection": {"object_index": i, "category": "car", "position": [x, y], "time_s": 1.5,
-                    "replaced_by": "braking 4 m/s^2" | null, "first_answer": ...}}
+                    "replaced_by": "braking 4 m/s^2" | null, "first_answer": ..., "contact_s": 2.1}}
 
 Trajectories are in the ego frame (x right, y forward, metres) at 0.5 s .. 3 s. The fields after
 ``failure`` are optional (``reflection`` only where self-reflection found the answer colliding with a
@@ -106,6 +106,8 @@ def reflection_record(reflection: Reflection) -> dict:
     }
     if reflection.first_answer is not None:
         record["first_answer"] = reflection.first_answer
+    if reflection.contact_s is not None:
+        record["contact_s"] = float(reflection.contact_s)
     return record
 
 
@@ -210,6 +212,7 @@ class ReflectionRecord(BaseModel):
     time_s: Annotated[FiniteNumber, Field(gt=0)]
     replaced_by: str | None = None
     first_answer: str | None = None
+    contact_s: Annotated[FiniteNumber, Field(gt=0)] | None = None
 
 
 class PredictionRecord(BaseModel):
@@ -264,6 +267,7 @@ def _reflection(record: ReflectionRecord) -> Reflection:
         time_s=float(record.time_s),
         replaced_by=record.replaced_by,
         first_answer=record.first_answer,
+        contact_s=None if record.contact_s is None else float(record.contact_s),
     )
 
 

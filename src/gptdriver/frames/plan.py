@@ -22,11 +22,14 @@ class Reflection:
 
     object_index: the object among the Observation's objects; category: its category.
     position: (x, y) its predicted centre at the collision, ego frame metres.
-    time_s: the first colliding waypoint's time (0.5 .. 3 s).
+    time_s: seconds from now to the first contact (checked every 0.1 s; past 3 s while the ego
+        brakes to stop after the plan).
     replaced_by: what the plan follows instead (``second turn``, ``meta action ...``, ``sample K``,
         ``braking 2 m/s^2``, ``constant velocity``, a candidate source's name); None when nothing
-        checked was collision-free and the answer was kept.
+        checked met the objects later than the answer, and the answer was kept.
     first_answer: the colliding answer's text, where a second turn replaced it.
+    contact_s: where nothing checked was collision-free, when the plan taken instead first meets a
+        predicted object (later than ``time_s``); None where it is collision-free.
     """
 
     object_index: int
@@ -35,6 +38,7 @@ class Reflection:
     time_s: float
     replaced_by: str | None = None
     first_answer: str | None = None
+    contact_s: float | None = None
 
     @property
     def changed(self) -> bool:

@@ -19,7 +19,9 @@ Where the plan collides, the planner takes the collision-free **candidate** near
 waypoint L2): what the decoder also wrote (the other likely meta actions' trajectories, samples),
 the analytic ones here (constant velocity; the plan's own path braked at a few decelerations), and
 any extra sources the planner was given (callables ``(observation) -> (6, 2) or None``). With none
-collision-free the answer is kept. Chat models first get a second turn naming the object and the
+collision-free, it takes the candidate whose first contact comes latest, if any is later than the
+answer's: braking hardest often meets a car that will not stop, but later, and the next replanning
+(0.5 s on) has more room. Otherwise the answer is kept. Chat models first get a second turn naming the object and the
 time (:func:`follow_up_question`); see :class:`~gptdriver.planners.lm.planner.LanguageModelPlanner`.
 """
 
@@ -88,7 +90,9 @@ class Hit:
         """The hit comes after the plan's last waypoint, while the ego brakes to stop."""
         return self.time_s > FUTURE_STEPS * STEP_SECONDS
 
-    def reflection(self, replaced_by: str | None, first_answer: str | None = None) -> Reflection:
+    def reflection(
+        self, replaced_by: str | None, first_answer: str | None = None, contact_s: float | None = None
+    ) -> Reflection:
         return Reflection(
             object_index=self.object_index,
             category=self.category,
@@ -96,6 +100,7 @@ class Hit:
             time_s=self.time_s,
             replaced_by=replaced_by,
             first_answer=first_answer,
+            contact_s=contact_s,
         )
 
 
@@ -189,17 +194,35 @@ def source_candidates(observation: Observation, sources: Mapping[str, CandidateS
     return candidates
 
 
-def nearest_clean(
-    answer: np.ndarray, candidates: Sequence[tuple[str, np.ndarray]], check: PredictedCollisions
-) -> tuple[str, np.ndarray] | None:
-    """The collision-free candidate nearest to ``answer`` by mean waypoint L2 (the first of equals),
-    None when every candidate collides."""
-    best, best_distance = None, np.inf
+@dataclass(frozen=True)
+class Choice:
+    """The candidate a colliding answer gives way to: its label, its (6, 2) trajectory (ego frame,
+    metres), and its own first hit (None: collision-free)."""
+
+    label: str
+    trajectory: np.ndarray
+    hit: Hit | None
+
+
+def safest_candidate(
+    answer: np.ndarray, answer_hit: Hit, candidates: Sequence[tuple[str, np.ndarray]], check: PredictedCollisions
+) -> Choice | None:
+    """The collision-free candidate nearest to ``answer`` by mean waypoint L2 (the first of equals).
+    Where every candidate collides, the one whose first hit comes latest, later than the answer's
+    (the nearest of equals): the next replanning finds more room. None when no candidate does better
+    than the answer."""
+    clean, clean_distance = None, np.inf
+    latest, latest_key = None, (answer_hit.time_s, -np.inf)
     for label, trajectory in candidates:
         distance = float(np.linalg.norm(np.asarray(trajectory) - answer, axis=1).mean())
-        if distance < best_distance and check.first_hit(trajectory) is None:
-            best, best_distance = (label, trajectory), distance
-    return best
+        if distance >= clean_distance:
+            continue  # a clean candidate is nearer: this one is of no use
+        hit = check.first_hit(trajectory)
+        if hit is None:
+            clean, clean_distance = Choice(label, trajectory, None), distance
+        elif hit.time_s > answer_hit.time_s and (hit.time_s, -distance) > latest_key:
+            latest, latest_key = Choice(label, trajectory, hit), (hit.time_s, -distance)
+    return clean or latest
 
 
 def follow_up_question(observation: Observation, hit: Hit) -> str:

@@ -47,7 +47,7 @@ from gptdriver.planners.reflection import (
     PredictedCollisions,
     analytic_candidates,
     follow_up_question,
-    nearest_clean,
+    safest_candidate,
     source_candidates,
 )
 
@@ -203,7 +203,8 @@ class LanguageModelPlanner(Planner):
         second: Completion | None,
     ) -> Plan:
         """The plan of a colliding answer: the second turn's answer where it parses and is
-        collision-free, else the nearest collision-free candidate, else the answer itself."""
+        collision-free, else the nearest collision-free candidate, else the candidate that meets the
+        objects latest (:func:`~gptdriver.planners.reflection.safest_candidate`), else the answer."""
         answer = plan.trajectory
         candidates = list(completion.alternatives)
         if second is not None:
@@ -226,11 +227,15 @@ class LanguageModelPlanner(Planner):
             candidates += second.alternatives
         candidates += analytic_candidates(observation, answer)
         candidates += source_candidates(observation, self.candidate_sources)
-        chosen = nearest_clean(answer, candidates, check)
+        chosen = safest_candidate(answer, hit, candidates, check)
         if chosen is None:
             return replace(plan, reflection=hit.reflection(None))
-        label, trajectory = chosen
-        return replace(plan, trajectory=np.asarray(trajectory, dtype=np.float64), reflection=hit.reflection(label))
+        contact_s = None if chosen.hit is None else chosen.hit.time_s
+        return replace(
+            plan,
+            trajectory=np.asarray(chosen.trajectory, dtype=np.float64),
+            reflection=hit.reflection(chosen.label, contact_s=contact_s),
+        )
 
     @staticmethod
     def fallback_trajectory(observation: Observation) -> np.ndarray:

@@ -79,7 +79,11 @@ def test_train_then_plan_writes_one_record_per_frame_and_resumes(run_dir, data, 
     # The summary counts self-reflection as this run's records hold it.
     fired = [plans[token].reflection for token in val[3:] if plans[token].reflection is not None]
     changed = sum(reflection.changed for reflection in fired)
-    assert f"reflection fired on {len(fired)} of {len(val) - 3} frames ({changed} re-planned" in printed
+    later = sum(reflection.contact_s is not None for reflection in fired)
+    assert (
+        f"reflection fired on {len(fired)} of {len(val) - 3} frames ({changed} re-planned, {later} of them to a "
+        f"later contact with nothing collision-free; {len(fired) - changed} kept" in printed
+    )
     record = json.loads(out.read_text().splitlines()[0])
     assert {"token", "trajectory", "failure", "text", "prompt_tokens", "completion_tokens", "latency_s"} <= set(record)
 

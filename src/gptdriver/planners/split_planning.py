@@ -78,7 +78,8 @@ class SplitPlanning:
     """What a planning run did. outcome: the :class:`~gptdriver.planners.planning.PlanningOutcome`;
     out: the predictions file; valid: plans of this run that parsed; decoding: None for an ``openai:`` model;
     reflected: plans of this run whose answer collided with a predicted object (self-reflection fired);
-    replaced: of those, the plans that follow another trajectory than the answer's."""
+    replaced: of those, the plans that follow another trajectory than the answer's; later_contact: of
+    those, the plans that follow the candidate whose contact came latest, none being collision-free."""
 
     planner: object
     outcome: object
@@ -88,6 +89,7 @@ class SplitPlanning:
     decoding: DecodingConfig | None
     reflected: int = 0
     replaced: int = 0
+    later_contact: int = 0
 
     def summary(self) -> str:
         """One line: what was planned, how fast, and how the model decoded."""
@@ -115,7 +117,8 @@ class SplitPlanning:
             kept = self.reflected - self.replaced
             parts.append(
                 f"; reflection fired on {self.reflected} of {planned} frames ({self.replaced} re-planned, "
-                f"{kept} kept: nothing collision-free)"
+                f"{self.later_contact} of them to a later contact with nothing collision-free; {kept} kept: "
+                "nothing met the objects later)"
             )
         else:
             parts.append("; reflection off")
@@ -172,13 +175,15 @@ def plan_split(
         if workers > 1:
             loader = language_planner_loader(spec, decoding, reasoning=reasoning, memory_data=memory_data)
             pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
-    valid = reflected = replaced = 0
+    valid = reflected = replaced = later_contact = 0
 
     def counted(plans: list) -> None:
-        nonlocal valid, reflected, replaced
+        nonlocal valid, reflected, replaced, later_contact
         valid += sum(plan.valid for plan in plans)
-        reflected += sum(plan.reflection is not None for plan in plans)
-        replaced += sum(plan.reflection is not None and plan.reflection.changed for plan in plans)
+        reflections = [plan.reflection for plan in plans if plan.reflection is not None]
+        reflected += len(reflections)
+        replaced += sum(reflection.changed for reflection in reflections)
+        later_contact += sum(reflection.contact_s is not None for reflection in reflections)
         if on_batch is not None:
             on_batch(plans)
 
@@ -206,4 +211,5 @@ def plan_split(
         None if spec.is_openai else decoding,
         reflected=reflected,
         replaced=replaced,
+        later_contact=later_contact,
     )

@@ -262,7 +262,13 @@ def test_nothing_collision_free_keeps_the_answer_and_counts_it(tmp_path):
     assert plan.reflection.replaced_by is None and not plan.reflection.changed and plan.reflection.time_s == 0.1
     result = evaluate_plans([frame], {frame.token: plan}, collision="exact")
     assert (result.reflection_fired, result.reflection_changed) == (1, 0)
-    assert result.to_dict()["reflection"] == {"fired": 1, "changed": 0, "fired_share": 1.0, "changed_share": 0.0}
+    assert result.to_dict()["reflection"] == {
+        "fired": 1,
+        "changed": 0,
+        "fired_share": 1.0,
+        "changed_share": 0.0,
+        "later_contact": 0,
+    }
     # The record survives the predictions file; a record without one (an older file) reads as None.
     write_predictions(tmp_path / "p.jsonl", [plan, Plan(token="old", trajectory=STRAIGHT)])
     read = read_predictions(tmp_path / "p.jsonl")
@@ -289,6 +295,8 @@ def test_with_nothing_clear_the_candidate_that_meets_the_objects_latest_is_taken
     assert swerve.reflection.replaced_by == "left" and swerve.reflection.contact_s is None
     write_predictions(tmp_path / "p.jsonl", [plan])
     assert read_predictions(tmp_path / "p.jsonl")[frame.token].reflection == plan.reflection
+    counted = evaluate_plans([frame], {frame.token: plan}, collision="exact").to_dict()["reflection"]
+    assert (counted["fired"], counted["changed"], counted["later_contact"]) == (1, 1, 1)
 
 
 def test_no_reflection_leaves_plans_exactly_as_answered():

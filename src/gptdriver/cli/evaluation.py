@@ -71,7 +71,8 @@ def evaluate(
         say(
             f"self-reflection fired on {result.reflection_fired} of {result.frames} frames "
             f"({result.reflection_fired / result.frames:.1%}) and changed the plan on {result.reflection_changed} "
-            f"({result.reflection_changed / result.frames:.1%})"
+            f"({result.reflection_changed / result.frames:.1%}), {result.reflection_later_contact} of them to a later "
+            "contact with nothing collision-free"
         )
     if out is not None:
         write_json(out, {"split": split, "sample": sample, "predictions": str(pred), **result.to_dict()})

@@ -63,8 +63,9 @@ class EvaluationResult:
     evaluated frame with invalid ones filled by the fallback; ``valid_only`` covers valid frames.
     Per-frame arrays, in the order of ``tokens``: ``valid`` (F,), ``l2_steps`` (F, 6) metres,
     ``collision_steps`` (F, 6) plan collisions after the human-collision exclusion,
-    ``human_collision_steps`` (F, 6). reflection_fired, reflection_changed: evaluated frames whose
-    plan records that self-reflection fired, and that it changed the plan.
+    ``human_collision_steps`` (F, 6). reflection_fired, reflection_changed, reflection_later_contact:
+    evaluated frames whose plan records that self-reflection fired, that it changed the plan, and that
+    the plan it took still meets a predicted object, later (nothing checked was collision-free).
     """
 
     convention: Convention
@@ -85,6 +86,7 @@ class EvaluationResult:
     human_collision_steps: np.ndarray = field(repr=False)
     reflection_fired: int = 0
     reflection_changed: int = 0
+    reflection_later_contact: int = 0
 
     @property
     def frames(self) -> int:
@@ -137,6 +139,7 @@ class EvaluationResult:
                 "changed": self.reflection_changed,
                 "fired_share": self.reflection_fired / self.frames if self.frames else 0.0,
                 "changed_share": self.reflection_changed / self.frames if self.frames else 0.0,
+                "later_contact": self.reflection_later_contact,
             },
         }
 
@@ -233,4 +236,7 @@ def evaluate_plans(
         human_collision_steps=human_hits,
         reflection_fired=sum(reflection is not None for reflection in reflections),
         reflection_changed=sum(reflection is not None and reflection.changed for reflection in reflections),
+        reflection_later_contact=sum(
+            reflection is not None and reflection.contact_s is not None for reflection in reflections
+        ),
     )

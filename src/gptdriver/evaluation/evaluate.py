@@ -34,7 +34,7 @@ from gptdriver.evaluation.collision import CollisionMethod, trajectory_collision
 from gptdriver.evaluation.metrics import Convention, collision_by_horizon, l2_by_horizon
 from gptdriver.frames.collision import object_steps
 from gptdriver.frames.geometry import l2_per_step
-from gptdriver.frames.plan import Plan
+from gptdriver.frames.plan import Plan, ReflectionCounts
 from gptdriver.frames.types import FUTURE_STEPS, Command, Frame
 from gptdriver.language.meta_action import meta_action
 
@@ -176,7 +176,7 @@ def evaluate_plans(
     ).reshape(n, FUTURE_STEPS, 2)
     valid = np.zeros(n, dtype=bool)
     reasons: Counter[str] = Counter()
-    reflections = [plan.reflection for frame in evaluated if (plan := plans.get(frame.token)) is not None]
+    reflections = ReflectionCounts.of(plan for frame in evaluated if (plan := plans.get(frame.token)) is not None)
     for index, frame in enumerate(evaluated):
         plan = plans.get(frame.token)
         if plan is None:
@@ -234,9 +234,7 @@ def evaluate_plans(
         l2_steps=l2_steps,
         collision_steps=plan_hits,
         human_collision_steps=human_hits,
-        reflection_fired=sum(reflection is not None for reflection in reflections),
-        reflection_changed=sum(reflection is not None and reflection.changed for reflection in reflections),
-        reflection_later_contact=sum(
-            reflection is not None and reflection.contact_s is not None for reflection in reflections
-        ),
+        reflection_fired=reflections.fired,
+        reflection_changed=reflections.changed,
+        reflection_later_contact=reflections.later_contact,
     )

@@ -6,6 +6,7 @@ It lives beside the Frames it answers, below the planners, so that the files tha
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +44,30 @@ class Reflection:
     @property
     def changed(self) -> bool:
         return self.replaced_by is not None
+
+
+@dataclass(frozen=True)
+class ReflectionCounts:
+    """Over some plans: how many record that self-reflection fired, how many it changed, and how many
+    of those took a later contact, nothing being collision-free. Counts add up (``+``)."""
+
+    fired: int = 0
+    changed: int = 0
+    later_contact: int = 0
+
+    @classmethod
+    def of(cls, plans: Iterable[Plan]) -> ReflectionCounts:
+        reflections = [plan.reflection for plan in plans if plan.reflection is not None]
+        return cls(
+            fired=len(reflections),
+            changed=sum(reflection.changed for reflection in reflections),
+            later_contact=sum(reflection.contact_s is not None for reflection in reflections),
+        )
+
+    def __add__(self, other: ReflectionCounts) -> ReflectionCounts:
+        return ReflectionCounts(
+            self.fired + other.fired, self.changed + other.changed, self.later_contact + other.later_contact
+        )
 
 
 @dataclass

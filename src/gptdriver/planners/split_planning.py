@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gptdriver.errors import GptDriverError
+from gptdriver.frames.plan import ReflectionCounts
 from gptdriver.frames.types import Frame
 from gptdriver.planners.lm.decoding import DecodingConfig
 from gptdriver.planners.spec import ModelSpec, language_planner_loader, load_spec_planner
@@ -77,9 +78,7 @@ def planned_frames(data: str | Path, split: str, *, limit: int | None = None, sa
 class SplitPlanning:
     """What a planning run did. outcome: the :class:`~gptdriver.planners.planning.PlanningOutcome`;
     out: the predictions file; valid: plans of this run that parsed; decoding: None for an ``openai:`` model;
-    reflected: plans of this run whose answer collided with a predicted object (self-reflection fired);
-    replaced: of those, the plans that follow another trajectory than the answer's; later_contact: of
-    those, the plans that follow the candidate whose contact came latest, none being collision-free."""
+    reflection: how often self-reflection fired on this run's plans, changed them, and took a later contact."""
 
     planner: object
     outcome: object
@@ -87,9 +86,7 @@ class SplitPlanning:
     valid: int
     seconds: float
     decoding: DecodingConfig | None
-    reflected: int = 0
-    replaced: int = 0
-    later_contact: int = 0
+    reflection: ReflectionCounts = ReflectionCounts()
 
     def summary(self) -> str:
         """One line: what was planned, how fast, and how the model decoded."""
@@ -114,11 +111,11 @@ class SplitPlanning:
             if decoding.sample_reasoning:
                 parts.append(" (reasoning sampled too)")
         if getattr(self.planner, "reflection", False):
-            kept = self.reflected - self.replaced
+            counts = self.reflection
             parts.append(
-                f"; reflection fired on {self.reflected} of {planned} frames ({self.replaced} re-planned, "
-                f"{self.later_contact} of them to a later contact with nothing collision-free; {kept} kept: "
-                "nothing met the objects later)"
+                f"; reflection fired on {counts.fired} of {planned} frames ({counts.changed} re-planned, "
+                f"{counts.later_contact} of them to a later contact with nothing collision-free; "
+                f"{counts.fired - counts.changed} kept: nothing met the objects later)"
             )
         else:
             parts.append("; reflection off")
@@ -175,15 +172,13 @@ def plan_split(
         if workers > 1:
             loader = language_planner_loader(spec, decoding, reasoning=reasoning, memory_data=memory_data)
             pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
-    valid = reflected = replaced = later_contact = 0
+    valid = 0
+    reflection = ReflectionCounts()
 
     def counted(plans: list) -> None:
-        nonlocal valid, reflected, replaced, later_contact
+        nonlocal valid, reflection
         valid += sum(plan.valid for plan in plans)
-        reflections = [plan.reflection for plan in plans if plan.reflection is not None]
-        reflected += len(reflections)
-        replaced += sum(reflection.changed for reflection in reflections)
-        later_contact += sum(reflection.contact_s is not None for reflection in reflections)
+        reflection += ReflectionCounts.of(plans)
         if on_batch is not None:
             on_batch(plans)
 
@@ -209,7 +204,5 @@ def plan_split(
         valid,
         time.perf_counter() - started,
         None if spec.is_openai else decoding,
-        reflected=reflected,
-        replaced=replaced,
-        later_contact=later_contact,
+        reflection=reflection,
     )

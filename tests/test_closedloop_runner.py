@@ -138,6 +138,8 @@ def test_cli_drives_and_reports(tmp_path, capsys):
         (["--planner", "idm", "--env", "highway", "--episodes", "0"], "--episodes must be positive"),
         (["--planner", "idm", "--env", "highway", "--duration", "-1"], "--duration must be positive"),
         (["--planner", "idm", "--env", "merge", "--density", "2"], "no vehicle density"),
+        (["--planner", "idm", "--env", "highway", "--prediction", "noisy-gt"], "needs the logged future"),
+        (["--planner", "idm", "--env", "highway", "--prediction", "oracle"], "unknown prediction model 'oracle'"),
         (
             ["--planner", "baseline:constant-velocity", "--env", "highway", "--samples", "2"],
             "applies to language-model planners",
@@ -199,6 +201,20 @@ def test_cli_route_steering_is_recorded_and_a_rerun_without_it_is_refused(tmp_pa
     assert records and all("route_followed" in record for record in records)
     code, _, stderr = run_cli(capsys, *args, "--duration", "2", "--episodes", "1", "--out", str(out))
     assert code != 0 and "route_steering" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_cli_prediction_is_recorded_and_a_rerun_with_another_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--planner", "baseline:constant-velocity", "--env", "highway", "--vehicles", "3", "--lanes", "2"]
+    args += ["--duration", "1", "--episodes", "1"]
+    code, _, _ = run_cli(capsys, *args, "--out", str(out))
+    assert code == 0
+    assert json.loads((out / "run.json").read_text())["prediction"] == "constant-deceleration"  # the default
+    code, _, stderr = run_cli(capsys, *args, "--prediction", "constant-velocity", "--out", str(out))
+    assert code != 0 and "prediction" in stderr and len(stderr.strip().splitlines()) == 1
+    assert episode_config("highway").simulation_config(seed=0).prediction_model().needs_accelerations
+    # Constant velocity records nothing: runs made before the option drove with it, and resume.
+    assert "prediction" not in episode_config("highway", prediction="constant-velocity").to_json()
 
 
 def test_a_run_records_reflection_for_language_models_only():

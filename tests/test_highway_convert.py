@@ -181,6 +181,42 @@ def test_live_observation_refuses_a_ground_truth_prediction():
         )
 
 
+def _braking_log():
+    """Ego 0 drives north at 10 m/s; car 1, 20 m ahead at 10 m/s, brakes at 8 m/s^2 over the last
+    0.5 s (to 6 m/s); car 2 appears beside the ego in the last sample (no speed before it)."""
+    log = VehicleLog(scene_id="highway-s0-0002", ego_id=0)
+    log.vehicles = {i: VehicleInfo(5.0, 2.0, "car") for i in range(3)}
+    north = np.pi / 2
+    for k in range(6):
+        t = 0.5 * k
+        states = {0: (100.0, 10 * t, north, 10.0), 1: (100.0, 20 + 10 * t, north, 10.0)}
+        if k == 5:
+            states[1] = (100.0, 20 + 10 * t - 1.0, north, 6.0)
+            states[2] = (103.5, 10 * t, north, 4.0)
+        log.samples.append(_sample(t, states))
+    return log
+
+
+def test_constant_deceleration_sees_the_car_ahead_brake():
+    log = _braking_log()
+    braking = observation_at(
+        log, 5, command=Command.FORWARD, prediction=make_prediction_model("constant-deceleration"), rng=None
+    )
+    constant = observation_at(log, 5, command=Command.FORWARD, prediction=CV, rng=None)
+    ahead = int(np.argmax(braking.objects.boxes[:, 1]))
+    beside = 1 - ahead
+    # 6 m/s, braking at 8 m/s^2: stopped after 0.75 s and 2.25 m, where constant velocity goes on.
+    np.testing.assert_allclose(braking.objects.predicted_future[ahead, :, 1] - 19.0, [2.0] + [2.25] * 5, atol=1e-9)
+    np.testing.assert_allclose(
+        constant.objects.predicted_future[ahead, :, 1] - 19.0, 6.0 * 0.5 * np.arange(1, 7), atol=1e-9
+    )
+    np.testing.assert_allclose(braking.objects.predicted_future[:, :, 0], constant.objects.predicted_future[:, :, 0])
+    # A car seen for the first time has no known change of speed: constant velocity.
+    np.testing.assert_allclose(
+        braking.objects.predicted_future[beside], constant.objects.predicted_future[beside], atol=1e-12
+    )
+
+
 @pytest.mark.slow  # simulates roundabout scenes
 def test_route_command_follows_roundabout_exits_from_any_lane():
     """highway-env's route lookup indexes a missing lane for an ego in an inner lane before a road

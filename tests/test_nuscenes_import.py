@@ -382,6 +382,9 @@ def test_bad_inputs_are_clear_errors(tmp_path, dataroot, capsys):
         ["--dataroot", dataroot, "--version", "v1.0-trainval", *out], capsys
     )
     assert "unknown nuScenes version" in _cli_error(["--dataroot", dataroot, "--version", "v2", *out], capsys)
+    assert "which the nuScenes import does not give" in _cli_error(
+        ["--dataroot", dataroot, "--prediction", "constant-deceleration", *out], capsys
+    )
     broken = write_database(tmp_path / "broken")
     (broken / VERSION / "sample.json").write_text("[{")
     assert "cannot load the nuScenes tables" in _cli_error(["--dataroot", broken, *out], capsys)

@@ -46,7 +46,10 @@ def simulate(
     ),
     simulation_frequency: int = typer.Option(10, "--simulation-frequency", help="Physics rate in Hz, a multiple of 2."),
     prediction: str = typer.Option(
-        "constant-velocity", "--prediction", help="Objects' predicted futures: constant-velocity or noisy-gt."
+        "constant-velocity",
+        "--prediction",
+        help="Objects' predicted futures: constant-velocity, constant-deceleration (a car that is slowing keeps "
+        "slowing at its current rate until it stops) or noisy-gt (the true future plus error).",
     ),
     prediction_noise: float = typer.Option(
         0.3, "--prediction-noise", help="noisy-gt: position error, m per s of horizon."

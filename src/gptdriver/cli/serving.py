@@ -131,6 +131,13 @@ def closed_loop(
         help="Where a plan stays in the route's lane, track the lane's centreline at the plan's progress "
         "instead of the plan's own path (docs/closed-loop.md). Off: the plan as it is.",
     ),
+    prediction: str = typer.Option(
+        "constant-deceleration",
+        "--prediction",
+        help="The objects' predicted futures the planner reads: constant-deceleration (a car that is slowing "
+        "keeps slowing at its current rate until it stops) or constant-velocity (as simulate writes them, "
+        "and as runs drove before this option; docs/closed-loop.md).",
+    ),
     reflection: bool = REFLECTION,
     samples: int = SAMPLES,
     temperature: float = TEMPERATURE,
@@ -162,6 +169,7 @@ def closed_loop(
             vehicles=vehicles,
             simulation_frequency=simulation_frequency,
             route_steering=route_steering,
+            prediction=prediction,
         ),
     )
     report = run_closed_loop(settings, episodes, out, workers=workers, render_gif=render_gif)

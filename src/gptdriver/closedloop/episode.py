@@ -3,9 +3,10 @@
 The loop, at highway-env's simulation frequency (10 Hz by default):
 
 1. Every 0.5 s the road is recorded (:class:`~gptdriver.sources.highway.recorder.VehicleRecorder`)
-   and the current moment becomes an Observation with the same converter and prediction model as
-   ``gptdriver simulate`` (:func:`~gptdriver.sources.highway.convert.observation_at`,
-   constant-velocity predictions: nothing live knows the future).
+   and the current moment becomes an Observation with the same converter as ``gptdriver simulate``
+   (:func:`~gptdriver.sources.highway.convert.observation_at`), its objects predicted braking at the
+   rate they brake now (``--prediction constant-deceleration``, the default) or at constant
+   velocity: nothing live knows the future.
 2. The planner plans 6 waypoints. A failed or malformed plan is replaced by the constant-velocity
    baseline's plan and counted.
 3. Every simulation step, :class:`~gptdriver.closedloop.controller.PlanTracker` turns the current
@@ -47,6 +48,7 @@ from gptdriver.planners.base import Planner
 from gptdriver.sources.highway.config import SAMPLE_HZ, SimulationConfig
 
 WARMUP_SECONDS = HISTORY_STEPS * STEP_SECONDS  # 2 s of history before the first plan
+LEGACY_PREDICTION = "constant-velocity"  # what every run drove with before --prediction existed
 GIF_FPS = 5
 
 
@@ -60,6 +62,9 @@ class EpisodeConfig:
     simulation_frequency: Hz, a multiple of 2; the controller runs at this rate.
     route_steering: where a plan stays in the route's lane, track the lane's centreline at the
         plan's progress instead of the plan's own path (:func:`~gptdriver.frames.roadmap.follow_route`).
+    prediction: the objects' predicted futures the planner sees: constant-deceleration (a car
+        that is slowing keeps slowing until it stops) or constant-velocity, as the simulated data
+        is written; nothing live knows the future, so not noisy-gt.
     """
 
     env: str
@@ -69,6 +74,7 @@ class EpisodeConfig:
     vehicles: int | None = None
     simulation_frequency: int = 10
     route_steering: bool = False
+    prediction: str = "constant-deceleration"
 
     def simulation_config(self, seed: int) -> SimulationConfig:
         """The data source's config for this episode (validated, defaults filled in)."""
@@ -83,14 +89,17 @@ class EpisodeConfig:
             # check that a scene has room for a 3 s future holds.
             duration=WARMUP_SECONDS + self.duration_s + FUTURE_STEPS * STEP_SECONDS,
             simulation_frequency=self.simulation_frequency,
-            prediction="constant-velocity",
+            prediction=self.prediction,
         ).resolved()
 
     def to_json(self) -> dict:
-        # Off records nothing, so a run made before route steering existed still resumes.
+        # What runs made before these settings existed did records nothing, so they still resume:
+        # no route steering, and constant-velocity predictions.
         values = asdict(self)
         if not self.route_steering:
             del values["route_steering"]
+        if self.prediction == LEGACY_PREDICTION:
+            del values["prediction"]
         return values
 
 

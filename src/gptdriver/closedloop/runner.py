@@ -97,8 +97,14 @@ def episode_config(
     vehicles: int | None = None,
     simulation_frequency: int = 10,
     route_steering: bool = False,
+    prediction: str = EpisodeConfig.prediction,
 ) -> EpisodeConfig:
     """Episode settings from command-line choices: a preset's values, overridden by explicit ones."""
+    if prediction == "noisy-gt":
+        raise GptDriverError(
+            "--prediction noisy-gt needs the logged future, which a live episode does not have; "
+            "choose constant-velocity or constant-deceleration"
+        )
     values: dict = {}
     if preset is not None:
         if preset not in PRESETS:
@@ -112,10 +118,12 @@ def episode_config(
         values["env"] = env
     explicit = {"duration_s": duration_s, "lanes": lanes, "density": density, "vehicles": vehicles}
     values.update({key: value for key, value in explicit.items() if value is not None})
-    settings = EpisodeConfig(simulation_frequency=simulation_frequency, route_steering=route_steering, **values)
+    settings = EpisodeConfig(
+        simulation_frequency=simulation_frequency, route_steering=route_steering, prediction=prediction, **values
+    )
     if settings.duration_s <= 0:
         raise GptDriverError(f"--duration must be positive, got {settings.duration_s:g}")
-    settings.simulation_config(seed=0)  # the data source checks env, lanes, density, vehicles, frequency
+    settings.simulation_config(seed=0)  # the data source checks env, lanes, density, vehicles, frequency, prediction
     return settings
 
 

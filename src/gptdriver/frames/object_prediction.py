@@ -8,7 +8,7 @@ positions and masks; sources call it before building a Frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import ClassVar, Literal, Protocol
 
 import numpy as np
 
@@ -19,6 +19,10 @@ _STEP_TIMES = STEP_SECONDS * np.arange(1, FUTURE_STEPS + 1)  # (6,) seconds
 
 
 class PredictionModel(Protocol):
+    # Whether predict needs ``accelerations``: only a source that knows the objects' tracks can
+    # give them (highway-env), so the others refuse such a model before they start.
+    needs_accelerations: ClassVar[bool]
+
     def predict(
         self,
         positions: np.ndarray,
@@ -26,8 +30,10 @@ class PredictionModel(Protocol):
         gt_future: np.ndarray,
         gt_mask: np.ndarray,
         rng: np.random.Generator,
+        accelerations: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """positions (N, 2), velocities (N, 2) m/s, gt_future (N, 6, 2), gt_mask (N, 6), ego frame.
+        """positions (N, 2), velocities (N, 2) m/s, gt_future (N, 6, 2), gt_mask (N, 6), ego frame;
+        accelerations (N,) m/s^2, each object's rate of change of speed, where the source knows it.
 
         Returns predicted futures (N, 6, 2) and their mask (N, 6).
         """
@@ -37,11 +43,43 @@ class PredictionModel(Protocol):
 class ConstantVelocityPrediction:
     """Extrapolate each object at its current velocity. Known wherever the object is observed."""
 
-    def predict(self, positions, velocities, gt_future, gt_mask, rng):
+    needs_accelerations: ClassVar[bool] = False
+
+    def predict(self, positions, velocities, gt_future, gt_mask, rng, accelerations=None):
         positions = np.asarray(positions, dtype=np.float64)
         future = (
             positions[:, None, :] + np.asarray(velocities, dtype=np.float64)[:, None, :] * _STEP_TIMES[None, :, None]
         )
+        return future, np.ones(future.shape[:2], dtype=bool)
+
+
+@dataclass(frozen=True)
+class ConstantDecelerationPrediction:
+    """Constant velocity, except that an object slowing down keeps slowing at its current rate,
+    along its current direction, until it stops.
+
+    Why: the crash constant velocity cannot see coming is a car ahead braking hard; it is predicted
+    to keep its speed until it has stopped (docs/results.md). An object speeding up is extrapolated
+    at its current velocity, since a car's acceleration fades as it nears the speed it wants, where
+    a brake is held.
+    """
+
+    needs_accelerations: ClassVar[bool] = True
+
+    def predict(self, positions, velocities, gt_future, gt_mask, rng, accelerations=None):
+        if accelerations is None:
+            raise GptDriverError(
+                "the constant-deceleration prediction needs the objects' accelerations, which this source does not give"
+            )
+        positions = np.asarray(positions, dtype=np.float64)
+        velocities = np.asarray(velocities, dtype=np.float64)
+        speed = np.hypot(velocities[:, 0], velocities[:, 1])  # (N,) m/s
+        braking = np.minimum(np.asarray(accelerations, dtype=np.float64), 0.0)  # (N,) m/s^2, <= 0
+        stop_s = np.divide(speed, -braking, out=np.full_like(speed, np.inf), where=braking < 0)
+        moving_s = np.minimum(_STEP_TIMES[None, :], stop_s[:, None])  # (N, 6) seconds until each step or the stop
+        travelled = speed[:, None] * moving_s + 0.5 * braking[:, None] * moving_s**2  # (N, 6) metres
+        direction = np.divide(velocities, speed[:, None], out=np.zeros_like(velocities), where=speed[:, None] > 0)
+        future = positions[:, None, :] + direction[:, None, :] * travelled[..., None]
         return future, np.ones(future.shape[:2], dtype=bool)
 
 
@@ -55,8 +93,9 @@ class NoisyGroundTruthPrediction:
 
     noise_std_per_second: float = 0.3
     miss_rate: float = 0.05
+    needs_accelerations: ClassVar[bool] = False
 
-    def predict(self, positions, velocities, gt_future, gt_mask, rng):
+    def predict(self, positions, velocities, gt_future, gt_mask, rng, accelerations=None):
         gt_future = np.asarray(gt_future, dtype=np.float64)
         n = gt_future.shape[0]
         noise = rng.normal(size=gt_future.shape) * (self.noise_std_per_second * _STEP_TIMES)[None, :, None]
@@ -66,15 +105,32 @@ class NoisyGroundTruthPrediction:
         return future, mask
 
 
-PredictionName = Literal["constant-velocity", "noisy-gt"]
+PredictionName = Literal["constant-velocity", "constant-deceleration", "noisy-gt"]
+PREDICTION_NAMES = ("constant-velocity", "constant-deceleration", "noisy-gt")
 
 
 def make_prediction_model(name: str, noise_std_per_second: float = 0.3, miss_rate: float = 0.05) -> PredictionModel:
-    """The prediction model of that name (``constant-velocity`` or ``noisy-gt``)."""
+    """The prediction model of that name (one of :data:`PREDICTION_NAMES`)."""
     if name == "constant-velocity":
         return ConstantVelocityPrediction()
+    if name == "constant-deceleration":
+        return ConstantDecelerationPrediction()
     if name == "noisy-gt":
         if noise_std_per_second < 0 or not 0 <= miss_rate <= 1:
             raise GptDriverError("noisy-gt prediction needs noise >= 0 and a miss rate in [0, 1]")
         return NoisyGroundTruthPrediction(noise_std_per_second, miss_rate)
-    raise GptDriverError(f"unknown prediction model {name!r}; choose constant-velocity or noisy-gt")
+    raise GptDriverError(f"unknown prediction model {name!r}; choose {', '.join(PREDICTION_NAMES)}")
+
+
+def prediction_without_accelerations(
+    name: str, noise_std_per_second: float, miss_rate: float, source: str
+) -> PredictionModel:
+    """:func:`make_prediction_model` for a ``source`` that does not give the objects'
+    accelerations: a model that needs them is refused before anything is read."""
+    model = make_prediction_model(name, noise_std_per_second, miss_rate)
+    if model.needs_accelerations:
+        choices = ", ".join(n for n in PREDICTION_NAMES if not make_prediction_model(n).needs_accelerations)
+        raise GptDriverError(
+            f"--prediction {name} needs the objects' accelerations, which {source} does not give; choose {choices}"
+        )
+    return model

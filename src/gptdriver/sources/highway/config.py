@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.object_prediction import PredictionModel, make_prediction_model
+from gptdriver.frames.object_prediction import PREDICTION_NAMES, PredictionModel, make_prediction_model
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS
 
 SAMPLE_HZ = round(1 / STEP_SECONDS)  # frames are sampled at 2 Hz
@@ -49,7 +49,6 @@ ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "intersection": EnvDefaults("intersection-v0", lanes=None, vehicles_count=15, vehicles_density=1.0, duration=20.0),
 }
 ENVIRONMENTS = tuple(ENV_DEFAULTS)
-PREDICTIONS = ("constant-velocity", "noisy-gt")
 
 
 @dataclass(frozen=True)
@@ -102,8 +101,8 @@ class SimulationConfig:
                 f"--simulation-frequency must be a positive multiple of {SAMPLE_HZ} Hz (frames are sampled at "
                 f"{SAMPLE_HZ} Hz), got {self.simulation_frequency}"
             )
-        if self.prediction not in PREDICTIONS:
-            raise GptDriverError(f"unknown prediction model {self.prediction!r}; choose {' or '.join(PREDICTIONS)}")
+        if self.prediction not in PREDICTION_NAMES:
+            raise GptDriverError(f"unknown prediction model {self.prediction!r}; choose {', '.join(PREDICTION_NAMES)}")
         if self.object_range_m <= 0:
             raise GptDriverError(f"object range must be positive, got {self.object_range_m}")
         self.prediction_model()  # validates noise and miss rate

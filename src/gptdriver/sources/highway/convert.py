@@ -2,7 +2,7 @@
 
 * :func:`observation_at` uses only the samples up to ``step`` (2 s of history), so it serves a
   live, closed-loop episode as well as a finished log. Its objects' predicted futures come from a
-  prediction model that needs no ground truth (``constant-velocity``).
+  prediction model that needs no ground truth (``constant-velocity``, ``constant-deceleration``).
 * :func:`frame_at` adds the ground truth, and so needs 3 s of logged future after ``step``: the
   ego's human future, the objects' true futures (masked where a vehicle left the road) and whether
   the ego had crashed. Its command is the nuScenes one, from the human future.
@@ -109,8 +109,9 @@ def _track(samples: list[VehicleSample], vehicle_ids: np.ndarray):
 
 
 def _perceived(log: VehicleLog, step: int, object_range_m: float):
-    """The objects at ``step``: their indexes in that sample, ids, categories, boxes (N, 7) and
-    velocities (N, 2), ego frame."""
+    """The objects at ``step``: their indexes in that sample, ids, categories, boxes (N, 7),
+    velocities (N, 2), ego frame, and accelerations (N,): each one's change of speed over the
+    last 0.5 s in m/s^2 (0 for one that was not on the road then)."""
     now = log.samples[step]
     ego = now.index_of(log.ego_id)
     origin, heading = now.positions[ego], float(now.headings[ego])
@@ -129,7 +130,12 @@ def _perceived(log: VehicleLog, step: int, object_range_m: float):
         ]
     ).reshape(-1, 7)
     velocities = world_vectors_to_ego(now.velocities[index], heading).reshape(-1, 2)
-    return index, ids, tuple(info.category for info in infos), boxes, velocities
+    before = log.samples[step - 1]
+    match = ids[:, None] == before.ids[None, :]
+    seen = match.any(axis=1)
+    speed_before = np.where(seen, before.speeds[match.argmax(axis=1)], now.speeds[index])  # the ego is always there
+    accelerations = (now.speeds[index] - speed_before) / STEP_SECONDS
+    return index, ids, tuple(info.category for info in infos), boxes, velocities, accelerations
 
 
 def _road_map(log: VehicleLog, step: int, command: Command):
@@ -180,12 +186,15 @@ def observation_at(
     """
     if isinstance(prediction, NoisyGroundTruthPrediction):
         raise GptDriverError(
-            "the noisy-gt prediction needs the logged future; use constant-velocity for live observations"
+            "the noisy-gt prediction needs the logged future; use constant-velocity or constant-deceleration "
+            "for live observations"
         )
     _check_history(log, step)
-    _, ids, categories, boxes, velocities = _perceived(log, step, object_range_m)
+    _, ids, categories, boxes, velocities, accelerations = _perceived(log, step, object_range_m)
     unknown = np.zeros((len(ids), FUTURE_STEPS, 2))
-    predicted, mask = prediction.predict(boxes[:, :2], velocities, unknown, np.zeros(unknown.shape[:2], bool), rng)
+    predicted, mask = prediction.predict(
+        boxes[:, :2], velocities, unknown, np.zeros(unknown.shape[:2], bool), rng, accelerations
+    )
     return _observation(
         log, step, _ego_state(log, step), categories, boxes, velocities, predicted, mask, command, source
     ).validated()
@@ -215,7 +224,7 @@ def frame_at(
     ego_track, _, _ = _track(future_samples, np.array([log.ego_id]))
     future = world_to_ego(ego_track[0], origin, heading)
 
-    index, ids, categories, boxes, velocities = _perceived(log, step, object_range_m)
+    index, ids, categories, boxes, velocities, accelerations = _perceived(log, step, object_range_m)
     tracks, track_headings, present = _track(future_samples, ids)
     # Where a vehicle has left the road, hold its last known pose (masked out anyway).
     last_position, last_heading = now.positions[index], now.headings[index]
@@ -226,7 +235,7 @@ def frame_at(
         last_heading = track_headings[:, k]
     object_future = world_to_ego(tracks, origin, heading).reshape(-1, FUTURE_STEPS, 2)
     object_future_yaw = world_heading_to_ego(track_headings, heading).reshape(-1, FUTURE_STEPS)
-    predicted, predicted_mask = prediction.predict(boxes[:, :2], velocities, object_future, present, rng)
+    predicted, predicted_mask = prediction.predict(boxes[:, :2], velocities, object_future, present, rng, accelerations)
 
     observation = _observation(
         log,

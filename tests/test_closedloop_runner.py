@@ -212,7 +212,7 @@ def test_cli_prediction_is_recorded_and_a_rerun_with_another_is_refused(tmp_path
     assert json.loads((out / "run.json").read_text())["prediction"] == "constant-deceleration"  # the default
     code, _, stderr = run_cli(capsys, *args, "--prediction", "constant-velocity", "--out", str(out))
     assert code != 0 and "prediction" in stderr and len(stderr.strip().splitlines()) == 1
-    assert episode_config("highway").simulation_config(seed=0).prediction_model().needs_accelerations
+    assert episode_config("highway").simulation_config(seed=0).prediction_model().needs_motion
     # Constant velocity records nothing: runs made before the option drove with it, and resume.
     assert "prediction" not in episode_config("highway", prediction="constant-velocity").to_json()
 

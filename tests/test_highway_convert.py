@@ -210,11 +210,31 @@ def test_constant_deceleration_sees_the_car_ahead_brake():
     np.testing.assert_allclose(
         constant.objects.predicted_future[ahead, :, 1] - 19.0, 6.0 * 0.5 * np.arange(1, 7), atol=1e-9
     )
-    np.testing.assert_allclose(braking.objects.predicted_future[:, :, 0], constant.objects.predicted_future[:, :, 0])
+    np.testing.assert_allclose(
+        braking.objects.predicted_future[:, :, 0], constant.objects.predicted_future[:, :, 0], atol=1e-9
+    )
     # A car seen for the first time has no known change of speed: constant velocity.
     np.testing.assert_allclose(
         braking.objects.predicted_future[beside], constant.objects.predicted_future[beside], atol=1e-12
     )
+
+
+def test_constant_turn_rate_sees_a_car_turn_in():
+    """Car 1, 15 m ahead-right at 8 m/s, turned 0.2 rad to the left over the last 0.5 s."""
+    log = VehicleLog(scene_id="roundabout-s0-0003", ego_id=0)
+    log.vehicles = {i: VehicleInfo(5.0, 2.0, "car") for i in range(2)}
+    north = np.pi / 2
+    for k in range(6):
+        states = {0: (100.0, 5.0 * k, north, 10.0), 1: (104.0, 15.0 + 4.0 * k, north + (0.2 if k == 5 else 0.0), 8.0)}
+        log.samples.append(_sample(0.5 * k, states))
+    turning, straight = (
+        observation_at(log, 5, command=Command.FORWARD, prediction=make_prediction_model(name), rng=None)
+        for name in ("constant-turn-rate", "constant-deceleration")
+    )
+    path, line = turning.objects.predicted_future[0], straight.objects.predicted_future[0]
+    # Both leave along its heading, 0.2 rad left of the ego's; the turning one keeps turning left.
+    np.testing.assert_allclose(line[-1] - line[0], 8.0 * 2.5 * np.array([-np.sin(0.2), np.cos(0.2)]), atol=1e-9)
+    assert np.all(path[1:, 0] < line[1:, 0]) and path[-1, 0] < line[-1, 0] - 5.0
 
 
 @pytest.mark.slow  # simulates roundabout scenes

@@ -320,7 +320,7 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys):
     assert "no frames found" in _cli_error([short, *out], capsys)
     assert "--min-speed" in _cli_error([short, *out, "--min-speed", "-1"], capsys)
     assert "unknown prediction model" in _cli_error([short, *out, "--prediction", "oracle"], capsys)
-    assert "needs the objects' accelerations, which the CommonRoad import does not give" in _cli_error(
+    assert "needs the objects' recent motion, which the CommonRoad import does not give" in _cli_error(
         [short, *out, "--prediction", "constant-deceleration"], capsys
     )
     assert not (tmp_path / "ds").exists()

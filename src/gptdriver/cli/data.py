@@ -49,7 +49,8 @@ def simulate(
         "constant-velocity",
         "--prediction",
         help="Objects' predicted futures: constant-velocity, constant-deceleration (a car that is slowing keeps "
-        "slowing at its current rate until it stops) or noisy-gt (the true future plus error).",
+        "slowing at its current rate until it stops), constant-turn-rate (that, and it keeps turning at its "
+        "current yaw rate) or noisy-gt (the true future plus error).",
     ),
     prediction_noise: float = typer.Option(
         0.3, "--prediction-noise", help="noisy-gt: position error, m per s of horizon."

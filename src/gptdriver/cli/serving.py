@@ -135,8 +135,9 @@ def closed_loop(
         "constant-deceleration",
         "--prediction",
         help="The objects' predicted futures the planner reads: constant-deceleration (a car that is slowing "
-        "keeps slowing at its current rate until it stops) or constant-velocity (as simulate writes them, "
-        "and as runs drove before this option; docs/closed-loop.md).",
+        "keeps slowing at its current rate until it stops), constant-turn-rate (that, and it keeps turning "
+        "at its current yaw rate) or constant-velocity (as simulate writes them, and as runs drove before "
+        "this option; docs/closed-loop.md).",
     ),
     reflection: bool = REFLECTION,
     samples: int = SAMPLES,

@@ -63,8 +63,9 @@ class EpisodeConfig:
     route_steering: where a plan stays in the route's lane, track the lane's centreline at the
         plan's progress instead of the plan's own path (:func:`~gptdriver.frames.roadmap.follow_route`).
     prediction: the objects' predicted futures the planner sees: constant-deceleration (a car
-        that is slowing keeps slowing until it stops) or constant-velocity, as the simulated data
-        is written; nothing live knows the future, so not noisy-gt.
+        that is slowing keeps slowing until it stops), constant-turn-rate (and keeps turning), or
+        constant-velocity, as the simulated data is written; nothing live knows the future, so not
+        noisy-gt.
     """
 
     env: str

@@ -103,7 +103,7 @@ def episode_config(
     if prediction == "noisy-gt":
         raise GptDriverError(
             "--prediction noisy-gt needs the logged future, which a live episode does not have; "
-            "choose constant-velocity or constant-deceleration"
+            "choose constant-deceleration, constant-turn-rate or constant-velocity"
         )
     values: dict = {}
     if preset is not None:

@@ -23,7 +23,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.object_prediction import make_prediction_model, prediction_without_accelerations
+from gptdriver.frames.object_prediction import make_prediction_model, prediction_without_motion
 from gptdriver.frames.types import Frame
 from gptdriver.sources.commonroad.dedup import match_vehicles, select_frames
 from gptdriver.sources.commonroad.frames import SOURCE, build_frame, frame_columns, frame_token, steps_per_sample
@@ -63,7 +63,7 @@ class CommonRoadImportConfig:
             raise GptDriverError(f"--workers must be at least 1, got {self.workers}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise GptDriverError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
-        prediction_without_accelerations(
+        prediction_without_motion(
             self.prediction, self.prediction_noise, self.prediction_miss_rate, "the CommonRoad import"
         )
         return self

@@ -2,7 +2,7 @@
 
 * :func:`observation_at` uses only the samples up to ``step`` (2 s of history), so it serves a
   live, closed-loop episode as well as a finished log. Its objects' predicted futures come from a
-  prediction model that needs no ground truth (``constant-velocity``, ``constant-deceleration``).
+  prediction model that needs no ground truth (any but ``noisy-gt``).
 * :func:`frame_at` adds the ground truth, and so needs 3 s of logged future after ``step``: the
   ego's human future, the objects' true futures (masked where a vehicle left the road) and whether
   the ego had crashed. Its command is the nuScenes one, from the human future.
@@ -27,7 +27,7 @@ from gptdriver.frames.geometry import (
     wrap_angle,
 )
 from gptdriver.frames.lane_graph import road_map_at
-from gptdriver.frames.object_prediction import NoisyGroundTruthPrediction, PredictionModel
+from gptdriver.frames.object_prediction import NoisyGroundTruthPrediction, ObjectMotion, PredictionModel
 from gptdriver.frames.types import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -110,8 +110,8 @@ def _track(samples: list[VehicleSample], vehicle_ids: np.ndarray):
 
 def _perceived(log: VehicleLog, step: int, object_range_m: float):
     """The objects at ``step``: their indexes in that sample, ids, categories, boxes (N, 7),
-    velocities (N, 2), ego frame, and accelerations (N,): each one's change of speed over the
-    last 0.5 s in m/s^2 (0 for one that was not on the road then)."""
+    velocities (N, 2), ego frame, and their motion: each one's change of speed and of heading over
+    the last 0.5 s (none for one that was not on the road then)."""
     now = log.samples[step]
     ego = now.index_of(log.ego_id)
     origin, heading = now.positions[ego], float(now.headings[ego])
@@ -133,9 +133,14 @@ def _perceived(log: VehicleLog, step: int, object_range_m: float):
     before = log.samples[step - 1]
     match = ids[:, None] == before.ids[None, :]
     seen = match.any(axis=1)
-    speed_before = np.where(seen, before.speeds[match.argmax(axis=1)], now.speeds[index])  # the ego is always there
-    accelerations = (now.speeds[index] - speed_before) / STEP_SECONDS
-    return index, ids, tuple(info.category for info in infos), boxes, velocities, accelerations
+    earlier = match.argmax(axis=1)  # the ego is always in the sample before
+    speed_before = np.where(seen, before.speeds[earlier], now.speeds[index])
+    heading_before = np.where(seen, before.headings[earlier], now.headings[index])
+    motion = ObjectMotion(
+        accelerations=(now.speeds[index] - speed_before) / STEP_SECONDS,
+        yaw_rates=wrap_angle(now.headings[index] - heading_before) / STEP_SECONDS,
+    )
+    return index, ids, tuple(info.category for info in infos), boxes, velocities, motion
 
 
 def _road_map(log: VehicleLog, step: int, command: Command):
@@ -186,14 +191,14 @@ def observation_at(
     """
     if isinstance(prediction, NoisyGroundTruthPrediction):
         raise GptDriverError(
-            "the noisy-gt prediction needs the logged future; use constant-velocity or constant-deceleration "
-            "for live observations"
+            "the noisy-gt prediction needs the logged future; live observations take a prediction that "
+            "needs none (constant-velocity, constant-deceleration, constant-turn-rate)"
         )
     _check_history(log, step)
-    _, ids, categories, boxes, velocities, accelerations = _perceived(log, step, object_range_m)
+    _, ids, categories, boxes, velocities, motion = _perceived(log, step, object_range_m)
     unknown = np.zeros((len(ids), FUTURE_STEPS, 2))
     predicted, mask = prediction.predict(
-        boxes[:, :2], velocities, unknown, np.zeros(unknown.shape[:2], bool), rng, accelerations
+        boxes[:, :2], velocities, unknown, np.zeros(unknown.shape[:2], bool), rng, motion
     )
     return _observation(
         log, step, _ego_state(log, step), categories, boxes, velocities, predicted, mask, command, source
@@ -224,7 +229,7 @@ def frame_at(
     ego_track, _, _ = _track(future_samples, np.array([log.ego_id]))
     future = world_to_ego(ego_track[0], origin, heading)
 
-    index, ids, categories, boxes, velocities, accelerations = _perceived(log, step, object_range_m)
+    index, ids, categories, boxes, velocities, motion = _perceived(log, step, object_range_m)
     tracks, track_headings, present = _track(future_samples, ids)
     # Where a vehicle has left the road, hold its last known pose (masked out anyway).
     last_position, last_heading = now.positions[index], now.headings[index]
@@ -235,7 +240,7 @@ def frame_at(
         last_heading = track_headings[:, k]
     object_future = world_to_ego(tracks, origin, heading).reshape(-1, FUTURE_STEPS, 2)
     object_future_yaw = world_heading_to_ego(track_headings, heading).reshape(-1, FUTURE_STEPS)
-    predicted, predicted_mask = prediction.predict(boxes[:, :2], velocities, object_future, present, rng, accelerations)
+    predicted, predicted_mask = prediction.predict(boxes[:, :2], velocities, object_future, present, rng, motion)
 
     observation = _observation(
         log,

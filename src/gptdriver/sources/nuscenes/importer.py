@@ -21,7 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from gptdriver.dataset import write_dataset
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.object_prediction import make_prediction_model, prediction_without_accelerations
+from gptdriver.frames.object_prediction import make_prediction_model, prediction_without_motion
 from gptdriver.frames.types import Frame
 from gptdriver.io import write_bytes_atomically, write_json_atomically
 from gptdriver.sources.gptdriver_cache.convert import frame_to_cache_entry
@@ -65,7 +65,7 @@ class NuScenesImportConfig:
             raise GptDriverError(f"unknown nuScenes version {self.version!r}; choose {', '.join(VERSION_SPLITS)}")
         if self.seed < 0:
             raise GptDriverError(f"--seed must be >= 0, got {self.seed}")
-        prediction_without_accelerations(
+        prediction_without_motion(
             self.prediction, self.prediction_noise, self.prediction_miss_rate, "the nuScenes import"
         )
         tables = Path(self.dataroot) / self.version

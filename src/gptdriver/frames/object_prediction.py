@@ -95,22 +95,22 @@ class KinematicPrediction:
         speed = np.hypot(velocities[:, 0], velocities[:, 1])  # (N,) m/s
         braking = np.minimum(np.asarray(motion.accelerations, dtype=np.float64), 0.0)  # (N,) m/s^2, <= 0
         stop_s = np.divide(speed, -braking, out=np.full_like(speed, np.inf), where=braking < 0)
+
+        def travelled(times: np.ndarray) -> np.ndarray:
+            """(N, T) metres driven by each of ``times`` (T,) seconds, none after the stop."""
+            moving_s = np.minimum(times[None, :], stop_s[:, None])
+            return speed[:, None] * moving_s + 0.5 * braking[:, None] * moving_s**2
+
         if not self.turning:  # a straight line, in closed form
-            moving_s = np.minimum(
-                _STEP_TIMES[None, :], stop_s[:, None]
-            )  # (N, 6) time driven until each step or the stop
-            travelled = speed[:, None] * moving_s + 0.5 * braking[:, None] * moving_s**2  # (N, 6) metres
             direction = np.divide(velocities, speed[:, None], out=np.zeros_like(velocities), where=speed[:, None] > 0)
-            future = positions[:, None, :] + direction[:, None, :] * travelled[..., None]
+            future = positions[:, None, :] + direction[:, None, :] * travelled(_STEP_TIMES)[..., None]
             return future, np.ones(future.shape[:2], dtype=bool)
         times = (STEP_SECONDS / SUBSTEPS) * np.arange(FUTURE_STEPS * SUBSTEPS + 1)  # (K + 1,) 0 .. 3 s
-        moving_s = np.minimum(times[None, :], stop_s[:, None])  # (N, K + 1) time driven until then or the stop
-        travelled = speed[:, None] * moving_s + 0.5 * braking[:, None] * moving_s**2  # (N, K + 1) metres
         # Each piece is driven at its middle's heading.
         middle = 0.5 * (times[1:] + times[:-1])
         turn = np.clip(np.asarray(motion.yaw_rates, dtype=np.float64)[:, None] * middle, -MAX_TURN_RAD, MAX_TURN_RAD)
         heading = np.arctan2(velocities[:, 1], velocities[:, 0])[:, None] + turn  # (N, K)
-        pieces = np.diff(travelled, axis=1)[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        pieces = np.diff(travelled(times), axis=1)[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
         path = positions[:, None, :] + np.cumsum(pieces, axis=1)  # (N, K, 2) at the end of each piece
         future = path[:, SUBSTEPS - 1 :: SUBSTEPS]  # (N, 6, 2) at 0.5 .. 3 s
         return future, np.ones(future.shape[:2], dtype=bool)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from gptdriver.errors import GptDriverError
-from gptdriver.frames.object_prediction import PREDICTION_NAMES, PredictionModel, make_prediction_model
+from gptdriver.frames.object_prediction import PredictionModel, make_prediction_model
 from gptdriver.frames.types import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS
 
 SAMPLE_HZ = round(1 / STEP_SECONDS)  # frames are sampled at 2 Hz
@@ -101,11 +101,9 @@ class SimulationConfig:
                 f"--simulation-frequency must be a positive multiple of {SAMPLE_HZ} Hz (frames are sampled at "
                 f"{SAMPLE_HZ} Hz), got {self.simulation_frequency}"
             )
-        if self.prediction not in PREDICTION_NAMES:
-            raise GptDriverError(f"unknown prediction model {self.prediction!r}; choose {', '.join(PREDICTION_NAMES)}")
         if self.object_range_m <= 0:
             raise GptDriverError(f"object range must be positive, got {self.object_range_m}")
-        self.prediction_model()  # validates noise and miss rate
+        self.prediction_model()  # validates the name, noise and miss rate
         return replace(
             self,
             lanes=self.lanes if self.lanes is not None else defaults.lanes,

@@ -8,7 +8,9 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import dataclass
 from functools import partial
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +18,7 @@ import pytest
 from gptdriver.cli import main
 from gptdriver.dataset.predictions import read_predictions
 from gptdriver.errors import GptDriverError
+from gptdriver.planners.base import Planner
 from gptdriver.planners.registry import make_planner
 from gptdriver.planners.workers import BATCHES_PER_WORKER_ROUND, FRAMES_PER_WORKER, PlannerPool, default_workers
 from lm_support import TINY_MODEL, corpus, decoding_config, varied_frames, write_varied_dataset
@@ -33,11 +36,81 @@ def test_a_pool_plans_what_one_planner_plans_in_the_same_order():
         assert np.array_equal(plan.trajectory, reference.trajectory)
 
 
+@dataclass
+class _Counts:
+    """Decoding counters as a language-model backend keeps them: summed with ``add``."""
+
+    frames: int = 0
+
+    def add(self, other: _Counts) -> None:
+        self.frames += other.frames
+
+
+class _CountingPlanner(Planner):
+    """Constant velocity, with a backend that counts the frames it planned, and the tokens it planned."""
+
+    name = "counting"
+
+    def __init__(self):
+        self.backend = SimpleNamespace(stats=_Counts())
+        self.planned: list[str] = []
+        self._planner = make_planner("constant-velocity")
+
+    def plan(self, observations):
+        self.backend.stats.frames += len(observations)
+        self.planned += [o.token for o in observations]
+        return self._planner.plan(observations)
+
+
+@pytest.mark.slow  # starts planning processes
+def test_a_pool_with_this_process_planner_plans_the_last_shard_here():
+    """Three workers, one of them this process: the same plans in order, the last shard planned
+    here, and the counters of all three summed."""
+    observations = [frame.observation for frame in varied_frames(7, seed=2)]
+    expected = make_planner("constant-velocity").plan(observations)
+    local = _CountingPlanner()
+    with PlannerPool(_CountingPlanner, workers=3, local=local) as pool:
+        plans = pool.plan(observations)
+        assert pool.stats.frames == 7
+    assert local.planned == [o.token for o in observations[6:]]  # shards of 3, 3 and 1
+    assert [p.token for p in plans] == [o.token for o in observations]
+    for plan, reference in zip(plans, expected):
+        assert np.array_equal(plan.trajectory, reference.trajectory)
+
+
+@pytest.mark.slow  # starts planning processes
+def test_chunks_go_to_whoever_is_free_workers_from_the_front_this_process_from_the_back():
+    """Chunks of two: the plans in order whoever planned which, this process's from the back
+    (the last chunk first), and every frame counted once."""
+    observations = [frame.observation for frame in varied_frames(7, seed=2)]
+    tokens = [o.token for o in observations]
+    local = _CountingPlanner()
+    with PlannerPool(_CountingPlanner, workers=2, local=local, chunk=2) as pool:
+        plans = pool.plan(observations)
+        assert pool.stats.frames == 7
+    assert [p.token for p in plans] == tokens
+    assert local.planned[:1] == tokens[6:]  # the last chunk, first
+    chunks_here = [tokens[i : i + 2] for i in range(0, 7, 2)][::-1][: -(-len(local.planned) // 2)]
+    assert local.planned == [token for chunk in chunks_here for token in chunk]
+
+
+def test_one_worker_that_is_this_process_starts_no_process():
+    """With one worker and this process's planner, nothing is started: a loader that cannot load
+    is never called."""
+    observations = [frame.observation for frame in varied_frames(3, seed=2)]
+    local = _CountingPlanner()
+    with PlannerPool(_no_such_planner, workers=1, local=local) as pool:
+        plans = pool.plan(observations)
+    assert local.planned == [o.token for o in observations] and len(plans) == 3
+
+
 def test_pool_settings_are_checked():
     with pytest.raises(GptDriverError, match="workers must be at least 1"):
         PlannerPool(partial(make_planner, "constant-velocity"), workers=0)
     with pytest.raises(GptDriverError, match="threads per worker"):
         PlannerPool(partial(make_planner, "constant-velocity"), workers=1, threads=0)
+    with pytest.raises(GptDriverError, match="chunk must be at least 1"):
+        PlannerPool(partial(make_planner, "constant-velocity"), workers=1, local=_CountingPlanner(), chunk=0)
 
 
 def _no_such_planner():
@@ -138,10 +211,9 @@ def test_plan_with_workers_writes_the_file_one_process_writes_and_resumes(run_di
     pool_plan = PlannerPool.plan
     monkeypatch.setattr(PlannerPool, "plan", lambda pool, obs: rounds.append(len(obs)) or pool_plan(pool, obs))
     one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
-    # In float32 the batches' make-up leaves the answers alone; in bfloat16 it moves their last bits, and
-    # two workers plan rounds of several batches each (BATCHES_PER_WORKER_ROUND), batched otherwise.
+    # Two workers (one of them this process) plan rounds of several batches (BATCHES_PER_WORKER_ROUND),
+    # each batch by whichever is free: the batches one process decodes, so the same answers in any dtype.
     common = ["plan", "--model", str(run_dir), "--data", str(data), "--batch-size", "2", "--max-new-tokens", "16"]
-    common += ["--dtype", "float32"]
     assert main(common + ["--out", str(one), "--workers", "1"]) == 0
     assert main(common + ["--out", str(two), "--workers", "2", "--limit", "3"]) == 0
     assert main(common + ["--out", str(two), "--workers", "2"]) == 0

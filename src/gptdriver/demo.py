@@ -157,12 +157,7 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
 
-PLAN_BATCH = 32  # frames the language model decodes together
-
-
-def _plan_with_progress(
-    planner, frames, path: Path, console: Console, label: str, batch_size: int = PLAN_BATCH
-) -> None:
+def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int) -> None:
     """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
     from gptdriver.planners.planning import plan_to_file
 
@@ -204,7 +199,7 @@ def run_demo(
     from gptdriver.planners.prompt_tools import PromptTools
     from gptdriver.planners.registry import baseline_names, fit_baseline
     from gptdriver.planners.spec import language_planner_loader, load_language_planner
-    from gptdriver.planners.workers import PlannerPool, default_workers
+    from gptdriver.planners.workers import BATCHES_PER_WORKER_ROUND, PlannerPool, default_workers
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()
@@ -258,15 +253,13 @@ def run_demo(
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
     decoding = DecodingConfig(samples=preset.samples, seed=preset.seed)
+    planner = load_language_planner(run_dir, decoding)
     workers = default_workers(default_device(), len(frames))
-    if workers > 1:  # one planning process per core (see gptdriver.planners.workers)
-        with PlannerPool(language_planner_loader(run_dir, decoding), workers) as pool:
-            _plan_with_progress(
-                pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH * workers
-            )
-    else:
-        planner = load_language_planner(run_dir, decoding)
-        _plan_with_progress(planner, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", PLAN_BATCH)
+    # One planning process per core, this one among them (see gptdriver.planners.workers).
+    loader = language_planner_loader(run_dir, decoding)
+    with PlannerPool(loader, workers, local=planner, chunk=decoding.batch_size) as pool:
+        rounds = decoding.batch_size * workers * BATCHES_PER_WORKER_ROUND
+        _plan_with_progress(pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", rounds)
     lap("plan")
 
     _stage(console, 5, "baselines")

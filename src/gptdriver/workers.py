@@ -6,7 +6,9 @@ Python does not turn into an exception) runs no cleanup, so its workers, each a 
 with highway-env loaded, would be reparented to PID 1 and live on. Every worker of
 :func:`process_pool` therefore watches its parent:
 
-* on Linux the kernel sends it SIGKILL the moment its parent dies (``PR_SET_PDEATHSIG``);
+* on Linux the kernel sends it SIGKILL the moment its parent dies (``PR_SET_PDEATHSIG``; strictly,
+  the moment the parent's thread that started it ends, so start the pool's processes from a thread
+  that outlives them);
 * elsewhere, and as a second line on Linux, a daemon thread checks every half second that its
   parent is still the process that started it, and exits when not.
 

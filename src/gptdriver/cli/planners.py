@@ -183,8 +183,9 @@ def plan(
         None,
         "--workers",
         min=1,
-        help="Local models on a CPU: planning processes, each with its own copy of the model, each "
-        "decoding whole batches (default: one per CPU core, when there are at least that many batches).",
+        help="Local models on a CPU: planners decoding at once, this process and N - 1 others, each with "
+        "its own copy of the model, each batch to whichever is free (default: one per CPU core, when "
+        "there are at least that many batches).",
     ),
     base_url: str | None = typer.Option(
         None, "--base-url", help="openai: models: an OpenAI-compatible server (vLLM, llama.cpp, gptdriver serve)."

@@ -156,7 +156,8 @@ def plan_split(
 
     out, decoding = Path(out), decoding or DecodingConfig()
     ledger = out.with_suffix(".ledger.jsonl") if spec.is_openai else None
-    # Loaded here even when workers plan: it checks the model and names its settings before they start.
+    # Loaded here even when workers plan: it checks the model and names its settings before they
+    # start, and then plans a shard of every round itself.
     planner = load_spec_planner(
         spec,
         decoding,
@@ -171,7 +172,8 @@ def plan_split(
         workers = workers or default_workers(planner.backend.model.device.type, len(frames))
         if workers > 1:
             loader = language_planner_loader(spec, decoding, reasoning=reasoning, memory_data=memory_data)
-            pool = PlannerPool(loader, workers, threads=planner.backend.threads or 1)
+            threads = planner.backend.threads or 1
+            pool = PlannerPool(loader, workers, threads=threads, local=planner, chunk=decoding.batch_size)
     valid = 0
     reflection = ReflectionCounts()
 

@@ -80,6 +80,7 @@ class TrajectoryGrammar:
         self._build_number_trie()
         self._allowed: dict = {}  # trie node -> (K,) tensor of its children's token ids
         self._child_spans: dict = {}  # trie node -> (K,) lows and highs of its children, as allowed() orders them
+        self._orders: dict = {}  # trie node -> _value_order() of all its children
         self.header_ids = self.tokenize(TRAJECTORY_HEADER + "\n")  # written after the reasoning
         self.newline_ids = self.tokenize("\n")
         self._check_round_trip(steps)
@@ -196,13 +197,18 @@ class TrajectoryGrammar:
         """The buckets ``allowed`` (a subset of :meth:`allowed`, same order) in value order: the
         indices into ``allowed`` that sort them, and their lows and highs in that order. None where
         buckets overlap, so have no order."""
+        every = self.allowed(state)
+        whole = allowed is every  # no window: the node's own tensor, whose order is kept
+        if whole and state.node in self._orders:
+            return self._orders[state.node]
         lows, highs = self._spans(state.node)
-        keep = np.isin(self.allowed(state).numpy(), allowed.numpy())
+        keep = np.isin(every.numpy(), allowed.numpy())
         order = np.argsort(lows[keep], kind="stable")
         lows, highs = lows[keep][order], highs[keep][order]
-        if np.any(highs[:-1] > lows[1:]):
-            return None
-        return order, lows, highs
+        ordered = None if np.any(highs[:-1] > lows[1:]) else (order, lows, highs)
+        if whole:
+            self._orders[state.node] = ordered
+        return ordered
 
     def split_window(self, state: GrammarState, allowed, probabilities, token: int) -> tuple[float, float] | None:
         """The values the rest of this number must keep to, after ``token`` was chosen at ``state``

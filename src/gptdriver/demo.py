@@ -20,6 +20,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 from rich.console import Console
@@ -157,15 +158,12 @@ def _export_language(dataset, encoder, out: Path, console: Console) -> None:
     console.print(f"language: {len(frames)} train examples; three of them written to {target}")
 
 
-def _plan_with_progress(planner, frames, path: Path, console: Console, label: str, batch_size: int) -> None:
-    """Plan ``frames`` into ``path`` (resumable: frames already there are skipped), with a bar."""
-    from gptdriver.planners.planning import plan_to_file
-
+def _plan_with_progress(plan: Callable, frames, console: Console, label: str) -> None:
+    """Run ``plan(on_batch=...)``, which plans ``frames`` resumably and returns its planning outcome
+    (frames already planned are skipped), with a bar."""
     with _progress(console) as progress:
         task = progress.add_task(label, total=len(frames))
-        outcome = plan_to_file(
-            planner, frames, path, batch_size=batch_size, on_batch=lambda plans: progress.advance(task, len(plans))
-        )
+        outcome = plan(on_batch=lambda plans: progress.advance(task, len(plans)))
         progress.advance(task, outcome.skipped)
 
 
@@ -194,12 +192,13 @@ def run_demo(
     from gptdriver.evaluation.evaluate import evaluate_plans
     from gptdriver.experiments.figures import draw_auto
     from gptdriver.planners.lm.decoding import DecodingConfig
-    from gptdriver.planners.lm.run import default_device, embedded_start
+    from gptdriver.planners.lm.run import embedded_start
     from gptdriver.planners.lm.training import TrainingConfig, train_language_model
+    from gptdriver.planners.planning import plan_to_file
     from gptdriver.planners.prompt_tools import PromptTools
     from gptdriver.planners.registry import baseline_names, fit_baseline
-    from gptdriver.planners.spec import language_planner_loader, load_language_planner
-    from gptdriver.planners.workers import BATCHES_PER_WORKER_ROUND, PlannerPool, default_workers
+    from gptdriver.planners.spec import parse_model_spec
+    from gptdriver.planners.split_planning import plan_split
     from gptdriver.reports.report import write_json, write_report
 
     console = console or Console()
@@ -253,13 +252,14 @@ def run_demo(
     frames = _val_frames(dataset, preset)
     predictions = out / "predictions"
     decoding = DecodingConfig(samples=preset.samples, seed=preset.seed)
-    planner = load_language_planner(run_dir, decoding)
-    workers = default_workers(default_device(), len(frames))
-    # One planning process per core, this one among them (see gptdriver.planners.workers).
-    loader = language_planner_loader(run_dir, decoding)
-    with PlannerPool(loader, workers, local=planner, chunk=decoding.batch_size) as pool:
-        rounds = decoding.batch_size * workers * BATCHES_PER_WORKER_ROUND
-        _plan_with_progress(pool, frames, predictions / f"{LM_NAME}.jsonl", console, "planning", rounds)
+    # As `plan` plans: one planner per core, this process among them (see gptdriver.planners.workers).
+    spec, lm_path = parse_model_spec(run_dir), predictions / f"{LM_NAME}.jsonl"
+    _plan_with_progress(
+        lambda on_batch: plan_split(spec, frames, lm_path, decoding, on_batch=on_batch).outcome,
+        frames,
+        console,
+        "planning",
+    )
     lap("plan")
 
     _stage(console, 5, "baselines")
@@ -267,7 +267,7 @@ def run_demo(
     for name in baseline_names():
         path = predictions / f"{name}.jsonl"
         baseline = fit_baseline(name, train_frames, seed=preset.seed)
-        _plan_with_progress(baseline, frames, path, console, name, batch_size=256)
+        _plan_with_progress(partial(plan_to_file, baseline, frames, path, batch_size=256), frames, console, name)
     lap("baselines")
 
     _stage(console, 6, "evaluate and report")

@@ -8,7 +8,7 @@ positions and masks; sources call it before building a Frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Literal, Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -138,7 +138,6 @@ class NoisyGroundTruthPrediction:
         return future, mask
 
 
-PredictionName = Literal["constant-velocity", "constant-deceleration", "constant-turn-rate", "noisy-gt"]
 PREDICTION_NAMES = ("constant-velocity", "constant-deceleration", "constant-turn-rate", "noisy-gt")
 
 
